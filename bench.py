@@ -39,6 +39,9 @@ def print_table(title, rows):
 # ==== env ====
 # ==== end env ====
 
+# ==== encoders ====
+# ==== end encoders ====
+
 # ==== learner ====
 # ==== end learner ====
 
