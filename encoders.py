@@ -1,0 +1,616 @@
+"""encoders.py — the observation encoders of suction-serl, their augmentations, weight loaders and VoxNet pretraining.
+
+Owns: frozen ImageNet ResNet18 / SERL ResNet10 + trainable spatial-softmax head (RGB), the small Conv2D depth
+encoder (one instance shared by both cameras), VoxNet Conv3D (scratch 32/16/8 and pretrained 64/64/32 with the
+first two convs frozen), a PointNet over occupied voxels (the paper's future work), DrQ random shifts (2-D and 3-D),
+the bf16/channels_last speed switches, and VoxNet pretraining (ModelNet .off folders or voxel grids from the sim).
+Does NOT own: the RL agents (agents.py), who trains what (the critic trains the trainable encoder parts, see agents.py).
+Layers and numbers: the paper Sec. IV-C/IV-D and reference/voxel-serl.md §6-§7.
+
+Every encoder made by `make_encoder(kind)` has `.out_dim` (int), `.obs_key` (the observation key it reads) and
+`forward(x_uint8) -> (B, out_dim) float32`.  Frozen parts have requires_grad=False, run under no_grad and stay in
+eval mode whatever `.train()` is called with.
+
+Weight file formats:
+- ResNet18: torchvision's ImageNet state_dict (`resnet18-f37072fd.pth`: conv1.weight, bn1.*, layer1.0.conv1.weight,
+  ..., layer2.0.downsample.{0,1}.*, fc.* ignored).
+- ResNet10: our own .pt, `{"format": "suction-serl-resnet10-v1", "state_dict": {...}}` (or the bare state_dict) with the
+  same torchvision key layout, GroupNorm affine params under the bn* / downsample.1 names.
+- VoxNet: (i) the reference's `c-11.npz` (keys `voxnet/conv{1,2,3}/conv3d/{kernel,bias}:0`, TF layout DHWIO, plus the
+  BN `beta:0`/`gamma:0` of conv1/conv2 that become LayerNorm 0/1 bias/scale); (ii) our own .pt,
+  `{"format": "suction-serl-voxnet-v1", "widths": [64, 64, 32], "grid": [50, 50, 40], "state_dict": {...}, "meta": {...}}`
+  written by `python encoders.py pretrain-voxnet ...` (see `weights/` and the README).
+"""
+from __future__ import annotations
+
+import argparse
+import contextlib
+import glob
+import json
+import math
+import os
+import sys
+import time
+import warnings
+from dataclasses import asdict, dataclass, field
+
+import numpy as np
+import torch
+import torch.nn as nn
+import torch.nn.functional as F
+
+ENCODER_KINDS = ("resnet18", "resnet10", "depth", "voxnet", "voxnet-pretrained", "pointnet")
+OBS_KEY = {"resnet18": "rgb", "resnet10": "rgb", "depth": "depth", "voxnet": "voxel", "voxnet-pretrained": "voxel",
+           "pointnet": "voxel"}
+IMAGENET_MEAN = (0.485, 0.456, 0.406)   # torchvision ImageNet normalisation (reference §6, SERL resnet_v1)
+IMAGENET_STD = (0.229, 0.224, 0.225)
+VOXEL_GRID = (50, 50, 40)               # voxels, 2 mm, 10x10x8 cm (reference §5)
+BOTTLENECK = 128                        # encoder output width (reference §6, --encoder_bottleneck_dim 128)
+LEAKY_SLOPE = 0.1                       # VoxNet leaky-ReLU slope (reference §6)
+VOXNET_WIDTHS = {"voxnet": (32, 16, 8), "voxnet-pretrained": (64, 64, 32)}  # F1/F2/F3 (reference §6 table)
+RESNET18_FILE = "resnet18-f37072fd.pth"  # torchvision ImageNet-1K v1 weights
+RESNET18_URL = "https://download.pytorch.org/models/" + RESNET18_FILE
+RESNET10_FILE = "resnet10.pt"
+WEIGHTS_DIR = os.path.join(os.path.dirname(os.path.abspath(__file__)), "weights")
+VOXNET_SIM_WEIGHTS = os.path.join(WEIGHTS_DIR, "voxnet_sim.pt")  # shipped, made by `encoders.py pretrain-voxnet sim`
+
+# Where bf16 autocast (+ channels_last) is used when amp=None ("auto"). Filled from bench.py measurements on the
+# 2-core AVX-512/AMX CPU (README encoders section); on CUDA bf16 is used for the conv encoders when supported.
+AUTO_AMP_CPU = {"resnet18": True, "resnet10": True, "depth": True, "voxnet": True, "voxnet-pretrained": True,
+                "pointnet": False}
+
+
+# ---------------------------------------------------------------------------------------------- device / speed
+def pick_device(device: str | torch.device | None = None) -> torch.device:
+    """The given device, else CUDA when available, else CPU."""
+    if device is not None:
+        return torch.device(device)
+    return torch.device("cuda" if torch.cuda.is_available() else "cpu")
+
+
+def bf16_supported(device: str | torch.device) -> bool:
+    """True where bf16 autocast runs natively: CUDA with bf16, or a CPU with AVX-512-BF16/AMX (oneDNN says so)."""
+    device = torch.device(device)
+    if device.type == "cuda":
+        return torch.cuda.is_available() and torch.cuda.is_bf16_supported()
+    if device.type == "cpu":
+        try:
+            return bool(torch.ops.mkldnn._is_mkldnn_bf16_supported())
+        except (AttributeError, RuntimeError):
+            return False
+    return False
+
+
+def autocast_context(device: str | torch.device, enabled: bool = True):
+    """bf16 autocast for `device` where supported (else a no-op context). Outputs of autocast regions are bf16:
+    the encoders cast their outputs back to float32 themselves."""
+    device = torch.device(device)
+    if enabled and bf16_supported(device):
+        return torch.autocast(device_type=device.type, dtype=torch.bfloat16)
+    return contextlib.nullcontext()
+
+
+class _Encoder(nn.Module):
+    """Base: `.out_dim`, `.obs_key`, frozen submodules kept in eval mode, optional bf16 autocast for forward."""
+
+    out_dim: int
+    obs_key: str
+
+    def __init__(self, kind: str, amp: bool | None):
+        super().__init__()
+        self.kind = kind
+        self.obs_key = OBS_KEY[kind]
+        self._amp = amp                 # None = auto (AUTO_AMP_CPU on CPU, True on CUDA with bf16), or forced
+        self._frozen: list[str] = []    # names of frozen child modules
+
+    def freeze(self, *names: str) -> None:
+        """Mark child modules as frozen: no grads, eval mode forever."""
+        for n in names:
+            m = getattr(self, n)
+            for p in m.parameters():
+                p.requires_grad_(False)
+            m.eval()
+            self._frozen.append(n)
+
+    def train(self, mode: bool = True):
+        super().train(mode)
+        for n in self._frozen:
+            getattr(self, n).eval()    # frozen parts stay in eval mode (BN running stats, no dropout)
+        return self
+
+    def amp_enabled(self, device: torch.device) -> bool:
+        if self._amp is None:
+            want = AUTO_AMP_CPU.get(self.kind, False) if device.type == "cpu" else device.type == "cuda"
+        else:
+            want = self._amp
+        return want and bf16_supported(device)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        with autocast_context(x.device, self.amp_enabled(x.device)):
+            out = self._forward(x)
+        return out.float()
+
+    def _forward(self, x: torch.Tensor) -> torch.Tensor:  # pragma: no cover - abstract
+        raise NotImplementedError
+
+
+def _check_shape(kind: str, x: torch.Tensor, tail: tuple, what: str) -> None:
+    if x.dim() != len(tail) + 1 or tuple(x.shape[1:]) != tuple(tail):
+        raise ValueError(f"{kind}: expected {what} of shape (B, {', '.join(map(str, tail))}), got {tuple(x.shape)}")
+
+
+class Bottleneck(nn.Sequential):
+    """Dense(out) -> LayerNorm -> tanh, the encoders' common last block (reference §6)."""
+
+    def __init__(self, in_dim: int, out_dim: int = BOTTLENECK):
+        super().__init__(nn.Linear(in_dim, out_dim), nn.LayerNorm(out_dim), nn.Tanh())
+
+
+class SpatialSoftmax(nn.Module):
+    """Per-channel softmax over H*W (temperature 1), expected (x, y) in a [-1, 1] grid: (B, C, H, W) -> (B, 2C)."""
+
+    def __init__(self, height: int, width: int):
+        super().__init__()
+        pos_y, pos_x = torch.meshgrid(torch.linspace(-1, 1, height), torch.linspace(-1, 1, width), indexing="ij")
+        self.register_buffer("pos_x", pos_x.reshape(-1), persistent=False)  # (H*W,)
+        self.register_buffer("pos_y", pos_y.reshape(-1), persistent=False)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        att = torch.softmax(x.flatten(2).float(), dim=-1)          # (B, C, H*W)
+        return torch.cat([att @ self.pos_x, att @ self.pos_y], -1)  # (B, 2C): [x(C), y(C)]
+
+
+class SpatialLearnedEmbeddings(nn.Module):
+    """SERL's learned per-channel spatial readout: out[b, c, f] = sum_hw x[b, c, h, w] K[h, w, c, f] -> (B, C*F)."""
+
+    def __init__(self, height: int, width: int, channels: int, features: int = 8):
+        super().__init__()
+        self.kernel = nn.Parameter(torch.randn(height, width, channels, features) / math.sqrt(height * width * channels))
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return torch.einsum("bchw,hwcf->bcf", x, self.kernel.to(x.dtype)).flatten(1)
+
+
+# ---------------------------------------------------------------------------------------------- ResNets (RGB)
+class BasicBlock(nn.Module):
+    """ResNet basic block (two 3x3 convs), torchvision parameter names."""
+
+    def __init__(self, cin: int, cout: int, stride: int, norm):
+        super().__init__()
+        self.conv1 = nn.Conv2d(cin, cout, 3, stride, 1, bias=False)
+        self.bn1 = norm(cout)
+        self.conv2 = nn.Conv2d(cout, cout, 3, 1, 1, bias=False)
+        self.bn2 = norm(cout)
+        self.downsample = None
+        if stride != 1 or cin != cout:
+            self.downsample = nn.Sequential(nn.Conv2d(cin, cout, 1, stride, bias=False), norm(cout))
+
+    def forward(self, x):
+        idt = x if self.downsample is None else self.downsample(x)
+        y = F.relu(self.bn1(self.conv1(x)))
+        return F.relu(self.bn2(self.conv2(y)) + idt)
+
+
+class ResNetTrunk(nn.Module):
+    """ResNet v1 up to the last stage, no pooling/fc: (B, 3, 128, 128) -> (B, 512, 4, 4). torchvision key layout.
+
+    stages=(2,2,2,2) + BatchNorm = ResNet18; stages=(1,1,1,1) + GroupNorm(4) = SERL's ResNet10."""
+
+    def __init__(self, stages=(2, 2, 2, 2), norm: str = "batch"):
+        super().__init__()
+        if norm == "batch":
+            mk = nn.BatchNorm2d
+        elif norm == "group":
+            def mk(c):
+                return nn.GroupNorm(4, c)  # SERL ResNet10: GroupNorm with 4 groups
+        else:
+            raise ValueError(f"ResNetTrunk: norm must be 'batch' or 'group', got {norm!r}")
+        self.conv1 = nn.Conv2d(3, 64, 7, 2, 3, bias=False)
+        self.bn1 = mk(64)
+        self.maxpool = nn.MaxPool2d(3, 2, 1)
+        cin = 64
+        for i, n in enumerate(stages):
+            cout = 64 * 2 ** i
+            blocks = [BasicBlock(cin if j == 0 else cout, cout, (1 if i == 0 else 2) if j == 0 else 1, mk) for j in range(n)]
+            setattr(self, f"layer{i + 1}", nn.Sequential(*blocks))
+            cin = cout
+        self.n_stages = len(stages)
+        for m in self.modules():
+            if isinstance(m, nn.Conv2d):
+                nn.init.kaiming_normal_(m.weight, mode="fan_out", nonlinearity="relu")
+
+    def forward(self, x):                                     # (B, 3, 128, 128)
+        x = self.maxpool(F.relu(self.bn1(self.conv1(x))))     # (B, 64, 32, 32)
+        for i in range(self.n_stages):
+            x = getattr(self, f"layer{i + 1}")(x)
+        return x                                              # (B, 512, 4, 4)
+
+
+def load_torchvision_resnet(trunk: ResNetTrunk, state_dict: dict, source: str = "state_dict") -> None:
+    """Copy a torchvision-layout ResNet state_dict into `trunk` (fc.* ignored); ValueError naming missing/bad keys."""
+    sd = {k: v for k, v in state_dict.items() if not k.startswith("fc.")}
+    own = trunk.state_dict()
+    missing = [k for k in own if k not in sd]
+    unexpected = [k for k in sd if k not in own]
+    if missing or unexpected:
+        raise ValueError(f"{source}: not a matching torchvision ResNet state_dict: missing {missing[:4]}"
+                         f"{'...' if len(missing) > 4 else ''}, unexpected {unexpected[:4]}{'...' if len(unexpected) > 4 else ''}")
+    bad = [k for k in own if tuple(own[k].shape) != tuple(sd[k].shape)]
+    if bad:
+        raise ValueError(f"{source}: shape mismatch for {bad[0]}: {tuple(sd[bad[0]].shape)} vs {tuple(own[bad[0]].shape)}")
+    trunk.load_state_dict(sd)
+
+
+_WARNED: set = set()
+
+
+def _warn_once(key: str, msg: str) -> None:
+    if key not in _WARNED:
+        _WARNED.add(key)
+        warnings.warn(msg, stacklevel=3)
+
+
+def _find_resnet_weights(kind: str, pretrained: str | None) -> str | None:
+    """The weights path to use for a ResNet kind: `pretrained` if given (must exist), else a default location."""
+    if pretrained is not None:
+        if not os.path.isfile(pretrained):
+            raise FileNotFoundError(f"{kind}: pretrained weights file not found: {pretrained}")
+        return pretrained
+    if kind == "resnet18":
+        ckpt = os.path.join(torch.hub.get_dir(), "checkpoints")
+        cands = [os.path.join(ckpt, RESNET18_FILE)] + sorted(glob.glob(os.path.join(ckpt, "resnet18-*.pth")))
+    else:
+        cands = [os.path.join(WEIGHTS_DIR, RESNET10_FILE), os.path.expanduser(os.path.join("~/.serl", RESNET10_FILE))]
+    return next((c for c in cands if os.path.isfile(c)), None)
+
+
+class ResNetEncoder(_Encoder):
+    """Frozen ImageNet ResNet trunk (running-stat BN / GroupNorm) + trainable pooling head.
+
+    rgb (B, 128, 128, 3) uint8 -> /255, ImageNet mean/std -> trunk (B, 512, 4, 4) [frozen, no_grad] ->
+      spatial_softmax: 1x1 conv 512->128 keypoints (no bias) -> SpatialSoftmax (B, 256)
+      spatial_learned_embeddings: SLE over the 512 trunk channels, 8 features (B, 4096) -> Dropout 0.1
+    -> Dense 128 -> LayerNorm -> tanh (B, 128).
+
+    BatchNorm uses the stored running statistics. The reference's ResNet18 normalised with batch statistics even at
+    inference (reference §6 quirk); we do not copy that: it makes the frozen features of one image depend on the
+    other images in the batch (and a B=1 actor step sees different features than a B=128 learner batch), and it
+    discards the ImageNet statistics the weights were trained with."""
+
+    def __init__(self, kind: str = "resnet18", pooling: str = "spatial_softmax", num_kp: int = 128,
+                 sle_features: int = 8, dropout: float = 0.1, amp: bool | None = None, image_size: int = 128):
+        super().__init__(kind, amp)
+        if pooling not in ("spatial_softmax", "spatial_learned_embeddings"):
+            raise ValueError(f"{kind}: pooling must be 'spatial_softmax' or 'spatial_learned_embeddings', got {pooling!r}")
+        self.pooling = pooling
+        self.image_size = image_size
+        self.trunk = ResNetTrunk((2, 2, 2, 2), "batch") if kind == "resnet18" else ResNetTrunk((1, 1, 1, 1), "group")
+        self.freeze("trunk")
+        hw = image_size // 32                                  # 128 -> 4
+        if pooling == "spatial_softmax":
+            self.keypoints = nn.Conv2d(512, num_kp, 1, bias=False)
+            nn.init.kaiming_normal_(self.keypoints.weight)
+            self.pool = SpatialSoftmax(hw, hw)
+            pooled = 2 * num_kp
+        else:
+            self.keypoints = nn.Identity()
+            self.pool = nn.Sequential(SpatialLearnedEmbeddings(hw, hw, 512, sle_features), nn.Dropout(dropout))
+            pooled = 512 * sle_features
+        self.head = Bottleneck(pooled)
+        self.register_buffer("mean", torch.tensor(IMAGENET_MEAN).view(1, 3, 1, 1), persistent=False)
+        self.register_buffer("std", torch.tensor(IMAGENET_STD).view(1, 3, 1, 1), persistent=False)
+        self.out_dim = BOTTLENECK
+
+    def load_weights(self, path: str) -> None:
+        obj = torch.load(path, map_location="cpu", weights_only=True)
+        if isinstance(obj, dict) and "state_dict" in obj and isinstance(obj["state_dict"], dict):
+            obj = obj["state_dict"]
+        if not isinstance(obj, dict):
+            raise ValueError(f"{path}: expected a state_dict (dict of tensors), got {type(obj).__name__}")
+        load_torchvision_resnet(self.trunk, obj, source=path)
+
+    def _forward(self, x):
+        if x.dim() == 4 and x.shape[-1] == 1:
+            x = x.expand(*x.shape[:-1], 3)                    # grey -> 3 channels (reference §6)
+        s = self.image_size
+        _check_shape(self.kind, x, (s, s, 3), "rgb")
+        x = x.permute(0, 3, 1, 2).float().div(255.0)          # (B, 128, 128, 3) -> (B, 3, 128, 128)
+        x = ((x - self.mean) / self.std).contiguous(memory_format=torch.channels_last)
+        with torch.no_grad():                                 # frozen trunk: stop-gradient
+            f = self.trunk(x)                                 # (B, 512, 4, 4)
+        return self.head(self.pool(self.keypoints(f)))        # (B, 256 | 4096) -> (B, 128)
+
+
+# ---------------------------------------------------------------------------------------------- depth (Conv2D)
+class DepthEncoder(_Encoder):
+    """Reference "small" depth CNN, ONE instance shared by all cameras, outputs concatenated.
+
+    depth (B, N=2, 128, 128, 1) uint8 -> (B*N, 1, 128, 128) /255 -> 4x Conv k3 (64, 64, 32, 32), strides (2, 2, 1, 1),
+    VALID, ReLU: 128 -> 63 -> 31 -> 29 -> 27 -> 1x1 conv to 32 (no bias) -> SLE 8 features (B*N, 256) -> Dropout 0.1
+    -> Dense 128 -> LayerNorm -> tanh -> (B, N*128)."""
+
+    def __init__(self, num_cameras: int = 2, image_size: int = 128, dropout: float = 0.1, amp: bool | None = None):
+        super().__init__("depth", amp)
+        self.num_cameras, self.image_size = num_cameras, image_size
+        layers, cin, s = [], 1, image_size
+        for cout, stride in zip((64, 64, 32, 32), (2, 2, 1, 1)):
+            layers += [nn.Conv2d(cin, cout, 3, stride), nn.ReLU()]
+            cin, s = cout, (s - 3) // stride + 1
+        layers += [nn.Conv2d(cin, 32, 1, bias=False)]
+        self.convs = nn.Sequential(*layers)
+        self.pool = nn.Sequential(SpatialLearnedEmbeddings(s, s, 32, 8), nn.Dropout(dropout))
+        self.head = Bottleneck(32 * 8)
+        self.out_dim = num_cameras * BOTTLENECK
+        self.to(memory_format=torch.channels_last)
+
+    def _forward(self, x):
+        n, s = self.num_cameras, self.image_size
+        _check_shape("depth", x, (n, s, s, 1), "depth")
+        b = x.shape[0]
+        x = x.reshape(b * n, s, s, 1).permute(0, 3, 1, 2).float().div(255.0)  # (B*N, 1, 128, 128)
+        x = x.contiguous(memory_format=torch.channels_last)
+        f = self.head(self.pool(self.convs(x)))               # (B*N, 32, 27, 27) -> (B*N, 128)
+        return f.reshape(b, n * BOTTLENECK)                   # (B, N*128), camera 0 first
+
+
+# ---------------------------------------------------------------------------------------------- VoxNet (Conv3D)
+class ChannelLayerNorm(nn.LayerNorm):
+    """LayerNorm over the channel axis only (Flax LayerNorm on channels-last): (B, C, D, H, W) in and out."""
+
+    def forward(self, x):
+        return super().forward(x.movedim(1, -1)).movedim(-1, 1)
+
+
+class VoxNet(_Encoder):
+    """VoxNet as in reference §6 (valid convs, xavier-normal init, zero bias, leaky-ReLU 0.1, channel LayerNorm).
+
+    voxel (B, 50, 50, 40) uint8 0/1 -> (B, 1, 50, 50, 40) float
+      conv1 F1 k5 s2 (B, F1, 23, 23, 18) -> ln0 + leaky -> conv2 F2 k3 (B, F2, 21, 21, 16) -> maxpool 2 (10, 10, 8)
+      -> [stop-gradient when pretrained: conv1, ln0, conv2 frozen] -> ln1 + leaky -> conv3 F3 k2 s2 (B, F3, 5, 5, 4)
+      -> ln2 + leaky -> flatten channels-last (B, 100*F3) -> Dense 128 -> LayerNorm -> tanh (B, 128).
+    Widths F1/F2/F3: (32, 16, 8) from scratch, (64, 64, 32) pretrained."""
+
+    def __init__(self, widths=(32, 16, 8), frozen: bool = False, grid=VOXEL_GRID, amp: bool | None = None,
+                 kind: str | None = None):
+        super().__init__(kind or ("voxnet-pretrained" if frozen else "voxnet"), amp)
+        f1, f2, f3 = widths
+        self.widths, self.grid, self.frozen = tuple(widths), tuple(grid), frozen
+        self.conv1 = nn.Conv3d(1, f1, 5, 2)
+        self.ln0 = ChannelLayerNorm(f1)
+        self.conv2 = nn.Conv3d(f1, f2, 3, 1)
+        self.ln1 = ChannelLayerNorm(f2)
+        self.conv3 = nn.Conv3d(f2, f3, 2, 2)
+        self.ln2 = ChannelLayerNorm(f3)
+        d = [(((g - 5) // 2 + 1 - 2) // 2 - 2) // 2 + 1 for g in grid]  # 50,50,40 -> 5,5,4
+        self.flat_dim = f3 * d[0] * d[1] * d[2]
+        self.head = Bottleneck(self.flat_dim)
+        for m in (self.conv1, self.conv2, self.conv3):
+            nn.init.xavier_normal_(m.weight)
+            nn.init.zeros_(m.bias)
+        self.to(memory_format=torch.channels_last_3d)
+        if frozen:
+            self.freeze("conv1", "ln0", "conv2")
+        self.out_dim = BOTTLENECK
+
+    def trunk(self, x: torch.Tensor) -> torch.Tensor:
+        """(B, 50, 50, 40) uint8 -> (B, 100*F3) flattened conv features (before the Dense head)."""
+        _check_shape(self.kind, x, self.grid, "voxel")
+        x = x.unsqueeze(1).float().contiguous(memory_format=torch.channels_last_3d)  # (B, 1, 50, 50, 40)
+        with torch.no_grad() if self.frozen else contextlib.nullcontext():
+            x = F.leaky_relu(self.ln0(self.conv1(x)), LEAKY_SLOPE)    # (B, F1, 23, 23, 18)
+            x = F.max_pool3d(self.conv2(x), 2)                        # (B, F2, 21, 21, 16) -> (B, F2, 10, 10, 8)
+        x = F.leaky_relu(self.ln1(x), LEAKY_SLOPE)
+        x = F.leaky_relu(self.ln2(self.conv3(x)), LEAKY_SLOPE)        # (B, F3, 5, 5, 4)
+        return x.movedim(1, -1).flatten(1)                            # (B, 5*5*4*F3), channels-last order
+
+    def _forward(self, x):
+        return self.head(self.trunk(x))                               # (B, 128)
+
+    # --- weights
+    def load_npz(self, path: str) -> None:
+        """Load the reference's c-11.npz (TF VoxNet, DHWIO kernels): conv1-3 (first F out channels), BN beta/gamma of
+        conv1/conv2 -> ln0/ln1 bias/weight. The BN running statistics and everything else are ignored."""
+        if not os.path.isfile(path):
+            raise FileNotFoundError(f"{self.kind}: pretrained weights file not found: {path}")
+        z = np.load(path)
+        with torch.no_grad():
+            for i, conv in enumerate((self.conv1, self.conv2, self.conv3), 1):
+                for name, dst in (("kernel", conv.weight), ("bias", conv.bias)):
+                    key = f"voxnet/conv{i}/conv3d/{name}:0"
+                    if key not in z:
+                        raise ValueError(f"{path}: missing key {key!r} (have {sorted(z.files)[:6]}...)")
+                    a = torch.from_numpy(np.asarray(z[key], dtype=np.float32))
+                    if name == "kernel":
+                        a = a.permute(4, 3, 0, 1, 2)                  # TF (D, H, W, I, O) -> torch (O, I, D, H, W)
+                    if a.shape[0] < dst.shape[0] or tuple(a.shape[1:]) != tuple(dst.shape[1:]):
+                        raise ValueError(f"{path}: {key} has shape {tuple(a.shape)} (torch layout), need at least "
+                                         f"{tuple(dst.shape)}")
+                    dst.copy_(a[: dst.shape[0]])
+            for i, ln in ((1, self.ln0), (2, self.ln1)):
+                for suffix, dst in (("beta:0", ln.bias), ("gamma:0", ln.weight)):
+                    keys = [k for k in z.files if k.startswith(f"voxnet/conv{i}/") and k.endswith(suffix)]
+                    if len(keys) != 1:
+                        raise ValueError(f"{path}: expected one 'voxnet/conv{i}/...{suffix}' key, found {keys}")
+                    dst.copy_(torch.from_numpy(np.asarray(z[keys[0]], dtype=np.float32))[: dst.shape[0]])
+
+    def trunk_state_dict(self) -> dict:
+        return {k: v for k, v in self.state_dict().items() if not k.startswith("head.")}
+
+    def load_pt(self, path: str, load_head: bool = False) -> dict:
+        """Load our own .pt (format suction-serl-voxnet-v1). Conv and LayerNorm layers always; the Dense head only when
+        load_head (default off: like the reference, the policy's bottleneck starts fresh). Returns the file's meta."""
+        if not os.path.isfile(path):
+            raise FileNotFoundError(f"{self.kind}: pretrained weights file not found: {path}")
+        obj = torch.load(path, map_location="cpu", weights_only=True)
+        if not isinstance(obj, dict) or obj.get("format") != "suction-serl-voxnet-v1":
+            raise ValueError(f"{path}: not a suction-serl-voxnet-v1 file (format={obj.get('format') if isinstance(obj, dict) else None!r})")
+        if tuple(obj["widths"]) != self.widths or tuple(obj["grid"]) != self.grid:
+            raise ValueError(f"{path}: widths {obj['widths']} / grid {obj['grid']} do not match the encoder's "
+                             f"{list(self.widths)} / {list(self.grid)}")
+        sd = obj["state_dict"]
+        want = self.state_dict() if load_head else self.trunk_state_dict()
+        missing = [k for k in want if k not in sd]
+        if missing:
+            raise ValueError(f"{path}: missing keys {missing}")
+        self.load_state_dict({k: sd[k] for k in want}, strict=False)
+        return obj.get("meta", {})
+
+    def save_pt(self, path: str, meta: dict | None = None) -> None:
+        """Write the encoder's state_dict in our .pt format, atomically."""
+        obj = {"format": "suction-serl-voxnet-v1", "widths": list(self.widths), "grid": list(self.grid),
+               "state_dict": {k: v.detach().cpu().contiguous() for k, v in self.state_dict().items()},
+               "meta": json.loads(json.dumps(meta or {}))}
+        _atomic_torch_save(obj, path)
+
+
+def _atomic_torch_save(obj, path: str) -> None:
+    d = os.path.dirname(os.path.abspath(path))
+    os.makedirs(d, exist_ok=True)
+    tmp = os.path.join(d, f".{os.path.basename(path)}.{os.getpid()}.tmp")
+    torch.save(obj, tmp)
+    os.replace(tmp, path)
+
+
+# ---------------------------------------------------------------------------------------------- PointNet
+class PointNetEncoder(_Encoder):
+    """PointNet over the occupied voxels (the paper's future work): each occupied voxel is a point at its centre.
+
+    voxel (B, 50, 50, 40) uint8 -> up to `max_points` occupied voxels per grid, chosen deterministically (a fixed
+    seeded priority per voxel position; the first max_points occupied ones in that order) -> coordinates centred and
+    divided by half the largest grid side (isotropic, in [-1, 1]) (B, P, 3) -> shared MLP 3->64->128->256 (LayerNorm,
+    ReLU) -> masked max-pool over points (B, 256; an empty grid gives zeros) -> Dense 128 -> LayerNorm -> tanh."""
+
+    def __init__(self, max_points: int = 1024, hidden=(64, 128, 256), grid=VOXEL_GRID, amp: bool | None = None):
+        super().__init__("pointnet", amp)
+        self.grid, self.max_points = tuple(grid), max_points
+        g = torch.Generator().manual_seed(0)
+        n = int(np.prod(grid))
+        self.register_buffer("priority", torch.rand(n, generator=g), persistent=False)  # (X*Y*Z,) in [0, 1)
+        idx = torch.stack(torch.meshgrid(*[torch.arange(s) for s in grid], indexing="ij"), -1).reshape(n, 3).float()
+        centre = (torch.tensor(grid, dtype=torch.float32) - 1) / 2
+        self.register_buffer("coords", (idx - centre) / (max(grid) / 2), persistent=False)  # (X*Y*Z, 3)
+        layers, cin = [], 3
+        for h in hidden:
+            layers += [nn.Linear(cin, h), nn.LayerNorm(h), nn.ReLU()]
+            cin = h
+        self.mlp = nn.Sequential(*layers)
+        self.head = Bottleneck(cin)
+        self.out_dim = BOTTLENECK
+
+    def points(self, x: torch.Tensor):
+        """(B, 50, 50, 40) uint8 -> coords (B, P, 3), valid mask (B, P) with P = min(max_points, X*Y*Z)."""
+        _check_shape("pointnet", x, self.grid, "voxel")
+        occ = x.flatten(1) > 0                                          # (B, N)
+        score = torch.where(occ, self.priority + 1.0, self.priority - 1.0)  # occupied first, then fixed priority
+        top = score.topk(min(self.max_points, occ.shape[1]), dim=1, sorted=False).indices  # (B, P)
+        return self.coords[top], occ.gather(1, top)
+
+    def _forward(self, x):
+        pts, valid = self.points(x)                                     # (B, P, 3), (B, P)
+        f = self.mlp(pts)                                               # (B, P, 256)
+        f = f.masked_fill(~valid.unsqueeze(-1), float("-inf")).amax(1)  # (B, 256)
+        f = torch.where(valid.any(1, keepdim=True), f, torch.zeros_like(f))  # empty grid -> zeros
+        return self.head(f)                                             # (B, 128)
+
+
+# ---------------------------------------------------------------------------------------------- augmentation
+def _draw_shift(n: int, dims: int, pad: int, generator: torch.Generator | None) -> torch.Tensor:
+    """Per-sample content displacement in [-pad, pad] (the reference's crop offset s in [0, 2*pad], d = pad - s)."""
+    s = torch.randint(0, 2 * pad + 1, (n, dims), generator=generator)
+    return pad - s
+
+
+def _shift_axis(x: torch.Tensor, d: torch.Tensor, axis: int, replicate: bool) -> torch.Tensor:
+    """out[b, ..., i, ...] = x[b, ..., i - d[b], ...] along `axis` (edge-replicated or zero outside), one gather."""
+    n = x.shape[axis]
+    src = torch.arange(n, device=x.device).unsqueeze(0) - d.unsqueeze(1)   # (B, n)
+    shape = [x.shape[0]] + [1] * (x.dim() - 1)
+    shape[axis] = n
+    idx = src.clamp(0, n - 1).view(shape).expand(x.shape)                   # broadcast view, not materialised
+    out = torch.gather(x, axis, idx)
+    if not replicate:
+        valid = ((src >= 0) & (src < n)).view(shape)
+        out = out * valid.to(out.dtype)
+    return out
+
+
+def random_shift_2d(x: torch.Tensor, pad: int = 4, generator: torch.Generator | None = None,
+                    return_shift: bool = False):
+    """DrQ random shift of images: replicate-pad by `pad`, crop back at a random integer offset, per image.
+
+    x: (B, H, W, C) or (B, N, H, W, C) (N cameras, each gets its own shift). Returns the same shape/dtype; with
+    return_shift also the content displacement (B, 2) or (B, N, 2) as (dy, dx) in pixels, each in [-pad, pad]:
+    out[..., i, j, :] = x[..., clamp(i - dy), clamp(j - dx), :]. Batched: two gathers, no loop over the batch."""
+    if x.dim() not in (4, 5):
+        raise ValueError(f"random_shift_2d: expected (B, H, W, C) or (B, N, H, W, C), got {tuple(x.shape)}")
+    lead = x.shape[:-3]
+    flat = x.reshape(-1, *x.shape[-3:])                                     # (B*N, H, W, C)
+    d = _draw_shift(flat.shape[0], 2, pad, generator).to(x.device)
+    out = _shift_axis(_shift_axis(flat, d[:, 0], 1, True), d[:, 1], 2, True).reshape(x.shape)
+    return (out, d.reshape(*lead, 2)) if return_shift else out
+
+
+def random_shift_3d(x: torch.Tensor, pad: int = 3, generator: torch.Generator | None = None,
+                    return_shift: bool = False):
+    """DrQ random shift extended to voxel grids (paper Sec. IV-D): zero-pad by `pad`, crop back at a random integer
+    3-D offset, per sample. x: (B, X, Y, Z). With return_shift also the content displacement (B, 3) in voxels, each in
+    [-pad, pad]: out[b, i, j, k] = x[b, i - dx, j - dy, k - dz] (0 outside). Three gathers, no loop over the batch."""
+    if x.dim() != 4:
+        raise ValueError(f"random_shift_3d: expected (B, X, Y, Z), got {tuple(x.shape)}")
+    d = _draw_shift(x.shape[0], 3, pad, generator).to(x.device)
+    out = x
+    for a in range(3):
+        out = _shift_axis(out, d[:, a], a + 1, False)
+    return (out, d) if return_shift else out
+
+
+# ---------------------------------------------------------------------------------------------- factory
+def make_encoder(kind: str, *, pretrained: str | None = None, allow_random: bool = False, **kw) -> nn.Module:
+    """Build an encoder by name: one of ENCODER_KINDS.
+
+    pretrained: weights path (ResNet18: torchvision .pth; ResNet10: our .pt; voxnet-pretrained: c-11-layout .npz or
+    our .pt). Without it: ResNet18 looks in torch hub's cache, ResNet10 in weights/resnet10.pt and ~/.serl/,
+    voxnet-pretrained uses the shipped weights/voxnet_sim.pt. If nothing is found: FileNotFoundError, unless
+    allow_random=True (a warning, then random weights). kw go to the encoder class (pooling=, amp=, ...)."""
+    if kind not in ENCODER_KINDS:
+        raise ValueError(f"unknown encoder kind {kind!r}; choose from {', '.join(ENCODER_KINDS)}")
+    if kind in ("resnet18", "resnet10"):
+        enc = ResNetEncoder(kind, **kw)
+        path = _find_resnet_weights(kind, pretrained)
+        if path is not None:
+            enc.load_weights(path)
+        elif allow_random:
+            _warn_once(kind, f"{kind}: no pretrained weights found, using RANDOM frozen weights (allow_random=True)")
+        elif kind == "resnet18":
+            raise FileNotFoundError(f"resnet18: ImageNet weights not found; download {RESNET18_URL} into "
+                                    f"{os.path.join(torch.hub.get_dir(), 'checkpoints')}/ (or pass pretrained=PATH, or allow_random=True)")
+        else:
+            raise FileNotFoundError(f"resnet10: weights not found; put a suction-serl-resnet10-v1 .pt (torchvision "
+                                    f"key layout, GroupNorm) at {os.path.join(WEIGHTS_DIR, RESNET10_FILE)} (or pass "
+                                    f"pretrained=PATH, or allow_random=True)")
+        return enc
+    if kind == "depth":
+        return DepthEncoder(**kw)
+    if kind == "pointnet":
+        return PointNetEncoder(**kw)
+    if kind == "voxnet":
+        return VoxNet(kw.pop("widths", VOXNET_WIDTHS["voxnet"]), frozen=False, **kw)
+    enc = VoxNet(kw.pop("widths", VOXNET_WIDTHS["voxnet-pretrained"]), frozen=True, **kw)
+    path = pretrained if pretrained is not None else VOXNET_SIM_WEIGHTS
+    if os.path.isfile(path):
+        if path.endswith(".npz"):
+            enc.load_npz(path)
+        else:
+            enc.load_pt(path)
+    elif pretrained is not None or not allow_random:
+        raise FileNotFoundError(f"voxnet-pretrained: weights file not found: {path} (make it with `python encoders.py "
+                                f"pretrain-voxnet sim --out {VOXNET_SIM_WEIGHTS}`, pass pretrained=PATH, or allow_random=True)")
+    else:
+        _warn_once(kind, f"{kind}: {path} not found, using RANDOM frozen conv1/conv2 (allow_random=True)")
+    return enc
+
+
+def param_counts(m: nn.Module) -> tuple[int, int]:
+    """(trainable, frozen) parameter counts."""
+    tr = sum(p.numel() for p in m.parameters() if p.requires_grad)
+    return tr, sum(p.numel() for p in m.parameters()) - tr
