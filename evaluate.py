@@ -1,0 +1,364 @@
+"""evaluate.py — evaluate a policy with the paper's protocol, print Table III's columns, write videos/plots/tables.
+
+    python evaluate.py --policy bt --boxes seen --episodes 30 --seed 0 [--temporal-ensemble] [--json OUT.json]
+    python evaluate.py --policy runs/voxel --boxes unseen --video videos/voxel.mp4 --plot voxel_fig3.png
+    python evaluate.py --table bt expert runs/voxel runs/depth          # markdown table, seen | unseen, best bold
+    python evaluate.py --curves runs/voxel                              # progress.csv -> runs/voxel/curves.png
+
+--policy: bt (the paper's behaviour tree), expert (the privileged scripted expert, sim only) or a training run
+directory / checkpoint file (agents.load_policy). --boxes: seen | unseen | FILE.json (env.load_boxes).
+Episode i starts from env.reset(seed=seed + i, options={"box_index": i % n_boxes}), so every policy sees the same
+starts (episodes.evaluate). Success: last reward > 50 (or info["success"]); return = summed reward; time = steps
+/ 10 Hz (sim seconds); mean over all episodes, +- std over the successful ones (as the paper's tables);
+smoothness d = mean over the 6 motion dims of the L2 norm of the action differences (Sec. V-D, Table V).
+--video writes the wrist RGB view beside a third-person view for the first --video-episodes episodes;
+--plot writes the voxel grid and both depth images at three moments of episode 0 (like the paper's Fig. 3).
+"""
+from __future__ import annotations
+
+import argparse
+import csv
+import os
+import sys
+from dataclasses import dataclass, field, fields
+
+import numpy as np
+
+import episodes
+
+CONTACT_FORCE_N = -3.0   # force z below this = contact (reference §10), used to pick the plot's middle moment
+
+
+@dataclass
+class Args:
+    """Command line of evaluate.py (every default here)."""
+    policy: str = field(default="", metadata=dict(help="bt | expert | RUN_DIR_OR_CHECKPOINT"))
+    boxes: str = field(default="seen", metadata=dict(help="seen | unseen | FILE.json"))
+    episodes: int = field(default=30, metadata=dict(help="episodes (paper: 30)"))
+    seed: int = field(default=0, metadata=dict(help="episode i uses env seed seed + i"))
+    temporal_ensemble: bool = field(default=False, metadata=dict(help="temporal ensembling, weights 0.5/0.3/0.2/0.1 (Eq. 4)"))
+    json: str = field(default="", metadata=dict(help="write the results (and per-episode rows) to this JSON file"))
+    video: str = field(default="", metadata=dict(help="write an mp4: wrist view beside a third-person view"))
+    video_episodes: int = field(default=3, metadata=dict(help="episodes in the video"))
+    plot: str = field(default="", metadata=dict(help="write a Fig.3-like PNG: voxel grid + depth images at 3 moments"))
+    curves: str = field(default="", metadata=dict(help="RUN_DIR: plot its progress.csv as PNG"))
+    curves_out: str = field(default="", metadata=dict(help="output PNG of --curves (default RUN_DIR/curves.png)"))
+    table: list = field(default_factory=list, metadata=dict(help="policies/runs to evaluate on seen and unseen; prints a markdown table", nargs="+"))
+    no_progress: bool = field(default=False, metadata=dict(help="no progress bar"))
+
+
+class _OneLineParser(argparse.ArgumentParser):
+    def error(self, message):
+        die(message)
+
+
+def parse_args(argv=None) -> Args:
+    ap = _OneLineParser(description=__doc__.splitlines()[0], formatter_class=argparse.RawDescriptionHelpFormatter,
+                        epilog="\n".join(__doc__.splitlines()[1:]))
+    for f in fields(Args):
+        name, h = "--" + f.name.replace("_", "-"), f.metadata["help"]
+        if f.type in (bool, "bool"):
+            ap.add_argument(name, action="store_true", help=h)
+        elif "nargs" in f.metadata:
+            ap.add_argument(name, nargs=f.metadata["nargs"], default=[], help=h)
+        else:
+            typ = {"int": int, "str": str}[f.type] if isinstance(f.type, str) else f.type
+            ap.add_argument(name, type=typ, default=f.default, help=h + (f" (default {f.default})" if f.default != "" else ""))
+    return Args(**vars(ap.parse_args(argv)))
+
+
+def die(msg: str, code: int = 2):
+    print(f"evaluate.py: {msg}", file=sys.stderr)
+    sys.exit(code)
+
+
+# ------------------------------------------------------------------------------------------- policies
+class KeyFilter:
+    """Hands a policy only the observation keys it was made for (the env may carry extras for video/plots)."""
+
+    def __init__(self, policy, keys):
+        self.policy, self.keys = policy, tuple(keys)
+
+    def reset(self, seed=None):
+        self.policy.reset(seed=seed)
+
+    def act(self, obs):
+        return self.policy.act({k: obs[k] for k in self.keys})
+
+
+def _check_boxes(spec: str):
+    import env as env_mod
+    try:
+        return env_mod.load_boxes(spec)
+    except (ValueError, FileNotFoundError, KeyError, TypeError) as e:
+        die(f"--boxes '{spec}': {e}")
+
+
+def policy_obs_keys(spec: str):
+    """Observation keys a policy needs; loads agent policies (lazily imports agents). Returns (keys, policy|None)."""
+    if spec in ("bt", "expert"):
+        return ("state",), None
+    if not os.path.exists(spec):
+        die(f"--policy '{spec}': not bt, expert, or an existing run directory / checkpoint file")
+    try:
+        import agents
+        pol = agents.load_policy(spec)
+    except (ValueError, FileNotFoundError, KeyError) as e:
+        die(f"--policy '{spec}': {e}")
+    keys = getattr(pol, "obs_keys", None)
+    if keys is None:
+        die(f"--policy '{spec}': the loaded policy does not say which observations it needs (no obs_keys)")
+    return tuple(keys), pol
+
+
+def make_env(boxes: str, keys, render_mode=None):
+    import env as env_mod
+    return env_mod.BoxPickEnv(backend="pybullet", obs=tuple(dict.fromkeys(keys)), boxes=boxes, render_mode=render_mode)
+
+
+def build_policy(spec: str, loaded, env, seed: int, keys):
+    if spec == "bt":
+        from behavior_tree import BehaviorTree
+        pol = BehaviorTree(seed)
+    elif spec == "expert":
+        from behavior_tree import ScriptedExpert
+        pol = ScriptedExpert(env, seed)
+    else:
+        pol = loaded
+    return KeyFilter(pol, keys)
+
+
+def run_eval(spec: str, boxes: str, args: Args, loaded=None, keys=None) -> dict:
+    if keys is None:
+        keys, loaded = policy_obs_keys(spec)
+    e = make_env(boxes, keys)
+    try:
+        pol = build_policy(spec, loaded, e, args.seed, keys)
+        res = episodes.evaluate(pol, e, episodes=args.episodes, seed=args.seed,
+                                temporal_ensemble=args.temporal_ensemble, progress=not args.no_progress)
+    finally:
+        e.close()
+    res.update(policy=spec, boxes=boxes, seed=args.seed, temporal_ensemble=args.temporal_ensemble)
+    return res
+
+
+# ------------------------------------------------------------------------------------------- printing
+def fmt_pm(m, s, nd=1):
+    return f"{m:.{nd}f} ± {s:.{nd}f}" if np.isfinite(s) else f"{m:.{nd}f} ± –"
+
+
+def print_result(res: dict):
+    print(f"\npolicy {res['policy']} | boxes {res['boxes']} | {res['episodes']} episodes, seed {res['seed']}"
+          f"{' | temporal ensemble' if res['temporal_ensemble'] else ''}")
+    print("| Success [%] | Return | Time [s] | Smoothness d̄ |")
+    print("|---:|---:|---:|---:|")
+    print(f"| {100 * res['success_rate']:.1f} | {fmt_pm(res['return_mean'], res['return_std'])} | "
+          f"{fmt_pm(res['time_mean'], res['time_std'], 2)} | {res['smoothness']:.2f} |")
+    per_box = {}
+    for r in res["rows"]:
+        per_box.setdefault(r["box"], []).append(r["success"])
+    print("per box: " + ", ".join(f"{b} {sum(v)}/{len(v)}" for b, v in per_box.items()))
+    fails = [f"ep{r['episode']}:{r['seal_fail'] or ('force' if r['force_truncated'] else 'timeout')}"
+             for r in res["rows"] if not r["success"]]
+    if fails:
+        print("failures: " + " ".join(fails))
+    print("(± = std over successful episodes, as the paper's tables; time = sim seconds)")
+
+
+def markdown_table(results: list[tuple[str, dict, dict]]) -> str:
+    """results: [(label, seen_result, unseen_result)] -> markdown in Table III's layout, best values bold."""
+    cols = []  # per set: success (max), return mean (max), time mean (min)
+    for j in (1, 2):
+        cols.append(max(r[j]["success_rate"] for r in results))
+        cols.append(max(r[j]["return_mean"] for r in results))
+        cols.append(min(r[j]["time_mean"] for r in results))
+
+    def b(txt, is_best):
+        return f"**{txt}**" if is_best else txt
+
+    lines = ["| ID | Policy | seen: Success [%] | seen: Reward | seen: Time [s] || unseen: Success [%] | "
+             "unseen: Reward | unseen: Time [s] |",
+             "|---|---|---:|---:|---:||---:|---:|---:|"]
+    for i, (label, *rs) in enumerate(results, 1):
+        cells = []
+        for j, r in enumerate(rs):
+            best_s, best_r, best_t = cols[3 * j: 3 * j + 3]
+            cells += [b(f"{100 * r['success_rate']:.1f}", r["success_rate"] == best_s),
+                      b(fmt_pm(r["return_mean"], r["return_std"]), r["return_mean"] == best_r),
+                      b(fmt_pm(r["time_mean"], r["time_std"], 2), r["time_mean"] == best_t)]
+        lines.append(f"| ({i}) | {label} | " + " | ".join(cells[:3]) + " || " + " | ".join(cells[3:]) + " |")
+    return "\n".join(lines)
+
+
+# --------------------------------------------------------------------------------------------- videos
+def _upscale(img: np.ndarray, h: int) -> np.ndarray:
+    """Nearest-neighbour resize of an (H, W, 3) image to height h."""
+    ys = (np.arange(h) * img.shape[0] / h).astype(int)
+    w = int(round(img.shape[1] * h / img.shape[0]))
+    xs = (np.arange(w) * img.shape[1] / w).astype(int)
+    return img[ys][:, xs]
+
+
+def write_video(spec: str, boxes: str, args: Args, out: str):
+    """First --video-episodes episodes of the protocol: wrist RGB (left) beside env.render() (right), 10 fps."""
+    import imageio.v2 as imageio
+    keys, loaded = policy_obs_keys(spec)
+    e = make_env(boxes, tuple(keys) + ("rgb",), render_mode="rgb_array")
+    frames = []
+
+    def record(i, t, obs, a, r, info):
+        third = np.asarray(e.render())[..., :3].astype(np.uint8)
+        wrist = _upscale(np.asarray(obs["rgb"], dtype=np.uint8), third.shape[0])
+        frames.append(np.concatenate([wrist, third], axis=1))
+
+    try:
+        pol = build_policy(spec, loaded, e, args.seed, keys)
+        if args.temporal_ensemble:
+            pol = episodes.TemporalEnsemble(pol)
+        n_boxes = episodes._n_boxes(e)
+        for i in range(max(1, args.video_episodes)):
+            episodes.rollout(pol, e, seed=args.seed + i, options={"box_index": i % n_boxes}, record=record, episode=i)
+    finally:
+        e.close()
+    h = max(f.shape[0] for f in frames) // 2 * 2
+    w = max(f.shape[1] for f in frames) // 2 * 2          # even sizes for libx264 / yuv420p
+    frames = [f[:h, :w] for f in frames]
+    d = os.path.dirname(os.path.abspath(out))
+    os.makedirs(d, exist_ok=True)
+    tmp = os.path.join(d, f".{os.path.basename(out)}.part.mp4")
+    imageio.mimwrite(tmp, frames, fps=episodes.HZ, macro_block_size=1)
+    os.replace(tmp, out)
+    print(f"video: {len(frames)} frames -> {out}")
+
+
+# ---------------------------------------------------------------------------------------------- plots
+def _save_fig(fig, out: str):
+    d = os.path.dirname(os.path.abspath(out))
+    os.makedirs(d, exist_ok=True)
+    tmp = os.path.join(d, f".{os.path.basename(out)}.part.png")
+    fig.savefig(tmp, dpi=110, bbox_inches="tight")
+    os.replace(tmp, out)
+
+
+def plot_fig3(spec: str, boxes: str, args: Args, out: str):
+    """Episode 0 of the protocol: the voxel grid (3-D scatter of occupied voxels) and both depth images at the
+    start, at first contact (or halfway) and at the end — like the paper's Fig. 3."""
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    keys, loaded = policy_obs_keys(spec)
+    e = make_env(boxes, tuple(keys) + ("voxel", "depth"))
+    try:
+        pol = build_policy(spec, loaded, e, args.seed, keys)
+        ep = episodes.rollout(pol, e, seed=args.seed, options={"box_index": 0}, keep_obs=True)
+    finally:
+        e.close()
+    st = ep["obs"]["state"]
+    contact = np.nonzero(st[:, 11] < CONTACT_FORCE_N)[0]
+    mid = int(contact[0]) if len(contact) else len(st) // 2
+    moments = [("start", 0), ("contact" if len(contact) else "halfway", mid), ("end", len(st) - 1)]
+    fig = plt.figure(figsize=(12, 11))
+    for c, (name, t) in enumerate(moments):
+        ax = fig.add_subplot(3, 3, 1 + c, projection="3d")
+        vx = ep["obs"]["voxel"][t]
+        ix, iy, iz = np.nonzero(vx)                         # (N,) indices of occupied voxels, 2 mm each
+        ax.scatter(ix * 2, iy * 2, iz * 2, c=iz, cmap="viridis_r", s=2, marker="s")
+        ax.set_xlim(0, 100); ax.set_ylim(0, 100); ax.set_zlim(80, 0)
+        ax.set_xlabel("x [mm]"); ax.set_ylabel("y [mm]"); ax.set_zlabel("approach [mm]")
+        ax.set_title(f"{name} (t = {t / episodes.HZ:.1f} s): voxel grid, {len(ix)} occupied")
+        for cam in range(2):
+            a2 = fig.add_subplot(3, 3, 4 + 3 * cam + c)
+            a2.imshow(ep["obs"]["depth"][t, cam, :, :, 0], cmap="gray", vmin=0, vmax=255)
+            a2.set_title(f"depth camera {cam + 1} (near = bright, 20 cm cap)"); a2.axis("off")
+    fig.suptitle(f"{spec} on {ep['box']} ({boxes} boxes, seed {args.seed}): "
+                 f"{'success' if ep['success'] else 'failure'} in {ep['time']:.1f} s")
+    _save_fig(fig, out)
+    plt.close(fig)
+    print(f"plot: {out}")
+
+
+def plot_curves(run_dir: str, out: str):
+    """progress.csv of a training run -> one subplot per numeric column against the step column."""
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    path = os.path.join(run_dir, "progress.csv") if os.path.isdir(run_dir) else run_dir
+    if not os.path.exists(path):
+        die(f"--curves '{run_dir}': no progress.csv there")
+    with open(path, newline="") as f:
+        rows = list(csv.DictReader(f))
+    if not rows:
+        die(f"--curves '{run_dir}': {path} has no rows")
+
+    def num(v):
+        try:
+            return float(v)
+        except (TypeError, ValueError):
+            return np.nan
+
+    cols = {k: np.array([num(r.get(k)) for r in rows]) for k in rows[0]}
+    cols = {k: v for k, v in cols.items() if np.isfinite(v).any()}
+    xk = next((k for k in ("env_steps", "env_step", "step", "steps", "global_step") if k in cols), None)
+    x = cols.pop(xk) if xk else np.arange(len(rows))
+    ys = list(cols)[:12]
+    if not ys:
+        die(f"--curves '{run_dir}': {path} has no numeric columns")
+    n = len(ys)
+    nc = min(3, n)
+    nr = (n + nc - 1) // nc
+    fig, axs = plt.subplots(nr, nc, figsize=(4.5 * nc, 3.2 * nr), squeeze=False)
+    for ax, k in zip(axs.flat, ys):
+        m = np.isfinite(cols[k])
+        ax.plot(x[m], cols[k][m], lw=1.2)
+        ax.set_title(k); ax.set_xlabel(xk or "row"); ax.grid(alpha=0.3)
+    for ax in list(axs.flat)[n:]:
+        ax.axis("off")
+    fig.suptitle(f"training progress: {run_dir}")
+    fig.tight_layout()
+    _save_fig(fig, out)
+    plt.close(fig)
+    print(f"curves: {out}")
+
+
+# ----------------------------------------------------------------------------------------------- main
+def main(argv=None):
+    args = parse_args(argv)
+    if args.episodes < 1:
+        die(f"--episodes {args.episodes}: must be >= 1")
+    if not (args.policy or args.table or args.curves):
+        die("nothing to do: give --policy, --table or --curves")
+    if args.curves:
+        plot_curves(args.curves, args.curves_out or os.path.join(
+            args.curves if os.path.isdir(args.curves) else os.path.dirname(args.curves), "curves.png"))
+    if args.table:
+        for b in ("seen", "unseen"):
+            _check_boxes(b)
+        results = []
+        for spec in args.table:
+            keys, loaded = policy_obs_keys(spec)
+            seen = run_eval(spec, "seen", args, loaded, keys)
+            unseen = run_eval(spec, "unseen", args, loaded, keys)
+            label = {"bt": "BT", "expert": "scripted expert"}.get(spec, os.path.basename(os.path.normpath(spec)))
+            results.append((label + (" + TE" if args.temporal_ensemble else ""), seen, unseen))
+            print_result(seen)
+            print_result(unseen)
+        print(f"\n{args.episodes} episodes per set, seed {args.seed}; ± = std over successful episodes\n")
+        print(markdown_table(results))
+        if args.json:
+            episodes.write_json(args.json, [dict(label=l, seen=s, unseen=u) for l, s, u in results])
+    if args.policy:
+        _check_boxes(args.boxes)
+        keys, loaded = policy_obs_keys(args.policy)
+        res = run_eval(args.policy, args.boxes, args, loaded, keys)
+        print_result(res)
+        if args.json:
+            episodes.write_json(args.json, res)
+            print(f"json: {args.json}")
+        if args.video:
+            write_video(args.policy, args.boxes, args, args.video)
+        if args.plot:
+            plot_fig3(args.policy, args.boxes, args, args.plot)
+
+
+if __name__ == "__main__":
+    main()
