@@ -102,6 +102,14 @@ class _Encoder(nn.Module):
         self.obs_key = OBS_KEY[kind]
         self._amp = amp                 # None = auto (AUTO_AMP_CPU on CPU, True on CUDA with bf16), or forced
         self._frozen: list[str] = []    # names of frozen child modules
+        self.memory_format = torch.contiguous_format
+
+    def use_channels_last(self, on: bool = True, dims: int = 2) -> "_Encoder":
+        """Keep conv weights and activations channels_last (2-D) / channels_last_3d (3-D): faster oneDNN convs."""
+        cl = torch.channels_last if dims == 2 else torch.channels_last_3d
+        self.memory_format = cl if on else torch.contiguous_format
+        self.to(memory_format=self.memory_format)
+        return self
 
     def freeze(self, *names: str) -> None:
         """Mark child modules as frozen: no grads, eval mode forever."""
@@ -278,7 +286,8 @@ class ResNetEncoder(_Encoder):
     discards the ImageNet statistics the weights were trained with."""
 
     def __init__(self, kind: str = "resnet18", pooling: str = "spatial_softmax", num_kp: int = 128,
-                 sle_features: int = 8, dropout: float = 0.1, amp: bool | None = None, image_size: int = 128):
+                 sle_features: int = 8, dropout: float = 0.1, amp: bool | None = None, image_size: int = 128,
+                 channels_last: bool = True):
         super().__init__(kind, amp)
         if pooling not in ("spatial_softmax", "spatial_learned_embeddings"):
             raise ValueError(f"{kind}: pooling must be 'spatial_softmax' or 'spatial_learned_embeddings', got {pooling!r}")
@@ -300,6 +309,7 @@ class ResNetEncoder(_Encoder):
         self.register_buffer("mean", torch.tensor(IMAGENET_MEAN).view(1, 3, 1, 1), persistent=False)
         self.register_buffer("std", torch.tensor(IMAGENET_STD).view(1, 3, 1, 1), persistent=False)
         self.out_dim = BOTTLENECK
+        self.use_channels_last(channels_last, 2)
 
     def load_weights(self, path: str) -> None:
         obj = torch.load(path, map_location="cpu", weights_only=True)
@@ -315,7 +325,7 @@ class ResNetEncoder(_Encoder):
         s = self.image_size
         _check_shape(self.kind, x, (s, s, 3), "rgb")
         x = x.permute(0, 3, 1, 2).float().div(255.0)          # (B, 128, 128, 3) -> (B, 3, 128, 128)
-        x = ((x - self.mean) / self.std).contiguous(memory_format=torch.channels_last)
+        x = ((x - self.mean) / self.std).contiguous(memory_format=self.memory_format)
         with torch.no_grad():                                 # frozen trunk: stop-gradient
             f = self.trunk(x)                                 # (B, 512, 4, 4)
         return self.head(self.pool(self.keypoints(f)))        # (B, 256 | 4096) -> (B, 128)
@@ -329,7 +339,8 @@ class DepthEncoder(_Encoder):
     VALID, ReLU: 128 -> 63 -> 31 -> 29 -> 27 -> 1x1 conv to 32 (no bias) -> SLE 8 features (B*N, 256) -> Dropout 0.1
     -> Dense 128 -> LayerNorm -> tanh -> (B, N*128)."""
 
-    def __init__(self, num_cameras: int = 2, image_size: int = 128, dropout: float = 0.1, amp: bool | None = None):
+    def __init__(self, num_cameras: int = 2, image_size: int = 128, dropout: float = 0.1, amp: bool | None = None,
+                 channels_last: bool = True):
         super().__init__("depth", amp)
         self.num_cameras, self.image_size = num_cameras, image_size
         layers, cin, s = [], 1, image_size
@@ -341,14 +352,14 @@ class DepthEncoder(_Encoder):
         self.pool = nn.Sequential(SpatialLearnedEmbeddings(s, s, 32, 8), nn.Dropout(dropout))
         self.head = Bottleneck(32 * 8)
         self.out_dim = num_cameras * BOTTLENECK
-        self.to(memory_format=torch.channels_last)
+        self.use_channels_last(channels_last, 2)
 
     def _forward(self, x):
         n, s = self.num_cameras, self.image_size
         _check_shape("depth", x, (n, s, s, 1), "depth")
         b = x.shape[0]
         x = x.reshape(b * n, s, s, 1).permute(0, 3, 1, 2).float().div(255.0)  # (B*N, 1, 128, 128)
-        x = x.contiguous(memory_format=torch.channels_last)
+        x = x.contiguous(memory_format=self.memory_format)
         f = self.head(self.pool(self.convs(x)))               # (B*N, 32, 27, 27) -> (B*N, 128)
         return f.reshape(b, n * BOTTLENECK)                   # (B, N*128), camera 0 first
 
@@ -371,7 +382,7 @@ class VoxNet(_Encoder):
     Widths F1/F2/F3: (32, 16, 8) from scratch, (64, 64, 32) pretrained."""
 
     def __init__(self, widths=(32, 16, 8), frozen: bool = False, grid=VOXEL_GRID, amp: bool | None = None,
-                 kind: str | None = None):
+                 channels_last: bool = True, kind: str | None = None):
         super().__init__(kind or ("voxnet-pretrained" if frozen else "voxnet"), amp)
         f1, f2, f3 = widths
         self.widths, self.grid, self.frozen = tuple(widths), tuple(grid), frozen
@@ -387,7 +398,7 @@ class VoxNet(_Encoder):
         for m in (self.conv1, self.conv2, self.conv3):
             nn.init.xavier_normal_(m.weight)
             nn.init.zeros_(m.bias)
-        self.to(memory_format=torch.channels_last_3d)
+        self.use_channels_last(channels_last, 3)
         if frozen:
             self.freeze("conv1", "ln0", "conv2")
         self.out_dim = BOTTLENECK
@@ -395,7 +406,7 @@ class VoxNet(_Encoder):
     def trunk(self, x: torch.Tensor) -> torch.Tensor:
         """(B, 50, 50, 40) uint8 -> (B, 100*F3) flattened conv features (before the Dense head)."""
         _check_shape(self.kind, x, self.grid, "voxel")
-        x = x.unsqueeze(1).float().contiguous(memory_format=torch.channels_last_3d)  # (B, 1, 50, 50, 40)
+        x = x.unsqueeze(1).float().contiguous(memory_format=self.memory_format)  # (B, 1, 50, 50, 40)
         with torch.no_grad() if self.frozen else contextlib.nullcontext():
             x = F.leaky_relu(self.ln0(self.conv1(x)), LEAKY_SLOPE)    # (B, F1, 23, 23, 18)
             x = F.max_pool3d(self.conv2(x), 2)                        # (B, F2, 21, 21, 16) -> (B, F2, 10, 10, 8)
@@ -614,3 +625,119 @@ def param_counts(m: nn.Module) -> tuple[int, int]:
     """(trainable, frozen) parameter counts."""
     tr = sum(p.numel() for p in m.parameters() if p.requires_grad)
     return tr, sum(p.numel() for p in m.parameters()) - tr
+
+
+# ---------------------------------------------------------------------------------------------- VoxNet pretraining
+class VoxNetClassifier(nn.Module):
+    """Pretraining model: a VoxNet encoder (all layers trainable) + a linear class head on its 128-D output."""
+
+    def __init__(self, n_classes: int, widths=VOXNET_WIDTHS["voxnet-pretrained"], grid=VOXEL_GRID, amp: bool | None = None):
+        super().__init__()
+        self.encoder = VoxNet(widths, frozen=False, grid=grid, amp=amp, kind="voxnet-pretrained")
+        self.classifier = nn.Linear(BOTTLENECK, n_classes)
+
+    def forward(self, x):                         # (B, X, Y, Z) uint8 -> (B, n_classes) logits
+        return self.classifier(self.encoder(x))
+
+
+def train_voxnet_classifier(grids: np.ndarray, labels: np.ndarray, classes: list[str], *,
+                            widths=VOXNET_WIDTHS["voxnet-pretrained"], epochs: int = 10, batch: int = 32,
+                            lr: float = 1e-3, val_frac: float = 0.2, seed: int = 0, shift_pad: int = 3,
+                            rot90: bool = False, device: str | None = None, amp: bool | None = None,
+                            progress: bool = True) -> tuple[VoxNet, dict]:
+    """Train VoxNetClassifier on uint8 grids (N, X, Y, Z) with integer labels (N,); returns (encoder, history).
+
+    Augmentation: random_shift_3d (pad shift_pad) and, with rot90, a random k*90 deg turn about the grid's z axis
+    (the sim's voxel grid has that symmetry; ModelNet objects stand upright, so it is also label-preserving there).
+    A fixed, seeded split keeps val_frac of the samples out for the accuracy history["val_acc"]."""
+    from tqdm import tqdm
+    if len(grids) != len(labels) or len(grids) == 0:
+        raise ValueError(f"train_voxnet_classifier: {len(grids)} grids but {len(labels)} labels")
+    dev = pick_device(device)
+    g = torch.Generator().manual_seed(seed)
+    torch.manual_seed(seed)
+    n = len(grids)
+    perm = torch.randperm(n, generator=g)
+    n_val = int(round(n * val_frac)) if n > 1 else 0
+    val_idx, tr_idx = perm[:n_val], perm[n_val:]
+    x_all = torch.as_tensor(np.asarray(grids, dtype=np.uint8))
+    y_all = torch.as_tensor(np.asarray(labels, dtype=np.int64))
+    model = VoxNetClassifier(len(classes), widths, tuple(x_all.shape[1:]), amp=amp).to(dev)
+    opt = torch.optim.Adam(model.parameters(), lr=lr)
+    hist = {"loss": [], "train_acc": [], "val_acc": [], "classes": list(classes), "n_train": len(tr_idx), "n_val": n_val}
+    bar = tqdm(range(epochs), desc="pretrain-voxnet", disable=not progress)
+    for _ in bar:
+        model.train()
+        order = tr_idx[torch.randperm(len(tr_idx), generator=g)]
+        tot, correct, seen = 0.0, 0, 0
+        for i in range(0, len(order), batch):
+            idx = order[i:i + batch]
+            xb, yb = x_all[idx], y_all[idx]
+            if rot90:
+                k = int(torch.randint(0, 4, (1,), generator=g))
+                xb = torch.rot90(xb, k, dims=(1, 2)) if xb.shape[1] == xb.shape[2] else xb
+            xb = random_shift_3d(xb, shift_pad, generator=g) if shift_pad > 0 else xb
+            xb, yb = xb.to(dev), yb.to(dev)
+            logits = model(xb)
+            loss = F.cross_entropy(logits, yb)
+            opt.zero_grad(set_to_none=True)
+            loss.backward()
+            opt.step()
+            tot += loss.item() * len(idx)
+            correct += int((logits.argmax(1) == yb).sum())
+            seen += len(idx)
+        hist["loss"].append(tot / max(seen, 1))
+        hist["train_acc"].append(correct / max(seen, 1))
+        hist["val_acc"].append(evaluate_classifier(model, x_all[val_idx], y_all[val_idx], batch, dev) if n_val else float("nan"))
+        bar.set_postfix(loss=f"{hist['loss'][-1]:.3f}", val_acc=f"{hist['val_acc'][-1]:.3f}")
+    model.encoder.cpu()
+    return model.encoder, hist
+
+
+@torch.no_grad()
+def evaluate_classifier(model: nn.Module, x: torch.Tensor, y: torch.Tensor, batch: int = 64, device=None) -> float:
+    """Accuracy of `model` on uint8 grids x (N, ...) and labels y (N,)."""
+    model.eval()
+    dev = pick_device(device)
+    correct = sum(int((model(x[i:i + batch].to(dev)).argmax(1) == y[i:i + batch].to(dev)).sum())
+                  for i in range(0, len(x), batch))
+    return correct / max(len(x), 1)
+
+
+def voxelize_mesh(path: str, grid=VOXEL_GRID, margin: int = 3) -> np.ndarray:
+    """A mesh file (.off, any format open3d reads) -> uint8 occupancy grid: centred, scaled so its largest extent
+    fills the grid less `margin` voxels per side (aspect kept), voxelized with open3d. (X, Y, Z) uint8 0/1."""
+    import open3d as o3d  # lazy: only pretraining needs it
+    mesh = o3d.io.read_triangle_mesh(path)
+    if len(mesh.vertices) == 0 or len(mesh.triangles) == 0:
+        raise ValueError(f"{path}: no triangles read (not a mesh open3d can read?)")
+    v = np.asarray(mesh.vertices, dtype=np.float64)
+    lo, hi = v.min(0), v.max(0)
+    g = np.asarray(grid, dtype=np.float64)
+    scale = float(np.min((g - 2 * margin) / np.maximum(hi - lo, 1e-9)))     # voxels per mesh unit
+    mesh.vertices = o3d.utility.Vector3dVector((v - (lo + hi) / 2) * scale + g / 2)
+    vg = o3d.geometry.VoxelGrid.create_from_triangle_mesh_within_bounds(mesh, 1.0, np.zeros(3), g)
+    idx = np.array([vx.grid_index for vx in vg.get_voxels()], dtype=np.int64).reshape(-1, 3)
+    idx = idx[np.all((idx >= 0) & (idx < np.asarray(grid)), axis=1)]       # the bounds do not crop (env-scout §3)
+    out = np.zeros(grid, dtype=np.uint8)
+    out[tuple(idx.T)] = 1
+    return out
+
+
+def load_modelnet_folder(root: str, split: str = "train", grid=VOXEL_GRID, max_per_class: int | None = None,
+                         progress: bool = True) -> tuple[np.ndarray, np.ndarray, list[str]]:
+    """A ModelNet-layout folder (root/<class>/<split>/*.off) -> grids (N, X, Y, Z) uint8, labels (N,), class names."""
+    from tqdm import tqdm
+    if not os.path.isdir(root):
+        raise FileNotFoundError(f"ModelNet folder not found: {root}")
+    classes = sorted(c for c in os.listdir(root) if os.path.isdir(os.path.join(root, c, split)))
+    if not classes:
+        raise ValueError(f"{root}: no <class>/{split}/ folders (ModelNet layout expected)")
+    files = []
+    for ci, c in enumerate(classes):
+        fs = sorted(glob.glob(os.path.join(root, c, split, "*.off")))[:max_per_class]
+        files += [(f, ci) for f in fs]
+    if not files:
+        raise ValueError(f"{root}: no .off files under <class>/{split}/")
+    grids = np.stack([voxelize_mesh(f, grid) for f, _ in tqdm(files, desc=f"voxelize {split}", disable=not progress)])
+    return grids, np.array([c for _, c in files], dtype=np.int64), classes
