@@ -1,0 +1,802 @@
+"""agents.py — the learning side: one SAC that becomes SAC / RLPD / DrQ by config, BC, replay buffers,
+the 4-fold z-rotation symmetry (wrapper + the same functions inside loaded policies), and `load_policy`.
+
+Owns: AgentConfig, SACAgent, BCAgent, ReplayBuffer (+ demo loading, RLPD symmetric sampling), SymmetryWrapper,
+state masks, checkpoint save/load of agents, load_policy. Does NOT own the encoders (encoders.py), the env (env.py),
+rollouts/metrics (episodes.py) or the training loop (train.py). Imports no script.
+
+Reference: paper Sec. III-IV, voxel-serl.md §2 (27-D state, masks), §8 (symmetry), §9 (agent), agents.md §1-§3.
+Gradient rule (SERL / DrQ-v2): the observation encoder is ONE module shared by actor and critic and is trained by the
+critic loss only; the actor always sees `features.detach()`. Frozen trunks (ResNets) run without grad inside encoders.py.
+"""
+from __future__ import annotations
+
+import dataclasses
+import json
+import math
+import os
+from dataclasses import dataclass, field
+
+import gymnasium as gym
+import numpy as np
+import torch
+import torch.nn as nn
+import torch.nn.functional as F
+
+# ---------------------------------------------------------------------------------------------------------------------
+# 27-D state layout (= env.STATE_LAYOUT, the team contract; voxel-serl.md §2) and state masks
+# ---------------------------------------------------------------------------------------------------------------------
+STATE_DIM = 27
+ACTION_DIM = 7
+STATE_LAYOUT = {"action": slice(0, 7), "gripper": slice(7, 9), "force": slice(9, 12), "pos": slice(12, 15),
+                "mrp": slice(15, 18), "torque": slice(18, 21), "lin_vel": slice(21, 24), "ang_vel": slice(24, 27)}
+# 3-vectors of the state that turn with the scene (action[:3], action[3:6], force, pos, mrp, torque, vels), §8
+STATE_VEC3 = (0, 3, 9, 12, 15, 18, 21, 24)
+STATE_MASKS = {  # name -> kept indices (reference common/encoding.py::create_state_mask)
+    "all": list(range(27)),
+    "none": [],
+    "gripper": [7, 8],
+    "no_force_torque": [i for i in range(27) if not (9 <= i < 12 or 18 <= i < 21)],
+}
+IMAGE_KEYS = ("rgb", "depth", "voxel")
+VOXEL_SHAPE = (50, 50, 40)  # 2 mm voxels, 10x10x8 cm (paper Sec. V)
+
+
+def state_mask_indices(name: str) -> list[int]:
+    if name not in STATE_MASKS:
+        raise ValueError(f"state mask {name!r} unknown; choose from {list(STATE_MASKS)}")
+    return STATE_MASKS[name]
+
+
+def pick_device(device=None) -> torch.device:
+    """CUDA when available (or the device asked for), else CPU."""
+    if device is not None:
+        return torch.device(device)
+    return torch.device("cuda" if torch.cuda.is_available() else "cpu")
+
+
+# ---------------------------------------------------------------------------------------------------------------------
+# 4-fold z-rotation symmetry (paper Sec. IV-E, voxel-serl.md §8)
+# ---------------------------------------------------------------------------------------------------------------------
+ROT90 = np.array([[0, -1, 0], [1, 0, 0], [0, 0, 1]], dtype=np.float32)  # +90 deg about start z
+ROTS = [np.linalg.matrix_power(ROT90, k).astype(np.float32) for k in range(4)]  # R90^k; R90^3 = R90^T
+
+
+def quadrant_k(state: np.ndarray) -> int | None:
+    """Rotation index that maps the relative position (state[12:14]) into quadrant I: k = 2[x<0] + [x*y<0].
+    Returns None at x = y = 0 (the reset pose), where the caller picks k from its own seeded RNG."""
+    x, y = float(state[12]), float(state[13])
+    if x == 0.0 and y == 0.0:
+        return None
+    return 2 * int(x < 0) + int(x * y < 0)
+
+
+def rotate_state(state: np.ndarray, k: int) -> np.ndarray:
+    """All 3-vectors of the 27-D state (batched on the leading axes) turned by R90^k; gripper and a[6] untouched."""
+    out = np.array(state, dtype=np.float32, copy=True)
+    if k % 4 == 0:
+        return out
+    r = ROTS[k % 4]
+    for i in STATE_VEC3:
+        out[..., i:i + 3] = out[..., i:i + 3] @ r.T
+    return out
+
+
+def rotate_action(action: np.ndarray, k: int) -> np.ndarray:
+    """a[:3] and a[3:6] turned by R90^k (k may be negative: R90^-k turns back); a[6] untouched."""
+    out = np.array(action, dtype=np.float32, copy=True)
+    r = ROTS[k % 4]
+    out[..., 0:3] = out[..., 0:3] @ r.T
+    out[..., 3:6] = out[..., 3:6] @ r.T
+    return out
+
+
+def rotate_obs(obs: dict, k: int) -> dict:
+    """Observation turned by +90deg*k about start z: state 3-vectors by R90^k, image-like arrays (rgb (H,W,3),
+    voxel (50,50,40)) by np.rot90(., k, axes=(0, 1)); depth (2, H, W, 1) rotates its image axes (1, 2)."""
+    out = {}
+    for key, v in obs.items():
+        if key == "state":
+            out[key] = rotate_state(v, k)
+        elif key == "depth":
+            out[key] = np.ascontiguousarray(np.rot90(v, k, axes=(1, 2)))
+        elif key in IMAGE_KEYS:
+            out[key] = np.ascontiguousarray(np.rot90(v, k, axes=(0, 1)))
+        else:
+            out[key] = v
+    return out
+
+
+class Symmetry:
+    """Stateful canonicaliser used by the wrapper, by demo conversion and by loaded policies: obs -> quadrant I
+    (remembers k), policy action -> env frame with the k of the latest observation. At reset (x = y = 0) k comes
+    from this object's own seeded RNG (the reference used time.time_ns() % 4)."""
+
+    def __init__(self, seed: int | None = None):
+        self.rng = np.random.default_rng(seed)
+        self.k = 0
+
+    def reset(self, seed: int | None = None):
+        if seed is not None:
+            self.rng = np.random.default_rng(seed)
+        self.k = 0
+
+    def obs(self, obs: dict) -> dict:
+        k = quadrant_k(obs["state"]) if "state" in obs else None
+        self.k = int(self.rng.integers(4)) if k is None else k
+        return rotate_obs(obs, self.k)
+
+    def action_to_env(self, action: np.ndarray) -> np.ndarray:
+        return rotate_action(action, -self.k)
+
+    def action_from_env(self, action: np.ndarray) -> np.ndarray:
+        return rotate_action(action, self.k)
+
+
+class SymmetryWrapper(gym.Wrapper):
+    """Every observation into the first quadrant (octant 1/5), the policy's action rotated back (paper Sec. IV-E).
+    Needs the 'state' key (the quadrant comes from the relative pose). info['symmetry_k'] is the k used."""
+
+    def __init__(self, env: gym.Env, seed: int | None = None):
+        super().__init__(env)
+        if "state" not in env.observation_space.spaces:
+            raise ValueError("SymmetryWrapper: the env must observe 'state' (the quadrant comes from the pose)")
+        self.sym = Symmetry(seed)
+
+    def reset(self, *, seed=None, options=None):
+        obs, info = self.env.reset(seed=seed, options=options)
+        if seed is not None:
+            self.sym.reset(seed + 7919)  # decorrelated from the env's own stream
+        obs = self.sym.obs(obs)
+        info["symmetry_k"] = self.sym.k
+        return obs, info
+
+    def step(self, action):
+        obs, r, term, trunc, info = self.env.step(self.sym.action_to_env(np.asarray(action, np.float32)))
+        obs = self.sym.obs(obs)
+        info["symmetry_k"] = self.sym.k
+        return obs, r, term, trunc, info
+
+
+# ---------------------------------------------------------------------------------------------------------------------
+# Networks
+# ---------------------------------------------------------------------------------------------------------------------
+class EnsembleLinear(nn.Module):
+    """E independent Linear layers as one batched op: (E, B, in) -> (E, B, out) with torch.baddbmm."""
+
+    def __init__(self, e: int, d_in: int, d_out: int):
+        super().__init__()
+        self.weight = nn.Parameter(torch.empty(e, d_in, d_out))
+        self.bias = nn.Parameter(torch.zeros(e, 1, d_out))
+        bound = math.sqrt(6.0 / (d_in + d_out))  # Xavier-uniform per member (reference init)
+        nn.init.uniform_(self.weight, -bound, bound)
+
+    def forward(self, x):  # (E, B, in) -> (E, B, out)
+        return torch.baddbmm(self.bias, x, self.weight)
+
+
+class EnsembleLayerNorm(nn.Module):
+    """LayerNorm over the last dim with a separate scale/bias per ensemble member."""
+
+    def __init__(self, e: int, d: int):
+        super().__init__()
+        self.weight = nn.Parameter(torch.ones(e, 1, d))
+        self.bias = nn.Parameter(torch.zeros(e, 1, d))
+
+    def forward(self, x):  # (E, B, d)
+        return F.layer_norm(x, x.shape[-1:]) * self.weight + self.bias
+
+
+class EnsembleMLP(nn.Module):
+    """E MLPs, each Dense -> Dropout -> LayerNorm -> tanh per hidden layer (reference networks/mlp.py,
+    activate_final), then a Dense head. Input (B, in) shared by all members or (E, B, in); output (E, B, out)."""
+
+    def __init__(self, e: int, d_in: int, hidden: tuple, d_out: int, layer_norm: bool, dropout: float):
+        super().__init__()
+        self.e, self.dropout = e, dropout
+        dims = (d_in,) + tuple(hidden)
+        self.linears = nn.ModuleList(EnsembleLinear(e, a, b) for a, b in zip(dims[:-1], dims[1:]))
+        self.norms = nn.ModuleList(EnsembleLayerNorm(e, b) if layer_norm else nn.Identity() for b in dims[1:])
+        self.head = EnsembleLinear(e, dims[-1], d_out)
+
+    def forward(self, x):
+        if x.dim() == 2:  # (B, in) -> (E, B, in), a view, no copy
+            x = x.unsqueeze(0).expand(self.e, -1, -1)
+        for lin, norm in zip(self.linears, self.norms):
+            x = lin(x)
+            if self.dropout > 0:
+                x = F.dropout(x, self.dropout, self.training)
+            x = torch.tanh(norm(x))
+        return self.head(x)
+
+
+class Critic(nn.Module):
+    """Q ensemble: one batched module of E members on cat(features, action) -> (E, B)."""
+
+    def __init__(self, d_feat: int, hidden, e: int, layer_norm: bool, dropout: float):
+        super().__init__()
+        self.mlp = EnsembleMLP(e, d_feat + ACTION_DIM, hidden, 1, layer_norm, dropout)
+
+    def forward(self, feat, action):  # (B, D), (B, 7) -> (E, B)
+        return self.mlp(torch.cat([feat, action], -1)).squeeze(-1)
+
+
+LOG_STD_MIN, LOG_STD_MAX = math.log(1e-5), math.log(5.0)  # std clipped to [1e-5, 5] (reference actor_critic_nets.py)
+
+
+class Actor(nn.Module):
+    """Diagonal Gaussian policy on features; `squash=True`: tanh-squashed (SAC), else plain Gaussian (BC, ref. §9).
+    Separate Dense heads for mean and log-std ("exp" std parameterisation)."""
+
+    def __init__(self, d_feat: int, hidden, layer_norm: bool, dropout: float, squash: bool = True):
+        super().__init__()
+        self.squash = squash
+        self.mlp = EnsembleMLP(1, d_feat, hidden, 2 * ACTION_DIM, layer_norm, dropout)
+
+    def dist_params(self, feat):  # (B, D) -> mean (B, 7), std (B, 7)
+        out = self.mlp(feat)[0]
+        mean, log_std = out.chunk(2, -1)
+        return mean, log_std.clamp(LOG_STD_MIN, LOG_STD_MAX).exp()
+
+    def forward(self, feat, deterministic: bool = False):
+        """-> action (B, 7) in [-1, 1] (squashed) and log-prob (B,)."""
+        mean, std = self.dist_params(feat)
+        u = mean if deterministic else mean + std * torch.randn_like(mean)
+        logp = (-0.5 * ((u - mean) / std) ** 2 - std.log() - 0.5 * math.log(2 * math.pi)).sum(-1)
+        if not self.squash:
+            return u, logp
+        # tanh change of variables, stable form: log(1 - tanh(u)^2) = 2 (log 2 - u - softplus(-2u))
+        logp = logp - (2 * (math.log(2) - u - F.softplus(-2 * u))).sum(-1)
+        return torch.tanh(u), logp
+
+    def log_prob(self, feat, action):
+        """log pi(action | feat) of a given action (BC); squashed actions are clipped to +-0.999 before atanh."""
+        mean, std = self.dist_params(feat)
+        if self.squash:
+            a = action.clamp(-0.999, 0.999)
+            u = torch.atanh(a)
+            corr = torch.log1p(-a.pow(2)).sum(-1)
+        else:
+            u, corr = action, 0.0
+        return (-0.5 * ((u - mean) / std) ** 2 - std.log() - 0.5 * math.log(2 * math.pi)).sum(-1) - corr
+
+
+class ObsEncoder(nn.Module):
+    """Observation dict -> feature vector: [encoder(image-like key) (out_dim), masked state (n_state)].
+    ONE instance per agent, shared by actor and critic (the agent detaches it for the actor)."""
+
+    def __init__(self, obs_keys: tuple, encoder: str, state_mask: str, pretrained: str | None = None,
+                 allow_random: bool = False, amp: bool | None = None):
+        super().__init__()
+        self.obs_keys = tuple(obs_keys)
+        idx = state_mask_indices(state_mask) if "state" in obs_keys else []
+        if encoder == "none" and not idx:
+            raise ValueError(f"obs {obs_keys} with encoder 'none' and state mask {state_mask!r} gives no input")
+        self.register_buffer("state_idx", torch.tensor(idx, dtype=torch.long), persistent=False)
+        self.net, self.image_key = None, None
+        d = len(idx)
+        if encoder != "none":
+            import encoders  # library module (ENCODERS helper); bf16 autocast / channels_last live there (amp=None: auto)
+            self.net = encoders.make_encoder(encoder, pretrained=pretrained, allow_random=allow_random, amp=amp)
+            self.image_key = self.net.obs_key
+            if self.image_key not in obs_keys:
+                raise ValueError(f"encoder {encoder!r} reads obs key {self.image_key!r}, not among obs {obs_keys}")
+            d += self.net.out_dim
+        self.out_dim = d
+
+    def forward(self, obs: dict):  # obs tensors (B, ...) -> (B, out_dim)
+        parts = []
+        if self.net is not None:
+            parts.append(self.net(obs[self.image_key]))  # uint8 (B, ...) -> (B, out_dim) float32
+        if len(self.state_idx):
+            parts.append(obs["state"].index_select(-1, self.state_idx))
+        return torch.cat(parts, -1) if len(parts) > 1 else parts[0]
+
+
+def augment_obs(obs: dict, enabled: bool) -> dict:
+    """DrQ random shifts (paper Sec. IV-D): 2-D pad 4 (replicate) for rgb/depth, 3-D pad 3 (zeros) for the voxel
+    grid; a separate shift per sample. obs and next_obs call this separately, so their shifts are independent."""
+    if not enabled or not any(k in obs for k in IMAGE_KEYS):
+        return obs
+    import encoders
+    out = dict(obs)
+    if "voxel" in out:
+        out["voxel"] = encoders.random_shift_3d(out["voxel"], pad=3)
+    for k in ("rgb", "depth"):
+        if k in out:
+            out[k] = encoders.random_shift_2d(out[k], pad=4)
+    return out
+
+
+# ---------------------------------------------------------------------------------------------------------------------
+# Configs and agents
+# ---------------------------------------------------------------------------------------------------------------------
+@dataclass
+class AgentConfig:
+    """SAC / RLPD / DrQ in one: the reference's values (voxel-serl.md §9) as defaults unless marked."""
+    obs_keys: tuple = ("state",)
+    encoder: str = "none"            # none | resnet18 | resnet10 | depth | voxnet | voxnet-pretrained | pointnet
+    pretrained: str | None = None    # weights file for the encoder (ResNet ImageNet / VoxNet pretrained)
+    allow_random: bool = False       # go on with random encoder weights when no pretrained file is found
+    state_mask: str = "all"          # all | none | gripper | no_force_torque
+    hidden: tuple = (256, 256)
+    ensemble: int = 10               # critic ensemble size (REDQ/RLPD)
+    subsample: int = 2               # target = min over this many members, drawn without replacement
+    layer_norm: bool = True
+    dropout: float = 0.1             # Dense -> Dropout -> LayerNorm -> tanh
+    discount: float = 0.99
+    tau: float = 0.005
+    init_temperature: float = 0.01   # softplus-parameterised temperature (SERL GeqLagrangeMultiplier)
+    target_entropy: float = -7.0     # -|A|
+    backup_entropy: bool = True      # target -= discount * mask * alpha * logp (RLPD form)
+    lr: float = 3e-4                 # actor / critic / temperature Adam lr; the reference ran actor+critic at 3e-3
+    utd: int = 8                     # critic updates per actor update (utd-1 critic-only on fresh batches + 1 full)
+    batch_size: int = 128            # reference: 128 for images/voxels, 2048 for SAC on state
+    augment: bool = True             # DrQ random shifts on image-like keys (no effect on state-only)
+    bf16: bool | None = None         # bf16 autocast in the conv encoders; None = encoders.py's auto table (CPU AMX / CUDA)
+    squash: bool = True              # tanh-squashed policy (SAC); BC uses False (reference bc_noimg)
+
+
+def _inv_softplus(x: float) -> float:
+    return float(math.log(math.expm1(x)))
+
+
+def to_torch(batch_obs: dict, device) -> dict:
+    """numpy obs dict (B, ...) -> torch: state float32, image-like keys uint8 (the encoders scale them)."""
+    return {k: torch.as_tensor(v, device=device) for k, v in batch_obs.items()}
+
+
+class SACAgent:
+    """SAC (encoder 'none'), RLPD (ensemble 10/2, LayerNorm, UTD, 50/50 demo sampling in the sampler) and DrQ
+    (+ an encoder and random-shift augmentation) from one AgentConfig."""
+
+    def __init__(self, cfg: AgentConfig, device=None, seed: int = 0):
+        self.cfg = cfg
+        self.device = pick_device(device)
+        torch.manual_seed(seed)
+        self.encoder = ObsEncoder(cfg.obs_keys, cfg.encoder, cfg.state_mask, cfg.pretrained, cfg.allow_random, cfg.bf16).to(self.device)
+        d = self.encoder.out_dim
+        self.actor = Actor(d, cfg.hidden, cfg.layer_norm, cfg.dropout, cfg.squash).to(self.device)
+        self.critic = Critic(d, cfg.hidden, cfg.ensemble, cfg.layer_norm, cfg.dropout).to(self.device)
+        # target network = the target critic MLPs; next observations are encoded by the online encoder under no_grad
+        # (DrQ-v2 style; the reference also kept a target copy of the encoder, one more encoder pass per update)
+        self.critic_target = Critic(d, cfg.hidden, cfg.ensemble, cfg.layer_norm, cfg.dropout).to(self.device)
+        self.critic_target.load_state_dict(self.critic.state_dict())
+        for p in self.critic_target.parameters():
+            p.requires_grad_(False)
+        self.temp_param = torch.tensor(_inv_softplus(cfg.init_temperature), device=self.device, requires_grad=True)
+        enc_params = [p for p in self.encoder.parameters() if p.requires_grad]  # frozen trunks excluded
+        self.critic_opt = torch.optim.Adam(list(self.critic.parameters()) + enc_params, lr=cfg.lr)  # critic loss trains encoder
+        self.actor_opt = torch.optim.Adam(self.actor.parameters(), lr=cfg.lr)
+        self.temp_opt = torch.optim.Adam([self.temp_param], lr=cfg.lr)
+        self.gen = torch.Generator().manual_seed(seed)  # ensemble subsample draws
+        self.updates = 0
+
+    @property
+    def alpha(self) -> torch.Tensor:
+        return F.softplus(self.temp_param)
+
+    # -- acting -------------------------------------------------------------------------------------------------------
+    @torch.no_grad()
+    def act(self, obs: dict, deterministic: bool = False) -> np.ndarray:
+        """Unbatched obs dict (numpy) -> action (7,) float32. Deterministic = tanh of the mean."""
+        self.encoder.eval(); self.actor.eval()
+        o = {k: torch.as_tensor(np.asarray(obs[k])[None], device=self.device) for k in self.cfg.obs_keys}
+        a, _ = self.actor(self.encoder(o), deterministic)
+        self.encoder.train(); self.actor.train()
+        return a[0].float().cpu().numpy().astype(np.float32)
+
+    # -- learning -----------------------------------------------------------------------------------------------------
+    def critic_loss(self, batch: dict):
+        """-> (loss, features of obs (with grad into the encoder), metrics). batch: torch dict of obs, action (B,7),
+        reward (B,), mask (B,) = 1 - terminated, next_obs."""
+        cfg = self.cfg
+        feat = self.encoder(augment_obs(batch["obs"], cfg.augment))                  # (B, D), grad -> encoder
+        with torch.no_grad():
+            next_feat = self.encoder(augment_obs(batch["next_obs"], cfg.augment))   # (B, D)
+            next_a, next_logp = self.actor(next_feat)                               # (B, 7), (B,)
+            q_next = self.critic_target(next_feat, next_a)                          # (E, B)
+            idx = torch.randperm(cfg.ensemble, generator=self.gen)[:cfg.subsample].to(self.device)  # no replacement
+            q_next = q_next.index_select(0, idx).min(0).values                      # (B,)
+            alpha = self.alpha.detach()
+            target = batch["reward"] + cfg.discount * batch["mask"] * q_next
+            if cfg.backup_entropy:
+                target = target - cfg.discount * batch["mask"] * alpha * next_logp
+        q = self.critic(feat, batch["action"])                                      # (E, B)
+        loss = (q - target.unsqueeze(0)).pow(2).mean()                              # mean over ensemble and batch
+        return loss, feat, {"critic_loss": loss.item(), "q": q.mean().item()}
+
+    def actor_loss(self, feat: torch.Tensor):
+        """feat must already be detached: the actor never trains the encoder. -> (actor loss, temperature loss, metrics)."""
+        a, logp = self.actor(feat)
+        q = self.critic(feat, a).mean(0)                                            # mean over ensemble (SERL, RLPD)
+        alpha = self.alpha
+        loss = (alpha.detach() * logp - q).mean()
+        entropy = -logp.detach().mean()
+        temp_loss = alpha * (entropy - self.cfg.target_entropy)
+        return loss, temp_loss, {"actor_loss": loss.item(), "entropy": entropy.item(), "alpha": alpha.item()}
+
+    def _critic_step(self, batch):
+        loss, feat, m = self.critic_loss(batch)
+        self.critic_opt.zero_grad(set_to_none=True)
+        loss.backward()
+        self.critic_opt.step()
+        with torch.no_grad():  # Polyak after every critic step
+            for p, tp in zip(self.critic.parameters(), self.critic_target.parameters()):
+                tp.lerp_(p, self.cfg.tau)
+        self.updates += 1
+        return feat, m
+
+    def update(self, batches: list) -> dict:
+        """One learner step: len(batches)-1 critic-only updates, then critic + actor + temperature on the last batch
+        (reference: utd-1 update_critics + 1 update_high_utd). Each batch is a fresh sample."""
+        for b in batches[:-1]:
+            self._critic_step(b)
+        feat, m = self._critic_step(batches[-1])
+        feat = feat.detach()  # the actor sees detached features: the encoder is trained by the critic loss only
+        for p in self.critic.parameters():
+            p.requires_grad_(False)
+        a_loss, t_loss, m2 = self.actor_loss(feat)
+        self.actor_opt.zero_grad(set_to_none=True)
+        a_loss.backward()
+        self.actor_opt.step()
+        for p in self.critic.parameters():
+            p.requires_grad_(True)
+        self.temp_opt.zero_grad(set_to_none=True)
+        t_loss.backward()
+        self.temp_opt.step()
+        m.update(m2)
+        return m
+
+    def bc_pretrain_step(self, batch) -> float:
+        """Actor-only maximum-likelihood step on demo actions (warm start; encoder features detached)."""
+        with torch.no_grad():
+            feat = self.encoder(batch["obs"])
+        loss = -self.actor.log_prob(feat, batch["action"]).mean()
+        self.actor_opt.zero_grad(set_to_none=True)
+        loss.backward()
+        self.actor_opt.step()
+        return loss.item()
+
+    # -- state --------------------------------------------------------------------------------------------------------
+    def state_dict(self) -> dict:
+        return {"encoder": self.encoder.state_dict(), "actor": self.actor.state_dict(), "critic": self.critic.state_dict(),
+                "critic_target": self.critic_target.state_dict(), "temp_param": self.temp_param.detach().cpu(),
+                "critic_opt": self.critic_opt.state_dict(), "actor_opt": self.actor_opt.state_dict(),
+                "temp_opt": self.temp_opt.state_dict(), "gen": self.gen.get_state(), "updates": self.updates}
+
+    def load_state_dict(self, sd: dict, policy_only: bool = False):
+        self.encoder.load_state_dict(sd["encoder"])
+        self.actor.load_state_dict(sd["actor"])
+        if policy_only:
+            return
+        self.critic.load_state_dict(sd["critic"])
+        self.critic_target.load_state_dict(sd["critic_target"])
+        with torch.no_grad():
+            self.temp_param.copy_(sd["temp_param"])
+        self.critic_opt.load_state_dict(sd["critic_opt"])
+        self.actor_opt.load_state_dict(sd["actor_opt"])
+        self.temp_opt.load_state_dict(sd["temp_opt"])
+        self.gen.set_state(sd["gen"])
+        self.updates = sd["updates"]
+
+
+class BCAgent:
+    """Behavioural cloning (paper Sec. III-B): a Gaussian policy on the same encoders trained by maximum likelihood
+    of the demo actions. Reference (bc_noimg): MLP [256, 256] tanh, no LayerNorm, NON-squashed Gaussian; acting
+    deterministically returns the mean clipped to [-1, 1]. The encoder is trained by the BC loss here."""
+
+    def __init__(self, cfg: AgentConfig, device=None, seed: int = 0):
+        self.cfg = cfg
+        self.device = pick_device(device)
+        torch.manual_seed(seed)
+        self.encoder = ObsEncoder(cfg.obs_keys, cfg.encoder, cfg.state_mask, cfg.pretrained, cfg.allow_random, cfg.bf16).to(self.device)
+        self.actor = Actor(self.encoder.out_dim, cfg.hidden, cfg.layer_norm, cfg.dropout, cfg.squash).to(self.device)
+        params = list(self.actor.parameters()) + [p for p in self.encoder.parameters() if p.requires_grad]
+        self.opt = torch.optim.Adam(params, lr=cfg.lr)
+        self.updates = 0
+
+    def update(self, batches: list) -> dict:
+        b = batches[-1]
+        feat = self.encoder(augment_obs(b["obs"], self.cfg.augment))
+        loss = -self.actor.log_prob(feat, b["action"]).mean()
+        self.opt.zero_grad(set_to_none=True)
+        loss.backward()
+        self.opt.step()
+        self.updates += 1
+        return {"bc_loss": loss.item()}
+
+    @torch.no_grad()
+    def act(self, obs: dict, deterministic: bool = True) -> np.ndarray:
+        self.encoder.eval(); self.actor.eval()
+        o = {k: torch.as_tensor(np.asarray(obs[k])[None], device=self.device) for k in self.cfg.obs_keys}
+        a, _ = self.actor(self.encoder(o), deterministic)
+        self.encoder.train(); self.actor.train()
+        return np.clip(a[0].float().cpu().numpy(), -1, 1).astype(np.float32)
+
+    def state_dict(self) -> dict:
+        return {"encoder": self.encoder.state_dict(), "actor": self.actor.state_dict(), "opt": self.opt.state_dict(),
+                "updates": self.updates}
+
+    def load_state_dict(self, sd: dict, policy_only: bool = False):
+        self.encoder.load_state_dict(sd["encoder"])
+        self.actor.load_state_dict(sd["actor"])
+        if not policy_only:
+            self.opt.load_state_dict(sd["opt"])
+            self.updates = sd["updates"]
+
+
+def make_agent(kind: str, cfg: AgentConfig, device=None, seed: int = 0):
+    if kind in ("sac", "drq"):
+        return SACAgent(cfg, device, seed)
+    if kind == "bc":
+        return BCAgent(cfg, device, seed)
+    raise ValueError(f"agent {kind!r} unknown; choose from sac, drq, bc")
+
+
+# ---------------------------------------------------------------------------------------------------------------------
+# Replay buffers
+# ---------------------------------------------------------------------------------------------------------------------
+class ReplayBuffer:
+    """Ring buffer that stores every observation ONCE: slot i holds o_i; if valid[i], slot (i+1) % capacity holds
+    its next observation. An episode end (terminated or truncated) leaves the final observation in its own slot
+    (invalid as a transition start) and the next episode starts in a fresh slot, so next-obs lookups never cross
+    episodes and truncated episodes keep their real final obs for bootstrapping. Voxels are bit-packed
+    (np.packbits, 12.5 KB per grid), images uint8, state float32."""
+
+    def __init__(self, obs_shapes: dict, capacity: int, seed: int = 0):
+        self.capacity = int(capacity)
+        self.shapes = {k: tuple(s) for k, s in obs_shapes.items()}
+        self.obs = {}
+        for k, s in self.shapes.items():
+            if k == "voxel":
+                self.obs[k] = np.zeros((self.capacity, (int(np.prod(s)) + 7) // 8), np.uint8)
+            elif k == "state":
+                self.obs[k] = np.zeros((self.capacity,) + s, np.float32)
+            else:
+                self.obs[k] = np.zeros((self.capacity,) + s, np.uint8)
+        self.action = np.zeros((self.capacity, ACTION_DIM), np.float32)
+        self.reward = np.zeros(self.capacity, np.float32)
+        self.terminated = np.zeros(self.capacity, bool)
+        self.valid = np.zeros(self.capacity, bool)
+        self.head, self.size, self._open = 0, 0, None
+        self.rng = np.random.default_rng(seed)
+
+    def __len__(self):  # number of sampleable transitions
+        return int(self.valid.sum())
+
+    def bytes_per_transition(self) -> float:
+        per_slot = sum(a.itemsize * int(np.prod(a.shape[1:])) for a in self.obs.values())
+        per_slot += self.action.itemsize * ACTION_DIM + 4 + 1 + 1
+        return float(per_slot)
+
+    def _write_obs(self, obs: dict) -> int:
+        i = self.head
+        for k in self.shapes:
+            v = np.asarray(obs[k])
+            if k == "voxel":
+                self.obs[k][i] = np.packbits(v.reshape(-1).astype(bool))
+            else:
+                self.obs[k][i] = v
+        self.valid[i] = False
+        self.head = (i + 1) % self.capacity
+        self.size = min(self.size + 1, self.capacity)
+        return i
+
+    def add(self, obs: dict, action, reward, next_obs: dict, terminated: bool, truncated: bool):
+        """Add one transition; obs is written only at the start of an episode (afterwards it is the previous next_obs)."""
+        if self._open is None:
+            self._open = self._write_obs(obs)
+        i = self._open
+        self.action[i], self.reward[i], self.terminated[i] = action, reward, terminated
+        self._write_obs(next_obs)  # slot (i+1) % capacity
+        self.valid[i] = True
+        self._open = None if (terminated or truncated) else (i + 1) % self.capacity
+
+    def end_episode(self):
+        """Close an episode that stopped without a terminal flag (e.g. a run killed mid-episode)."""
+        self._open = None
+
+    def _gather(self, idx) -> dict:
+        out = {}
+        for k, s in self.shapes.items():
+            a = self.obs[k][idx]
+            if k == "voxel":
+                a = np.unpackbits(a, axis=-1, count=int(np.prod(s))).reshape((len(idx),) + s)
+            out[k] = a
+        return out
+
+    def sample_idx(self, n: int) -> np.ndarray:
+        valid = np.flatnonzero(self.valid)
+        if len(valid) == 0:
+            raise ValueError("ReplayBuffer.sample: the buffer holds no transitions")
+        return valid[self.rng.integers(len(valid), size=n)]
+
+    def sample(self, n: int) -> dict:
+        """-> numpy batch: obs, action (n,7), reward (n,), mask (n,) = 1 - terminated, next_obs."""
+        idx = self.sample_idx(n)
+        nxt = (idx + 1) % self.capacity
+        return {"obs": self._gather(idx), "action": self.action[idx], "reward": self.reward[idx],
+                "mask": (~self.terminated[idx]).astype(np.float32), "next_obs": self._gather(nxt)}
+
+    # -- persistence --------------------------------------------------------------------------------------------------
+    def save(self, path: str):
+        """Atomic npz (uncompressed: voxels are already bit-packed)."""
+        arrays = {f"obs.{k}": v for k, v in self.obs.items()}
+        arrays.update(action=self.action, reward=self.reward, terminated=self.terminated, valid=self.valid,
+                      meta=np.array(json.dumps({"capacity": self.capacity, "shapes": self.shapes, "head": self.head,
+                                                "size": self.size, "open": self._open})))
+        arrays["rng"] = np.array(json.dumps(self.rng.bit_generator.state))
+        tmp = path + ".tmp"
+        with open(tmp, "wb") as f:
+            np.savez(f, **arrays)
+        os.replace(tmp, path)
+
+    @classmethod
+    def load(cls, path: str) -> "ReplayBuffer":
+        if not os.path.exists(path):
+            raise FileNotFoundError(f"{path}: replay buffer file not found")
+        with np.load(path) as z:
+            meta = json.loads(str(z["meta"]))
+            buf = cls({k: tuple(v) for k, v in meta["shapes"].items()}, meta["capacity"])
+            for k in buf.obs:
+                buf.obs[k][:] = z[f"obs.{k}"]
+            buf.action[:], buf.reward[:] = z["action"], z["reward"]
+            buf.terminated[:], buf.valid[:] = z["terminated"], z["valid"]
+            buf.rng.bit_generator.state = json.loads(str(z["rng"]))
+        buf.head, buf.size, buf._open = meta["head"], meta["size"], meta["open"]
+        return buf
+
+
+def demo_arrays(demos: dict) -> dict:
+    """episodes.load_demos' dict -> {obs key: array}; accepts a nested 'obs' dict or flat 'obs.<key>' entries."""
+    if isinstance(demos.get("obs"), dict):
+        return demos["obs"]
+    return {k[4:]: v for k, v in demos.items() if k.startswith("obs.")}
+
+
+def buffer_from_demos(demos: dict, obs_keys: tuple, capacity: int | None = None, symmetry_seed: int | None = None,
+                      seed: int = 0) -> ReplayBuffer:
+    """Fill a ReplayBuffer from a demo dict (contract format: o_0..o_T per episode stored once). With symmetry_seed
+    given, every observation is canonicalised and every action turned into that frame, like SymmetryWrapper does."""
+    obs_all = demo_arrays(demos)
+    missing = [k for k in obs_keys if k not in obs_all]
+    if missing:
+        raise ValueError(f"demos lack obs key(s) {missing}; they hold {sorted(obs_all)}")
+    lengths = np.asarray(demos["episode_lengths"], np.int64)
+    n_obs = int((lengths + 1).sum())
+    buf = ReplayBuffer({k: obs_all[k].shape[1:] for k in obs_keys}, capacity or n_obs, seed)
+    sym = Symmetry(symmetry_seed) if symmetry_seed is not None else None
+    o_off = t_off = 0
+    for T in lengths:
+        T = int(T)
+        obs_seq = [{k: obs_all[k][o_off + t] for k in obs_keys} for t in range(T + 1)]
+        acts = np.asarray(demos["actions"][t_off:t_off + T], np.float32)
+        if sym is not None:
+            canon = []
+            for t, o in enumerate(obs_seq):
+                full = dict(o)
+                if "state" not in full:
+                    full["state"] = obs_all["state"][o_off + t]
+                canon.append({k: v for k, v in sym.obs(full).items() if k in obs_keys})
+                if t < T:
+                    acts[t] = sym.action_from_env(acts[t])
+            obs_seq = canon
+        for t in range(T):
+            buf.add(obs_seq[t], acts[t], float(demos["rewards"][t_off + t]), obs_seq[t + 1],
+                    bool(demos["terminated"][t_off + t]), bool(demos["truncated"][t_off + t]) or t == T - 1)
+        o_off += T + 1
+        t_off += T
+    return buf
+
+
+class Sampler:
+    """Batches for the learner. 'symmetric' (RLPD, the paper): half of each batch from the demo buffer, half from
+    online data (all online when there are no demos, all demo until online data exists). 'shared' (the public
+    code): demos were inserted into the online FIFO buffer, one uniform sample."""
+
+    def __init__(self, online: ReplayBuffer, demo: ReplayBuffer | None, batch_size: int, mode: str = "symmetric",
+                 device="cpu"):
+        if mode not in ("symmetric", "shared"):
+            raise ValueError(f"demo sampling {mode!r} unknown; choose symmetric or shared")
+        self.online, self.demo, self.batch_size, self.mode, self.device = online, demo, batch_size, mode, device
+
+    def ready(self, min_size: int) -> bool:
+        return len(self.online) + (len(self.demo) if self.demo is not None and self.mode == "symmetric" else 0) >= min_size
+
+    def sample_numpy(self) -> dict:
+        n = self.batch_size
+        use_demo = self.mode == "symmetric" and self.demo is not None and len(self.demo) > 0
+        if not use_demo:
+            return self.online.sample(n)
+        if len(self.online) == 0:
+            return self.demo.sample(n)
+        a, b = self.online.sample(n - n // 2), self.demo.sample(n // 2)
+        return _concat(a, b)
+
+    def sample(self) -> dict:
+        b = self.sample_numpy()
+        dev = self.device
+        return {"obs": to_torch(b["obs"], dev), "next_obs": to_torch(b["next_obs"], dev),
+                "action": torch.as_tensor(b["action"], device=dev), "reward": torch.as_tensor(b["reward"], device=dev),
+                "mask": torch.as_tensor(b["mask"], device=dev)}
+
+
+def _concat(a, b):
+    if isinstance(a, dict):
+        return {k: _concat(a[k], b[k]) for k in a}
+    return np.concatenate([a, b], 0)
+
+
+# ---------------------------------------------------------------------------------------------------------------------
+# Checkpoints and loaded policies
+# ---------------------------------------------------------------------------------------------------------------------
+def atomic_torch_save(obj, path: str):
+    tmp = path + ".tmp"
+    torch.save(obj, tmp)
+    os.replace(tmp, path)
+
+
+def policy_payload(kind: str, agent, symmetry: bool, extra: dict | None = None) -> dict:
+    """What a loaded policy needs (small: no critic/optimizers): agent kind, AgentConfig, encoder + actor weights."""
+    return {"format": "suction-serl-policy-v1", "agent": kind, "agent_config": dataclasses.asdict(agent.cfg),
+            "symmetry": symmetry, "encoder": agent.encoder.state_dict(), "actor": agent.actor.state_dict(),
+            **(extra or {})}
+
+
+def _cfg_from_dict(d: dict) -> AgentConfig:
+    names = {f.name for f in dataclasses.fields(AgentConfig)}
+    d = {k: (tuple(v) if isinstance(v, list) else v) for k, v in d.items() if k in names}
+    return AgentConfig(**d)
+
+
+class LoadedPolicy:
+    """policy contract: reset(seed), act(obs) -> (7,) float32, deterministic (tanh of the mean; BC: clipped mean),
+    with the run's symmetry and state mask applied internally."""
+
+    def __init__(self, kind: str, cfg: AgentConfig, encoder_sd, actor_sd, symmetry: bool, device=None):
+        self.kind, self.cfg = kind, cfg
+        cfg = dataclasses.replace(cfg, allow_random=True, pretrained=None)  # weights come from the checkpoint
+        self.device = pick_device(device)
+        self.encoder = ObsEncoder(cfg.obs_keys, cfg.encoder, cfg.state_mask, None, True, cfg.bf16).to(self.device).eval()
+        self.actor = Actor(self.encoder.out_dim, cfg.hidden, cfg.layer_norm, cfg.dropout, cfg.squash).to(self.device).eval()
+        self.encoder.load_state_dict(encoder_sd)
+        self.actor.load_state_dict(actor_sd)
+        self.sym = Symmetry(0) if symmetry else None
+
+    def reset(self, seed: int | None = None):
+        if self.sym is not None:
+            self.sym.reset(seed)
+
+    @torch.no_grad()
+    def act(self, obs: dict) -> np.ndarray:
+        if self.sym is not None:
+            obs = self.sym.obs(obs)
+        o = {k: torch.as_tensor(np.asarray(obs[k])[None], device=self.device) for k in self.cfg.obs_keys}
+        a, _ = self.actor(self.encoder(o), deterministic=True)
+        a = np.clip(a[0].float().cpu().numpy(), -1, 1).astype(np.float32)
+        return self.sym.action_to_env(a) if self.sym is not None else a
+
+
+def load_policy(path: str, device=None) -> LoadedPolicy:
+    """Run dir (uses its checkpoint.pt / policy.pt) or a checkpoint/policy file -> deterministic policy object."""
+    if os.path.isdir(path):
+        for name in ("policy.pt", "checkpoint.pt"):
+            if os.path.exists(os.path.join(path, name)):
+                path = os.path.join(path, name)
+                break
+        else:
+            raise FileNotFoundError(f"{path}: run dir holds neither policy.pt nor checkpoint.pt")
+    if not os.path.exists(path):
+        raise FileNotFoundError(f"{path}: policy file not found")
+    try:
+        ck = torch.load(path, map_location="cpu", weights_only=False)
+    except Exception as e:  # corrupt / not a torch file
+        raise ValueError(f"{path}: not a readable policy checkpoint ({type(e).__name__}: {e})") from None
+    if not isinstance(ck, dict):
+        raise ValueError(f"{path}: not a suction-serl checkpoint (top level is {type(ck).__name__})")
+    pol = ck.get("policy", ck)  # checkpoint.pt nests the policy payload under 'policy'
+    if pol.get("format") != "suction-serl-policy-v1":
+        raise ValueError(f"{path}: not a suction-serl policy (format {pol.get('format')!r})")
+    return LoadedPolicy(pol["agent"], _cfg_from_dict(pol["agent_config"]), pol["encoder"], pol["actor"],
+                        bool(pol["symmetry"]), device)

@@ -1,0 +1,500 @@
+"""train.py — training script: SAC / RLPD-style DrQ / BC on state, RGB, depth or voxel observations of the sim.
+
+`python train.py` runs the CPU default (DrQ on voxels, short protocol, ends with an evaluation);
+`python train.py --preset paper ...` the paper's protocol (UTD 8, batch 128, 20k env steps). `--help` lists every field.
+Run dir layout (runs/<name>/): config.json, checkpoint.pt (networks, optimizers, temperature, step, RNG states;
+atomic), online.npz + demo.npz (replay buffers, atomic), policy.pt (small: encoder + actor, what load_policy needs),
+progress.csv, eval.json, TensorBoard events. `--resume RUN_DIR [--steps N]` continues a killed run.
+Owns the loop only; algorithms and buffers live in agents.py, rollouts/metrics in episodes.py.
+"""
+from __future__ import annotations
+
+import argparse
+import csv
+import dataclasses
+import json
+import os
+import random
+import sys
+import time
+import types
+import typing
+from dataclasses import dataclass, field
+from typing import Literal
+
+import numpy as np
+import torch
+
+import agents
+
+OBS_ENCODER = {"state": "none", "rgb": "resnet18", "depth": "depth", "voxel": "voxnet"}  # --encoder auto
+
+
+def F(default, help: str, **kw):
+    """A dataclass field whose doc string becomes its --help line."""
+    if isinstance(default, (list, dict)):
+        return field(default_factory=lambda: default, metadata={"help": help, **kw})
+    return field(default=default, metadata={"help": help, **kw})
+
+
+@dataclass
+class TrainConfig:
+    """Every knob of a training run. Defaults = the CPU protocol (README agents section); --preset paper sets the
+    paper's values for the fields you do not give explicitly."""
+    agent: Literal["sac", "drq", "bc"] = F("drq", "algorithm: sac (state), drq (RLPD + DrQ augmentation, any obs), bc")
+    obs: Literal["state", "rgb", "depth", "voxel"] = F("voxel", "observation besides the 27-D state")
+    encoder: Literal["auto", "none", "resnet18", "resnet10", "depth", "voxnet", "voxnet-pretrained", "pointnet"] = F(
+        "auto", "encoder (auto: state->none, rgb->resnet18, depth->depth, voxel->voxnet)")
+    pretrained: str | None = F(None, "encoder weights file (ResNet ImageNet .pth / VoxNet .pt or .npz)")
+    allow_random_weights: bool = F(False, "go on with random encoder weights when no pretrained file is found")
+    symmetry: bool = F(False, "4-fold z-rotation symmetry wrapper (paper Sec. IV-E, the 'sym.' policies)")
+    state_mask: Literal["all", "none", "gripper", "no_force_torque"] = F("all", "which of the 27 state dims the nets see")
+    preset: Literal["cpu", "paper"] = F("cpu", "cpu: the short protocol that fits a 2-core CPU; paper: UTD 8, batch 128, 20k steps")
+    demos: str | None = F(None, "demo .npz (contract format); default demos/<obs>_20.npz, recorded with the scripted expert if missing")
+    n_demos: int = F(20, "successful scripted-expert demos to record when the demo file is missing")
+    boxes: str = F("seen", "box set for training (seen | unseen | JSON path)")
+    eval_boxes: str = F("seen", "box set for the periodic and final evaluation")
+    steps: int = F(3000, "env steps (agent bc: gradient steps)")
+    seed: int = F(1, "seed of networks, env starts and sampling")
+    # --- agent (reference voxel-serl.md §9) ---
+    ensemble: int = F(10, "critic ensemble size")
+    subsample: int = F(2, "target = min over this many ensemble members (without replacement)")
+    hidden: tuple[int, ...] = F((256, 256), "actor and critic MLP widths")
+    layer_norm: bool = F(True, "LayerNorm in actor and critic MLPs")
+    dropout: float = F(0.1, "dropout in actor and critic MLPs")
+    discount: float = F(0.99, "discount")
+    tau: float = F(0.005, "Polyak rate of the target critic")
+    init_temperature: float = F(0.01, "initial SAC temperature (softplus-parameterised)")
+    target_entropy: float = F(-7.0, "target entropy")
+    backup_entropy: bool = F(True, "subtract discount*mask*alpha*logp in the TD target")
+    lr: float = F(3e-4, "Adam lr for actor, critic(+encoder) and temperature (the reference ran 3e-3)")
+    utd: int = F(2, "critic updates per learner step (utd-1 critic-only + 1 critic+actor+temperature)")
+    batch_size: int = F(32, "batch size (half from demos with symmetric sampling)")
+    augment: bool = F(True, "DrQ random shifts (2-D pad 4, 3-D pad 3)")
+    bf16: bool | None = F(None, "bf16 autocast in conv encoders (default: encoders.py's auto choice)")
+    # --- data ---
+    demo_sampling: Literal["symmetric", "shared"] = F("symmetric", "symmetric: 50/50 demo/online batches (paper, RLPD); shared: demos in the online FIFO (public code)")
+    buffer_capacity: int = F(100_000, "online replay capacity in observations (shared mode: the reference used 10000)")
+    training_starts: int = F(300, "learning starts when the buffers hold this many transitions (demos count)")
+    random_steps: int = F(0, "uniform random actions for the first N env steps")
+    updates_per_step: float = F(1.0, "learner steps per env step (each = utd critic updates + 1 actor update)")
+    bc_warmstart: int = F(300, "actor maximum-likelihood steps on the demos before RL (0 = off; not in the paper)")
+    critic_warmup: int = F(100, "critic-only learner steps on the demos before RL (0 = off; not in the paper)")
+    # --- logging / eval / checkpoints ---
+    eval_every: int = F(1000, "evaluate every N env steps (0 = only at the end)")
+    eval_episodes: int = F(10, "episodes per periodic evaluation")
+    final_eval_episodes: int = F(30, "episodes of the final evaluation (the paper: 30)")
+    checkpoint_every: int = F(500, "checkpoint every N env steps")
+    run_name: str | None = F(None, "run dir name under runs_dir (default: <agent>-<obs>-<encoder>[-sym]-s<seed>)")
+    runs_dir: str = F("runs", "where run dirs go")
+    resume: str | None = F(None, "continue the run in this dir (its config; --steps may raise the budget)")
+    device: str = F("auto", "auto (CUDA if available) | cpu | cuda")
+    threads: int = F(0, "torch CPU threads (0 = torch default)")
+    progress: bool = F(True, "tqdm progress bar")
+    async_: bool = F(False, "actor and learner in two processes (torch.multiprocessing)", flag="--async")
+    weights_every: int = F(10, "async: learner steps between weight pushes to the actor")
+
+
+PAPER_PRESET = dict(utd=8, batch_size=128, steps=20_000, eval_every=2000, eval_episodes=10, training_starts=500,
+                    bc_warmstart=0, critic_warmup=0, checkpoint_every=1000, updates_per_step=1.0)
+
+
+# --------------------------------------------------------------------------------------------- dataclass -> argparse
+def _flag(f) -> str:
+    return f.metadata.get("flag", "--" + f.name.rstrip("_").replace("_", "-"))
+
+
+def build_parser(cls=TrainConfig) -> argparse.ArgumentParser:
+    """One --flag per dataclass field; help = the field's doc; Literal -> choices; bool -> --x/--no-x."""
+    p = argparse.ArgumentParser(prog="train.py", description=(cls.__doc__ or "").split("\n")[0],
+                                argument_default=argparse.SUPPRESS)
+    hints = typing.get_type_hints(cls)
+    for f in dataclasses.fields(cls):
+        t = hints[f.name]
+        default = f.default if f.default is not dataclasses.MISSING else f.default_factory()
+        kw = dict(dest=f.name, help=f"{f.metadata.get('help', '')} (default: {default})")
+        args = typing.get_args(t)
+        if typing.get_origin(t) in (typing.Union, types.UnionType):  # X | None
+            t = next(a for a in args if a is not type(None))
+            args = typing.get_args(t)
+        if t is bool:
+            kw["action"] = argparse.BooleanOptionalAction
+        elif typing.get_origin(t) is Literal:
+            kw.update(choices=list(args), type=type(args[0]))
+        elif typing.get_origin(t) is tuple:
+            kw.update(nargs="+", type=args[0])
+        else:
+            kw["type"] = t
+        p.add_argument(_flag(f), **kw)
+    return p
+
+
+def parse_config(argv=None) -> tuple[TrainConfig, set]:
+    ns = vars(build_parser().parse_args(argv))
+    cfg = TrainConfig()
+    preset = ns.get("preset", cfg.preset)
+    if preset == "paper":
+        cfg = dataclasses.replace(cfg, **PAPER_PRESET)
+        if ns.get("agent", cfg.agent) == "sac":
+            cfg = dataclasses.replace(cfg, batch_size=2048)  # reference SAC-on-state batch
+    for k, v in ns.items():
+        if isinstance(v, list):
+            v = tuple(v)
+        setattr(cfg, k, v)
+    return cfg, set(ns)
+
+
+# --------------------------------------------------------------------------------------------- setup helpers
+def obs_keys(cfg: TrainConfig) -> tuple:
+    return ("state",) if cfg.obs == "state" else ("state", cfg.obs)
+
+
+def encoder_kind(cfg: TrainConfig) -> str:
+    return OBS_ENCODER[cfg.obs] if cfg.encoder == "auto" else cfg.encoder
+
+
+def agent_config(cfg: TrainConfig) -> agents.AgentConfig:
+    enc = encoder_kind(cfg)
+    if cfg.obs == "state" and enc != "none":
+        raise ValueError(f"--obs state takes no encoder (got --encoder {enc})")
+    if cfg.obs != "state" and enc == "none":
+        raise ValueError(f"--obs {cfg.obs} needs an encoder")
+    return agents.AgentConfig(
+        obs_keys=obs_keys(cfg), encoder=enc, pretrained=cfg.pretrained, allow_random=cfg.allow_random_weights,
+        state_mask=cfg.state_mask, hidden=tuple(cfg.hidden), ensemble=cfg.ensemble, subsample=cfg.subsample,
+        layer_norm=cfg.layer_norm if cfg.agent != "bc" else False, dropout=cfg.dropout if cfg.agent != "bc" else 0.0,
+        discount=cfg.discount, tau=cfg.tau, init_temperature=cfg.init_temperature, target_entropy=cfg.target_entropy,
+        backup_entropy=cfg.backup_entropy, lr=cfg.lr, utd=cfg.utd, batch_size=cfg.batch_size,
+        augment=cfg.augment and cfg.agent == "drq", bf16=cfg.bf16, squash=cfg.agent != "bc")
+
+
+def make_env(cfg: TrainConfig, boxes: str, seed: int):
+    import env as envmod  # library module (ENV helper); imported here so agents-only tools stay light
+    e = envmod.BoxPickEnv(backend="pybullet", obs=obs_keys(cfg), boxes=boxes, seed=seed)
+    return agents.SymmetryWrapper(e, seed=seed) if cfg.symmetry else e
+
+
+def default_run_name(cfg: TrainConfig) -> str:
+    return f"{cfg.agent}-{cfg.obs}-{encoder_kind(cfg)}{'-sym' if cfg.symmetry else ''}-s{cfg.seed}"
+
+
+def record_demos(cfg: TrainConfig, path: str) -> str:
+    """n_demos successful scripted-expert episodes (privileged, sim only) with state + this run's obs key."""
+    import behavior_tree
+    import episodes
+    from tqdm import tqdm
+    raw = make_env(dataclasses.replace(cfg, symmetry=False), cfg.boxes, cfg.seed + 12345)
+    expert = behavior_tree.ScriptedExpert(raw, seed=cfg.seed)
+    n_boxes = raw.unwrapped.n_boxes
+    eps, tries = [], 0
+    bar = tqdm(total=cfg.n_demos, desc=f"recording demos -> {path}", disable=not cfg.progress)
+    while len(eps) < cfg.n_demos:
+        if tries > 5 * cfg.n_demos:
+            raise RuntimeError(f"scripted expert succeeded only {len(eps)}/{tries} times; demos not recorded")
+        ep = episodes.rollout(expert, raw, seed=50_000 + tries, options={"box_index": tries % n_boxes}, keep_obs=True)
+        tries += 1
+        if ep["success"]:
+            eps.append(ep)
+            bar.update(1)
+    bar.close()
+    raw.close()
+    episodes.save_demos(path, eps, {"boxes": cfg.boxes, "seed": cfg.seed, "env": {"obs": list(obs_keys(cfg))},
+                                    "source": "behavior_tree.ScriptedExpert", "tries": tries})
+    return path
+
+
+class AgentPolicy:
+    """Policy-contract view of a training agent (deterministic), for episodes.evaluate on the (wrapped) eval env."""
+
+    def __init__(self, agent):
+        self.agent = agent
+
+    def reset(self, seed=None):
+        pass
+
+    def act(self, obs):
+        return self.agent.act(obs, deterministic=True)
+
+
+def seed_everything(seed: int):
+    random.seed(seed)
+    np.random.seed(seed)
+    torch.manual_seed(seed)
+
+
+def rng_states() -> dict:
+    return {"python": random.getstate(), "numpy": np.random.get_state(), "torch": torch.get_rng_state()}
+
+
+def set_rng_states(s: dict):
+    random.setstate(s["python"])
+    np.random.set_state(s["numpy"])
+    torch.set_rng_state(s["torch"])
+
+
+class Logger:
+    """progress.csv (one row per event, fixed columns) + TensorBoard scalars."""
+    FIELDS = ["step", "episode", "kind", "return", "success", "success_rate_20", "ep_steps", "sps", "updates",
+              "critic_loss", "actor_loss", "q", "alpha", "entropy", "eval_success_rate", "eval_return_mean",
+              "eval_time_mean", "wall_s"]
+
+    def __init__(self, run_dir: str):
+        from torch.utils.tensorboard import SummaryWriter
+        self.path = os.path.join(run_dir, "progress.csv")
+        new = not os.path.exists(self.path)
+        self.f = open(self.path, "a", newline="")
+        self.w = csv.DictWriter(self.f, self.FIELDS, extrasaction="ignore")
+        if new:
+            self.w.writeheader()
+        self.tb = SummaryWriter(run_dir)
+
+    def log(self, row: dict):
+        self.w.writerow(row)
+        self.f.flush()
+        for k, v in row.items():
+            if k not in ("step", "kind", "episode") and isinstance(v, (int, float)) and v == v:
+                self.tb.add_scalar(f"{row.get('kind', 'train')}/{k}", v, row["step"])
+
+    def close(self):
+        self.f.close()
+        self.tb.close()
+
+
+# --------------------------------------------------------------------------------------------- checkpoints
+def save_checkpoint(run_dir: str, cfg: TrainConfig, agent, online, demo, state: dict):
+    """Atomic: buffers first (npz), then checkpoint.pt (its presence means a complete set), then policy.pt."""
+    online.save(os.path.join(run_dir, "online.npz"))
+    if demo is not None:
+        demo.save(os.path.join(run_dir, "demo.npz"))
+    payload = agents.policy_payload(cfg.agent, agent, cfg.symmetry, {"train_config": dataclasses.asdict(cfg)})
+    ck = {"format": "suction-serl-checkpoint-v1", "config": dataclasses.asdict(cfg), "agent_state": agent.state_dict(),
+          "policy": payload, "rng": rng_states(), **state}
+    agents.atomic_torch_save(ck, os.path.join(run_dir, "checkpoint.pt"))
+    agents.atomic_torch_save(payload, os.path.join(run_dir, "policy.pt"))
+
+
+def load_config(run_dir: str) -> TrainConfig:
+    path = os.path.join(run_dir, "config.json")
+    if not os.path.exists(path):
+        raise FileNotFoundError(f"{run_dir}: not a run dir (no config.json)")
+    d = json.load(open(path))
+    names = {f.name for f in dataclasses.fields(TrainConfig)}
+    d = {k: tuple(v) if isinstance(v, list) else v for k, v in d.items() if k in names}
+    return TrainConfig(**d)
+
+
+# --------------------------------------------------------------------------------------------- training
+def setup(cfg: TrainConfig):
+    """-> run_dir, agent, online buffer, demo buffer (or None), sampler, resume state dict."""
+    if cfg.threads:
+        torch.set_num_threads(cfg.threads)
+    device = None if cfg.device == "auto" else cfg.device
+    run_dir = cfg.resume or os.path.join(cfg.runs_dir, cfg.run_name or default_run_name(cfg))
+    os.makedirs(run_dir, exist_ok=True)
+    seed_everything(cfg.seed)
+    acfg = agent_config(cfg)
+    agent = agents.make_agent(cfg.agent, acfg, device, cfg.seed)
+    keys = obs_keys(cfg)
+    state = {"step": 0, "episode": 0, "updates_owed": 0.0, "successes": [], "returns": [], "wall_s": 0.0, "warm": False}
+    ck_path = os.path.join(run_dir, "checkpoint.pt")
+    if cfg.resume and os.path.exists(ck_path):
+        ck = torch.load(ck_path, map_location=agent.device, weights_only=False)
+        agent.load_state_dict(ck["agent_state"])
+        set_rng_states(ck["rng"])
+        for k in state:
+            state[k] = ck.get(k, state[k])
+        online = agents.ReplayBuffer.load(os.path.join(run_dir, "online.npz"))
+        online.end_episode()  # the env restarts with a fresh episode
+        demo_path = os.path.join(run_dir, "demo.npz")
+        demo = agents.ReplayBuffer.load(demo_path) if os.path.exists(demo_path) else None
+    else:
+        with open(os.path.join(run_dir, "config.json") + ".tmp", "w") as f:
+            json.dump(dataclasses.asdict(cfg), f, indent=1)
+        os.replace(os.path.join(run_dir, "config.json") + ".tmp", os.path.join(run_dir, "config.json"))
+        import episodes
+        path = cfg.demos or os.path.join("demos", f"{cfg.obs}_{cfg.n_demos}.npz")
+        if not os.path.exists(path):
+            if cfg.demos:
+                raise FileNotFoundError(f"{path}: demo file not found")
+            print(f"train.py: {path} not found, recording {cfg.n_demos} demos with the scripted expert", flush=True)
+            record_demos(cfg, path)
+        d = episodes.load_demos(path)
+        sym_seed = cfg.seed + 31337 if cfg.symmetry else None
+        shapes = {k: d["obs"][k].shape[1:] for k in keys if k in d["obs"]}
+        if cfg.demo_sampling == "shared" and cfg.agent != "bc":
+            online = agents.buffer_from_demos(d, keys, cfg.buffer_capacity, sym_seed, cfg.seed)
+            demo = None
+        else:
+            demo = agents.buffer_from_demos(d, keys, None, sym_seed, cfg.seed + 1)
+            online = agents.ReplayBuffer(shapes, cfg.buffer_capacity if cfg.agent != "bc" else 2, cfg.seed)
+    mode = "symmetric" if demo is not None else "shared"
+    sampler = agents.Sampler(online, demo, cfg.batch_size, mode, agent.device)
+    return run_dir, agent, online, demo, sampler, state
+
+
+def warm_start(cfg, agent, demo, sampler, logger, state):
+    """Optional, not in the paper: actor max-likelihood on demos, then critic-only steps (so the first actor
+    updates see a critic that knows the demos)."""
+    if state["warm"] or cfg.agent == "bc" or demo is None:
+        return
+    dsam = agents.Sampler(demo, None, cfg.batch_size, "shared", agent.device)
+    for i in range(cfg.bc_warmstart):
+        loss = agent.bc_pretrain_step(dsam.sample())
+    for i in range(cfg.critic_warmup):
+        agent._critic_step(dsam.sample())
+    if cfg.bc_warmstart or cfg.critic_warmup:
+        logger.log({"step": 0, "kind": "warmstart", "actor_loss": loss if cfg.bc_warmstart else float("nan"),
+                    "updates": agent.updates})
+    state["warm"] = True
+
+
+def evaluate_agent(cfg, agent, n: int, progress: bool) -> dict:
+    import episodes
+    ev = make_env(cfg, cfg.eval_boxes, cfg.seed + 999)
+    try:
+        return episodes.evaluate(AgentPolicy(agent), ev, episodes=n, seed=10_000, progress=progress)
+    finally:
+        ev.close()
+
+
+def train(cfg: TrainConfig) -> dict:
+    from tqdm import tqdm
+    run_dir, agent, online, demo, sampler, state = setup(cfg)
+    logger = Logger(run_dir)
+    t_start = time.time() - state["wall_s"]
+    if cfg.agent == "bc":
+        return train_bc(cfg, run_dir, agent, online, demo, sampler, state, logger)
+    warm_start(cfg, agent, demo, sampler, logger, state)
+    env = make_env(cfg, cfg.boxes, cfg.seed)
+    rng = np.random.default_rng(cfg.seed + state["step"])
+    obs, _ = env.reset(seed=cfg.seed * 100_000 + state["episode"], options={"box_index": state["episode"] % env.unwrapped.n_boxes})
+    ep_ret, ep_len, m = 0.0, 0, {}
+    bar = tqdm(total=cfg.steps, initial=state["step"], desc=os.path.basename(run_dir), disable=not cfg.progress,
+               dynamic_ncols=True)
+    t_sps, s_sps, sps = time.time(), state["step"], 0.0
+    interrupted = False
+    try:
+        while state["step"] < cfg.steps:
+            if state["step"] < cfg.random_steps:
+                a = rng.uniform(-1, 1, agents.ACTION_DIM).astype(np.float32)
+            else:
+                a = agent.act(obs, deterministic=False)
+            next_obs, r, term, trunc, info = env.step(a)
+            online.add(obs, a, float(r), next_obs, bool(term), bool(trunc))
+            obs = next_obs
+            ep_ret += float(r)
+            ep_len += 1
+            state["step"] += 1
+            bar.update(1)
+            if sampler.ready(cfg.training_starts):
+                state["updates_owed"] += cfg.updates_per_step
+                while state["updates_owed"] >= 1.0:
+                    m = agent.update([sampler.sample() for _ in range(cfg.utd)])
+                    state["updates_owed"] -= 1.0
+            if term or trunc:
+                state["episode"] += 1
+                state["successes"] = (state["successes"] + [bool(info.get("success", False))])[-20:]
+                state["returns"] = (state["returns"] + [ep_ret])[-20:]
+                now = time.time()
+                sps = (state["step"] - s_sps) / max(now - t_sps, 1e-9)
+                t_sps, s_sps = now, state["step"]
+                logger.log({"step": state["step"], "episode": state["episode"], "kind": "train", "return": ep_ret,
+                            "success": int(bool(info.get("success", False))),
+                            "success_rate_20": float(np.mean(state["successes"])), "ep_steps": ep_len, "sps": sps,
+                            "updates": agent.updates, "wall_s": now - t_start, **m})
+                bar.set_postfix(success=f"{np.mean(state['successes']):.2f}", ret=f"{np.mean(state['returns']):.1f}",
+                                sps=f"{sps:.1f}", upd=agent.updates)
+                ep_ret, ep_len = 0.0, 0
+                obs, _ = env.reset(seed=cfg.seed * 100_000 + state["episode"],
+                                   options={"box_index": state["episode"] % env.unwrapped.n_boxes})
+            if cfg.eval_every and state["step"] % cfg.eval_every == 0 and state["step"] < cfg.steps:
+                ev = evaluate_agent(cfg, agent, cfg.eval_episodes, False)
+                logger.log({"step": state["step"], "kind": "eval", "eval_success_rate": ev["success_rate"],
+                            "eval_return_mean": ev["return_mean"], "eval_time_mean": ev["time_mean"],
+                            "updates": agent.updates, "wall_s": time.time() - t_start})
+                bar.write(f"step {state['step']}: eval success {ev['success_rate']:.2f} return {ev['return_mean']:.1f}")
+            if state["step"] % cfg.checkpoint_every == 0:
+                state["wall_s"] = time.time() - t_start
+                save_checkpoint(run_dir, cfg, agent, online, demo, state)
+    except KeyboardInterrupt:
+        interrupted = True
+    finally:
+        bar.close()
+        env.close()
+    state["wall_s"] = time.time() - t_start
+    save_checkpoint(run_dir, cfg, agent, online, demo, state)
+    if interrupted:
+        logger.close()
+        print(f"train.py: interrupted at step {state['step']}; saved {run_dir}/checkpoint.pt "
+              f"(continue with: python train.py --resume {run_dir})", flush=True)
+        raise SystemExit(130)
+    return finish(cfg, run_dir, agent, state, logger, t_start)
+
+
+def train_bc(cfg, run_dir, agent, online, demo, sampler, state, logger):
+    from tqdm import tqdm
+    t_start = time.time() - state["wall_s"]
+    bar = tqdm(total=cfg.steps, initial=state["step"], desc=os.path.basename(run_dir), disable=not cfg.progress)
+    try:
+        while state["step"] < cfg.steps:
+            m = agent.update([sampler.sample()])
+            state["step"] += 1
+            bar.update(1)
+            if state["step"] % 100 == 0:
+                bar.set_postfix(loss=f"{m['bc_loss']:.2f}")
+                logger.log({"step": state["step"], "kind": "train", "actor_loss": m["bc_loss"], "updates": agent.updates,
+                            "wall_s": time.time() - t_start})
+            if state["step"] % cfg.checkpoint_every == 0:
+                state["wall_s"] = time.time() - t_start
+                save_checkpoint(run_dir, cfg, agent, online, demo, state)
+    except KeyboardInterrupt:
+        state["wall_s"] = time.time() - t_start
+        save_checkpoint(run_dir, cfg, agent, online, demo, state)
+        print(f"train.py: interrupted at step {state['step']}; saved {run_dir}/checkpoint.pt", flush=True)
+        raise SystemExit(130)
+    finally:
+        bar.close()
+    state["wall_s"] = time.time() - t_start
+    save_checkpoint(run_dir, cfg, agent, online, demo, state)
+    return finish(cfg, run_dir, agent, state, logger, t_start)
+
+
+def finish(cfg, run_dir, agent, state, logger, t_start) -> dict:
+    import episodes
+    ev = evaluate_agent(cfg, agent, cfg.final_eval_episodes, cfg.progress)
+    logger.log({"step": state["step"], "kind": "final_eval", "eval_success_rate": ev["success_rate"],
+                "eval_return_mean": ev["return_mean"], "eval_time_mean": ev["time_mean"], "updates": agent.updates,
+                "wall_s": time.time() - t_start})
+    logger.close()
+    out = {k: v for k, v in ev.items() if k != "rows"}
+    out.update(run_dir=run_dir, step=state["step"], updates=agent.updates, wall_s=time.time() - t_start)
+    episodes.write_json(os.path.join(run_dir, "eval.json"), dict(out, rows=ev["rows"]))
+    print(f"final evaluation ({cfg.final_eval_episodes} episodes, boxes {cfg.eval_boxes}): success "
+          f"{100 * ev['success_rate']:.1f} %, return {ev['return_mean']:.1f} +- {ev['return_std']:.1f}, "
+          f"time {ev['time_mean']:.2f} +- {ev['time_std']:.2f} s  [{run_dir}]", flush=True)
+    return out
+
+
+def train_async(cfg: TrainConfig) -> dict:
+    raise ValueError("--async is not implemented yet")
+
+
+def main(argv=None):
+    cfg, given = parse_config(argv)
+    try:
+        if cfg.resume:
+            steps = cfg.steps if "steps" in given else None
+            resume = cfg.resume
+            cfg = load_config(resume)
+            cfg.resume = resume
+            if steps is not None:
+                cfg.steps = steps
+        if cfg.async_:
+            return train_async(cfg)
+        return train(cfg)
+    except (ValueError, FileNotFoundError) as e:
+        raise SystemExit(f"train.py: {e}") from None
+
+
+if __name__ == "__main__":
+    main()
