@@ -57,7 +57,7 @@ VOXNET_SIM_WEIGHTS = os.path.join(WEIGHTS_DIR, "voxnet_sim.pt")  # shipped, made
 # Where bf16 autocast (+ channels_last) is used when amp=None ("auto"). Filled from bench.py measurements on the
 # 2-core AVX-512/AMX CPU (README encoders section); on CUDA bf16 is used for the conv encoders when supported.
 AUTO_AMP_CPU = {"resnet18": True, "resnet10": True, "depth": True, "voxnet": True, "voxnet-pretrained": True,
-                "pointnet": False}
+                "pointnet": True}
 
 
 # ---------------------------------------------------------------------------------------------- device / speed
@@ -486,35 +486,43 @@ def _atomic_torch_save(obj, path: str) -> None:
 class PointNetEncoder(_Encoder):
     """PointNet over the occupied voxels (the paper's future work): each occupied voxel is a point at its centre.
 
-    voxel (B, 50, 50, 40) uint8 -> up to `max_points` occupied voxels per grid, chosen deterministically (a fixed
-    seeded priority per voxel position; the first max_points occupied ones in that order) -> coordinates centred and
-    divided by half the largest grid side (isotropic, in [-1, 1]) (B, P, 3) -> shared MLP 3->64->128->256 (LayerNorm,
-    ReLU) -> masked max-pool over points (B, 256; an empty grid gives zeros) -> Dense 128 -> LayerNorm -> tanh."""
+    voxel (B, 50, 50, 40) uint8 -> up to `max_points` occupied voxels per grid, chosen deterministically (the first
+    max_points occupied ones in a fixed, seeded order of the voxel positions, i.e. a uniform sample that is the same
+    for the same grid) -> coordinates centred and divided by half the largest grid side (isotropic, in [-1, 1])
+    (B, P, 3) -> shared per-point MLP 3->64->128->256 (ReLU; no per-point norm, it doubled the cost here) ->
+    max-pool over the valid points (B, 256; an empty grid gives zeros) -> Dense 128 -> LayerNorm -> tanh."""
 
-    def __init__(self, max_points: int = 1024, hidden=(64, 128, 256), grid=VOXEL_GRID, amp: bool | None = None):
+    def __init__(self, max_points: int = 512, hidden=(64, 128, 256), grid=VOXEL_GRID, amp: bool | None = None):
         super().__init__("pointnet", amp)
         self.grid, self.max_points = tuple(grid), max_points
-        g = torch.Generator().manual_seed(0)
         n = int(np.prod(grid))
-        self.register_buffer("priority", torch.rand(n, generator=g), persistent=False)  # (X*Y*Z,) in [0, 1)
+        self.register_buffer("order", torch.randperm(n, generator=torch.Generator().manual_seed(0)), persistent=False)
         idx = torch.stack(torch.meshgrid(*[torch.arange(s) for s in grid], indexing="ij"), -1).reshape(n, 3).float()
         centre = (torch.tensor(grid, dtype=torch.float32) - 1) / 2
         self.register_buffer("coords", (idx - centre) / (max(grid) / 2), persistent=False)  # (X*Y*Z, 3)
         layers, cin = [], 3
         for h in hidden:
-            layers += [nn.Linear(cin, h), nn.LayerNorm(h), nn.ReLU()]
+            layers += [nn.Linear(cin, h), nn.ReLU()]
             cin = h
         self.mlp = nn.Sequential(*layers)
         self.head = Bottleneck(cin)
         self.out_dim = BOTTLENECK
 
     def points(self, x: torch.Tensor):
-        """(B, 50, 50, 40) uint8 -> coords (B, P, 3), valid mask (B, P) with P = min(max_points, X*Y*Z)."""
+        """(B, 50, 50, 40) uint8 -> coords (B, P, 3), valid mask (B, P), P = max_points (invalid rows are zeros)."""
         _check_shape("pointnet", x, self.grid, "voxel")
-        occ = x.flatten(1) > 0                                          # (B, N)
-        score = torch.where(occ, self.priority + 1.0, self.priority - 1.0)  # occupied first, then fixed priority
-        top = score.topk(min(self.max_points, occ.shape[1]), dim=1, sorted=False).indices  # (B, P)
-        return self.coords[top], occ.gather(1, top)
+        b, p = x.shape[0], self.max_points
+        occ = x.flatten(1)[:, self.order]                                # (B, N) uint8 in the fixed seeded order
+        rows, cols = occ.nonzero(as_tuple=True)                          # row-major: by sample, then order
+        counts = torch.bincount(rows, minlength=b)                       # occupied voxels per sample
+        rank = torch.arange(len(rows), device=x.device) - (counts.cumsum(0) - counts)[rows]  # index within sample
+        keep = rank < p
+        rows, cols, rank = rows[keep], cols[keep], rank[keep]
+        pts = torch.zeros(b, p, 3, device=x.device)
+        valid = torch.zeros(b, p, dtype=torch.bool, device=x.device)
+        pts[rows, rank] = self.coords[self.order[cols]]
+        valid[rows, rank] = True
+        return pts, valid
 
     def _forward(self, x):
         pts, valid = self.points(x)                                     # (B, P, 3), (B, P)
@@ -565,13 +573,17 @@ def random_shift_3d(x: torch.Tensor, pad: int = 3, generator: torch.Generator | 
                     return_shift: bool = False):
     """DrQ random shift extended to voxel grids (paper Sec. IV-D): zero-pad by `pad`, crop back at a random integer
     3-D offset, per sample. x: (B, X, Y, Z). With return_shift also the content displacement (B, 3) in voxels, each in
-    [-pad, pad]: out[b, i, j, k] = x[b, i - dx, j - dy, k - dz] (0 outside). Three gathers, no loop over the batch."""
+    [-pad, pad]: out[b, i, j, k] = x[b, i - dx, j - dy, k - dz] (0 outside).
+    Batched: the padded grid's unfold views hold every crop; one advanced index picks each sample's (3x faster
+    than three gathers here)."""
     if x.dim() != 4:
         raise ValueError(f"random_shift_3d: expected (B, X, Y, Z), got {tuple(x.shape)}")
-    d = _draw_shift(x.shape[0], 3, pad, generator).to(x.device)
-    out = x
-    for a in range(3):
-        out = _shift_axis(out, d[:, a], a + 1, False)
+    b, nx, ny, nz = x.shape
+    d = _draw_shift(b, 3, pad, generator).to(x.device)
+    s = pad - d                                                             # crop start in the padded grid, [0, 2*pad]
+    p = F.pad(x, (pad,) * 6)                                                # (B, X+2p, Y+2p, Z+2p), zeros
+    windows = p.unfold(1, nx, 1).unfold(2, ny, 1).unfold(3, nz, 1)          # (B, 2p+1, 2p+1, 2p+1, X, Y, Z) view
+    out = windows[torch.arange(b, device=x.device), s[:, 0], s[:, 1], s[:, 2]]  # (B, X, Y, Z)
     return (out, d) if return_shift else out
 
 
