@@ -261,4 +261,658 @@ def test_enc_modelnet_pretraining_runs_and_loss_falls(tmp_path):
 # ==== end baselines ====
 
 # ==== real ====
+# Real-robot backend tests (real_robot.py): library-level fakes of ur_rtde's RTDEControlInterface /
+# RTDEReceiveInterface and of a pyrealsense2 pipeline, a local URCap socket server and a pymodbus EPick server.
+# No hardware and no network beyond 127.0.0.1.
+import asyncio as _real_asyncio
+import os as _real_os
+import signal as _real_signal
+import socket as _real_socket
+import threading as _real_threading
+import time as _real_time
+
+
+class _FakeRTDEReceive:
+    """Same getters as rtde_receive.RTDEReceiveInterface; the pose is the fake robot's state."""
+
+    def __init__(self, pose=(0.1, -0.4, 0.05, 3.1, 0.1, 0.0), speed=(0.0,) * 6, force=(0.0,) * 6):
+        self.pose, self.speed, self.force = list(pose), list(speed), list(force)
+        self.connected, self.fail_after, self.calls = True, None, 0
+        self.reconnects = 0
+
+    def getActualTCPPose(self):
+        self.calls += 1
+        if self.fail_after is not None and self.calls > self.fail_after:
+            raise ValueError("injected receive failure")
+        return list(self.pose)
+
+    def getActualTCPSpeed(self):
+        return list(self.speed)
+
+    def getActualTCPForce(self):
+        return list(self.force)
+
+    def getActualQ(self):
+        return [0.0, -1.5, 1.5, -1.5, -1.5, 0.0]
+
+    def isConnected(self):
+        return self.connected
+
+    def reconnect(self):
+        self.reconnects += 1
+        self.connected = True
+        return True
+
+    def disconnect(self):
+        self.connected = False
+
+
+class _FakeRTDEControl:
+    """Same methods as rtde_control.RTDEControlInterface; records every call; moves the fake receive pose."""
+
+    def __init__(self, recv):
+        self.recv, self.calls, self.force_mode_results = recv, [], []
+
+    def _rec(self, name, *args):
+        self.calls.append((name, args))
+
+    def names(self):
+        return [c[0] for c in self.calls]
+
+    def forceMode(self, task_frame, selection, wrench, ftype, limits):
+        self._rec("forceMode", list(task_frame), list(selection), list(wrench), ftype, list(limits))
+        return self.force_mode_results.pop(0) if self.force_mode_results else True
+
+    def speedL(self, xd, acc=0.25, t=0.0):
+        self._rec("speedL", list(xd), acc)
+        self.recv.pose[2] = max(self.recv.pose[2], 0.1)
+
+    def moveL(self, pose, speed=0.25, acc=1.2, asynchronous=False):
+        self._rec("moveL", list(pose), speed, acc)
+        self.recv.pose = list(pose)
+        return True
+
+    def moveJ(self, q, speed=1.05, acc=1.4, asynchronous=False):
+        self._rec("moveJ", list(q), speed, acc)
+        return True
+
+    def __getattr__(self, name):        # forceModeStop, speedStop, zeroFtSensor, forceModeSetDamping, ...
+        if name.startswith("_"):
+            raise AttributeError(name)
+        return lambda *a: (self._rec(name, *a), True)[1]
+
+
+class _FakeGripper:
+    def __init__(self):
+        self.calls, self.pressure, self.obj = [], 0.0, 3
+
+    def grip(self):
+        self.calls.append("grip")
+        self.pressure, self.obj = -50.0, 2
+
+    def release(self):
+        self.calls.append("release")
+        self.pressure, self.obj = 0.0, 3
+
+    def read(self):
+        return self.pressure, self.obj
+
+    def close(self):
+        self.calls.append("close")
+
+
+def _real_backend(dry_run=False, config=None, **kw):
+    import real_robot
+    recv = _FakeRTDEReceive()
+    ctrl = {}
+
+    def factory(kind, ip):
+        if kind == "receive":
+            return recv
+        ctrl.setdefault("c", _FakeRTDEControl(recv))
+        return ctrl["c"]
+    grip = _FakeGripper()
+    cfg = config or real_robot.RealConfig(reset_poses=[[0.1, -0.4, 0.05, 3.1, 0.1, 0.0], [0.2, -0.5, 0.06, 3.14, 0.0, 0.0]])
+    kw.setdefault("handle_sigint", False)
+    logs = []
+    b = real_robot.RealBackend("127.0.0.1", camera_serials=(), config=cfg, dry_run=dry_run, rtde_factory=factory,
+                               gripper_driver=grip, log=logs.append, **kw)
+    return b, recv, ctrl.get("c"), grip, logs
+
+
+def _real_closed_port():
+    s = _real_socket.socket()
+    s.bind(("127.0.0.1", 0))
+    port = s.getsockname()[1]
+    s.close()
+    return port
+
+
+def test_real_controller_sends_the_wrench_the_law_predicts():
+    from scipy.spatial.transform import Rotation as R
+    import controller
+    b, recv, ctrl, _, _ = _real_backend()
+    try:
+        recv.speed = [0.01, -0.02, 0.005, 0.1, 0.0, -0.2]
+        state = b.state()
+        np.testing.assert_allclose(state.pos, recv.pose[:3])
+        np.testing.assert_allclose(R.from_quat(state.quat).as_rotvec(), recv.pose[3:], atol=1e-9)
+        b._set_mode("force")
+        tpos = state.pos + np.array([0.01, -0.2, 0.003])          # y error beyond Delta = 0.05 m -> clipped
+        tquat = (R.from_rotvec([0.0, 0.0, 0.1]) * R.from_quat(state.quat)).as_quat()
+        b.set_target(tpos, tquat)
+        n0 = len(ctrl.calls)
+        b.advance(3)
+        name, (frame, sel, wrench, ftype, limits) = [c for c in ctrl.calls[n0:] if c[0] == "forceMode"][-1]
+        assert frame == [0.0] * 6 and sel == [1] * 6 and ftype == 2
+        assert limits == list(b.cfg.forcemode_limits) == [0.5, 0.5, 0.1, 1.0, 1.0, 1.0]
+        # translation: kp * clip(e, +-0.05) + kd * (-v)   (voxel-serl.md §4, kp 15000, kd 3300)
+        expect_f = 15000.0 * np.clip(tpos - state.pos, -0.05, 0.05) - 3300.0 * np.array(recv.speed[:3])
+        np.testing.assert_allclose(wrench[:3], expect_f, rtol=1e-6, atol=1e-6)
+        ref = controller.ImpedanceController(controller.ControllerConfig())
+        ref.reset(b.state())
+        ref.set_target(tpos, tquat)
+        np.testing.assert_allclose(wrench, ref.wrench(b.state()), rtol=1e-6, atol=1e-6)
+        assert abs(wrench[5]) > 1.0                                  # the yaw error produces a torque
+    finally:
+        b.close()
+
+
+def test_real_targets_are_clipped_to_the_safety_box():
+    from scipy.spatial.transform import Rotation as R
+    b, recv, ctrl, _, _ = _real_backend()
+    try:
+        q0 = b.state().quat
+        b.set_target([1.5, 0.9, -0.3], (R.from_rotvec([0.6, 0.0, 2.0]) * R.from_quat(q0)).as_quat())
+        pos, quat = b.target
+        np.testing.assert_allclose(pos, [0.6, 0.1, -0.006])
+        mrp = (R.from_quat(quat) * R.from_quat(q0).inv()).as_mrp()
+        np.testing.assert_allclose(mrp, [0.05, 0.0, 0.2], atol=1e-9)
+        b._set_mode("force")
+        b.advance(2)
+        w = [c for c in ctrl.calls if c[0] == "forceMode"][-1][1][2]
+        assert w[2] == pytest.approx(15000.0 * max(-0.006 - recv.pose[2], -0.05))
+    finally:
+        b.close()
+
+
+def test_real_reset_motion_and_truncation_latch():
+    b, recv, ctrl, grip, _ = _real_backend()
+    try:
+        pos, quat = b.nominal_start(1, np.random.default_rng(0))
+        np.testing.assert_allclose(pos, [0.2, -0.5, 0.06])
+        recv.pose[2] = 0.02                                          # start below safe_z -> speedL up first
+        b.reset(pos, quat)
+        names = ctrl.names()
+        i = names.index("forceModeStop")
+        assert names[i:].index("speedL") < names[i:].index("speedStop") < names[i:].index("moveL")
+        assert ctrl.calls[names.index("moveL")][1][0] == b.cfg.reset_poses[1]
+        assert ("forceModeSetDamping", (0.02,)) in ctrl.calls and "zeroFtSensor" in names[names.index("moveL"):]
+        assert "forceMode" in names[names.index("moveL"):]
+        assert "release" in grip.calls
+        assert b.advance(2) is False
+        recv.force = [0.0, 0.0, 60.0, 0.0, 0.0, 0.0]                 # > 20 N low-pass base-z force -> truncated
+        b.advance(40)
+        assert b.advance(1) is True
+        recv.force = [0.0] * 6
+        b.reset(pos, quat)
+        assert b.advance(1) is False
+    finally:
+        b.close()
+
+
+def test_real_suction_command_goes_to_the_gripper():
+    b, recv, ctrl, grip, _ = _real_backend()
+    try:
+        b.suction(1.0)
+        b.advance(5)
+        _real_time.sleep(0.1)
+        assert grip.calls.count("grip") == 1
+        s = b.state()
+        assert s.pressure_kpa == -50.0 and s.obj_status == 2 and b.info()["seal"]
+        b.suction(-1.0)
+        b.advance(5)
+        _real_time.sleep(0.1)
+        assert "release" in grip.calls and b.state().obj_status == 3
+    finally:
+        b.close()
+
+
+def test_real_forcemode_failure_truncates_and_reconnects():
+    b, recv, ctrl, _, logs = _real_backend()
+    try:
+        b._set_mode("force")
+        assert b.advance(2) is False
+        ctrl.force_mode_results = [False]
+        assert b.advance(5) is True                                  # truncated ...
+        assert b.reconnects == 1 and "reconnect" in ctrl.names()     # ... reconnected ...
+        n = len(ctrl.calls)
+        b.advance(3)                                                 # ... and carries on sending force mode
+        assert "forceMode" in [c[0] for c in ctrl.calls[n:]]
+        assert any("forceMode returned False" in m for m in logs)
+        recv.connected = False                                       # an RTDE drop is handled the same way
+        b.advance(3)
+        assert recv.reconnects == 1 and b.reconnects == 2
+    finally:
+        b.close()
+
+
+def test_real_exception_mid_episode_stops_cleanly():
+    b, recv, ctrl, grip, _ = _real_backend()
+    b._set_mode("force")
+    b.advance(2)
+    recv.fail_after = recv.calls + 3
+    with pytest.raises(RuntimeError, match="injected receive failure"):
+        b.advance(50)
+    names = ctrl.names()
+    assert "forceModeStop" in names and "speedStop" in names and "stopScript" in names
+    assert grip.calls[-2:] == ["release", "close"]
+    assert not any(t.is_alive() for t in b._threads)
+    with pytest.raises(RuntimeError):
+        b.state()
+
+
+def test_real_ctrl_c_mid_episode_stops_cleanly():
+    prev = _real_signal.getsignal(_real_signal.SIGINT)
+    b, recv, ctrl, grip, _ = _real_backend(handle_sigint=True)
+    b._set_mode("force")
+    timer = _real_threading.Timer(0.2, _real_os.kill, (_real_os.getpid(), _real_signal.SIGINT))
+    timer.start()
+    t0 = _real_time.monotonic()
+    with pytest.raises(KeyboardInterrupt):
+        b.advance(500)                                               # 5 s episode, interrupted after 0.2 s
+    assert _real_time.monotonic() - t0 < 2.0
+    timer.join()
+    names = ctrl.names()
+    assert "forceModeStop" in names and "speedStop" in names
+    assert "release" in grip.calls
+    assert not any(t.is_alive() for t in b._threads)
+    assert _real_signal.getsignal(_real_signal.SIGINT) is prev
+
+
+def test_real_dry_run_prints_wrenches_and_never_moves():
+    b, recv, ctrl, grip, logs = _real_backend(dry_run=True)
+    try:
+        assert ctrl is None                                          # no control interface: nothing can move
+        pos, quat = b.nominal_start(0)
+        b.reset(pos + [0.0, 0.0, 0.01], quat)
+        b.suction(1.0)
+        b.advance(20)
+        _real_time.sleep(0.05)
+        assert any(m.startswith("[dry-run] wrench") for m in logs)
+        assert any("would grip" in m for m in logs) and "grip" not in grip.calls
+    finally:
+        b.close()
+    assert "release" not in grip.calls
+
+
+def test_real_unreachable_hardware_fails_fast_naming_it(monkeypatch, tmp_path):
+    import real_robot
+    port = _real_closed_port()
+    monkeypatch.setattr(real_robot, "RTDE_PORT", port)
+    t0 = _real_time.monotonic()
+    with pytest.raises(real_robot.HardwareUnavailable, match=f"robot .*127.0.0.1:{port}"):
+        real_robot.RealBackend("127.0.0.1", camera_serials=(), gripper="none", handle_sigint=False)
+    assert _real_time.monotonic() - t0 < 3.0
+    with pytest.raises(real_robot.HardwareUnavailable, match=f"127.0.0.1:{port}"):
+        real_robot.make_gripper(real_robot.RealConfig(robot_ip="127.0.0.1", gripper_port=str(port)))
+    with pytest.raises(real_robot.HardwareUnavailable, match=f"tcp:127.0.0.1:{port}|127.0.0.1:{port}"):
+        real_robot.ModbusTransport(f"tcp:127.0.0.1:{port}", timeout_s=0.5)
+    with pytest.raises(real_robot.HardwareUnavailable, match="/dev/ttyNOPE0"):
+        real_robot.ModbusTransport("/dev/ttyNOPE0")
+    with pytest.raises(real_robot.HardwareUnavailable, match="serial 999"):
+        real_robot.RealSenseCameras(["999"], rs=_FakeRealSense())
+    bad = tmp_path / "cfg.json"
+    bad.write_text('{"robot_ip": "127.0.0.1", "reset_pose": []}')
+    with pytest.raises(ValueError, match="reset_pose"):
+        real_robot.RealConfig.from_json(str(bad))
+
+
+# --- URCap socket server speaking the Robotiq ASCII protocol ---------------------------------------------------------
+class _FakeUrcapServer:
+    def __init__(self, object_present=True):
+        self.sock = _real_socket.socket()
+        self.sock.bind(("127.0.0.1", 0))
+        self.sock.listen(1)
+        self.port = self.sock.getsockname()[1]
+        self.vars = {"ACT": 0, "GTO": 0, "MOD": 0, "ATR": 0, "STA": 0, "OBJ": 3, "POS": 100, "PR": 0}
+        self.object_present, self.mute, self.lines = object_present, False, []
+        self.thread = _real_threading.Thread(target=self._serve, daemon=True)
+        self.thread.start()
+
+    def _serve(self):
+        conn, _ = self.sock.accept()
+        buf = b""
+        with conn:
+            while True:
+                data = conn.recv(1024)
+                if not data:
+                    return
+                buf += data
+                while b"\n" in buf:
+                    line, buf = buf.split(b"\n", 1)
+                    words = line.decode().split()
+                    self.lines.append(" ".join(words))
+                    if self.mute:
+                        continue
+                    if words[0] == "SET":
+                        for k, v in zip(words[1::2], words[2::2]):
+                            self.vars["PR" if k == "POS" else k] = int(v)
+                        self._update()
+                        conn.sendall(b"ack\n")
+                    elif words[0] == "GET":
+                        conn.sendall(f"{words[1]} {self.vars[words[1]]}\n".encode())
+
+    def _update(self):
+        v = self.vars
+        v["STA"] = 3 if v["ACT"] else 0
+        if v["ACT"] and v["ATR"]:
+            v["POS"], v["OBJ"] = 100, 3
+        elif v["ACT"] and v["GTO"]:
+            v["POS"], v["OBJ"] = (v["PR"], 2) if self.object_present else (98, 0)
+
+    def close(self):
+        self.sock.close()
+
+
+def test_real_urcap_gripper_protocol():
+    import real_robot
+    srv = _FakeUrcapServer()
+    g = real_robot.Gripper(real_robot.UrcapTransport("127.0.0.1", srv.port, timeout_s=0.3))
+    try:
+        assert g.read() == (0.0, 3)
+        g.grip()
+        assert srv.lines[2:6] == ["GET STA", "SET GTO 0", "SET ACT 0", "SET ACT 1"]
+        assert "SET GTO 1" in srv.lines and any(l.startswith("SET POS 50 MOD 0") for l in srv.lines)
+        assert g.read() == (-50.0, 2)                                # vacuum -50 kPa, object at max pressure
+        assert real_robot.grip_status(*g.read()) == 1.0
+        g.release()
+        assert srv.lines[-1] == "SET ACT 1 ATR 1"
+        assert g.read() == (0.0, 3)
+        srv.mute = True
+        t0 = _real_time.monotonic()
+        with pytest.raises(TimeoutError, match="GET POS"):
+            g.read()
+        assert _real_time.monotonic() - t0 < 1.0
+    finally:
+        g.close()
+        srv.close()
+
+
+# --- pymodbus server holding the EPick registers ---------------------------------------------------------------------
+class _FakeEpickModbus:
+    """EPick on Modbus RTU framing over TCP: output registers 0x03E8.., input registers 0x07D0.. (sim.md §6)."""
+
+    def __init__(self, object_present=True):
+        import real_robot
+        from pymodbus.framer import FramerType
+        from pymodbus.server import ModbusTcpServer
+        from pymodbus.simulator import SimData, SimDevice
+        from pymodbus.simulator.simutils import DataType
+        self.rr, self.object_present = real_robot, object_present
+        self.base = real_robot.EPICK_OUT_ADDR
+        n = real_robot.EPICK_IN_ADDR + 8 - self.base
+        values = [0] * n
+        off = real_robot.EPICK_IN_ADDR - self.base
+        values[off:off + 3] = real_robot.epick_pack_status({"POS": 100, "OBJ": 3})
+        self.device = SimDevice(9, simdata=[SimData(self.base, values=values, datatype=DataType.REGISTERS)],
+                                action=self._action)
+        self.loop = _real_asyncio.new_event_loop()
+        ready = _real_threading.Event()
+
+        async def start():
+            self.server = ModbusTcpServer(self.device, framer=FramerType.RTU, address=("127.0.0.1", 0))
+            await self.server.serve_forever(background=True)
+            self.port = self.server.transport.sockets[0].getsockname()[1]
+            ready.set()
+        self.thread = _real_threading.Thread(target=lambda: (self.loop.run_until_complete(start()), self.loop.run_forever()),
+                                             daemon=True)
+        self.thread.start()
+        assert ready.wait(5)
+
+    async def _action(self, fc, start, address, count, regs, values):
+        if fc == 16 and address == self.base:
+            req = self.rr.epick_unpack_request(values)
+            st = {"ACT": req["ACT"], "MOD": req["MOD"], "GTO": req["GTO"], "STA": 3 if req["ACT"] else 0,
+                  "PR": req["POS"], "POS": 100, "OBJ": 3, "VAS": 0}
+            if req["ACT"] and req["ATR"]:
+                st.update(VAS=3)
+            elif req["ACT"] and req["GTO"]:
+                st.update(VAS=1, POS=req["POS"], OBJ=2) if self.object_present else st.update(VAS=1, POS=98, OBJ=0)
+            off = self.rr.EPICK_IN_ADDR - start
+            regs[off:off + 3] = self.rr.epick_pack_status(st)
+        return None
+
+    def close(self):
+        _real_asyncio.run_coroutine_threadsafe(self.server.shutdown(), self.loop).result(5)
+        self.loop.call_soon_threadsafe(self.loop.stop)
+        self.thread.join(5)
+
+
+def test_real_modbus_gripper_registers():
+    import real_robot
+    assert real_robot.epick_unpack_status(real_robot.epick_pack_status(
+        {"ACT": 1, "GTO": 1, "STA": 3, "OBJ": 2, "VAS": 1, "FLT": 6, "PR": 50, "POS": 52})) == {
+        "ACT": 1, "MOD": 0, "GTO": 1, "STA": 3, "OBJ": 2, "VAS": 1, "FLT": 6, "PR": 50, "POS": 52}
+    assert real_robot.epick_pack_request({"ACT": 1, "GTO": 1, "POS": 50, "SPE": 20, "FOR": 90}) == [0x0900, 50, (20 << 8) | 90]
+    srv = _FakeEpickModbus()
+    g = real_robot.Gripper(real_robot.ModbusTransport(f"tcp:127.0.0.1:{srv.port}", timeout_s=0.5))
+    try:
+        assert g.read() == (0.0, 3)                                  # powered, inactive, no object
+        g.grip()
+        assert g.read() == (-50.0, 2)
+        assert g.t.fields["GTO"] == 1 and g.t.fields["SPE"] == 20    # 2 s grip timeout in 0.1 s units
+        g.release()
+        assert g.read() == (0.0, 3)
+    finally:
+        g.close()
+        srv.close()
+    # a Modbus peer that accepts but never answers -> TimeoutError within the timeout
+    mute = _real_socket.socket()
+    mute.bind(("127.0.0.1", 0))
+    mute.listen(1)
+    t = real_robot.ModbusTransport(f"tcp:127.0.0.1:{mute.getsockname()[1]}", timeout_s=0.3)
+    t0 = _real_time.monotonic()
+    with pytest.raises(TimeoutError, match="status read"):
+        real_robot.Gripper(t).read()
+    assert _real_time.monotonic() - t0 < 3.0
+    t.close()
+    mute.close()
+
+
+# --- fake pyrealsense2 -----------------------------------------------------------------------------------------------
+class _FakeIntr:
+    def __init__(self, w, h):
+        self.width, self.height, self.fx, self.fy, self.ppx, self.ppy = w, h, 0.667 * w, 0.667 * w, w / 2, h / 2
+
+
+class _FakeFrame:
+    def __init__(self, data, intr=None):
+        self.data, self.intr = data, intr
+        self.profile = self
+
+    def get_data(self):
+        return self.data
+
+    def as_video_stream_profile(self):
+        return self
+
+    def get_intrinsics(self):
+        return self.intr
+
+
+class _FakeFrameset:
+    def __init__(self, depth, color):
+        self.depth, self.color = depth, color
+
+    def get_depth_frame(self):
+        return self.depth
+
+    def get_color_frame(self):
+        return self.color
+
+
+class _FakeRealSense:
+    """The parts of pyrealsense2 real_robot uses: context/devices, config, pipeline, align and the three filters.
+    Each camera sees a flat plane 0.1 m in front of it (depth unit 0.1 mm), with one 'near' pixel at 0.05 m."""
+    class camera_info:
+        serial_number = "serial_number"
+
+    class stream:
+        depth, color = "depth", "color"
+
+    class format:
+        z16, bgr8 = "z16", "bgr8"
+
+    def __init__(self, serials=("111", "222")):
+        self.serials = list(serials)
+        self.started = []
+
+    def context(self):
+        fake = self
+
+        class _Dev:
+            def __init__(self, s):
+                self.s = s
+
+            def get_info(self, key):
+                return self.s
+
+        class _Ctx:
+            def query_devices(self):
+                return [_Dev(s) for s in fake.serials]
+        return _Ctx()
+
+    def config(self):
+        class _Conf:
+            def enable_device(self, s):
+                self.serial = s
+
+            def enable_stream(self, *a):
+                pass
+        return _Conf()
+
+    def pipeline(self):
+        fake = self
+
+        class _Pipe:
+            def start(self, conf):
+                fake.started.append(conf.serial)
+                self.serial = conf.serial
+                return self
+
+            def get_device(self):
+                return self
+
+            def first_depth_sensor(self):
+                return self
+
+            def get_depth_scale(self):
+                return 1e-4
+
+            def wait_for_frames(self, timeout_ms=5000):
+                _real_time.sleep(0.01)
+                d = np.full((480, 640), 1000, np.uint16)
+                d[240, 300] = 500
+                d[0:10, 200:210] = 0
+                c = np.zeros((480, 640, 3), np.uint8)
+                c[..., 0] = 255                                     # blue in BGR
+                return _FakeFrameset(_FakeFrame(d, _FakeIntr(640, 480)), _FakeFrame(c))
+
+            def stop(self):
+                pass
+        return _Pipe()
+
+    def align(self, to):
+        class _Align:
+            def process(self, fs):
+                return fs
+        return _Align()
+
+    def decimation_filter(self, m):
+        class _Dec:
+            def process(self, f):
+                return _FakeFrame(f.data[::2, ::2], _FakeIntr(f.intr.width // 2, f.intr.height // 2))
+        return _Dec()
+
+    def threshold_filter(self, lo, hi):
+        class _Thr:
+            def process(self, f):
+                d = f.data.astype(np.float64) * 1e-4
+                return _FakeFrame(np.where((d >= lo) & (d <= hi), f.data, 0).astype(np.uint16), f.intr)
+        return _Thr()
+
+    def temporal_filter(self, *a):
+        class _Tmp:
+            def process(self, f):
+                return f
+        return _Tmp()
+
+
+def test_real_cameras_frames_from_a_fake_pipeline():
+    import real_robot
+    rs = _FakeRealSense()
+    cams = real_robot.RealSenseCameras(["111", "222"], rs=rs, need_rgb=True, need_points=True)
+    try:
+        f = cams.frames(True, True, True)
+        assert rs.started == ["111", "222"]
+        assert f["rgb"].shape == (128, 128, 3) and f["rgb"].dtype == np.uint8
+        assert (f["rgb"][..., 2] == 255).all() and (f["rgb"][..., 0] == 0).all()    # BGR -> RGB
+        d = f["depth_m"]
+        assert d.shape == (2, 128, 128) and d.dtype == np.float32
+        # pixel (240, 300) -> crop col 176 -> cell (64, 47) (cells start at floor(k * 3.75)): the near pixel wins the pool
+        assert d[0, 64, 47] == pytest.approx(0.05) and np.median(d[0]) == pytest.approx(0.1)
+        assert d[0, 0, 21] == 0.0 and d[0, 0, 23] > 0                                    # invalid block stays invalid
+        p1, p2 = f["points"]
+        assert p1.dtype == np.float32 and p1.shape[1] == 3 and len(p1) > 70000
+        # camera 1 is tilted +31 deg about x and shifted +0.1025 m in y: its optical-axis point (0, 0, 0.1) lands at
+        T = real_robot.nominal_extrinsics()[0]
+        centre = real_robot.transform_points(T, np.array([[0.0, 0.0, 0.1]], np.float32))[0]
+        assert np.min(np.linalg.norm(p1 - centre, axis=1)) < 2e-3
+    finally:
+        cams.close()
+    assert not any(c.thread.is_alive() for c in cams.cams)
+
+
+def test_real_icp_calibration_recovers_a_small_misalignment(tmp_path):
+    import real_robot
+    from scipy.spatial.transform import Rotation as R
+    rng = np.random.default_rng(0)
+
+    def corner(n):                                                   # three orthogonal 4x4 cm faces, fused frame
+        u = rng.uniform(-0.02, 0.02, (3, n, 2))
+        faces = [np.c_[u[0], np.full(n, 0.12)], np.c_[np.full(n, -0.02), u[1, :, 0], 0.12 + (u[1, :, 1] - 0.02)],
+                 np.c_[u[2, :, 0], np.full(n, -0.02), 0.12 + (u[2, :, 1] - 0.02)]]
+        return np.concatenate(faces)
+    T0 = real_robot.nominal_extrinsics()
+    delta = np.eye(4)
+    delta[:3, :3] = R.from_rotvec([0.002, -0.003, 0.002]).as_matrix()
+    delta[:3, 3] = [0.0003, -0.0002, 0.0004]
+    true = np.stack([delta @ T0[0], T0[1]])                          # camera 1 is really mounted slightly off
+    src = lambda: [real_robot.transform_points(np.linalg.inv(true[i]), corner(4000)) for i in range(2)]
+    out = str(tmp_path / "fusion.json")
+    got = real_robot.calibrate(src, out, samples=3, initial=T0, log=lambda m: None)
+    rel = lambda T: np.linalg.inv(T[1]) @ T[0]                       # what matters: camera 1 relative to camera 2
+    err = lambda T: (np.degrees(R.from_matrix((rel(T) @ np.linalg.inv(rel(true)))[:3, :3]).magnitude()),
+                     np.linalg.norm((rel(T) @ np.linalg.inv(rel(true)))[:3, 3]))
+    assert err(T0)[0] > 0.2
+    assert err(got)[0] < 0.05 and err(got)[1] < 1e-4
+    np.testing.assert_allclose(real_robot.load_calibration(out), got)
+    real_robot.save_calibration(str(tmp_path / "fusion.npy"), got)
+    np.testing.assert_allclose(real_robot.load_calibration(str(tmp_path / "fusion.npy")), got)
+    with pytest.raises(FileNotFoundError, match="nope.npy"):
+        real_robot.load_calibration(str(tmp_path / "nope.npy"))
+
+
+def test_real_config_json_roundtrip(tmp_path):
+    import real_robot
+    cfg = real_robot.RealConfig(robot_ip="10.0.0.2", reset_poses=[[0.1, -0.4, 0.05, 3.1, 0.1, 0.0]], box_names=["a"])
+    path = str(tmp_path / "real.json")
+    cfg.to_json(path)
+    assert real_robot.RealConfig.from_json(path) == cfg
+    import json
+    bad = dict(json.load(open(path)), reset_poses=[[0.1, -0.4, 0.5, 3.1, 0.1, 0.0]])
+    open(path, "w").write(json.dumps(bad))
+    with pytest.raises(ValueError, match=r"reset_poses\[0\].*outside the safety box"):
+        real_robot.RealConfig.from_json(path)
 # ==== end real ====
