@@ -255,6 +255,321 @@ def test_enc_modelnet_pretraining_runs_and_loss_falls(tmp_path):
 # ==== end encoders ====
 
 # ==== agents ====
+def _ag_setup():
+    import torch
+    torch.set_num_threads(1)
+    torch.manual_seed(0)
+    import agents
+    return torch, agents
+
+
+class _AgPointEnv:
+    """Tiny continuous task for the SAC-learns test: a 2-D point (state[12:14]) driven by a[:2] towards the origin,
+    reward -|p|, 20 steps. Random actions return about -16, a good policy about -3."""
+
+    def __init__(self):
+        import gymnasium as gym
+        self.observation_space = gym.spaces.Dict({"state": gym.spaces.Box(-np.inf, np.inf, (27,), np.float32)})
+        self.rng = np.random.default_rng(0)
+
+    def _obs(self):
+        s = np.zeros(27, np.float32)
+        s[12:14] = self.p
+        return {"state": s}
+
+    def reset(self, seed=None):
+        if seed is not None:
+            self.rng = np.random.default_rng(seed)
+        self.p, self.t = self.rng.uniform(-1, 1, 2).astype(np.float32), 0
+        return self._obs(), {}
+
+    def step(self, a):
+        self.p = np.clip(self.p + 0.15 * np.clip(a[:2], -1, 1), -2, 2).astype(np.float32)
+        self.t += 1
+        return self._obs(), -float(np.linalg.norm(self.p)), False, self.t >= 20, {}
+
+
+def _ag_point_return(act, n=20):
+    env, rets = _AgPointEnv(), []
+    for i in range(n):
+        o, _ = env.reset(seed=1000 + i)
+        done, ret = False, 0.0
+        while not done:
+            o, r, te, tr, _ = env.step(act(o))
+            ret, done = ret + r, te or tr
+        rets.append(ret)
+    return float(np.mean(rets))
+
+
+def test_agents_batched_ensemble_equals_members():
+    torch, agents = _ag_setup()
+    import torch.nn.functional as Fn
+    crit = agents.Critic(5, (8, 6), e=4, layer_norm=True, dropout=0.1).eval()
+    with torch.no_grad():  # non-trivial LayerNorm params per member
+        for n in crit.mlp.norms:
+            n.weight.normal_()
+            n.bias.normal_()
+    feat, act = torch.randn(3, 5), torch.randn(3, 7)
+    q = crit(feat, act)                                                     # (E, B)
+    assert q.shape == (4, 3)
+    x0 = torch.cat([feat, act], -1)
+    for e in range(4):
+        x = x0
+        for lin, norm in zip(crit.mlp.linears, crit.mlp.norms):
+            x = Fn.linear(x, lin.weight[e].T, lin.bias[e, 0])
+            x = torch.tanh(Fn.layer_norm(x, x.shape[-1:], norm.weight[e, 0], norm.bias[e, 0]))
+        qe = Fn.linear(x, crit.mlp.head.weight[e].T, crit.mlp.head.bias[e, 0])[:, 0]
+        assert torch.allclose(q[e], qe, atol=1e-5)
+    assert not torch.allclose(q[0], q[1])                                   # members really differ
+
+
+def test_agents_td_target_and_losses_hand_computed():
+    torch, agents = _ag_setup()
+    cfg = agents.AgentConfig(ensemble=2, subsample=2, hidden=(8,), discount=0.99, init_temperature=0.01,
+                             target_entropy=-7.0, backup_entropy=True)
+    ag = agents.SACAgent(cfg, "cpu")
+
+    class Stub(torch.nn.Module):
+        def __init__(self, *outs):
+            super().__init__()
+            self.outs = outs
+
+        def forward(self, *a, **k):
+            return self.outs if len(self.outs) > 1 else self.outs[0]
+
+    ag.actor = Stub(torch.zeros(2, 7), torch.tensor([-1.0, 2.0]))           # next action, logp'
+    ag.critic_target = Stub(torch.tensor([[2.0, 5.0], [3.0, 1.0]]))         # (E, B): min over members [2, 1]
+    ag.critic = Stub(torch.tensor([[1.0, 1.0], [2.0, 0.0]]))
+    s = torch.zeros(2, 27)
+    batch = {"obs": {"state": s}, "next_obs": {"state": s}, "action": torch.zeros(2, 7),
+             "reward": torch.tensor([1.0, 0.0]), "mask": torch.tensor([1.0, 0.0])}
+    loss, _, _ = ag.critic_loss(batch)
+    # target_0 = 1 + 0.99 * (min(2, 3) - 0.01 * (-1)) = 2.9899 ; target_1 = 0 (mask 0: no bootstrap, no entropy)
+    want = ((1 - 2.9899) ** 2 + (1 - 0.0) ** 2 + (2 - 2.9899) ** 2 + (0 - 0.0) ** 2) / 4
+    assert abs(loss.item() - want) < 1e-4
+    ag.actor = Stub(torch.zeros(2, 7), torch.tensor([-1.0, 3.0]))           # a, logp
+    a_loss, t_loss, m = ag.actor_loss(torch.zeros(2, 27))
+    # actor: mean_b(alpha * logp_b - mean_e Q_eb) = mean(0.01*-1 - 1.5, 0.01*3 - 0.5) ; alpha = softplus(param) = 0.01
+    assert abs(a_loss.item() - ((-0.01 - 1.5) + (0.03 - 0.5)) / 2) < 1e-5
+    # temperature: alpha * (entropy - target) = 0.01 * (-(mean logp) + 7) = 0.01 * (-1 + 7)
+    assert abs(t_loss.item() - 0.01 * 6.0) < 1e-5
+    assert abs(m["alpha"] - 0.01) < 1e-6
+
+
+def test_agents_encoder_trained_by_critic_only():
+    torch, agents = _ag_setup()
+    cfg = agents.AgentConfig(obs_keys=("state", "voxel"), encoder="voxnet", ensemble=2, hidden=(16,), batch_size=2)
+    ag = agents.SACAgent(cfg, "cpu")
+    obs = {"state": torch.randn(2, 27), "voxel": (torch.rand(2, 50, 50, 40) < 0.1).to(torch.uint8)}
+    batch = {"obs": obs, "next_obs": obs, "action": torch.zeros(2, 7), "reward": torch.zeros(2), "mask": torch.ones(2)}
+    loss, feat, _ = ag.critic_loss(batch)
+    a_loss, _, _ = ag.actor_loss(feat.detach())
+    a_loss.backward()
+    enc = [p for p in ag.encoder.parameters() if p.requires_grad]
+    assert enc and all(p.grad is None for p in enc)                         # the actor loss never reaches the encoder
+    loss.backward()
+    assert all(p.grad is not None for p in enc)                             # the critic loss trains it
+
+
+def test_agents_next_obs_across_episode_ends_and_wrap():
+    torch, agents = _ag_setup()
+    buf = agents.ReplayBuffer({"state": (27,)}, capacity=7, seed=0)
+    truth, uid = {}, 0
+
+    def o(v):
+        s = np.zeros(27, np.float32)
+        s[0] = v
+        return {"state": s}
+    for ep, (T, end) in enumerate([(3, "trunc"), (2, "term"), (4, "trunc"), (1, "term")]):
+        prev = o(uid := uid + 1)
+        for t in range(T):
+            nxt = o(uid := uid + 1)
+            last = t == T - 1
+            term, trunc = last and end == "term", last and end == "trunc"
+            buf.add(prev, np.full(7, prev["state"][0] / 100, np.float32), float(prev["state"][0]), nxt, term, trunc)
+            truth[float(prev["state"][0])] = (float(nxt["state"][0]), 0.0 if term else 1.0)
+            prev = nxt
+    b = buf.sample(200)
+    seen = set()
+    for s, ns, m, r, a in zip(b["obs"]["state"][:, 0], b["next_obs"]["state"][:, 0], b["mask"], b["reward"], b["action"]):
+        assert truth[float(s)] == (float(ns), float(m))                     # next obs of the same episode, right mask
+        assert r == s and abs(a[0] - s / 100) < 1e-6
+        seen.add(float(s))
+    # obs ids 1..14; 7 slots keep the last two episodes (obs 8-12, 13-14): 4 + 1 transitions; the truncated one
+    # keeps its final obs (12) as next obs, and no transition crosses from 12 to 13
+    assert seen == {8.0, 9.0, 10.0, 11.0, 13.0} and len(buf) == 5
+    assert truth[11.0] == (12.0, 1.0) and truth[13.0] == (14.0, 0.0)
+
+
+def test_agents_symmetric_batch_split():
+    torch, agents = _ag_setup()
+
+    def fill(buf, v, n):
+        s = np.full(27, v, np.float32)
+        for i in range(n):
+            buf.add({"state": s}, np.zeros(7), 0.0, {"state": s}, False, True)
+    online, demo = agents.ReplayBuffer({"state": (27,)}, 50), agents.ReplayBuffer({"state": (27,)}, 50)
+    fill(demo, 2.0, 5)
+    sam = agents.Sampler(online, demo, 10, "symmetric")
+    assert (sam.sample_numpy()["obs"]["state"][:, 0] == 2.0).all()          # no online data yet: all demo
+    fill(online, 1.0, 7)
+    for _ in range(5):
+        s = sam.sample_numpy()["obs"]["state"][:, 0]
+        assert (s == 1.0).sum() == 5 and (s == 2.0).sum() == 5
+    s = agents.Sampler(online, None, 10, "shared").sample()["obs"]["state"][:, 0]
+    assert bool((s == 1.0).all())
+    with pytest.raises(ValueError, match="demo sampling"):
+        agents.Sampler(online, demo, 10, "fifty-fifty")
+
+
+def test_agents_voxel_bitpack_roundtrip_and_bytes(tmp_path):
+    torch, agents = _ag_setup()
+    rng = np.random.default_rng(0)
+    buf = agents.ReplayBuffer({"state": (27,), "voxel": (50, 50, 40)}, 10)
+    grids = [(rng.random((50, 50, 40)) < 0.1).astype(np.uint8) for _ in range(4)]
+    for i in range(3):
+        buf.add({"state": np.full(27, i, np.float32), "voxel": grids[i]}, np.zeros(7), 0.0,
+                {"state": np.full(27, i + 1, np.float32), "voxel": grids[i + 1]}, False, i == 2)
+    assert buf.bytes_per_transition() <= 15_000                             # goal: <= 15 KB per voxel transition
+    assert buf.obs["voxel"].nbytes == 10 * 12_500                           # 1 bit per voxel
+    buf.save(str(tmp_path / "b.npz"))
+    buf2 = agents.ReplayBuffer.load(str(tmp_path / "b.npz"))
+    for b in (buf, buf2):
+        s = b.sample(20)
+        for st, v, nv in zip(s["obs"]["state"][:, 0], s["obs"]["voxel"], s["next_obs"]["voxel"]):
+            assert np.array_equal(v, grids[int(st)]) and np.array_equal(nv, grids[int(st) + 1])
+    with pytest.raises(FileNotFoundError, match="nope.npz"):
+        agents.ReplayBuffer.load(str(tmp_path / "nope.npz"))
+
+
+def _ag_scene_obs(rng):
+    """A quadrant-I observation with every rotating block non-zero and an asymmetric voxel blob."""
+    s = rng.normal(size=27).astype(np.float32)
+    s[12:14] = [1.5, 0.5]
+    vox = np.zeros((50, 50, 40), np.uint8)
+    vox[30:40, 10:14, 3:9] = 1
+    vox[5, 44, 20] = 1
+    return {"state": s, "voxel": vox, "depth": rng.integers(0, 255, (2, 16, 16, 1)).astype(np.uint8)}
+
+
+def test_agents_symmetry_maps_rotated_scene_to_same_obs():
+    torch, agents = _ag_setup()
+    import gymnasium as gym
+    rng = np.random.default_rng(0)
+    base = _ag_scene_obs(rng)
+    a_canon = rng.uniform(-1, 1, 7).astype(np.float32)
+    # np.rot90(axes=(0,1)) turns centred indices (u, v) -> (-v, u): the same direction as R90 acting on (x, y)
+    one = np.zeros((50, 50, 40), np.uint8)
+    one[30, 10, 0] = 1
+    i, j, _ = np.argwhere(np.rot90(one, 1, axes=(0, 1)))[0]
+    c = 24.5
+    assert (i - c, j - c) == (-(10 - c), 30 - c)
+    for j in range(4):                                                       # the scene turned by +90 deg * j
+        scene = agents.rotate_obs(base, j)
+        sym = agents.Symmetry(0)
+        canon = sym.obs(scene)
+        for k in base:
+            assert np.allclose(canon[k], base[k], atol=1e-5), (j, k)      # same observation in every quadrant
+        a_env = sym.action_to_env(a_canon)
+        assert np.allclose(a_env, agents.rotate_action(a_canon, j), atol=1e-6)  # the action turns with the scene
+        assert a_env[6] == a_canon[6]
+        assert np.allclose(agents.rotate_obs(agents.rotate_obs(scene, 4 - j), j)["voxel"], scene["voxel"])
+    assert agents.quadrant_k(agents.rotate_state(base["state"], 2)) == 2
+    assert (agents.rotate_state(base["state"], 3)[[7, 8]] == base["state"][[7, 8]]).all()
+
+    class Fake(gym.Env):
+        observation_space = gym.spaces.Dict({"state": gym.spaces.Box(-np.inf, np.inf, (27,), np.float32)})
+        action_space = gym.spaces.Box(-1, 1, (7,), np.float32)
+
+        def reset(self, seed=None, options=None):
+            s = np.zeros(27, np.float32)
+            return {"state": s}, {}
+
+        def step(self, a):
+            self.got = a
+            s = np.zeros(27, np.float32)
+            s[12:14] = [-1.0, -2.0]                                          # quadrant III -> k = 2
+            return {"state": s}, 0.0, False, False, {}
+    w = agents.SymmetryWrapper(Fake(), seed=3)
+    ks = {w.reset(seed=s)[1]["symmetry_k"] for s in range(12)}
+    assert ks == {0, 1, 2, 3}                                                # reset k drawn from the seeded RNG
+    assert w.reset(seed=5)[1]["symmetry_k"] == w.reset(seed=5)[1]["symmetry_k"]
+    o, _, _, _, info = w.step(np.zeros(7, np.float32))
+    assert info["symmetry_k"] == 2 and np.allclose(o["state"][12:14], [1.0, 2.0])
+    k0 = w.reset(seed=5)[1]["symmetry_k"]
+    w.step(a_canon)
+    assert np.allclose(w.unwrapped.got, agents.rotate_action(a_canon, -k0), atol=1e-6)
+
+
+def test_agents_sac_learns_point_task():
+    torch, agents = _ag_setup()
+    cfg = agents.AgentConfig(hidden=(64, 64), ensemble=2, subsample=2, utd=1, batch_size=64, lr=1e-3, dropout=0.0)
+    ag = agents.SACAgent(cfg, "cpu", seed=0)
+    buf = agents.ReplayBuffer({"state": (27,)}, 5000)
+    sam = agents.Sampler(buf, None, 64)
+    env, rng = _AgPointEnv(), np.random.default_rng(0)
+    random_ret = _ag_point_return(lambda o: rng.uniform(-1, 1, 7).astype(np.float32))
+    o, _ = env.reset(seed=0)
+    for step in range(1500):
+        a = rng.uniform(-1, 1, 7).astype(np.float32) if step < 200 else ag.act(o)
+        o2, r, te, tr, _ = env.step(a)
+        buf.add(o, a, r, o2, te, tr)
+        o = env.reset()[0] if te or tr else o2
+        if step >= 200:
+            ag.update([sam.sample()])
+    learned = _ag_point_return(lambda o: ag.act(o, deterministic=True))
+    assert random_ret < -12 and learned > -7, (random_ret, learned)         # clearly better than random
+
+
+def test_agents_bc_fits_demo_actions():
+    torch, agents = _ag_setup()
+    cfg = agents.AgentConfig(hidden=(32, 32), layer_norm=False, dropout=0.0, squash=False, lr=3e-3, augment=False)
+    ag = agents.BCAgent(cfg, "cpu")
+    buf = agents.ReplayBuffer({"state": (27,)}, 300)
+    rng = np.random.default_rng(0)
+    for i in range(200):
+        s = rng.normal(size=27).astype(np.float32)
+        buf.add({"state": s}, np.clip([s[12], -s[13], 0.5, 0, 0, 0, 1.0], -1, 1), 0.0, {"state": s}, False, True)
+    sam = agents.Sampler(buf, None, 64)
+    for _ in range(400):
+        m = ag.update([sam.sample()])
+    s = np.zeros(27, np.float32)
+    s[12:14] = [0.4, 0.3]
+    assert np.allclose(ag.act({"state": s})[[0, 1, 2, 6]], [0.4, -0.3, 0.5, 1.0], atol=0.15), ag.act({"state": s})
+
+
+def test_agents_load_policy_roundtrip_and_errors(tmp_path):
+    torch, agents = _ag_setup()
+    cfg = agents.AgentConfig(hidden=(16,), ensemble=2)
+    ag = agents.SACAgent(cfg, "cpu")
+    agents.atomic_torch_save(agents.policy_payload("sac", ag, True), str(tmp_path / "policy.pt"))
+    pol = agents.load_policy(str(tmp_path))
+    rng = np.random.default_rng(0)
+    s = rng.normal(size=27).astype(np.float32)
+    s[12:14] = [-0.5, 0.7]                                                   # quadrant II -> k = 3
+    pol.reset(seed=0)
+    a = pol.act({"state": s})
+    assert a.shape == (7,) and a.dtype == np.float32
+    want = agents.rotate_action(ag.act(agents.rotate_obs({"state": s}, 3), deterministic=True), -3)
+    assert np.allclose(a, want, atol=1e-5)
+    (tmp_path / "bad.pt").write_bytes(b"not a checkpoint")
+    with pytest.raises(ValueError, match="bad.pt: not a readable policy"):
+        agents.load_policy(str(tmp_path / "bad.pt"))
+    with pytest.raises(FileNotFoundError, match="missing.pt"):
+        agents.load_policy(str(tmp_path / "missing.pt"))
+
+
+def test_agents_train_cli_help_and_bad_values(capsys):
+    _ag_setup()
+    import train
+    with pytest.raises(SystemExit):
+        train.main(["--obs", "lidar"])
+    assert "invalid choice: 'lidar'" in capsys.readouterr().err
+    cfg, given = train.parse_config(["--preset", "paper", "--agent", "sac", "--obs", "state", "--utd", "4"])
+    assert (cfg.batch_size, cfg.utd, cfg.steps) == (2048, 4, 20_000) and given == {"preset", "agent", "obs", "utd"}
+    assert "critic ensemble size" in train.build_parser().format_help()
+    with pytest.raises(SystemExit, match="train.py: .*no config.json"):
+        train.main(["--resume", "/nonexistent/run"])
 # ==== end agents ====
 
 # ==== baselines ====
