@@ -122,9 +122,10 @@ class RealConfig:
     fusion_angle_deg: float = 31.0             # paper time; HEAD 30.5
     fusion_x_distance: float = 0.205           # m; HEAD 0.185
     fusion_y_distance: float = 0.0             # m; HEAD -0.01
-    # fused camera frame -> TOOL frame (cup lip, +z approach). The reference voxel box starts 7.5 cm along z from the
-    # camera plane; set this to (fused-frame z of the cup lip) measured on your mount.
-    cup_lip_z_in_fused_m: float = 0.0
+    # fused camera frame -> TOOL frame (cup lip, +z approach): the cup lip's z in the fused frame. 0.085 m matches the
+    # sim mount (env.FUSED_Z_IN_TOOL = -0.085), so env.voxelize's tool-frame box is the reference's fused-frame box
+    # z 0.075..0.155 m; measure it on your mount (the voxel box must start just past the lip).
+    cup_lip_z_in_fused_m: float = 0.085
 
     @classmethod
     def from_json(cls, path: str) -> "RealConfig":
@@ -199,8 +200,9 @@ def clip_to_safety_box(pos, quat, reset_quat, cfg: RealConfig) -> tuple[np.ndarr
     return pos, quat
 
 
-def grip_status(pressure_kpa: float, obj: int) -> float:
-    """The reference's 2nd gripper entry: OBJ 0 -> -1, 1/2 -> +1, 3 -> 0; +1 whenever pressure > 0 (voxel-serl.md §2)."""
+def grip_status(obj: int, pressure_kpa: float) -> float:
+    """The reference's 2nd gripper entry: OBJ 0 -> -1, 1/2 -> +1, 3 -> 0; +1 whenever pressure > 0 (voxel-serl.md §2).
+    Same as env.grip_status (not imported: env imports this module)."""
     absolute = ATMOSPHERE_KPA + pressure_kpa
     pressure = absolute / 98.0 if absolute < 99 else 0.0
     status = (-1.0, 1.0, 1.0, 0.0)[int(obj) & 3]
@@ -1073,7 +1075,7 @@ class RealBackend:
             self._call_c("forceModeStop")
         self._mode_ack = mode
         with self._lock:                         # the stored a[6] is consumed by a grip/release (SuctionLogic)
-            action = self.suction_logic.tick(None, grip_status(state.pressure_kpa, state.obj_status), time.monotonic())
+            action = self.suction_logic.tick(None, grip_status(state.obj_status, state.pressure_kpa), time.monotonic())
         if action is not None:
             self._gripper_q.put(action)
 
