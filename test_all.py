@@ -940,7 +940,7 @@ def test_real_urcap_gripper_protocol():
         assert srv.lines[2:6] == ["GET STA", "SET GTO 0", "SET ACT 0", "SET ACT 1"]
         assert "SET GTO 1" in srv.lines and any(l.startswith("SET POS 50 MOD 0") for l in srv.lines)
         assert g.read() == (-50.0, 2)                                # vacuum -50 kPa, object at max pressure
-        assert real_robot.grip_status(*g.read()) == 1.0
+        assert real_robot.grip_status(g.read()[1], g.read()[0]) == 1.0
         g.release()
         assert srv.lines[-1] == "SET ACT 1 ATR 1"
         assert g.read() == (0.0, 3)
@@ -1180,8 +1180,9 @@ def test_real_cameras_frames_from_a_fake_pipeline():
         assert d[0, 0, 21] == 0.0 and d[0, 0, 23] > 0                                    # invalid block stays invalid
         p1, p2 = f["points"]
         assert p1.dtype == np.float32 and p1.shape[1] == 3 and len(p1) > 70000
-        # camera 1 is tilted +31 deg about x and shifted +0.1025 m in y: its optical-axis point (0, 0, 0.1) lands at
-        T = real_robot.nominal_extrinsics()[0]
+        # camera 1 is tilted +31 deg about x, shifted +0.1025 m in y, and the fused frame sits 8.5 cm behind the lip:
+        T = cams.fused_to_tool @ real_robot.nominal_extrinsics()[0]
+        assert T[2, 3] == pytest.approx(-0.085)
         centre = real_robot.transform_points(T, np.array([[0.0, 0.0, 0.1]], np.float32))[0]
         assert np.min(np.linalg.norm(p1 - centre, axis=1)) < 2e-3
     finally:
