@@ -72,3 +72,192 @@ class BehaviorTree:
         if "state" not in obs:
             raise ValueError(f"BehaviorTree needs obs['state'] (27-D), got keys {sorted(obs)}")
         return bt_action(obs["state"], self.memory, self.rng)
+
+
+# ------------------------------------------------------------------------------------- scripted expert
+ACTION_SCALE_POS = 0.02      # m per unit action (env contract; voxel-serl ACTION_SCALE[0])
+ACTION_SCALE_ROT = 0.1 / 4   # MRP per unit action (env contract)
+TIE_HALF_WIDTH = 0.0045      # m: half of a 4.8 mm strap plus its ~7 mm locking head (sim.md §5), conservative
+GRID_STEP = 0.004            # m, candidate spacing on the top face
+HOVER = 0.015                # m above the chosen point (along the top's normal) before the final descent
+PRESS = 0.006                # m, descent target below the top face (a light press seals the lip)
+SLOW_ZONE = 0.02             # m above the face: descend at half speed there (keeps the contact force low)
+ALIGN_TOL_POS = 0.003        # m, hover reached
+ALIGN_TOL_ROT = np.deg2rad(1.5)
+SUCK_STEPS = 8               # steps of sucking before a grasp attempt counts as failed
+RETRY_UP = 0.03              # m to back off along the normal after a failed attempt
+EXCLUDE_R = 0.02             # m, a failed point excludes candidates this close
+CLEAR_ENOUGH = 0.012         # m of rim clearance beyond which the expert prefers points nearer the centre
+
+
+def _unit(v):
+    return v / max(np.linalg.norm(v), 1e-12)
+
+
+def _scaled(v, scale):
+    """v / scale, scaled down uniformly (direction kept) so that max |component| <= 1."""
+    a = np.asarray(v, dtype=np.float64) / scale
+    m = np.max(np.abs(a))
+    return a / m if m > 1 else a
+
+
+def safe_grasp_points(box, cup_radius: float, margin: float) -> tuple[np.ndarray, np.ndarray]:
+    """Candidate cup centres (N, 2) on the top face (box-top frame: origin at the top's centre, axes box x/y) and
+    their clearance (N,) m: the distance from the cup's rim to the nearest edge, zip tie, hole or dent crease.
+    Only points with clearance > margin are returned, best first (clearance up to 12 mm, then centre distance)."""
+    sx, sy = box.size[0], box.size[1]
+    xs = np.arange(-sx / 2, sx / 2 + 1e-9, GRID_STEP)
+    ys = np.arange(-sy / 2, sy / 2 + 1e-9, GRID_STEP)
+    p = np.stack(np.meshgrid(xs, ys, indexing="ij"), -1).reshape(-1, 2)    # (N, 2)
+    clear = np.minimum(sx / 2 - np.abs(p[:, 0]), sy / 2 - np.abs(p[:, 1])) - cup_radius   # edges
+    for off, yaw_deg in box.zip_ties:
+        yaw = np.deg2rad(yaw_deg)
+        normal = np.array([-np.sin(yaw), np.cos(yaw)])                    # strap along (cos, sin), offset along normal
+        clear = np.minimum(clear, np.abs(p @ normal - off) - TIE_HALF_WIDTH - cup_radius)
+    if box.hole is not None:
+        cx, cy, w, h = box.hole
+        dx = np.maximum(np.abs(p[:, 0] - cx) - w / 2, 0)                 # distance to the rectangle (0 inside)
+        dy = np.maximum(np.abs(p[:, 1] - cy) - h / 2, 0)
+        clear = np.minimum(clear, np.hypot(dx, dy) - cup_radius)
+    if box.dent > 0:
+        clear = np.minimum(clear, _dent_clearance(box, p) - cup_radius)
+    ok = clear > margin
+    p, clear = p[ok], clear[ok]
+    # best first: clearance up to CLEAR_ENOUGH (1 mm bins), then nearest the centre (less tipping torque)
+    order = np.lexsort((np.linalg.norm(p, axis=1), -np.round(np.minimum(clear, CLEAR_ENOUGH), 3)))
+    return p[order], clear[order]
+
+
+def _dent_clearance(box, p: np.ndarray) -> np.ndarray:
+    """Distance (N,) from the dented region of the top. The env lowers the central tiles of a 3x3 top; the cup
+    should sit on an outer tile, away from the creases between tiles."""
+    sx, sy = box.size[0], box.size[1]
+    tx, ty = sx / 3, sy / 3                                           # tile size
+    # distance to the nearest crease line (tile borders at +-t/2) and to the central tile
+    d_crease = np.minimum(np.abs(np.abs(p[:, 0]) - tx / 2), np.abs(np.abs(p[:, 1]) - ty / 2))
+    inside_centre = (np.abs(p[:, 0]) < tx / 2) & (np.abs(p[:, 1]) < ty / 2)
+    return np.where(inside_centre, -1.0, d_crease)
+
+
+class ScriptedExpert:
+    """Privileged expert (sim only): chooses the safe top-face point nearest the top's centre (clear of edges, ties,
+    holes and dent creases by more than cup radius + margin), moves there in the start frame, turns the cup normal
+    to a tilted top, descends until contact, sucks, lifts; on a failed or lost grip it releases, backs off and
+    tries the next safe point at least 2 cm away. Seeded only to break ties; deterministic given the env state."""
+    obs_keys = ("state",)
+
+    def __init__(self, env, seed: int | None = None, margin: float = 0.004):
+        if not hasattr(env.unwrapped, "privileged"):
+            raise ValueError("ScriptedExpert needs the sim env (env.unwrapped.privileged()); the real robot has none")
+        self.env, self.seed, self.margin = env, seed, margin
+        self.reset(seed)
+
+    def reset(self, seed: int | None = None):
+        self.rng = np.random.default_rng(self.seed if seed is None else seed)
+        self.phase, self.failed, self.target, self.t_phase = "plan", [], None, 0
+
+    # -- geometry (world frame, z up) --
+    def _top(self, pr):
+        """Top-face centre (3,), its rotation (box axes; z = outward normal), from the privileged box pose."""
+        box, rb = pr["box"], R.from_quat(pr["box_quat"])
+        return np.asarray(pr["box_pos"]) + rb.apply([0, 0, box.size[2] / 2]), rb
+
+    def _plan(self, pr) -> bool:
+        box = pr["box"]
+        centre, rb = self._top(pr)
+        for margin in (self.margin, self.margin / 2, 0.0):
+            pts, _ = safe_grasp_points(box, pr["cup_radius"], margin)
+            for f in self.failed:
+                pts = pts[np.linalg.norm(pts - f, axis=1) > EXCLUDE_R]
+            if len(pts):
+                break
+        if not len(pts):
+            return False
+        self.uv = pts[0]
+        self.point = centre + rb.apply([self.uv[0], self.uv[1], 0.0])        # world, on the top face
+        self.normal = rb.apply([0, 0, 1.0])                                  # outward, up-ish
+        return True
+
+    def _desired_rot(self, pr) -> R:
+        """Tool orientation with its approach axis (+z) along -normal, reached by the smallest turn from the start."""
+        rs = R.from_quat(pr["start_quat"])
+        z = rs.apply([0, 0, 1.0])
+        want = -self.normal
+        axis = np.cross(z, want)
+        ang = np.arctan2(np.linalg.norm(axis), np.dot(z, want))
+        if ang < np.deg2rad(2.0):
+            return rs
+        return R.from_rotvec(_unit(axis) * ang) * rs
+
+    def _action(self, pr, pos_target, rot_target: R, suction: float, max_speed: float = 1.0) -> np.ndarray:
+        rs = R.from_quat(pr["start_quat"])
+        e_pos = rs.inv().apply(np.asarray(pos_target) - np.asarray(pr["tool_pos"]))   # start frame
+        a = np.zeros(7, dtype=np.float32)
+        a[:3] = _scaled(e_pos, ACTION_SCALE_POS) * max_speed
+        r_err = rot_target * R.from_quat(pr["tool_quat"]).inv()               # world-frame turn still to do
+        rv = rs.inv().apply(r_err.as_rotvec())                                # in start-frame axes
+        a[3:6] = _scaled(R.from_rotvec(rv).as_mrp(), ACTION_SCALE_ROT)
+        a[6] = suction
+        return a
+
+    def _height(self, pr) -> float:
+        """Cup lip height above the chosen point's top-face plane (m, along the normal)."""
+        return float(np.dot(np.asarray(pr["tool_pos"]) - self.point, self.normal))
+
+    def _rot_err(self, pr, rot_target: R) -> float:
+        return float((rot_target * R.from_quat(pr["tool_quat"]).inv()).magnitude())
+
+    def act(self, obs: dict) -> np.ndarray:
+        pr = self.env.unwrapped.privileged()
+        state = np.asarray(obs["state"], dtype=np.float32)
+        status, fz = float(state[I_STATUS]), float(state[I_FORCE_Z])
+        self.t_phase += 1
+        if self.phase == "plan":
+            if not self._plan(pr):
+                return self._fallback().act(obs)                             # no safe point: behave like the BT
+            self.rot = self._desired_rot(pr)
+            self._go("approach")
+        if self.phase in ("approach", "descend", "suck") and status > STATUS_GRIPPED:
+            self._go("lift")
+        if self.phase == "approach":
+            hover = self.point + self.normal * HOVER
+            if (np.linalg.norm(np.asarray(pr["tool_pos"]) - hover) < ALIGN_TOL_POS
+                    and self._rot_err(pr, self.rot) < ALIGN_TOL_ROT) or self.t_phase > 25:
+                self._go("descend")
+            else:
+                return self._action(pr, hover, self.rot, 0.0)
+        if self.phase == "descend":
+            h = self._height(pr)
+            if fz < CONTACT_FORCE_N or h < 0.001 or self.t_phase > 15:
+                self._go("suck")
+            else:
+                speed = 0.5 if h < SLOW_ZONE else 1.0
+                return self._action(pr, self.point - self.normal * PRESS, self.rot, 0.0, speed)
+        if self.phase == "suck":
+            if self.t_phase > SUCK_STEPS:
+                self.failed.append(self.uv.copy())
+                self._go("retry")
+            else:
+                return self._action(pr, self.point - self.normal * PRESS, self.rot, 1.0, 0.25)
+        if self.phase == "lift":
+            if status <= STATUS_GRIPPED and self.t_phase > 3:                 # grip lost on the way up
+                self.failed.append(self.uv.copy())
+                self._go("retry")
+            else:
+                up = np.asarray(pr["tool_pos"]) + np.array([0, 0, 0.05])
+                return self._action(pr, up, self.rot, 0.0)
+        if self.phase == "retry":
+            back = self.point + self.normal * (HOVER + RETRY_UP)
+            if self._height(pr) > HOVER + RETRY_UP - 0.005 or self.t_phase > 8:
+                self._go("plan")
+                return self.act(obs)
+            return self._action(pr, back, self.rot, -1.0)
+        raise RuntimeError(f"ScriptedExpert: unknown phase {self.phase!r}")
+
+    def _go(self, phase: str):
+        self.phase, self.t_phase = phase, 0
+
+    def _fallback(self):
+        if not hasattr(self, "_bt"):
+            self._bt = BehaviorTree(self.seed)
+        return self._bt

@@ -267,8 +267,12 @@ def load_demos(path: str, obs_space=None) -> dict:
     def bad(msg):
         return ValueError(f"{path}: {msg}".replace("\n", " "))
 
-    if not zipfile.is_zipfile(path):
+    with open(path, "rb") as f:
+        magic = f.read(4)
+    if magic != b"PK\x03\x04":
         raise bad(f"not a demo file (not an .npz archive; expected format '{DEMO_FORMAT}')")
+    if not zipfile.is_zipfile(path):
+        raise bad("truncated or corrupt .npz (zip archive without its central directory)")
     try:
         with np.load(path, allow_pickle=False) as z:
             data = {k: z[k] for k in z.files}                 # read everything now: a truncated member fails here

@@ -105,7 +105,7 @@ def policy_obs_keys(spec: str):
         pol = agents.load_policy(spec)
     except (ValueError, FileNotFoundError, KeyError) as e:
         die(f"--policy '{spec}': {e}")
-    keys = getattr(pol, "obs_keys", None)
+    keys = getattr(pol, "obs_keys", None) or getattr(getattr(pol, "cfg", None), "obs_keys", None)
     if keys is None:
         die(f"--policy '{spec}': the loaded policy does not say which observations it needs (no obs_keys)")
     return tuple(keys), pol
