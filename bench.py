@@ -57,14 +57,27 @@ def _enc_input(kind, b):
     return torch.randint(0, 256, shape, dtype=torch.uint8, generator=g)
 
 
+def _enc_best(fn, n, warmup):
+    """Fastest of n timed calls after warmup (seconds): the least disturbed by the other processes on 2 shared cores."""
+    for _ in range(warmup):
+        fn()
+    best = float("inf")
+    for _ in range(n):
+        t0 = time.perf_counter()
+        fn()
+        best = min(best, time.perf_counter() - t0)
+    return best
+
+
 @section("encoders")
 def encoder_rows():
     """Per encoder: params, B=1 forward (eval, no_grad) and B=128 forward+backward (train), in fp32 contiguous,
-    fp32 channels_last, bf16 autocast + channels_last. Few repetitions (2 shared cores): +-10%."""
+    fp32 channels_last, bf16 autocast + channels_last. Fastest of a few repetitions (2 shared cores)."""
     import warnings
     import torch
     import encoders
     torch.manual_seed(0)
+    threads = torch.get_num_threads()
     rows = []
     for kind in encoders.ENCODER_KINDS:
         variants = [("fp32", dict(amp=False, channels_last=False)), ("fp32+cl", dict(amp=False, channels_last=True)),
@@ -80,24 +93,147 @@ def encoder_rows():
                 rows.append((f"{kind} params trainable / frozen", f"{tr:,} / {fr:,}", "", f"obs `{enc.obs_key}` -> {enc.out_dim}"))
             x1, xb = _enc_input(kind, 1), _enc_input(kind, ENC_BATCH)
             enc.eval()
+            torch.set_num_threads(1)                    # actor processes run 1 thread (env-scout §4)
             with torch.no_grad():
-                t1 = timeit(lambda: enc(x1), n=10, warmup=2)
+                t1 = _enc_best(lambda: enc(x1), n=10, warmup=2)
+            torch.set_num_threads(threads)
             enc.train()
 
             def step():
                 enc.zero_grad(set_to_none=True)
                 enc(xb).square().mean().backward()
-            tb = timeit(step, n=2, warmup=1)
-            rows.append((f"{kind} {name} fwd B=1", t1 * 1e3, "ms", "actor step"))
-            rows.append((f"{kind} {name} fwd+bwd B={ENC_BATCH}", tb * 1e3, "ms",
-                         "reference style.md: VoxNet 637 fp32 -> 342 bf16+cl" if kind == "voxnet" else ""))
+            tb = _enc_best(step, n=2, warmup=1)
+            rows.append((f"{kind} {name} fwd B=1 (1 thread)", t1 * 1e3, "ms", "actor step"))
+            rows.append((f"{kind} {name} fwd+bwd B={ENC_BATCH} ({threads} threads)", tb * 1e3, "ms",
+                         "reference style.md: 637 fp32 -> 443 cl -> 342 bf16+cl" if kind == "voxnet" else ""))
     xv, xd = _enc_input("voxnet", ENC_BATCH), _enc_input("depth", ENC_BATCH)
-    rows.append((f"random_shift_3d B={ENC_BATCH} (50x50x40 uint8)", timeit(lambda: encoders.random_shift_3d(xv), n=5, warmup=1) * 1e3, "ms", "pad 3, zeros"))
-    rows.append((f"random_shift_2d B={ENC_BATCH} (2x128x128x1 uint8)", timeit(lambda: encoders.random_shift_2d(xd), n=5, warmup=1) * 1e3, "ms", "pad 4, replicate"))
+    rows.append((f"random_shift_3d B={ENC_BATCH} (50x50x40 uint8)", _enc_best(lambda: encoders.random_shift_3d(xv), n=5, warmup=1) * 1e3, "ms", "pad 3, zeros"))
+    rows.append((f"random_shift_2d B={ENC_BATCH} (2x128x128x1 uint8)", _enc_best(lambda: encoders.random_shift_2d(xd), n=5, warmup=1) * 1e3, "ms", "pad 4, replicate"))
     return rows
 # ==== end encoders ====
 
 # ==== learner ====
+def _ln_best(fn, n, warmup=1):
+    """Fastest of n timed calls after warmup (s): least disturbed by other processes on shared cores."""
+    for _ in range(warmup):
+        fn()
+    best = float("inf")
+    for _ in range(n):
+        t0 = time.perf_counter()
+        fn()
+        best = min(best, time.perf_counter() - t0)
+    return best
+
+
+def _ln_filled(agents, shapes, n=600, seed=0):
+    """A replay buffer of n random transitions (voxels ~5 % occupied) with episodes of 50."""
+    import numpy as np
+    rng = np.random.default_rng(seed)
+    buf = agents.ReplayBuffer(shapes, n + n // 50 + 2, seed)
+
+    def obs():
+        o = {"state": rng.normal(size=27).astype(np.float32)}
+        for k, s in shapes.items():
+            if k == "voxel":
+                o[k] = (rng.random(s) < 0.05).astype(np.uint8)
+            elif k != "state":
+                o[k] = rng.integers(0, 256, s, dtype=np.uint8)
+        return o
+    o = obs()
+    for t in range(n):
+        o2 = obs()
+        buf.add(o, rng.uniform(-1, 1, 7), float(rng.normal()), o2, False, t % 50 == 49)
+        o = o2
+    return buf
+
+
+LN_SHAPES = {"state": {"state": (27,)}, "rgb": {"state": (27,), "rgb": (128, 128, 3)},
+             "depth": {"state": (27,), "depth": (2, 128, 128, 1)}, "voxel": {"state": (27,), "voxel": (50, 50, 40)}}
+
+
+@section("learner")
+def learner_rows():
+    """Learner speed at the reference batch/UTD (voxel-serl.md §9): one learner step = utd-1 critic-only updates +
+    1 critic+actor+temperature update, each on a fresh batch sampled from the replay buffer (sampling, bit-unpacking
+    and augmentation included). Fastest of a few repetitions; then this project's SAC vs stable-baselines3's SAC
+    with the same nets/batch/E=2 side by side; then bytes per stored transition."""
+    import warnings
+    import numpy as np
+    import torch
+    import agents
+    rows = []
+    threads = torch.get_num_threads()
+    cases = [("SAC state (E=10, B=2048, UTD 8)", "state", "none", 2048, 3),
+             ("SAC state (E=10, B=128, UTD 8)", "state", "none", 128, 5),
+             ("DrQ depth (B=128, UTD 8)", "depth", "depth", 128, 1),
+             ("DrQ voxel scratch (B=128, UTD 8)", "voxel", "voxnet", 128, 1),
+             ("DrQ voxel pretrained (B=128, UTD 8)", "voxel", "voxnet-pretrained", 128, 1),
+             ("DrQ voxel scratch (B=32, UTD 2; CPU protocol)", "voxel", "voxnet", 32, 2)]
+    for name, obs, enc, batch, n in cases:
+        keys = ("state",) if obs == "state" else ("state", obs)
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            ag = agents.SACAgent(agents.AgentConfig(obs_keys=keys, encoder=enc, batch_size=batch, allow_random=True),
+                                 "cpu")
+        sam = agents.Sampler(_ln_filled(agents, LN_SHAPES[obs], 300 if obs != "state" else 2100), None, batch)
+        t_c = _ln_best(lambda: ag._critic_step(sam.sample()), n)             # critic-only update
+        t_f = _ln_best(lambda: ag.update([sam.sample()]), n)                 # critic + actor + temperature
+        utd = 2 if "UTD 2" in name else 8
+        t_step = (utd - 1) * t_c + t_f
+        rows.append((f"{name}: critic updates/s", 1.0 / t_c, "1/s", f"{threads} threads, incl. sampling + augmentation"))
+        rows.append((f"{name}: learner steps/s", 1.0 / t_step, "1/s", f"= 1 / ({utd - 1}*{1e3 * t_c:.0f} + {1e3 * t_f:.0f} ms)"))
+    rows += _ln_sb3_rows()
+    for obs, shapes in LN_SHAPES.items():
+        b = agents.ReplayBuffer(shapes, 4).bytes_per_transition()
+        naive = 2 * sum(4 * int(np.prod(s)) for s in shapes.values())
+        note = "goal <= 15 KB" if obs == "voxel" else ""
+        rows.append((f"bytes / stored transition, {obs}", int(b), "B",
+                     f"{note}; naive float32 obs + next obs: {naive:,} B".lstrip("; ")))
+    return rows
+
+
+def _ln_sb3_rows(batch=256, n=30):
+    """Same nets (256x256), batch, E=2 critics, UTD 1 (one critic + actor + temperature update per call)."""
+    import numpy as np
+    import gymnasium as gym
+    import agents
+    rows = []
+    cfgs = [("ours, E=2, plain MLP (= SB3 nets)", dict(layer_norm=False, dropout=0.0)),
+            ("ours, E=2, LayerNorm + dropout (reference nets)", dict())]
+    t_ours = {}
+    for name, kw in cfgs:
+        ag = agents.SACAgent(agents.AgentConfig(ensemble=2, subsample=2, batch_size=batch, **kw), "cpu")
+        sam = agents.Sampler(_ln_filled(agents, LN_SHAPES["state"], 2100), None, batch)
+        t_ours[name] = _ln_best(lambda: [ag.update([sam.sample()]) for _ in range(10)], 3) / 10
+    try:
+        from stable_baselines3 import SAC
+        from stable_baselines3.common.logger import configure
+    except ImportError:
+        return [("SB3 SAC update", float("nan"), "1/s", "stable-baselines3 not installed")]
+
+    class Dummy(gym.Env):
+        observation_space = gym.spaces.Box(-np.inf, np.inf, (27,), np.float32)
+        action_space = gym.spaces.Box(-1, 1, (7,), np.float32)
+
+        def reset(self, seed=None, options=None):
+            return np.zeros(27, np.float32), {}
+
+        def step(self, a):
+            return np.zeros(27, np.float32), 0.0, False, False, {}
+    model = SAC("MlpPolicy", Dummy(), batch_size=batch, learning_starts=0, device="cpu", seed=0,
+                policy_kwargs=dict(net_arch=[256, 256]), buffer_size=5000)
+    model.set_logger(configure(None, []))
+    rng = np.random.default_rng(0)
+    for _ in range(2100):
+        model.replay_buffer.add(rng.normal(size=(1, 27)).astype(np.float32), rng.normal(size=(1, 27)).astype(np.float32),
+                                rng.uniform(-1, 1, (1, 7)).astype(np.float32), np.zeros(1, np.float32),
+                                np.zeros(1, bool), [{}])
+    t_sb3 = _ln_best(lambda: model.train(gradient_steps=10, batch_size=batch), 3) / 10
+    rows.append((f"SB3 SAC update (B={batch}, 256x256, 2 critics)", 1.0 / t_sb3, "1/s", "stable-baselines3 " +
+                 __import__("stable_baselines3").__version__ + ", same thread count"))
+    for name, t in t_ours.items():
+        rows.append((f"this project's SAC update, {name}", 1.0 / t, "1/s", f"{t_sb3 / t:.2f}x SB3 (goal 2x)"))
+    return rows
 # ==== end learner ====
 
 # ==== async ====

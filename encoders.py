@@ -597,6 +597,9 @@ def make_encoder(kind: str, *, pretrained: str | None = None, allow_random: bool
     allow_random=True (a warning, then random weights). kw go to the encoder class (pooling=, amp=, ...)."""
     if kind not in ENCODER_KINDS:
         raise ValueError(f"unknown encoder kind {kind!r}; choose from {', '.join(ENCODER_KINDS)}")
+    if pretrained is not None and kind in ("depth", "voxnet", "pointnet"):
+        raise ValueError(f"{kind}: takes no pretrained weights (trained from scratch); got pretrained={pretrained!r}"
+                         f"{' - did you mean voxnet-pretrained?' if kind == 'voxnet' else ''}")
     if kind in ("resnet18", "resnet10"):
         enc = ResNetEncoder(kind, **kw)
         path = _find_resnet_weights(kind, pretrained)
@@ -753,3 +756,175 @@ def load_modelnet_folder(root: str, split: str = "train", grid=VOXEL_GRID, max_p
         raise ValueError(f"{root}: no .off files under <class>/{split}/")
     grids = np.stack([voxelize_mesh(f, grid) for f, _ in tqdm(files, desc=f"voxelize {split}", disable=not progress)])
     return grids, np.array([c for _, c in files], dtype=np.int64), classes
+
+
+# --- (b) pretraining data from the sim: what lies under the cup
+UNDER_CUP_CLASSES = ("flat", "edge", "zip_tie", "hole", "dent", "tilt", "off")
+ZIP_TIE_HALF_WIDTH = 0.004   # m, fallback strap half-width when env.py does not define one (sim.md: 5-10 mm straps)
+TILT_MIN_DEG = 3.0           # boxes resting at least this tilted count as "tilt" where nothing else is under the cup
+
+
+def under_cup_label(priv: dict, cup_radius: float | None = None, strap_half_width: float | None = None,
+                    dent_radius: float | None = None) -> str:
+    """What lies under the cup, from the sim's privileged state (env.unwrapped.privileged()): the approach axis from
+    the cup lip centre is intersected with the box's top face, and the cup disc (radius r) there is classified, first
+    match wins: off (axis misses the top) | edge (disc crosses the top's border) | hole (disc meets the hole) |
+    zip_tie (disc meets a strap) | dent (disc inside a dented top's dent) | tilt (box tilted >= TILT_MIN_DEG) | flat."""
+    from scipy.spatial.transform import Rotation
+    box = priv["box"]
+    r = float(priv.get("cup_radius", 0.015) if cup_radius is None else cup_radius)
+    rb = Rotation.from_quat(priv["box_quat"])
+    sx, sy, sz = box.size
+    origin = rb.inv().apply(np.asarray(priv["tool_pos"]) - np.asarray(priv["box_pos"]))   # tool lip, box frame
+    axis = rb.inv().apply(Rotation.from_quat(priv["tool_quat"]).apply([0.0, 0.0, 1.0]))  # approach axis, box frame
+    if axis[2] > -1e-6:                                          # not pointing down onto the top face
+        return "off"
+    t = (sz / 2 - origin[2]) / axis[2]                           # box_pos is the box centre (contract: world pose)
+    u, v = (origin + t * axis)[:2]                               # hit point on the top face, box frame
+    if abs(u) > sx / 2 or abs(v) > sy / 2:
+        return "off"
+    if abs(u) > sx / 2 - r or abs(v) > sy / 2 - r:
+        return "edge"
+    if box.hole is not None:
+        cx, cy, w, h = box.hole
+        du, dv = max(abs(u - cx) - w / 2, 0.0), max(abs(v - cy) - h / 2, 0.0)
+        if du * du + dv * dv < r * r:                            # disc meets the hole rectangle
+            return "hole"
+    hw = ZIP_TIE_HALF_WIDTH if strap_half_width is None else strap_half_width
+    for off, yaw in box.zip_ties:
+        n = (-math.sin(math.radians(yaw)), math.cos(math.radians(yaw)))  # strap normal (strap runs along yaw)
+        if abs(u * n[0] + v * n[1] - off) < r + hw:
+            return "zip_tie"
+    if box.dent > 0:
+        rd = min(sx, sy) / 4 if dent_radius is None else dent_radius
+        if math.hypot(u, v) < rd + r:
+            return "dent"
+    if abs(box.tilt) >= TILT_MIN_DEG:
+        return "tilt"
+    return "flat"
+
+
+def generate_sim_voxels(samples: int, seed: int = 0, boxes: str = "seen", offset_xy: float = 0.07,
+                        offset_z: tuple = (-0.015, 0.02), offset_rot: float = 0.1, progress: bool = True,
+                        env_kwargs: dict | None = None) -> tuple[np.ndarray, np.ndarray, dict]:
+    """Voxel grids from the sim with labels of what lies under the cup: sample i resets box i % n_boxes at a start
+    offset drawn uniformly (xy +-offset_xy m, z in offset_z m, rotation +-offset_rot per MRP-scaled axis as env.py's
+    start_offset takes it) and keeps obs["voxel"] and under_cup_label(privileged()). Returns grids (N, 50, 50, 40)
+    uint8, labels (N,) int64 indexing UNDER_CUP_CLASSES, and a dict of per-sample box names/offsets."""
+    import env as env_mod  # the sim (ENV helper); imported only here
+    from tqdm import tqdm
+    e = env_mod.BoxPickEnv(obs=("voxel",), boxes=boxes, seed=seed, **(env_kwargs or {}))
+    rng = np.random.default_rng(seed)
+    n_boxes = e.unwrapped.n_boxes
+    grids = np.zeros((samples, *VOXEL_GRID), dtype=np.uint8)
+    labels = np.zeros(samples, dtype=np.int64)
+    names, offsets = [], np.zeros((samples, 6), dtype=np.float32)
+    helper = {k: getattr(env_mod, k) for k in ("ZIP_TIE_HALF_WIDTH", "DENT_RADIUS") if hasattr(env_mod, k)}
+    try:
+        for i in tqdm(range(samples), desc="sim voxels", disable=not progress):
+            off = np.concatenate([rng.uniform(-offset_xy, offset_xy, 2), rng.uniform(*offset_z, 1),
+                                  rng.uniform(-offset_rot, offset_rot, 3)])
+            obs, _ = e.reset(seed=seed + i, options={"box_index": i % n_boxes, "start_offset": off.tolist()})
+            priv = e.unwrapped.privileged()
+            grids[i] = obs["voxel"]
+            labels[i] = UNDER_CUP_CLASSES.index(under_cup_label(priv, strap_half_width=helper.get("ZIP_TIE_HALF_WIDTH"),
+                                                                dent_radius=helper.get("DENT_RADIUS")))
+            names.append(priv["box"].name)
+            offsets[i] = off
+    finally:
+        e.close()
+    return grids, labels, {"box": names, "offsets": offsets}
+
+
+# ---------------------------------------------------------------------------------------------- CLI
+@dataclass
+class PretrainConfig:
+    """python encoders.py pretrain-voxnet: pretrain the 64/64/32 VoxNet as a classifier and write its weights."""
+    source: str = field(default="sim", metadata={"help": "sim (voxel grids from env.py, labels: what lies under the "
+                                                         "cup) | modelnet (a ModelNet-layout folder of .off meshes)"})
+    out: str = field(default="weights/voxnet_sim.pt", metadata={"help": "weights file to write (suction-serl-voxnet-v1 .pt)"})
+    root: str = field(default="", metadata={"help": "modelnet: the folder <root>/<class>/train/*.off"})
+    max_per_class: int = field(default=0, metadata={"help": "modelnet: at most this many meshes per class (0 = all)"})
+    samples: int = field(default=3000, metadata={"help": "sim: number of voxel grids to generate"})
+    data: str = field(default="", metadata={"help": "sim: .npz cache of generated grids (read if it exists, else written)"})
+    boxes: str = field(default="seen", metadata={"help": "sim: box set (env.load_boxes argument)"})
+    offset_xy: float = field(default=0.07, metadata={"help": "sim: start xy offsets uniform in +- this (m)"})
+    epochs: int = field(default=15, metadata={"help": "training epochs"})
+    batch: int = field(default=32, metadata={"help": "batch size"})
+    lr: float = field(default=1e-3, metadata={"help": "Adam learning rate"})
+    val_frac: float = field(default=0.2, metadata={"help": "held-out fraction for the accuracy"})
+    seed: int = field(default=0, metadata={"help": "seed (data generation and training)"})
+    threads: int = field(default=0, metadata={"help": "torch threads (0 = torch's default)"})
+
+
+def _parser_from_dataclass(cls, **kw) -> argparse.ArgumentParser:
+    ap = argparse.ArgumentParser(**kw)
+    for f in cls.__dataclass_fields__.values():
+        ap.add_argument("--" + f.name.replace("_", "-"), type=type(f.default), default=f.default,
+                        help=f"{f.metadata.get('help', '')} (default: {f.default!r})")
+    return ap
+
+
+def pretrain_voxnet(cfg: PretrainConfig) -> dict:
+    """Run one pretraining as configured; writes cfg.out and returns the training history."""
+    if cfg.threads:
+        torch.set_num_threads(cfg.threads)
+    t0 = time.time()
+    if cfg.source == "modelnet":
+        if not cfg.root:
+            raise ValueError("pretrain-voxnet: --source modelnet needs --root <ModelNet folder>")
+        grids, labels, classes = load_modelnet_folder(cfg.root, "train", max_per_class=cfg.max_per_class or None)
+        extra = {}
+    elif cfg.source == "sim":
+        classes = list(UNDER_CUP_CLASSES)
+        if cfg.data and os.path.isfile(cfg.data):
+            z = np.load(cfg.data)
+            grids, labels = z["grids"], z["labels"]
+            if list(z["classes"]) != classes:
+                raise ValueError(f"{cfg.data}: classes {list(z['classes'])} differ from {classes}")
+        else:
+            grids, labels, extra = generate_sim_voxels(cfg.samples, cfg.seed, cfg.boxes, cfg.offset_xy)
+            if cfg.data:
+                tmp = cfg.data + f".{os.getpid()}.tmp.npz"
+                np.savez_compressed(tmp, grids=grids, labels=labels, classes=np.array(classes), box=np.array(extra["box"]),
+                                    offsets=extra["offsets"])
+                os.replace(tmp, cfg.data)
+    else:
+        raise ValueError(f"pretrain-voxnet: --source must be sim or modelnet, got {cfg.source!r}")
+    t_data = time.time() - t0
+    counts = {c: int((labels == i).sum()) for i, c in enumerate(classes)}
+    print(f"pretrain-voxnet: {len(grids)} grids in {t_data:.0f} s, classes {counts}", flush=True)
+    enc, hist = train_voxnet_classifier(grids, labels, classes, epochs=cfg.epochs, batch=cfg.batch, lr=cfg.lr,
+                                        val_frac=cfg.val_frac, seed=cfg.seed, rot90=cfg.source == "sim")
+    majority = max(counts.values()) / max(len(labels), 1)
+    meta = {"config": asdict(cfg), "command": "python encoders.py pretrain-voxnet " + " ".join(sys.argv[2:]),
+            "classes": classes, "class_counts": counts, "val_acc": hist["val_acc"][-1], "majority_baseline": majority,
+            "loss": hist["loss"], "val_acc_history": hist["val_acc"], "data_seconds": round(t_data),
+            "train_seconds": round(time.time() - t0 - t_data), "torch": torch.__version__}
+    enc.save_pt(cfg.out, meta)
+    print(f"pretrain-voxnet: wrote {cfg.out} ({os.path.getsize(cfg.out) / 1e6:.1f} MB), val acc "
+          f"{hist['val_acc'][-1]:.3f} (majority class {majority:.3f})", flush=True)
+    return hist
+
+
+def main(argv=None) -> None:
+    argv = sys.argv[1:] if argv is None else argv
+    top = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    top.add_argument("command", choices=["pretrain-voxnet", "info"], help="pretrain-voxnet: see its --help; "
+                     "info: print each encoder's parameter counts")
+    args, rest = top.parse_known_args(argv[:1])
+    if args.command == "info":
+        for kind in ENCODER_KINDS:
+            with warnings.catch_warnings():
+                warnings.simplefilter("ignore")
+                enc = make_encoder(kind, allow_random=True)
+            tr, fr = param_counts(enc)
+            print(f"{kind:18s} obs {enc.obs_key:6s} out {enc.out_dim:4d}  trainable {tr:>10,}  frozen {fr:>11,}")
+        return
+    ap = _parser_from_dataclass(PretrainConfig, prog="encoders.py pretrain-voxnet", description=PretrainConfig.__doc__)
+    cfg = PretrainConfig(**vars(ap.parse_args(argv[1:])))
+    pretrain_voxnet(cfg)
+
+
+if __name__ == "__main__":
+    main()
