@@ -218,8 +218,8 @@ def probe_tcp(host: str, port: int, timeout_s: float, what: str) -> None:
         with socket.create_connection((host, int(port)), timeout=timeout_s):
             pass
     except OSError as e:
-        reason = "timed out" if isinstance(e, socket.timeout) else (e.strerror or str(e))
-        raise HardwareUnavailable(f"{what} not reachable at {host}:{port} ({reason} within {timeout_s:g} s); "
+        reason = f"no answer within {timeout_s:g} s" if isinstance(e, socket.timeout) else (e.strerror or str(e))
+        raise HardwareUnavailable(f"{what} not reachable at {host}:{port} ({reason}); "
                                   f"check the address, the cable and that the device is powered on") from None
 
 
@@ -748,7 +748,7 @@ class RealBackend:
         self._ticks = 0
         self._error: BaseException | None = None
         self._prev_sigint = None
-        self.reconnects, self.overruns = 0, 0
+        self.reconnects, self.overruns, self._failures = 0, 0, 0
         try:
             # 1. reachability first: seconds, one message naming the address (no hang inside a library)
             if rtde_factory is None:
@@ -1068,8 +1068,14 @@ class RealBackend:
                 if self._ticks % int(self.cfg.hz / 10) == 0:
                     self.log(f"[dry-run] wrench F {np.round(wrench[:3], 2).tolist()} N, "
                              f"tau {np.round(wrench[3:], 3).tolist()} N m")
-            elif not self._rtde_c.forceMode(TASK_FRAME, SELECTION, wrench.tolist(), FORCE_MODE_TYPE,
-                                            list(self.cfg.forcemode_limits)):
+            elif self._rtde_c.forceMode(TASK_FRAME, SELECTION, wrench.tolist(), FORCE_MODE_TYPE,
+                                        list(self.cfg.forcemode_limits)):
+                self._failures = 0
+            else:
+                self._failures += 1              # a reconnect that does not help (protective stop) must not loop
+                if self._failures > self.cfg.reconnect_attempts:
+                    raise HardwareUnavailable(f"forceMode keeps failing after {self._failures - 1} reconnects "
+                                              f"(protective stop? check the pendant)")
                 self._recover("forceMode returned False")
         elif self._mode_ack == "force":
             self._call_c("forceModeStop")
