@@ -808,6 +808,10 @@ def test_real_forcemode_failure_truncates_and_reconnects():
         recv.connected = False                                       # an RTDE drop is handled the same way
         b.advance(3)
         assert recv.reconnects == 1 and b.reconnects == 2
+        ctrl.force_mode_results = [False] * 10                       # reconnecting does not help: stop, loudly
+        with pytest.raises(RuntimeError, match="forceMode keeps failing"):
+            b.advance(20)
+        assert "speedStop" in ctrl.names()
     finally:
         b.close()
 
@@ -869,6 +873,7 @@ def test_real_unreachable_hardware_fails_fast_naming_it(monkeypatch, tmp_path):
     with pytest.raises(real_robot.HardwareUnavailable, match=f"robot .*127.0.0.1:{port}"):
         real_robot.RealBackend("127.0.0.1", camera_serials=(), gripper="none", handle_sigint=False)
     assert _real_time.monotonic() - t0 < 3.0
+    assert real_robot._cli(["check", "--robot-ip", "127.0.0.1"]) == 1          # the CLI says it in one line
     with pytest.raises(real_robot.HardwareUnavailable, match=f"127.0.0.1:{port}"):
         real_robot.make_gripper(real_robot.RealConfig(robot_ip="127.0.0.1", gripper_port=str(port)))
     with pytest.raises(real_robot.HardwareUnavailable, match=f"tcp:127.0.0.1:{port}|127.0.0.1:{port}"):
