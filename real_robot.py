@@ -745,7 +745,7 @@ class RealBackend:
         self._stop = threading.Event()
         self._lock = threading.RLock()
         self._tick_cv = threading.Condition()
-        self._ticks = 0
+        self._ticks = self._last_goal = 0
         self._error: BaseException | None = None
         self._prev_sigint = None
         self.reconnects, self.overruns, self._failures = 0, 0, 0
@@ -833,15 +833,17 @@ class RealBackend:
                 self._truncated = False
             self._set_mode("force")
             t_end = time.monotonic() + self.cfg.settle_timeout_s
-            self.advance(int(0.2 * self.cfg.hz))
+            self._wait_ticks(int(0.2 * self.cfg.hz))
             while np.linalg.norm(self._state.lin_vel) >= self.cfg.settle_vel and time.monotonic() < t_end:
-                self.advance(1)
+                self._wait_ticks(1)
             if time.monotonic() >= t_end:
                 self.log(f"[real] reset: still moving at {np.linalg.norm(self._state.lin_vel):.3f} m/s after "
                          f"{self.cfg.settle_timeout_s:g} s; starting anyway")
             with self._lock:                   # the approach to the start pose does not count against the episode
                 self._truncated = False
                 self.ctrl.truncated = False
+            with self._tick_cv:
+                self._last_goal = self._ticks      # the episode's step clock starts now
         except BaseException:
             self.close()
             raise
@@ -859,21 +861,36 @@ class RealBackend:
             self.suction_logic.set_command(cmd)
 
     def advance(self, n_ticks: int) -> bool:
-        """Wait n control ticks of wall clock; True when the episode is truncated (force, forceMode failure, RTDE drop)."""
+        """Wall clock: return n control ticks after the previous advance returned, i.e. fill the step period like the
+        reference's step (the env's own work between steps counts; an overrun is logged and at least one tick
+        passes). True when the episode is truncated (force, forceMode failure, RTDE drop)."""
         self._check()
+        with self._tick_cv:
+            goal = self._last_goal + int(n_ticks)
+            if goal <= self._ticks:
+                self.overruns += 1
+                self.log(f"[real] step overran by {(self._ticks + 1 - goal) * 1e3 / self.cfg.hz:.0f} ms")
+                goal = self._ticks + 1
+            self._last_goal = goal
+        self._wait_until(goal)
+        return bool(self._truncated)
+
+    def _wait_until(self, goal: int) -> None:
+        """Block until the control thread has run tick `goal` (closes the backend on any error or Ctrl-C)."""
         try:
             with self._tick_cv:
-                goal = self._ticks + int(n_ticks)
-                deadline = time.monotonic() + 4.0 * n_ticks / self.cfg.hz + 2.0
+                deadline = time.monotonic() + 4.0 * max(goal - self._ticks, 0) / self.cfg.hz + 2.0
                 while self._ticks < goal and not self._stop.is_set():
                     if time.monotonic() > deadline:
-                        raise TimeoutError(f"control loop stalled: {goal - self._ticks} of {n_ticks} ticks missing")
+                        raise TimeoutError(f"control loop stalled: {goal - self._ticks} ticks missing")
                     self._tick_cv.wait(timeout=0.05)
         except BaseException:
             self.close()
             raise
         self._check()
-        return bool(self._truncated)
+
+    def _wait_ticks(self, n: int) -> None:
+        self._wait_until(self._ticks + int(n))
 
     def state(self) -> RobotState:
         self._check()
@@ -1028,6 +1045,8 @@ class RealBackend:
             if time.monotonic() > deadline:
                 raise TimeoutError(f"control thread did not switch to {mode!r} within {timeout_s:g} s")
             time.sleep(0.002)
+        with self._tick_cv:
+            self._last_goal = self._ticks          # the step clock (advance) starts now
 
     def _control_loop(self) -> None:
         period, next_t = 1.0 / self.cfg.hz, time.monotonic()
@@ -1136,7 +1155,7 @@ class RealBackend:
                 while self._state.pos[2] < cfg.safe_z:
                     if time.monotonic() > deadline:
                         raise TimeoutError(f"reset: TCP did not reach z = {cfg.safe_z} m within {cfg.motion_timeout_s:g} s")
-                    self.advance(1)
+                    self._wait_ticks(1)
             finally:
                 c.speedStop()
         if not cfg.reset_poses:
