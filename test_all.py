@@ -816,6 +816,23 @@ def test_real_forcemode_failure_truncates_and_reconnects():
         b.close()
 
 
+def test_real_advance_fills_the_step_period():
+    b, recv, ctrl, _, logs = _real_backend()
+    try:
+        b._set_mode("force")
+        b.advance(10)
+        t1 = b._ticks
+        _real_time.sleep(0.05)                                       # the env's own work (frames, obs) in between
+        b.advance(10)
+        assert t1 + 10 <= b._ticks <= t1 + 13                        # not t1 + 15: the period is filled, not added
+        _real_time.sleep(0.2)                                        # overrun: logged, one tick, no sleep-off
+        n0 = b._ticks
+        b.advance(10)
+        assert b._ticks - n0 <= 3 and b.overruns == 1 and any("overran" in m for m in logs)
+    finally:
+        b.close()
+
+
 def test_real_exception_mid_episode_stops_cleanly():
     b, recv, ctrl, grip, _ = _real_backend()
     b._set_mode("force")
@@ -874,6 +891,11 @@ def test_real_unreachable_hardware_fails_fast_naming_it(monkeypatch, tmp_path):
         real_robot.RealBackend("127.0.0.1", camera_serials=(), gripper="none", handle_sigint=False)
     assert _real_time.monotonic() - t0 < 3.0
     assert real_robot._cli(["check", "--robot-ip", "127.0.0.1"]) == 1          # the CLI says it in one line
+    import env as _env                                               # the same through the env's backend flag
+    t0 = _real_time.monotonic()
+    with pytest.raises(real_robot.HardwareUnavailable, match=f"127.0.0.1:{port}"):
+        _env.BoxPickEnv(backend="real", obs=("state",), robot_ip="127.0.0.1", gripper="none", handle_sigint=False)
+    assert _real_time.monotonic() - t0 < 3.0
     with pytest.raises(real_robot.HardwareUnavailable, match=f"127.0.0.1:{port}"):
         real_robot.make_gripper(real_robot.RealConfig(robot_ip="127.0.0.1", gripper_port=str(port)))
     with pytest.raises(real_robot.HardwareUnavailable, match=f"tcp:127.0.0.1:{port}|127.0.0.1:{port}"):
