@@ -1247,6 +1247,31 @@ def test_real_icp_calibration_recovers_a_small_misalignment(tmp_path):
         real_robot.load_calibration(str(tmp_path / "nope.npy"))
 
 
+def test_real_env_episode_through_the_backend_flag():
+    import env as _env
+    recv = _FakeRTDEReceive()
+    ctrl = _FakeRTDEControl(recv)
+    grip = _FakeGripper()
+    import real_robot
+    cfg = real_robot.RealConfig(reset_poses=[[0.1, -0.4, 0.05, 3.1, 0.1, 0.0]], box_names=["shelf_box"])
+    e = _env.BoxPickEnv(backend="real", obs=("state", "rgb", "depth", "voxel"), robot_ip="127.0.0.1", config=cfg,
+                        camera_serials=("111", "222"), realsense=_FakeRealSense(), gripper_driver=grip,
+                        rtde_factory=lambda kind, ip: recv if kind == "receive" else ctrl, handle_sigint=False)
+    try:
+        obs, info = e.reset(seed=0)
+        assert info["box"] == "shelf_box" and "moveL" in ctrl.names()
+        assert obs["rgb"].shape == (128, 128, 3) and obs["depth"].shape == (2, 128, 128, 1)
+        assert obs["voxel"].shape == (50, 50, 40) and obs["state"].shape == (27,)
+        assert obs["depth"].max() > 0                                # the fake plane at 10 cm is inside the 20 cm cap
+        n = len([c for c in ctrl.calls if c[0] == "forceMode"])
+        obs, r, term, trunc, info = e.step(np.array([0, 0, 1, 0, 0, 0, 1], np.float32))
+        assert len([c for c in ctrl.calls if c[0] == "forceMode"]) >= n + 5
+        assert "grip" in grip.calls and not term
+    finally:
+        e.close()
+    assert "speedStop" in ctrl.names() and grip.calls[-1] == "close"
+
+
 def test_real_config_json_roundtrip(tmp_path):
     import real_robot
     cfg = real_robot.RealConfig(robot_ip="10.0.0.2", reset_poses=[[0.1, -0.4, 0.05, 3.1, 0.1, 0.0]], box_names=["a"])
