@@ -816,6 +816,9 @@ class RealBackend:
             with self._lock:
                 self.suction_logic.reset()
             self._gripper_q.put("release")
+            t_rel = time.monotonic() + 1.0       # let the box go before moving up (the read-back says no object)
+            while not self.dry_run and self.gripper is not None and self._obj != 3 and time.monotonic() < t_rel:
+                self._wait_ticks(1)
             if self.dry_run:
                 self.log(f"[dry-run] reset: would move up to z >= {self.cfg.safe_z} m, to reset pose {self._box}, "
                          f"then to {np.round(pos, 4).tolist()}")
