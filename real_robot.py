@@ -748,7 +748,7 @@ class RealBackend:
         self._ticks = self._last_goal = 0
         self._error: BaseException | None = None
         self._prev_sigint = None
-        self.reconnects, self.overruns, self._failures = 0, 0, 0
+        self.reconnects, self.step_overruns, self.tick_overruns, self._failures = 0, 0, 0, 0
         try:
             # 1. reachability first: seconds, one message naming the address (no hang inside a library)
             if rtde_factory is None:
@@ -871,7 +871,7 @@ class RealBackend:
         with self._tick_cv:
             goal = self._last_goal + int(n_ticks)
             if goal <= self._ticks:
-                self.overruns += 1
+                self.step_overruns += 1
                 self.log(f"[real] step overran by {(self._ticks + 1 - goal) * 1e3 / self.cfg.hz:.0f} ms")
                 goal = self._ticks + 1
             self._last_goal = goal
@@ -1064,7 +1064,7 @@ class RealBackend:
                 if delay > 0:
                     time.sleep(delay)
                 elif delay < -4 * period:        # overran by > 40 ms: count it and re-anchor the clock
-                    self.overruns += 1
+                    self.tick_overruns += 1
                     next_t = time.monotonic()
         except BaseException as e:
             self._error = e
