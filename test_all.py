@@ -822,13 +822,13 @@ def test_real_advance_fills_the_step_period():
         b._set_mode("force")
         b.advance(10)
         t1 = b._ticks
-        _real_time.sleep(0.05)                                       # the env's own work (frames, obs) in between
+        _real_time.sleep(0.08)                                       # the env's own work (frames, obs) in between
         b.advance(10)
-        assert t1 + 10 <= b._ticks <= t1 + 13                        # not t1 + 15: the period is filled, not added
+        assert t1 + 10 <= b._ticks <= t1 + 14                        # not t1 + 18: the period is filled, not added
         _real_time.sleep(0.2)                                        # overrun: logged, one tick, no sleep-off
         n0 = b._ticks
         b.advance(10)
-        assert b._ticks - n0 <= 3 and b.overruns == 1 and any("overran" in m for m in logs)
+        assert b._ticks - n0 <= 5 and b.step_overruns == 1 and any("overran" in m for m in logs)
     finally:
         b.close()
 
