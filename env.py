@@ -1,0 +1,1074 @@
+"""env.py — the last-inch vacuum box-picking environment (gymnasium) and its pybullet backend.
+
+Owns: the observation/action/reward contract (`BoxPickEnv`, registered as "SuctionSERL/BoxPick-v0"), the box sets
+(`BoxSpec`, `BOX_SETS`, `load_boxes`), the observation code both backends share (`depth_to_uint8`, `deproject`,
+`voxelize`, the 27-D state), the `Backend` interface and `SimBackend` (UR5e from ur5e.urdf under torque-level impedance
+control, an EPick-like suction cup with a ray-cast Dex-Net-3.0-style seal model, compound boxes with zip-ties / holes /
+dents / tilt, two D405-like wrist cameras). `backend="real"` imports real_robot.RealBackend lazily.
+
+Specification: the paper (Sutter et al., Sec. IV-A..C, V), reference/voxel-serl.md §2-§5 (layout, scaling, reward,
+safety box, controller, cameras, voxel bounds) and reference/sim.md (seal recipe, UR5e DH, D405, boxes, EPick read-back).
+
+Frames. World/base: z up (sim: world = robot base frame). Tool/TCP frame: origin at the cup lip centre, +z along the
+approach axis (down towards the box). Start frame = tool frame at reset. Actions, the state's 3-vectors and the voxel
+grid's axes 0/1 are in the start frame; +z = down towards the box.
+
+Deliberate deviations from the reference (documented, each for a reason):
+- state force/torque/action are all in the START frame (contract; the reference mixes base/current-tool frames).
+- `last_action` is zeroed at reset (the reference only zeroes it on success): rewards of an episode then depend only on
+  its seed and actions.
+- force truncation ends the episode with terminated=True (and info["force_truncated"]); the 100-step limit gives
+  truncated=True.
+- success also requires the box to be attached in sim (info["grasped"]); a leaky seal reads weak vacuum (pressure
+  register in (0.1, 1)) but holds nothing.
+- the position safety box is relative to the start pose (xy +-0.12 m, z from the floor to 0.15 m above the start),
+  because sim boxes sit at varying places; orientation limits are the reference's, relative to the start orientation.
+"""
+from __future__ import annotations
+
+import json
+import math
+import os
+from dataclasses import dataclass, field, fields
+
+import gymnasium as gym
+import numpy as np
+from gymnasium import spaces
+from scipy.spatial.transform import Rotation as R
+
+import controller
+from controller import ControllerConfig, ImpedanceController, RobotState, SuctionLogic, SIM_CONTROLLER_CONFIG
+
+__all__ = ["BoxPickEnv", "BoxSpec", "BOX_SETS", "load_boxes", "STATE_LAYOUT", "RobotState", "Backend", "SimBackend",
+           "depth_to_uint8", "deproject", "voxelize", "HZ", "MAX_STEPS", "ACTION_SCALE_POS", "ACTION_SCALE_ROT"]
+
+# ---------------------------------------------------------------------------------------------------------------
+# constants
+HZ = 10                       # policy rate, Hz (paper IV-A)
+CONTROL_HZ = 100              # impedance controller rate, Hz (paper IV-A)
+MAX_STEPS = 100               # steps per episode (10 s; paper V)
+ACTION_SCALE_POS = 0.02       # m per unit action (voxel-serl ACTION_SCALE[0])
+ACTION_SCALE_ROT = 0.1 / 4    # MRP per unit action (ACTION_SCALE[1] / 4 -> ~0.1 rad)
+R_GOAL = 100.0                # reward at the goal (paper IV-B)
+TRUNCATION_PENALTY = 10.0     # extra cost of a force-truncated step (voxel-serl §2)
+SUCCESS_LIFT_M = 0.01         # tool 1 cm above the start pose (reached_goal_state)
+ROT_LIMIT = {"seen": (0.05, 0.05, 0.2), "unseen": (0.1, 0.1, 0.3)}  # MRP, ABS_POSE_LIMIT[3:] Final / Eval
+POS_LIMIT_XY = 0.12           # m, xy safety box half-width around the start pose (sim choice, see docstring)
+POS_LIMIT_UP = 0.15           # m, highest target above the start pose
+START_XY_ERROR = {"seen": 0.01, "unseen": 0.01}   # m, uniform +- (RANDOM_XY_RANGE, Eval at HEAD)
+START_ROT_ERROR = {"seen": 0.04, "unseen": 0.05}  # MRP, triangular(-r, 0, r) per axis, body frame (voxel-serl §2)
+START_HEIGHT = 0.04           # m, nominal start: cup lip this far above the box top centre
+
+IMG = 128                     # camera resolution (paper V)
+DEPTH_CAP_M = 0.20            # depth observation cap (paper V)
+VOXEL_SIZE = 0.002            # m (paper V: 50x50x40 voxels of 2 mm)
+VOXEL_SHAPE = (50, 50, 40)
+FUSED_Z_IN_TOOL = -0.085      # m, the fused camera frame sits 8.5 cm behind the lip along the approach axis
+VOXEL_LO = np.array([-0.05, -0.05, 0.075 + FUSED_Z_IN_TOOL])  # tool frame (fused-frame bounds 0.075..0.155, §5)
+
+# state layout (voxel-serl §2 "Flattened 27-D state": gymnasium Dict keys sorted alphabetically)
+STATE_LAYOUT = {"action": slice(0, 7), "gripper": slice(7, 9), "force": slice(9, 12), "pos": slice(12, 15),
+                "mrp": slice(15, 18), "torque": slice(18, 21), "lin_vel": slice(21, 24), "ang_vel": slice(24, 27)}
+STATE_SCALE = {"force": 1.0, "pos": 100.0, "mrp": 10.0, "torque": 10.0, "lin_vel": 100.0, "ang_vel": 10.0}
+OBS_KEYS = ("state", "rgb", "depth", "voxel")
+
+# suction cup / EPick (sim.md §2, §6)
+CUP_RADIUS = 0.015            # m, lip radius of the 30 mm cup: F = dP*A = 60 kPa * 7.07e-4 m^2 = 42 N
+CUP_AREA = math.pi * CUP_RADIUS ** 2
+VACUUM_MAX_KPA = -60.0        # EPick max-vacuum setpoint (relative kPa)
+VACUUM_MIN_KPA = -10.0        # EPick min-vacuum ("object detected") threshold
+PRESSURE_TAU_S = 0.15         # first-order lag of the pressure read-back (sim.md §6: 0.1-0.3 s)
+GRIP_TIMEOUT_S = 1.0          # EPick grip timeout: no object by then -> gOBJ 3, pump off (sim choice)
+LEAK_KPA = {"no_contact": -0.5, "edge": -1.5, "hole": -2.0, "tilt": -4.0, "zip_tie": -6.0, "leak": -8.0}
+CUP_MU = 0.8                  # cup-on-cardboard friction for the shear part of the hold limit (sim.md §5: 0.5-1.0)
+
+
+def _mrp(rot: R) -> np.ndarray:
+    """Rotation -> MRP (scipy picks the short rotation, |p| <= 1)."""
+    return rot.as_mrp()
+
+
+# ---------------------------------------------------------------------------------------------------------------
+# boxes
+@dataclass
+class BoxSpec:
+    """One box. size (x, y, z) m; color rgb 0..1; rigidity 1 rigid .. 0 very soft; zip_ties [(offset_m, yaw_deg)]:
+    a strap across the top at that signed perpendicular offset from the top's centre and that angle from box x;
+    hole (cx, cy, w, h) m on the top face relative to its centre, or None; dent: depth m of a concave dent in the top;
+    tilt: degrees the box rests tilted (about its y axis, on a fixed wedge)."""
+    name: str
+    size: tuple
+    mass: float = 0.5
+    color: tuple = (0.72, 0.55, 0.35)
+    friction: float = 0.6
+    rigidity: float = 1.0
+    zip_ties: list = field(default_factory=list)
+    hole: tuple | None = None
+    dent: float = 0.0
+    tilt: float = 0.0
+
+    def __post_init__(self):
+        self.size = tuple(float(s) for s in self.size)
+        self.color = tuple(float(c) for c in self.color)
+        self.zip_ties = [(float(o), float(y)) for o, y in self.zip_ties]
+        self.hole = None if self.hole is None else tuple(float(h) for h in self.hole)
+        if len(self.size) != 3 or min(self.size) <= 0:
+            raise ValueError(f"BoxSpec {self.name!r}: size must be 3 positive numbers, got {self.size}")
+        if len(self.color) != 3:
+            raise ValueError(f"BoxSpec {self.name!r}: color must be (r, g, b), got {self.color}")
+        if self.hole is not None and len(self.hole) != 4:
+            raise ValueError(f"BoxSpec {self.name!r}: hole must be (cx, cy, w, h), got {self.hole}")
+        if self.hole is not None and self.dent > 0:
+            raise ValueError(f"BoxSpec {self.name!r}: a box has either a hole or a dent, not both")
+        if not (0.0 <= self.rigidity <= 1.0) or self.mass <= 0:
+            raise ValueError(f"BoxSpec {self.name!r}: need 0 <= rigidity <= 1 and mass > 0")
+
+
+def _seen_set():
+    B = BoxSpec
+    return [
+        B("brown_medium", (0.30, 0.22, 0.16), 0.8, (0.70, 0.52, 0.33), 0.6, 1.0),
+        B("white_small", (0.18, 0.14, 0.10), 0.3, (0.92, 0.92, 0.90), 0.5, 0.9),
+        B("zip_tie_cross", (0.26, 0.20, 0.14), 0.6, (0.62, 0.45, 0.30), 0.6, 1.0, [(0.0, 90.0)]),
+        B("blue_flat", (0.32, 0.26, 0.10), 1.2, (0.25, 0.40, 0.70), 0.7, 1.0),
+        B("dented_soft", (0.27, 0.27, 0.18), 0.5, (0.76, 0.60, 0.40), 0.6, 0.6, dent=0.012),
+        B("zip_tie_offset", (0.30, 0.24, 0.16), 0.9, (0.55, 0.40, 0.28), 0.5, 1.0, [(0.012, 0.0), (0.0, 90.0)]),
+        B("hole_top", (0.28, 0.22, 0.15), 0.5, (0.80, 0.66, 0.46), 0.6, 1.0, hole=(0.0, 0.0, 0.025, 0.02)),
+        B("heavy_grey", (0.24, 0.20, 0.20), 2.0, (0.55, 0.55, 0.55), 0.8, 1.0),
+        B("soft_light", (0.22, 0.18, 0.12), 0.2, (0.85, 0.75, 0.55), 0.4, 0.5),
+        B("red_tall", (0.20, 0.20, 0.26), 1.0, (0.70, 0.20, 0.18), 0.6, 0.9),
+    ]
+
+
+def _unseen_set():
+    B = BoxSpec
+    return [
+        B("green_large", (0.36, 0.28, 0.18), 1.1, (0.25, 0.55, 0.30), 0.6, 1.0),
+        B("black_small", (0.16, 0.16, 0.12), 0.4, (0.12, 0.12, 0.12), 0.5, 0.9),
+        B("tilted_15deg", (0.26, 0.20, 0.14), 0.6, (0.78, 0.62, 0.42), 0.9, 1.0, tilt=15.0),
+        B("zip_tie_and_hole", (0.30, 0.24, 0.16), 0.7, (0.66, 0.50, 0.34), 0.6, 1.0, [(0.03, 0.0)],
+          hole=(-0.01, -0.015, 0.03, 0.025)),
+        B("yellow_angle_error", (0.24, 0.20, 0.14), 0.6, (0.90, 0.78, 0.20), 0.6, 1.0),
+    ]
+
+
+BOX_SETS = {"seen": _seen_set(), "unseen": _unseen_set()}
+# extra start-pose error (rotation vector in the nominal start frame, rad) for the unseen box whose start estimate has
+# a large angle error (paper V): 0.25 rad (14 deg) about tool x, beyond the cup's 12 deg seal angle
+START_ANGLE_ERROR = {"yellow_angle_error": (0.25, 0.0, 0.0)}
+
+
+def load_boxes(arg) -> list:
+    """A set name ("seen" / "unseen"), a list of BoxSpec (or dicts), or a path to a JSON file holding a list of dicts
+    with BoxSpec's keys. Bad input -> one ValueError/FileNotFoundError naming the file and the key."""
+    if isinstance(arg, str) and arg in BOX_SETS:
+        return [BoxSpec(**{f.name: getattr(b, f.name) for f in fields(BoxSpec)}) for b in BOX_SETS[arg]]
+    if isinstance(arg, (list, tuple)):
+        return [b if isinstance(b, BoxSpec) else _box_from_dict(b, "<list>") for b in arg]
+    if isinstance(arg, (str, os.PathLike)):
+        path = os.fspath(arg)
+        if not os.path.isfile(path):
+            raise FileNotFoundError(f"{path}: no such box file (and not a box set name: {sorted(BOX_SETS)})")
+        try:
+            with open(path) as f:
+                data = json.load(f)
+        except (OSError, ValueError) as e:
+            raise ValueError(f"{path}: cannot read box JSON: {e}") from None
+        if not isinstance(data, list) or not data:
+            raise ValueError(f"{path}: expected a non-empty JSON list of box dicts")
+        return [_box_from_dict(d, path, i) for i, d in enumerate(data)]
+    raise ValueError(f"boxes: expected a set name {sorted(BOX_SETS)}, a list of BoxSpec or a JSON path, got {arg!r}")
+
+
+def _box_from_dict(d, where, i=0) -> BoxSpec:
+    known = {f.name for f in fields(BoxSpec)}
+    if not isinstance(d, dict):
+        raise ValueError(f"{where}: box {i} is not a dict")
+    unknown = sorted(set(d) - known)
+    if unknown:
+        raise ValueError(f"{where}: box {i}: unknown key {unknown[0]!r} (known: {sorted(known)})")
+    for k in ("name", "size"):
+        if k not in d:
+            raise ValueError(f"{where}: box {i}: missing key {k!r}")
+    try:
+        return BoxSpec(**d)
+    except (TypeError, ValueError) as e:
+        raise ValueError(f"{where}: box {i}: {e}") from None
+
+
+# ---------------------------------------------------------------------------------------------------------------
+# observation code shared by both backends
+def depth_to_uint8(depth_m: np.ndarray, cap: float = DEPTH_CAP_M) -> np.ndarray:
+    """Metric depth (m, 0 = invalid) -> uint8, near = bright, 0 = beyond the cap or invalid (voxel-serl §5)."""
+    d = np.asarray(depth_m, np.float32)
+    out = (cap - d) * (256.0 / cap)
+    out = np.where((d > 0) & (d <= cap), np.clip(out, 0, 255), 0)
+    return out.astype(np.uint8)
+
+
+def deproject(depth_m: np.ndarray, fx: float, fy: float, cx: float, cy: float) -> np.ndarray:
+    """(H, W) metric z-depth -> (N, 3) float32 points in the camera frame (x right, y down, z forward); 0 = invalid."""
+    h, w = depth_m.shape
+    v, u = np.nonzero(depth_m > 0)
+    z = depth_m[v, u].astype(np.float32)
+    return np.stack([(u - cx) * z / fx, (v - cy) * z / fy, z], axis=1).astype(np.float32)
+
+
+def voxelize(points_tool, lo=VOXEL_LO, size=VOXEL_SIZE, shape=VOXEL_SHAPE) -> np.ndarray:
+    """Points (N, 3) or a list of such, in the TOOL frame (m) -> uint8 occupancy grid `shape` (0/1).
+    Axis 0/1 = tool x/y, axis 2 = along the approach axis; index = floor((p - lo) / size) (voxel-serl §5)."""
+    if isinstance(points_tool, (list, tuple)):
+        pts = np.concatenate([np.asarray(p, np.float32).reshape(-1, 3) for p in points_tool], axis=0)
+    else:
+        pts = np.asarray(points_tool, np.float32).reshape(-1, 3)
+    grid = np.zeros(shape, np.uint8)
+    if len(pts) == 0:
+        return grid
+    idx = np.floor((pts - np.asarray(lo, np.float32)) / np.float32(size)).astype(np.int64)
+    ok = np.all((idx >= 0) & (idx < np.asarray(shape)), axis=1)
+    idx = idx[ok]
+    grid.reshape(-1)[(idx[:, 0] * shape[1] + idx[:, 1]) * shape[2] + idx[:, 2]] = 1
+    return grid
+
+
+def pressure_register(pressure_kpa: float) -> float:
+    """EPick POS register semantics of the reference: abs_kPa/98 if abs_kPa < 99 else 0 (abs = 100 + relative)."""
+    a = 100.0 + float(pressure_kpa)
+    return a / 98.0 if a < 99.0 else 0.0
+
+
+def grip_status(obj_status: int, pressure_kpa: float) -> float:
+    """OBJ 0 -> -1, 1/2 -> +1, 3 -> 0; forced +1 when the pressure register > 0 (voxel-serl §2)."""
+    s = (-1.0, 1.0, 1.0, 0.0)[int(obj_status)]
+    return 1.0 if pressure_register(pressure_kpa) > 0 else s
+
+
+# ---------------------------------------------------------------------------------------------------------------
+# backend interface
+class Backend:
+    """What BoxPickEnv needs from a robot (sim or real). All poses in the robot base frame, SI units."""
+    n_boxes: int
+
+    def box_name(self, i: int) -> str: raise NotImplementedError
+    def nominal_start(self, i: int, rng: np.random.Generator): raise NotImplementedError
+    def reset(self, pos, quat) -> None: raise NotImplementedError
+    def set_target(self, pos, quat) -> None: raise NotImplementedError
+    def suction(self, cmd: float) -> None: raise NotImplementedError
+    def advance(self, n_ticks: int) -> bool: raise NotImplementedError
+    def state(self) -> RobotState: raise NotImplementedError
+    def frames(self, need_rgb: bool, need_depth: bool, need_points: bool) -> dict: raise NotImplementedError
+    def info(self) -> dict: raise NotImplementedError
+    def close(self) -> None: pass
+
+
+# ---------------------------------------------------------------------------------------------------------------
+# pybullet backend
+URDF_PATH = os.path.join(os.path.dirname(os.path.abspath(__file__)), "ur5e.urdf")
+PHYSICS_HZ = 200              # physics + control-law rate: stable with SIM_CONTROLLER_CONFIG, 2 substeps per 100 Hz tick
+SUBSTEPS = PHYSICS_HZ // CONTROL_HZ
+SOLVER_ITERATIONS = 15
+JOINT_EFFORT = np.array([150.0, 150.0, 150.0, 28.0, 28.0, 28.0])  # N m (UR5e joint_limits.yaml)
+JOINT_DAMPING = 0.5           # N m s/rad, viscous joint damping added to the torque command
+CUP_CONTACT_STIFFNESS = 1000.0  # N/m, compliant cup/bellows contact (soft contact of the tool link)
+CUP_CONTACT_DAMPING = 60.0      # N s/m
+# UR force mode limits the speed of compliant axes (FORCEMODE_LIMITS at paper time, voxel-serl §4): emulated by extra
+# damping on the part of the TCP velocity above the limit
+FORCEMODE_SPEED_LIMIT = np.array([0.5, 0.5, 0.1, 1.0, 1.0, 1.0])   # m/s, rad/s (base frame)
+FORCEMODE_LIMIT_DAMPING = np.array([1500.0, 1500.0, 1500.0, 10.0, 10.0, 10.0])  # N s/m, N m s/rad
+GROUP_WORLD, GROUP_ROBOT = 1, 2  # collision filter groups: seal rays see only the world (boxes, wedges, ground)
+# D405-like camera (sim.md §4): 480x480 centre crop of 848x480 scaled to 128 -> f = 113.8 px, 58.7 deg FOV
+CAM_F = 426.564 * IMG / 480.0
+CAM_C = (IMG - 1) / 2.0
+CAM_FOV_DEG = math.degrees(2 * math.atan(IMG / 2 / CAM_F))
+CAM_NEAR, CAM_FAR = 0.07, 0.50    # m: D405 min-Z at 848x480; beyond 0.5 m invalid
+D405_F_NATIVE, D405_BASELINE, D405_SUBPIXEL = 426.564, 0.018, 0.08   # RMS_z = z^2 s / (f B)
+DEPTH_DROPOUT = 0.02          # random invalid pixels (passive stereo on low texture)
+DEPTH_EDGE_DROP = 0.5         # probability to drop a pixel at a depth edge (> 1 cm jump)
+BOX_PLACE_XY_NOISE = 0.01     # m, boxes never go back exactly where they were (paper V)
+BOX_PLACE_YAW_NOISE = math.radians(3.0)
+PARK = np.array([10.0, 10.0])  # boxes not in use wait far away
+TIE_W, TIE_H = 0.0048, 0.0013   # zip-tie strap width/height (sim.md §5)
+TIE_HEAD = (0.007, 0.006, 0.005)
+# seal model (sim.md §2), for a rigid box; softer boxes (rigidity r) loosen: tol * (1 + 2 (1 - r))
+SEAL_RING_N, SEAL_DISC_N = 24, 24
+SEAL_TOL_PLANE = 0.0010       # m, max ring residual from its best-fit plane
+SEAL_ANGLE_DEG = 12.0         # max angle between the surface normal and the cup axis (+8 deg when very soft)
+SEAL_GAP = 0.004              # m, the vacuum pulls the surface in from this far below the lip
+SEAL_TOL_HOLE = 0.005         # m, a disc ray deeper than the ring plane by this -> hole
+SEAL_TOL_OBST = 0.0008        # m, a disc ray above the ring plane by this -> obstruction (zip-tie)
+
+
+def _slots(n: int):
+    """Box slot i: (x, y, yaw) around the robot (radius 0.45-0.57 m, spread over +-52 deg, distinct yaws)."""
+    yaws = np.radians([0, 20, -15, 35, 10, -30, 45, 5, -10, 25, 15, -5, 30, -20, 40, -40])
+    out = []
+    for i in range(n):
+        phi = -0.9 + 1.8 * i / max(n - 1, 1)
+        r = 0.51 + 0.06 * ((i % 3) - 1)
+        out.append((r * math.cos(phi), r * math.sin(phi), phi + yaws[i % len(yaws)]))
+    return out
+
+
+class SimBackend(Backend):
+    """pybullet backend: one BulletClient per env (DIRECT, or GUI for render_mode="human")."""
+
+    def __init__(self, boxes: list, gui: bool = False, controller_cfg: ControllerConfig | None = None,
+                 camera_noise: bool = True):
+        import pybullet as pb
+        from pybullet_utils.bullet_client import BulletClient
+        self.pb = pb
+        self.p = BulletClient(pb.GUI if gui else pb.DIRECT)
+        p = self.p
+        self.boxes = list(boxes)
+        self.n_boxes = len(self.boxes)
+        self.camera_noise = camera_noise
+        p.setGravity(0, 0, -9.81)
+        p.setTimeStep(1.0 / PHYSICS_HZ)
+        p.setPhysicsEngineParameter(deterministicOverlappingPairs=1, numSolverIterations=SOLVER_ITERATIONS)
+        # ground: plane collision, thin box visual (TinyRenderer-friendly)
+        gcol = p.createCollisionShape(pb.GEOM_PLANE)
+        gvis = p.createVisualShape(pb.GEOM_BOX, halfExtents=[3, 3, 0.001], visualFramePosition=[0, 0, -0.001],
+                                   rgbaColor=[0.42, 0.42, 0.40, 1])
+        self.ground = p.createMultiBody(0, gcol, gvis, [0, 0, 0])
+        p.changeDynamics(self.ground, -1, lateralFriction=0.6)
+        self.robot = p.loadURDF(URDF_PATH, useFixedBase=True, flags=pb.URDF_USE_INERTIA_FROM_FILE)
+        names = {p.getJointInfo(self.robot, j)[12].decode(): j for j in range(p.getNumJoints(self.robot))}
+        self.J6 = list(range(6))
+        self.TCP, self.FLANGE = names["tcp"], names["flange"]
+        self.CAMS = (names["cam1"], names["cam2"])
+        for j in range(-1, p.getNumJoints(self.robot)):
+            p.setCollisionFilterGroupMask(self.robot, j, GROUP_ROBOT, GROUP_WORLD)
+        p.setJointMotorControlArray(self.robot, self.J6, pb.VELOCITY_CONTROL, forces=[0.0] * 6)
+        p.changeDynamics(self.robot, self.FLANGE, contactStiffness=CUP_CONTACT_STIFFNESS,
+                         contactDamping=CUP_CONTACT_DAMPING, lateralFriction=1.0)
+        self.lower = np.array([p.getJointInfo(self.robot, j)[8] for j in self.J6])
+        self.upper = np.array([p.getJointInfo(self.robot, j)[9] for j in self.J6])
+        # boxes: one body each (+ a fixed wedge for tilted ones), parked until used
+        self.slots = _slots(self.n_boxes)
+        self.box_ids, self.wedge_ids = [], []
+        for i, spec in enumerate(self.boxes):
+            bid, wid = self._build_box(spec, i)
+            self.box_ids.append(bid)
+            self.wedge_ids.append(wid)
+        self.cur = 0
+        self.ctrl = ImpedanceController(controller_cfg or SIM_CONTROLLER_CONFIG)
+        self.logic = SuctionLogic()
+        self.rng = np.random.default_rng(0)
+        self.t = 0.0
+        self._init_gripper()
+        # camera geometry (tool frame) from the URDF
+        for j, qv in zip(self.J6, [math.pi, -1.9, 1.9, -1.57, -1.57, 0.0]):
+            p.resetJointState(self.robot, j, qv)
+        tp, tq = self._link_pose(self.TCP)
+        rt = R.from_quat(tq)
+        self.cam_in_tool = []
+        for c in self.CAMS:
+            cp, cq = self._link_pose(c)
+            self.cam_in_tool.append((rt.inv().apply(cp - tp), (rt.inv() * R.from_quat(cq)).as_matrix()))
+        self.proj = p.computeProjectionMatrixFOV(CAM_FOV_DEG, 1.0, CAM_NEAR, CAM_FAR)
+        self.state_id = p.saveState()
+        # seal ray pattern in the tool xy plane: ring just inside the lip, sunflower disc inside it
+        th = np.arange(SEAL_RING_N) * 2 * np.pi / SEAL_RING_N
+        self.ring_xy = (CUP_RADIUS - 0.001) * np.stack([np.cos(th), np.sin(th)], 1)
+        k = np.arange(SEAL_DISC_N) + 0.5
+        rr = 0.85 * (CUP_RADIUS - 0.001) * np.sqrt(k / SEAL_DISC_N)
+        ga = k * np.pi * (3 - np.sqrt(5))
+        self.disc_xy = np.stack([rr * np.cos(ga), rr * np.sin(ga)], 1)
+
+    # ---- scene -------------------------------------------------------------------------------------------------
+    def _build_box(self, spec: BoxSpec, i: int):
+        """Compound box (<= 16 children: pybullet silently drops more), the same parts as visual shapes."""
+        p, pb = self.p, self.pb
+        sx, sy, sz = spec.size
+        col = list(spec.color) + [1.0]
+        parts = []  # (half extents, centre, quat, rgba)
+        top = sz / 2
+        if spec.hole is not None or spec.dent > 0:
+            layer = min(0.04, 0.4 * sz) if spec.hole is not None else min(max(spec.dent + 0.01, 0.02), 0.6 * sz)
+            zb = top - layer
+            parts.append(((sx / 2, sy / 2, (zb + sz / 2) / 2), (0, 0, (zb - sz / 2) / 2), col))
+            def slab(x0, x1, y0, y1, z1, c=col):
+                if x1 - x0 > 1e-4 and y1 - y0 > 1e-4 and z1 - zb > 1e-4:
+                    parts.append((((x1 - x0) / 2, (y1 - y0) / 2, (z1 - zb) / 2),
+                                  ((x0 + x1) / 2, (y0 + y1) / 2, (zb + z1) / 2), c))
+            if spec.hole is not None:
+                cx, cy, w, h = spec.hole
+                hx0, hx1 = max(cx - w / 2, -sx / 2), min(cx + w / 2, sx / 2)
+                hy0, hy1 = max(cy - h / 2, -sy / 2), min(cy + h / 2, sy / 2)
+                slab(-sx / 2, hx0, -sy / 2, sy / 2, top)
+                slab(hx1, sx / 2, -sy / 2, sy / 2, top)
+                slab(hx0, hx1, -sy / 2, hy0, top)
+                slab(hx0, hx1, hy1, sy / 2, top)
+            else:  # 3x3 tiles: centre lowered by dent, edge-middles by dent/2, corners at full height
+                xs, ys = np.linspace(-sx / 2, sx / 2, 4), np.linspace(-sy / 2, sy / 2, 4)
+                for a in range(3):
+                    for b in range(3):
+                        drop = spec.dent * {0: 0.0, 1: 0.5, 2: 1.0}[(a == 1) + (b == 1)]
+                        shade = [c * (1 - 0.6 * drop / max(spec.dent, 1e-9) * 0.15) for c in col[:3]] + [1]
+                        slab(xs[a], xs[a + 1], ys[b], ys[b + 1], top - drop, shade)
+        else:
+            parts.append(((sx / 2, sy / 2, sz / 2), (0, 0, 0), col))
+        tie_col = [0.95, 0.95, 0.95, 1.0] if sum(spec.color) < 2.2 else [0.1, 0.1, 0.1, 1.0]
+        for off, yaw_deg in spec.zip_ties:
+            y = math.radians(yaw_deg)
+            u, n = np.array([math.cos(y), math.sin(y)]), np.array([-math.sin(y), math.cos(y)])
+            s0, s1 = _chord(off * n, u, sx / 2, sy / 2)
+            if s1 - s0 < 1e-3:
+                continue
+            c = off * n + u * (s0 + s1) / 2
+            q = tuple(R.from_euler("z", y).as_quat())
+            parts.append((((s1 - s0) / 2, TIE_W / 2, TIE_H / 2), (c[0], c[1], top + TIE_H / 2), tie_col, q))
+            hc = off * n + u * (s0 + 0.7 * (s1 - s0))
+            parts.append(((TIE_HEAD[0] / 2, TIE_HEAD[1] / 2, TIE_HEAD[2] / 2), (hc[0], hc[1], top + TIE_HEAD[2] / 2),
+                          tie_col, q))
+        if len(parts) > 16:
+            raise ValueError(f"BoxSpec {spec.name!r}: {len(parts)} parts > 16 (pybullet drops compound children)")
+        he = [pt[0] for pt in parts]
+        pos = [pt[1] for pt in parts]
+        rgba = [pt[2] for pt in parts]
+        orn = [pt[3] if len(pt) > 3 else (0, 0, 0, 1) for pt in parts]
+        cs = p.createCollisionShapeArray([pb.GEOM_BOX] * len(parts), halfExtents=he, collisionFramePositions=pos,
+                                         collisionFrameOrientations=orn)
+        vs = p.createVisualShapeArray([pb.GEOM_BOX] * len(parts), halfExtents=he, visualFramePositions=pos,
+                                      visualFrameOrientations=orn, rgbaColors=rgba)
+        bid = p.createMultiBody(spec.mass, cs, vs, [PARK[0] + i, PARK[1], sz / 2])
+        p.changeDynamics(bid, -1, lateralFriction=spec.friction, spinningFriction=0.001)
+        p.setCollisionFilterGroupMask(bid, -1, GROUP_WORLD, GROUP_WORLD | GROUP_ROBOT)
+        wid = None
+        if spec.tilt:
+            wc = p.createCollisionShape(pb.GEOM_BOX, halfExtents=[0.3, 0.3, 0.1])
+            wv = p.createVisualShape(pb.GEOM_BOX, halfExtents=[0.3, 0.3, 0.1], rgbaColor=[0.35, 0.3, 0.25, 1])
+            wid = p.createMultiBody(0, wc, wv, [PARK[0] + i, PARK[1] + 3, -0.5])
+            p.changeDynamics(wid, -1, lateralFriction=1.0)
+            p.setCollisionFilterGroupMask(wid, -1, GROUP_WORLD, GROUP_WORLD | GROUP_ROBOT)
+        return bid, wid
+
+    def _link_pose(self, link):
+        ls = self.p.getLinkState(self.robot, link, computeForwardKinematics=1)
+        return np.array(ls[4]), np.array(ls[5])
+
+    def box_name(self, i: int) -> str:
+        return self.boxes[i].name
+
+    def nominal_start(self, i: int, rng: np.random.Generator):
+        """Restore the initial scene, place box i at its slot with placement noise, return the pose 4 cm above the
+        centre of its top face, tool z down, tool x along the box x axis (the 'estimate', before the start error)."""
+        p = self.p
+        self._detach()
+        p.restoreState(self.state_id)
+        self.rng = rng
+        self.cur = i
+        for k, bid in enumerate(self.box_ids):  # only box i collides; parked ones drift far away, costing nothing
+            m = GROUP_WORLD if k == i else 0
+            p.setCollisionFilterGroupMask(bid, -1, m, (GROUP_WORLD | GROUP_ROBOT) if k == i else 0)
+        spec = self.boxes[i]
+        sx, sy, yaw = self.slots[i]
+        x = sx + rng.uniform(-BOX_PLACE_XY_NOISE, BOX_PLACE_XY_NOISE)
+        y = sy + rng.uniform(-BOX_PLACE_XY_NOISE, BOX_PLACE_XY_NOISE)
+        yaw = yaw + rng.uniform(-BOX_PLACE_YAW_NOISE, BOX_PLACE_YAW_NOISE)
+        rz = R.from_euler("z", yaw)
+        h = spec.size[2] / 2
+        if spec.tilt:
+            rb = rz * R.from_euler("y", math.radians(spec.tilt))
+            # wedge: a fixed slab whose top face passes through the slot, tilted like the box, low edge clear of the floor
+            rest = np.array([x, y, 0.01 + spec.size[0] / 2 * math.sin(math.radians(spec.tilt))])
+            wq = rb.as_quat()
+            p.resetBasePositionAndOrientation(self.wedge_ids[i], rest - rb.apply([0, 0, 0.1]), wq)
+            bpos = rest + rb.apply([0, 0, h + 0.0005])
+        else:
+            rb = rz
+            bpos = np.array([x, y, h + 0.0005])
+        p.resetBasePositionAndOrientation(self.box_ids[i], bpos, rb.as_quat())
+        p.resetBaseVelocity(self.box_ids[i], [0, 0, 0], [0, 0, 0])
+        top = bpos + rb.apply([0, 0, h])
+        start_pos = top + np.array([0, 0, START_HEIGHT])
+        start_quat = (rz * R.from_euler("x", math.pi)).as_quat()
+        return start_pos, start_quat
+
+    def _ik(self, pos, quat):
+        p = self.p
+        phi = math.atan2(pos[1], pos[0])
+        rest = [phi + math.pi, -1.9, 1.9, -1.57 - 0.0, -1.57, 0.0]
+        for j in self.J6:
+            p.resetJointState(self.robot, j, rest[j])
+        ranges = list(self.upper - self.lower)
+        for _ in range(6):
+            sol = p.calculateInverseKinematics(self.robot, self.TCP, list(pos), list(quat), lowerLimits=list(self.lower),
+                                               upperLimits=list(self.upper), jointRanges=ranges, restPoses=rest,
+                                               maxNumIterations=200, residualThreshold=1e-7)
+            for j in self.J6:
+                p.resetJointState(self.robot, j, sol[j], 0.0)
+        return np.array(sol[:6])
+
+    def reset(self, pos, quat) -> None:
+        """Release suction, teleport the arm by IK to the (perturbed) start pose, settle under control, zero F/T."""
+        self._detach()
+        self._init_gripper()
+        self.logic.reset()
+        self._ik(pos, quat)
+        self.ctrl.reset(self.state())
+        self.ctrl.set_target(pos, quat)
+        for _ in range(int(0.15 * PHYSICS_HZ)):
+            self._substep()
+        self.ctrl.force_lp[:] = 0.0
+        self.ctrl.torque_lp[:] = 0.0
+        self.ctrl.truncated = False
+        self.t = 0.0
+
+    def set_target(self, pos, quat) -> None:
+        self.ctrl.set_target(pos, quat)
+
+    def suction(self, cmd: float) -> None:
+        self.logic.set_command(cmd)
+
+    # ---- physics -----------------------------------------------------------------------------------------------
+    def _ext_wrench(self, tcp_pos):
+        """External force/torque ON the tool (base frame; torque about the TCP): contacts on the tool links plus the
+        suction constraint's reaction."""
+        p = self.p
+        f = np.zeros(3)
+        tq = np.zeros(3)
+        for c in p.getContactPoints(bodyA=self.robot):
+            if c[3] < 5:
+                continue
+            fc = c[9] * np.asarray(c[7])
+            f += fc
+            tq += np.cross(np.asarray(c[5]) - tcp_pos, fc)
+        if self.cid is not None:
+            cf = np.asarray(p.getConstraintState(self.cid)[:3])
+            f += cf  # reaction of the box on the tool (sign calibrated: holding a box still reads -m g z)
+            bpos = np.asarray(p.getBasePositionAndOrientation(self.box_ids[self.cur])[0])
+            tq += np.cross(bpos - tcp_pos, cf) * 0.0
+        return f, tq
+
+    def _substep(self):
+        p = self.p
+        js = p.getJointStates(self.robot, self.J6)
+        q = [s[0] for s in js]
+        dq = [s[1] for s in js]
+        ls = p.getLinkState(self.robot, self.TCP, computeLinkVelocity=1, computeForwardKinematics=1)
+        pos = np.array(ls[4])
+        f, tq = self._ext_wrench(pos)
+        self._f_acc += f
+        self._t_acc += tq
+        self._n_acc += 1
+        st = RobotState(pos, np.array(ls[5]), np.array(ls[6]), np.array(ls[7]), f, tq)
+        w = self.ctrl.wrench(st)
+        vel = np.concatenate([st.lin_vel, st.ang_vel])
+        w = w - FORCEMODE_LIMIT_DAMPING * (vel - np.clip(vel, -FORCEMODE_SPEED_LIMIT, FORCEMODE_SPEED_LIMIT))
+        jl, ja = p.calculateJacobian(self.robot, self.TCP, [0, 0, 0], q, dq, [0.0] * 6)
+        jac = np.vstack([np.asarray(jl), np.asarray(ja)])
+        g = np.asarray(p.calculateInverseDynamics(self.robot, q, dq, [0.0] * 6))
+        tau = np.clip(jac.T @ w + g - JOINT_DAMPING * np.asarray(dq), -JOINT_EFFORT, JOINT_EFFORT)
+        p.setJointMotorControlArray(self.robot, self.J6, self.pb.TORQUE_CONTROL, forces=list(tau))
+        p.stepSimulation()
+
+    def advance(self, n_ticks: int) -> bool:
+        for _ in range(n_ticks):
+            status = grip_status(self.gobj, self.pressure)
+            cmd = self.logic.tick(None, status, self.t)
+            if cmd == "grip":
+                self._grip()
+            elif cmd == "release":
+                self._release()
+            self._f_acc, self._t_acc, self._n_acc = np.zeros(3), np.zeros(3), 0
+            for _ in range(SUBSTEPS):
+                self._substep()
+            self.t += 1.0 / CONTROL_HZ
+            self._gripper_tick()
+        return bool(self.ctrl.truncated)
+
+    def state(self) -> RobotState:
+        ls = self.p.getLinkState(self.robot, self.TCP, computeLinkVelocity=1, computeForwardKinematics=1)
+        return RobotState(np.array(ls[4]), np.array(ls[5]), np.array(ls[6]), np.array(ls[7]),
+                          self.ctrl.force_lp.copy(), self.ctrl.torque_lp.copy(), float(self.pressure), int(self.gobj))
+
+    # ---- suction -----------------------------------------------------------------------------------------------
+    def _init_gripper(self):
+        self.cid = None
+        self.pump = False
+        self.pressure = 0.0
+        self.p_target = 0.0
+        self.gobj = 3
+        self.grip_t0 = 0.0
+        self.seal_quality = 0.0
+        self.seal_fail = ""
+        self._f_acc, self._t_acc, self._n_acc = np.zeros(3), np.zeros(3), 0
+
+    def _detach(self):
+        if getattr(self, "cid", None) is not None:
+            self.p.removeConstraint(self.cid)
+            self.p.setCollisionFilterPair(self.robot, self.box_ids[self.cur], self.FLANGE, -1, 1)
+            self.cid = None
+
+    def _grip(self):
+        self.pump = True
+        self.grip_t0 = self.t
+        self.gobj = 0
+        self.seal_fail = ""
+        self._try_seal()
+
+    def _release(self):
+        self._detach()
+        self.pump = False
+        self.p_target = 0.0
+        self.gobj = 3
+
+    def _try_seal(self):
+        ok, q, fail = self.seal_check()
+        if ok:
+            p = self.p
+            tp, tq = self._link_pose(self.TCP)
+            bp, bq = p.getBasePositionAndOrientation(self.box_ids[self.cur])
+            inv_p, inv_q = p.invertTransform(bp, bq)
+            cp, cq = p.multiplyTransforms(inv_p, inv_q, tp, tq)  # TCP pose in the box frame
+            self.cid = p.createConstraint(self.robot, self.TCP, self.box_ids[self.cur], -1, self.pb.JOINT_FIXED,
+                                          [0, 0, 0], [0, 0, 0], cp, [0, 0, 0, 1], cq)
+            p.changeConstraint(self.cid, maxForce=1000.0)
+            p.setCollisionFilterPair(self.robot, self.box_ids[self.cur], self.FLANGE, -1, 0)
+            self.seal_quality = q
+            self.seal_fail = ""
+            self.p_target = VACUUM_MAX_KPA * q
+        else:
+            self.seal_fail = fail
+            self.p_target = LEAK_KPA[fail]
+
+    def _gripper_tick(self):
+        dt = 1.0 / CONTROL_HZ
+        if self.pump and self.cid is None and self.gobj != 3:
+            self._try_seal()
+        if not self.pump:
+            self.p_target = 0.0
+        self.pressure += (self.p_target - self.pressure) * (1.0 - math.exp(-dt / PRESSURE_TAU_S))
+        if self.cid is not None:
+            # hold limit: vacuum force dP*A (the lagged pressure already carries the seal quality)
+            hold = -self.pressure * 1e3 * CUP_AREA
+            if self._hold_load() > hold and self.t - self.grip_t0 > 0.05:
+                self._detach()
+                self.p_target = 0.0
+                self.seal_fail = "leak"
+        if self.pump:
+            if self.cid is not None or self.pressure < VACUUM_MIN_KPA:
+                if self.pressure <= VACUUM_MAX_KPA + 5.0:
+                    self.gobj = 2
+                elif self.pressure <= VACUUM_MIN_KPA:
+                    self.gobj = 1
+                else:
+                    self.gobj = 0
+            elif self.gobj in (1, 2):  # object lost in transit
+                self.gobj = 3
+                self.pump = False
+            elif self.t - self.grip_t0 > GRIP_TIMEOUT_S:
+                self.gobj = 3
+                self.pump = False
+
+    def _hold_load(self) -> float:
+        """Equivalent pull load on the cup: pull along the axis + shear / mu + peel moment / r (N)."""
+        p = self.p
+        cs = np.asarray(p.getConstraintState(self.cid))
+        f = cs[:3]
+        tp, tq = self._link_pose(self.TCP)
+        rt = R.from_quat(tq)
+        fl = rt.inv().apply(f)           # force on the tool from the box, tool frame (+z = away from the cup, down)
+        pull = max(fl[2], 0.0)
+        shear = math.hypot(fl[0], fl[1])
+        bp = np.asarray(p.getBasePositionAndOrientation(self.box_ids[self.cur])[0])
+        arm = rt.inv().apply(bp - tp)
+        moment = math.hypot(*(np.cross(arm, fl)[:2]))
+        return pull + shear / CUP_MU + moment / CUP_RADIUS * 0.5
+
+    @staticmethod
+    def _in_hole(spec, lp) -> bool:
+        return spec.hole is not None and abs(lp[0] - spec.hole[0]) < spec.hole[2] / 2 \
+            and abs(lp[1] - spec.hole[1]) < spec.hole[3] / 2
+
+    def seal_check(self):
+        """Ray-cast seal test at the current TCP pose (Dex-Net 3.0 criteria, sim.md §2).
+        Returns (ok, quality in (0, 1], fail in {"", edge, hole, zip_tie, tilt, leak, no_contact})."""
+        p = self.p
+        spec = self.boxes[self.cur]
+        box = self.box_ids[self.cur]
+        tp, tq = self._link_pose(self.TCP)
+        rm = R.from_quat(tq).as_matrix()
+        ax = rm[:, 2]
+        xy = np.concatenate([self.ring_xy, self.disc_xy])
+        pts = tp + xy[:, :1] * rm[:, 0] + xy[:, 1:] * rm[:, 1]
+        fr, to = pts - 0.03 * ax, pts + 0.03 * ax
+        hits = p.rayTestBatch(fr.tolist(), to.tolist(), numThreads=1, collisionFilterMask=GROUP_WORLD)
+        soft = 1.0 - spec.rigidity
+        gap = SEAL_GAP * (1 + soft)
+        bp, bq = p.getBasePositionAndOrientation(box)
+        rb = R.from_quat(bq)
+        n = len(xy)
+        depth = np.full(n, np.inf)
+        cat = []
+        hp = np.zeros((n, 3))
+        sx, sy, sz = spec.size
+        lf, lt = rb.inv().apply(fr - bp), rb.inv().apply(to - bp)
+        for k, h in enumerate(hits):
+            if h[0] != box:
+                # where the ray crosses the top plane decides: inside the hole -> "hole", else off the box
+                s_top = (sz / 2 - lf[k, 2]) / (lt[k, 2] - lf[k, 2]) if abs(lt[k, 2] - lf[k, 2]) > 1e-9 else 0.0
+                xt = lf[k] + s_top * (lt[k] - lf[k])
+                cat.append("hole" if self._in_hole(spec, xt) else "off")
+                continue
+            hp[k] = h[3]
+            depth[k] = -0.03 + 0.06 * h[2]
+            lp = rb.inv().apply(np.asarray(h[3]) - bp)
+            if abs(lp[0]) > sx / 2 + 1e-4 or abs(lp[1]) > sy / 2 + 1e-4 or lp[2] < sz / 2 - 0.05:
+                cat.append("off")
+            elif self._in_hole(spec, lp):
+                cat.append("hole")
+            elif lp[2] > sz / 2 + 0.0004 and any(
+                    abs(-math.sin(math.radians(yw)) * lp[0] + math.cos(math.radians(yw)) * lp[1] - off) < 0.005
+                    for off, yw in spec.zip_ties):
+                cat.append("tie")
+            else:
+                cat.append("top")
+        ring = slice(0, SEAL_RING_N)
+        rcat = cat[ring]
+        rd = depth[ring]
+        if not np.any(rd <= gap) and "hole" not in rcat:
+            return False, 0.0, "no_contact"
+        if "off" in rcat:
+            return False, 0.0, "edge"
+        if "hole" in cat:
+            return False, 0.0, "hole"
+        if "tie" in cat:
+            return False, 0.0, "zip_tie"
+        rp = hp[ring]
+        cen = rp.mean(0)
+        _, _, vt = np.linalg.svd(rp - cen)
+        nrm = vt[2]
+        angle = math.degrees(math.acos(min(abs(float(nrm @ ax)), 1.0)))
+        lim = SEAL_ANGLE_DEG + 8.0 * soft
+        if angle > lim:
+            return False, 0.0, "tilt"
+        resid = float(np.max(np.abs((rp - cen) @ nrm)))
+        tol = SEAL_TOL_PLANE * (1 + 2 * soft)
+        if resid > tol:
+            return False, 0.0, "leak"
+        # disc: holes (deeper than the ring plane) and obstructions (above it), measured along the cup axis
+        dd = depth[SEAL_RING_N:]
+        dp = hp[SEAL_RING_N:]
+        if np.any(~np.isfinite(dd)):
+            return False, 0.0, "hole"
+        along = ((dp - cen) @ nrm) / (nrm @ ax)  # signed distance from the ring plane along the axis
+        if np.any(along > SEAL_TOL_HOLE):
+            return False, 0.0, "hole"
+        if np.any(along < -SEAL_TOL_OBST * (1 + 2 * soft)):
+            return False, 0.0, "zip_tie"
+        if float(np.mean(rd)) > gap:
+            return False, 0.0, "no_contact"
+        q = (1 - 0.3 * (angle / lim) ** 2) * (1 - 0.3 * (resid / tol) ** 2) * (0.8 + 0.2 * spec.rigidity)
+        return True, float(q), ""
+
+    def info(self) -> dict:
+        return {"seal": self.cid is not None, "seal_fail": self.seal_fail, "grasped": self.cid is not None}
+
+    # ---- cameras -----------------------------------------------------------------------------------------------
+    def _render(self, cam):
+        p = self.p
+        cp, cq = self._link_pose(cam)
+        rm = R.from_quat(cq).as_matrix()
+        view = p.computeViewMatrix(cp.tolist(), (cp + rm[:, 2]).tolist(), (-rm[:, 1]).tolist())
+        _, _, rgba, dbuf, _ = p.getCameraImage(IMG, IMG, view, self.proj, shadow=0,
+                                               renderer=self.pb.ER_TINY_RENDERER,
+                                               flags=self.pb.ER_NO_SEGMENTATION_MASK)
+        rgba = np.asarray(rgba, np.uint8).reshape(IMG, IMG, 4)
+        d = np.asarray(dbuf, np.float32).reshape(IMG, IMG)
+        z = CAM_FAR * CAM_NEAR / (CAM_FAR - (CAM_FAR - CAM_NEAR) * d)
+        z[d >= 1.0 - 1e-6] = 0.0
+        return rgba[..., :3], z
+
+    def _noisy(self, z):
+        """Passive-stereo depth: RMS_z = z^2 s/(f B) noise, random dropout, dropped depth edges, 0.1 mm steps."""
+        rng = self.rng
+        valid = z > 0
+        z = z + rng.standard_normal(z.shape).astype(np.float32) * (z * z * D405_SUBPIXEL / (D405_F_NATIVE * D405_BASELINE))
+        drop = rng.random(z.shape) < DEPTH_DROPOUT
+        gx = np.zeros_like(z, bool)
+        gx[:, 1:] |= np.abs(np.diff(z, axis=1)) > 0.01
+        gx[1:, :] |= np.abs(np.diff(z, axis=0)) > 0.01
+        drop |= gx & (rng.random(z.shape) < DEPTH_EDGE_DROP)
+        z = np.round(z * 1e4) / 1e4
+        return np.where(valid & ~drop & (z <= CAM_FAR), z, 0.0).astype(np.float32)
+
+    def frames(self, need_rgb: bool, need_depth: bool, need_points: bool) -> dict:
+        out = {}
+        cams = [0, 1] if (need_depth or need_points) else ([0] if need_rgb else [])
+        zs = []
+        for k in cams:
+            rgb, z = self._render(self.CAMS[k])
+            if k == 0 and need_rgb:
+                out["rgb"] = rgb
+            zs.append(self._noisy(z) if self.camera_noise else z)
+        if need_depth:
+            out["depth_m"] = np.stack(zs).astype(np.float32)
+        if need_points:
+            pts = []
+            for k, z in zip(cams, zs):
+                pc = deproject(z, CAM_F, CAM_F, CAM_C, CAM_C)
+                t, rmat = self.cam_in_tool[k]
+                pts.append((pc @ rmat.T + t).astype(np.float32))
+            out["points"] = pts
+        return out
+
+    def render_third_person(self, width=320, height=240) -> np.ndarray:
+        p = self.p
+        tp, _ = self._link_pose(self.TCP)
+        bp = np.asarray(p.getBasePositionAndOrientation(self.box_ids[self.cur])[0])
+        tgt = (tp + bp) / 2
+        d = np.array([bp[0], bp[1], 0.0])
+        d = d / (np.linalg.norm(d) + 1e-9)
+        eye = tgt + 0.7 * d + np.array([0.3 * -d[1], 0.3 * d[0], 0.35])
+        view = p.computeViewMatrix(eye.tolist(), tgt.tolist(), [0, 0, 1])
+        proj = p.computeProjectionMatrixFOV(50, width / height, 0.05, 5.0)
+        _, _, rgba, _, _ = p.getCameraImage(width, height, view, proj, shadow=0, renderer=self.pb.ER_TINY_RENDERER,
+                                            flags=self.pb.ER_NO_SEGMENTATION_MASK)
+        return np.asarray(rgba, np.uint8).reshape(height, width, 4)[..., :3].copy()
+
+    def privileged(self) -> dict:
+        p = self.p
+        bp, bq = p.getBasePositionAndOrientation(self.box_ids[self.cur])
+        tp, tq = self._link_pose(self.TCP)
+        return {"box": self.boxes[self.cur], "box_pos": np.array(bp), "box_quat": np.array(bq),
+                "tool_pos": tp, "tool_quat": tq, "cup_radius": CUP_RADIUS}
+
+    def close(self) -> None:
+        try:
+            self.p.disconnect()
+        except Exception:
+            pass
+
+
+def _chord(p0, u, hx, hy):
+    """Parameter range [s0, s1] of the line p0 + s*u inside the rectangle |x| <= hx, |y| <= hy."""
+    s0, s1 = -1e9, 1e9
+    for k, h in ((0, hx), (1, hy)):
+        if abs(u[k]) < 1e-12:
+            if abs(p0[k]) > h:
+                return 0.0, 0.0
+            continue
+        a, b = (-h - p0[k]) / u[k], (h - p0[k]) / u[k]
+        s0, s1 = max(s0, min(a, b)), min(s1, max(a, b))
+    return s0, s1
+
+
+# ---------------------------------------------------------------------------------------------------------------
+# the environment
+class BoxPickEnv(gym.Env):
+    """Last-inch vacuum box picking (paper Sec. IV-B). See the module docstring and README for the layout."""
+    metadata = {"render_modes": ["human", "rgb_array"], "render_fps": HZ}
+
+    def __init__(self, backend="pybullet", obs=("state", "voxel"), boxes="seen", render_mode=None, seed=None,
+                 rot_limit=None, start_xy_error=None, start_rot_error=None, camera_noise=True, **kw):
+        super().__init__()
+        obs = (obs,) if isinstance(obs, str) else tuple(obs)
+        bad = [k for k in obs if k not in OBS_KEYS]
+        if bad or not obs:
+            raise ValueError(f"BoxPickEnv: unknown observation key(s) {bad}; choose from {OBS_KEYS}")
+        if render_mode not in (None, "human", "rgb_array"):
+            raise ValueError(f"BoxPickEnv: render_mode must be None, 'human' or 'rgb_array', got {render_mode!r}")
+        self.obs_keys = obs
+        self.render_mode = render_mode
+        self.set_name = boxes if isinstance(boxes, str) and boxes in BOX_SETS else "custom"
+        mode = "unseen" if self.set_name == "unseen" else "seen"
+        self.rot_limit = np.asarray(rot_limit if rot_limit is not None else ROT_LIMIT[mode], float)
+        self.start_xy_error = START_XY_ERROR[mode] if start_xy_error is None else float(start_xy_error)
+        self.start_rot_error = START_ROT_ERROR[mode] if start_rot_error is None else float(start_rot_error)
+        if backend in ("pybullet", "sim"):
+            self.boxes = load_boxes(boxes)
+            self.backend = SimBackend(self.boxes, gui=(render_mode == "human"), camera_noise=camera_noise, **kw)
+        elif backend == "real":
+            try:
+                from real_robot import RealBackend
+            except ImportError as e:
+                raise RuntimeError(f"BoxPickEnv(backend='real'): cannot import real_robot.RealBackend ({e}); "
+                                   "install requirements-real.txt on the robot PC") from e
+            self.boxes = None
+            self.backend = RealBackend(**kw)
+        elif isinstance(backend, Backend):
+            self.boxes = None
+            self.backend = backend
+        else:
+            raise ValueError(f"BoxPickEnv: backend must be 'pybullet' or 'real', got {backend!r}")
+        self.n_boxes = self.backend.n_boxes
+        sp = {}
+        if "state" in obs:
+            sp["state"] = spaces.Box(-np.inf, np.inf, (27,), np.float32)
+        if "rgb" in obs:
+            sp["rgb"] = spaces.Box(0, 255, (IMG, IMG, 3), np.uint8)
+        if "depth" in obs:
+            sp["depth"] = spaces.Box(0, 255, (2, IMG, IMG, 1), np.uint8)
+        if "voxel" in obs:
+            sp["voxel"] = spaces.Box(0, 1, VOXEL_SHAPE, np.uint8)
+        self.observation_space = spaces.Dict(sp)
+        self.action_space = spaces.Box(-1.0, 1.0, (7,), np.float32)
+        self._episode = 0
+        self._seed0 = seed
+        self.np_random, _ = gym.utils.seeding.np_random(seed)
+        self.start_pos = np.zeros(3)
+        self.start_rot = R.identity()
+        self.last_action = np.zeros(7, np.float32)
+        self.step_count = 0
+        self.box_index = 0
+        self.terms = {}
+
+    # ---- helpers -----------------------------------------------------------------------------------------------
+    def privileged(self) -> dict:
+        """Sim-only ground truth for the scripted expert (world frame, z up)."""
+        if not isinstance(self.backend, SimBackend):
+            raise RuntimeError("privileged() is sim-only")
+        d = self.backend.privileged()
+        d["start_pos"] = self.start_pos.copy()
+        d["start_quat"] = self.start_rot.as_quat()
+        return d
+
+    def _state_vec(self, st: RobotState) -> np.ndarray:
+        rs = self.start_rot
+        v = np.zeros(27, np.float32)
+        L = STATE_LAYOUT
+        v[L["action"]] = self.last_action
+        v[L["gripper"]] = [pressure_register(st.pressure_kpa), grip_status(st.obj_status, st.pressure_kpa)]
+        v[L["force"]] = rs.inv().apply(st.force) * STATE_SCALE["force"]
+        v[L["pos"]] = rs.inv().apply(np.asarray(st.pos) - self.start_pos) * STATE_SCALE["pos"]
+        v[L["mrp"]] = _mrp(rs.inv() * R.from_quat(st.quat)) * STATE_SCALE["mrp"]
+        v[L["torque"]] = rs.inv().apply(st.torque) * STATE_SCALE["torque"]
+        v[L["lin_vel"]] = rs.inv().apply(st.lin_vel) * STATE_SCALE["lin_vel"]
+        v[L["ang_vel"]] = rs.inv().apply(st.ang_vel) * STATE_SCALE["ang_vel"]
+        return v
+
+    def _obs(self, st: RobotState) -> dict:
+        k = self.obs_keys
+        o = {}
+        need_rgb, need_depth, need_vox = "rgb" in k, "depth" in k, "voxel" in k
+        if need_rgb or need_depth or need_vox:
+            fr = self.backend.frames(need_rgb, need_depth, need_vox)
+            if need_rgb:
+                o["rgb"] = np.ascontiguousarray(fr["rgb"], np.uint8)
+            if need_depth:
+                o["depth"] = depth_to_uint8(fr["depth_m"])[..., None]
+            if need_vox:
+                o["voxel"] = voxelize(fr["points"])
+        if "state" in k:
+            o["state"] = self._state_vec(st)
+        return {kk: o[kk] for kk in self.observation_space.spaces}
+
+    def _info(self, st: RobotState, success: bool, force_trunc: bool) -> dict:
+        bi = self.backend.info()
+        return {"success": bool(success), "grasped": bool(bi["grasped"]), "pressure_kpa": float(st.pressure_kpa),
+                "seal": bool(bi["seal"]), "seal_fail": str(bi["seal_fail"]), "box": self.backend.box_name(self.box_index),
+                "force_truncated": bool(force_trunc), "step": int(self.step_count)}
+
+    # ---- gym API -----------------------------------------------------------------------------------------------
+    def reset(self, *, seed=None, options=None):
+        super().reset(seed=seed)
+        options = options or {}
+        rng = self.np_random
+        if seed is not None:
+            self._episode = 0  # a seeded reset restarts the box cycle, so the same seed gives the same episode
+        if "box_index" in options:
+            i = int(options["box_index"])
+            if not 0 <= i < self.n_boxes:
+                raise ValueError(f"reset: box_index {i} out of range 0..{self.n_boxes - 1}")
+        else:
+            i = self._episode % self.n_boxes
+        self._episode += 1
+        self.box_index = i
+        pos, quat = self.backend.nominal_start(i, rng)
+        if "start_offset" in options:
+            off = np.asarray(options["start_offset"], float)
+            if off.shape != (6,):
+                raise ValueError(f"reset: start_offset must be [dx, dy, dz, rx, ry, rz], got {options['start_offset']}")
+            dpos, drot = off[:3], R.from_rotvec(off[3:])
+        else:
+            e = self.start_xy_error
+            dpos = np.array([rng.uniform(-e, e), rng.uniform(-e, e), 0.0])
+            r = self.start_rot_error
+            drot = R.from_mrp(rng.triangular(-r, 0.0, r, size=3)) if r > 0 else R.identity()
+            name = self.backend.box_name(i)
+            if name in START_ANGLE_ERROR:
+                drot = drot * R.from_rotvec(START_ANGLE_ERROR[name])
+        rn = R.from_quat(quat)
+        pos = np.asarray(pos, float) + rn.apply(dpos)
+        quat = (rn * drot).as_quat()
+        self.backend.reset(pos, quat)
+        st = self.backend.state()
+        self.start_pos = np.asarray(st.pos, float).copy()
+        self.start_rot = R.from_quat(st.quat)
+        self.last_action = np.zeros(7, np.float32)
+        self.step_count = 0
+        self.terms = {k: 0.0 for k in ("goal", "suction_reward", "action_cost", "action_diff_cost", "step_cost",
+                                       "suction_cost", "orientation_cost", "position_cost", "truncation_cost")}
+        info = self._info(st, False, False)
+        return self._obs(st), info
+
+    def _clip_safety(self, pos, rot: R):
+        lo = self.start_pos - np.array([POS_LIMIT_XY, POS_LIMIT_XY, np.inf])
+        hi = self.start_pos + np.array([POS_LIMIT_XY, POS_LIMIT_XY, POS_LIMIT_UP])
+        pos = np.clip(pos, lo, hi)
+        pos[2] = max(pos[2], 0.005)  # never below the floor
+        rel = _mrp(rot * self.start_rot.inv())
+        rel = np.clip(rel, -self.rot_limit, self.rot_limit)
+        return pos, R.from_mrp(rel) * self.start_rot
+
+    def step(self, action):
+        a = np.clip(np.asarray(action, np.float32).reshape(7), -1.0, 1.0)
+        st = self.backend.state()
+        rs = self.start_rot
+        tpos = np.asarray(st.pos) + rs.apply(a[:3] * ACTION_SCALE_POS)
+        trot = R.from_mrp(rs.apply(a[3:6] * ACTION_SCALE_ROT)) * R.from_quat(st.quat)
+        tpos, trot = self._clip_safety(tpos, trot)
+        self.backend.set_target(tpos, trot.as_quat())
+        self.backend.suction(float(a[6]))
+        force_trunc = bool(self.backend.advance(CONTROL_HZ // HZ))
+        self.step_count += 1
+        st = self.backend.state()
+        bi = self.backend.info()
+        press = pressure_register(st.pressure_kpa)
+        status = grip_status(st.obj_status, st.pressure_kpa)
+        lift = -(rs.inv().apply(np.asarray(st.pos) - self.start_pos))[2]  # up = -z of the start frame
+        success = bool(bi["grasped"]) and 0.1 < press < 1.0 and lift > SUCCESS_LIFT_M
+        # reward (voxel-serl §2 "Reward"), with the clipped action
+        t = {}
+        t["action_cost"] = 0.1 * float(np.sum(a ** 2))
+        t["action_diff_cost"] = 0.1 * float(np.sum((a - self.last_action) ** 2))
+        qd = float(np.dot(R.from_quat(st.quat).as_quat(), rs.as_quat()))
+        t["orientation_cost"] = 25.0 * max(1.0 - qd * qd - 0.005, 0.0)
+        dxy = np.abs(np.asarray(st.pos)[:2] - self.start_pos[:2])
+        t["position_cost"] = 10.0 * float(np.sum(np.maximum(dxy - 0.05, 0.0)))
+        if success:
+            t["goal"] = R_GOAL
+            t["step_cost"] = t["suction_reward"] = t["suction_cost"] = 0.0
+        else:
+            t["goal"] = 0.0
+            t["step_cost"] = 0.1
+            t["suction_reward"] = 0.3 if status > 0.5 else 0.0
+            t["suction_cost"] = 3.0 if status < -0.5 else 0.0
+        t["truncation_cost"] = TRUNCATION_PENALTY if force_trunc else 0.0
+        reward = (t["goal"] + t["suction_reward"] - t["action_cost"] - t["action_diff_cost"] - t["orientation_cost"]
+                  - t["position_cost"] - t["step_cost"] - t["suction_cost"] - t["truncation_cost"])
+        for k, v in t.items():
+            self.terms[k] += v
+        self.last_action = a.copy()
+        terminated = success or force_trunc
+        truncated = (not terminated) and self.step_count >= MAX_STEPS
+        obs = self._obs(st)
+        info = self._info(st, success, force_trunc)
+        if terminated or truncated:
+            info["reward_terms"] = dict(self.terms)
+        return obs, float(reward), bool(terminated), bool(truncated), info
+
+    def render(self):
+        if self.render_mode == "rgb_array" and isinstance(self.backend, SimBackend):
+            return self.backend.render_third_person()
+        return None
+
+    def close(self):
+        if getattr(self, "backend", None) is not None:
+            self.backend.close()
+            self.backend = None
+
+
+gym.register(id="SuctionSERL/BoxPick-v0", entry_point="env:BoxPickEnv", max_episode_steps=MAX_STEPS)
