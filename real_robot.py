@@ -363,6 +363,8 @@ class ModbusTransport:
     def set(self, **fields: int) -> None:
         from pymodbus.exceptions import ModbusException
         with self._lock:
+            if fields.get("ACT", 1) == 0:        # deactivation resets the whole request (GTO, ATR, ...)
+                self.fields = dict.fromkeys(self.fields, 0)
             self.fields.update({k: int(v) for k, v in fields.items()})
             try:
                 self._check(self.client.write_registers(EPICK_OUT_ADDR, epick_pack_request(self.fields),
@@ -404,11 +406,14 @@ class Gripper:
             time.sleep(0.02)
 
     def grip(self) -> None:
-        """Automatic grip: activate if needed, then vacuum request POS, automatic mode, GTO 1."""
-        if self.t.get("STA")["STA"] != 3:
-            self.activate()
-        self.t.set(POS=self.cfg.grip_max_kpa_abs, MOD=0, SPE=int(round(self.cfg.grip_timeout_s * 10)),
-                   FOR=self.cfg.grip_min_kpa_abs, ATR=0)
+        """Automatic grip: activate (clears a previous release), vacuum request POS + automatic mode, then GTO 1.
+        Over Modbus the grip timeout and min vacuum bytes are written too (the URCap keeps its own settings)."""
+        self.activate()
+        if isinstance(self.t, ModbusTransport):
+            self.t.set(POS=self.cfg.grip_max_kpa_abs, MOD=0, SPE=int(round(self.cfg.grip_timeout_s * 10)),
+                       FOR=self.cfg.grip_min_kpa_abs)
+        else:
+            self.t.set(POS=self.cfg.grip_max_kpa_abs, MOD=0)
         self.t.set(GTO=1)
 
     def release(self) -> None:
