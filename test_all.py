@@ -938,6 +938,8 @@ class _FakeUrcapServer:
                     if self.mute:
                         continue
                     if words[0] == "SET":
+                        if "ACT 0" in line.decode():                 # deactivation resets the request
+                            self.vars.update(GTO=0, ATR=0)
                         for k, v in zip(words[1::2], words[2::2]):
                             self.vars["PR" if k == "POS" else k] = int(v)
                         self._update()
@@ -964,13 +966,14 @@ def test_real_urcap_gripper_protocol():
     try:
         assert g.read() == (0.0, 3)
         g.grip()
-        assert srv.lines[2:6] == ["GET STA", "SET GTO 0", "SET ACT 0", "SET ACT 1"]
-        assert "SET GTO 1" in srv.lines and any(l.startswith("SET POS 50 MOD 0") for l in srv.lines)
+        assert srv.lines[2:] == ["SET GTO 0", "SET ACT 0", "SET ACT 1", "GET STA", "SET POS 50 MOD 0", "SET GTO 1"]
         assert g.read() == (-50.0, 2)                                # vacuum -50 kPa, object at max pressure
         assert real_robot.grip_status(g.read()[1], g.read()[0]) == 1.0
         g.release()
         assert srv.lines[-1] == "SET ACT 1 ATR 1"
         assert g.read() == (0.0, 3)
+        g.grip()                                                     # a new grip after a release sucks again
+        assert g.read() == (-50.0, 2)
         srv.mute = True
         t0 = _real_time.monotonic()
         with pytest.raises(TimeoutError, match="GET POS"):
@@ -1046,6 +1049,8 @@ def test_real_modbus_gripper_registers():
         assert g.t.fields["GTO"] == 1 and g.t.fields["SPE"] == 20    # 2 s grip timeout in 0.1 s units
         g.release()
         assert g.read() == (0.0, 3)
+        g.grip()                                                     # ATR cleared by the re-activation
+        assert g.read() == (-50.0, 2) and g.t.fields["ATR"] == 0
     finally:
         g.close()
         srv.close()
