@@ -1217,6 +1217,8 @@ def _cli(argv=None) -> int:
             print(f"robot {b.cfg.robot_ip}: TCP pose {np.round(pos_quat_to_ur_pose(s.pos, s.quat), 4).tolist()}, "
                   f"force {np.round(s.force, 2).tolist()} N, gripper {s.pressure_kpa:+.0f} kPa, OBJ {s.obj_status}")
             if a.cmd == "check":
+                if hasattr(b._rtde_r, "getActualQ"):
+                    print(f"joints (for reset_q) {np.round(b._rtde_r.getActualQ(), 4).tolist()}")
                 if b.cameras is not None:
                     f = b.frames(True, True, True)
                     print(f"cameras {b.cfg.camera_serials}: rgb {f['rgb'].shape}, valid depth "
