@@ -20,8 +20,10 @@ Constructor (env.py does `RealBackend(**kw)` with the kwargs given to `BoxPickEn
                 controller_config=None)             # controller.ControllerConfig (defaults = the robot's values)
 
 Explicit arguments override the config's fields. Tests inject fakes with the keyword-only `rtde_factory(kind, ip)`,
-`realsense` (a pyrealsense2-like module) and `gripper_driver`. Construction without hardware fails within
-`connect_timeout_s` (2 s) with one `HardwareUnavailable` error naming the address, serial or port it could not reach.
+`realsense` (a pyrealsense2-like module) and `gripper_driver`. Construction without hardware fails within seconds
+(a TCP probe of at most `connect_timeout_s` = 2 s per address, before ur_rtde is handed the address) with one
+`HardwareUnavailable` error naming the address, serial or port it could not reach; a missing library raises ImportError
+naming its pip package.
 
 Safety (all on): targets clipped to the workspace box and the orientation limits (voxel-serl.md §2), force truncation
 (controller.py), forceMode failure or RTDE drop -> truncate + reconnect, and a clean stop (forceModeStop, speedStop,
