@@ -1277,6 +1277,29 @@ def test_real_env_episode_through_the_backend_flag():
     assert "speedStop" in ctrl.names() and grip.calls[-1] == "close"
 
 
+def test_real_camera_freeze_mid_episode_stops_cleanly():
+    import real_robot
+    rs = _FakeRealSense()
+    recv = _FakeRTDEReceive()
+    ctrl = _FakeRTDEControl(recv)
+    grip = _FakeGripper()
+    b = real_robot.RealBackend("127.0.0.1", camera_serials=("111", "222"), obs=("state", "depth"), realsense=rs,
+                               rtde_factory=lambda kind, ip: recv if kind == "receive" else ctrl,
+                               gripper_driver=grip, handle_sigint=False, log=lambda m: None,
+                               config=real_robot.RealConfig(camera_timeout_s=0.3))
+    assert "filtered" not in b.cameras.raw()[0] and "color" not in b.cameras.raw()[0]   # only what obs needs
+    b._set_mode("force")
+    b.frames(False, True, False)
+    for cam in b.cameras.cams:                                       # unplug: every grab raises from now on
+        cam.pipe.wait_for_frames = lambda timeout_ms=0: (_ for _ in ()).throw(RuntimeError("Frame didn't arrive"))
+    with pytest.raises(RuntimeError, match="camera 111"):
+        for _ in range(20):
+            b.frames(False, True, False)
+            _real_time.sleep(0.05)
+    assert "forceModeStop" in ctrl.names() and "speedStop" in ctrl.names() and "release" in grip.calls
+    assert not any(t.is_alive() for t in b._threads)
+
+
 def test_real_config_json_roundtrip(tmp_path):
     import real_robot
     cfg = real_robot.RealConfig(robot_ip="10.0.0.2", reset_poses=[[0.1, -0.4, 0.05, 3.1, 0.1, 0.0]], box_names=["a"])
