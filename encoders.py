@@ -705,6 +705,8 @@ def train_voxnet_classifier(grids: np.ndarray, labels: np.ndarray, classes: list
         hist["train_acc"].append(correct / max(seen, 1))
         hist["val_acc"].append(evaluate_classifier(model, x_all[val_idx], y_all[val_idx], batch, dev) if n_val else float("nan"))
         bar.set_postfix(loss=f"{hist['loss'][-1]:.3f}", val_acc=f"{hist['val_acc'][-1]:.3f}")
+    if n_val:
+        hist["val_confusion"] = confusion_matrix(model, x_all[val_idx], y_all[val_idx], len(classes), batch, dev).tolist()
     model.encoder.cpu()
     return model.encoder, hist
 
@@ -717,6 +719,19 @@ def evaluate_classifier(model: nn.Module, x: torch.Tensor, y: torch.Tensor, batc
     correct = sum(int((model(x[i:i + batch].to(dev)).argmax(1) == y[i:i + batch].to(dev)).sum())
                   for i in range(0, len(x), batch))
     return correct / max(len(x), 1)
+
+
+@torch.no_grad()
+def confusion_matrix(model: nn.Module, x: torch.Tensor, y: torch.Tensor, n_classes: int, batch: int = 64,
+                     device=None) -> np.ndarray:
+    """(n_classes, n_classes) counts, rows = true class, columns = predicted."""
+    model.eval()
+    dev = pick_device(device)
+    cm = np.zeros((n_classes, n_classes), dtype=np.int64)
+    for i in range(0, len(x), batch):
+        pred = model(x[i:i + batch].to(dev)).argmax(1).cpu().numpy()
+        np.add.at(cm, (y[i:i + batch].numpy(), pred), 1)
+    return cm
 
 
 def voxelize_mesh(path: str, grid=VOXEL_GRID, margin: int = 3) -> np.ndarray:
@@ -760,26 +775,30 @@ def load_modelnet_folder(root: str, split: str = "train", grid=VOXEL_GRID, max_p
 
 # --- (b) pretraining data from the sim: what lies under the cup
 UNDER_CUP_CLASSES = ("flat", "edge", "zip_tie", "hole", "dent", "tilt", "off")
-ZIP_TIE_HALF_WIDTH = 0.004   # m, fallback strap half-width when env.py does not define one (sim.md: 5-10 mm straps)
-TILT_MIN_DEG = 3.0           # boxes resting at least this tilted count as "tilt" where nothing else is under the cup
+TIE_W_FALLBACK = 0.0048        # m, zip-tie strap width when env.py defines none (env.TIE_W, sim.md §5)
+SEAL_ANGLE_FALLBACK = 12.0     # deg, max cup-axis/surface-normal angle of a seal (env.SEAL_ANGLE_DEG, sim.md §2)
+SEAL_ANGLE_SOFT_DEG = 8.0      # deg, extra seal angle of a very soft box (rigidity 0), as env.py's seal_check
 
 
-def under_cup_label(priv: dict, cup_radius: float | None = None, strap_half_width: float | None = None,
-                    dent_radius: float | None = None) -> str:
-    """What lies under the cup, from the sim's privileged state (env.unwrapped.privileged()): the approach axis from
-    the cup lip centre is intersected with the box's top face, and the cup disc (radius r) there is classified, first
-    match wins: off (axis misses the top) | edge (disc crosses the top's border) | hole (disc meets the hole) |
-    zip_tie (disc meets a strap) | dent (disc inside a dented top's dent) | tilt (box tilted >= TILT_MIN_DEG) | flat."""
+def under_cup_label(priv: dict, tie_w: float = TIE_W_FALLBACK, seal_angle_deg: float = SEAL_ANGLE_FALLBACK) -> str:
+    """What lies under the cup, from the sim's privileged state (env.unwrapped.privileged()).
+
+    The cup axis from the lip centre is intersected with the box's top face (box_pos = the box centre, top at +size_z/2
+    in the box frame) and the cup disc (radius cup_radius) there is classified, first match wins:
+    off (the axis misses the top) | edge (the disc crosses the top's border) | hole (the disc meets the hole) |
+    zip_tie (the disc meets a strap) | dent (the disc meets the lowered cross of a dented top: env.py lowers the centre
+    and edge-middle tiles of a 3x3 tiling) | tilt (cup axis more than the seal angle off the top's normal) | flat.
+    The categories are env.py's seal-failure names (seal_check), judged from geometry instead of a grip attempt."""
     from scipy.spatial.transform import Rotation
     box = priv["box"]
-    r = float(priv.get("cup_radius", 0.015) if cup_radius is None else cup_radius)
+    r = float(priv.get("cup_radius", 0.015))
     rb = Rotation.from_quat(priv["box_quat"])
     sx, sy, sz = box.size
-    origin = rb.inv().apply(np.asarray(priv["tool_pos"]) - np.asarray(priv["box_pos"]))   # tool lip, box frame
+    origin = rb.inv().apply(np.asarray(priv["tool_pos"]) - np.asarray(priv["box_pos"]))   # lip centre, box frame
     axis = rb.inv().apply(Rotation.from_quat(priv["tool_quat"]).apply([0.0, 0.0, 1.0]))  # approach axis, box frame
-    if axis[2] > -1e-6:                                          # not pointing down onto the top face
+    if axis[2] > -1e-6:                                          # not pointing down at the top face
         return "off"
-    t = (sz / 2 - origin[2]) / axis[2]                           # box_pos is the box centre (contract: world pose)
+    t = (sz / 2 - origin[2]) / axis[2]
     u, v = (origin + t * axis)[:2]                               # hit point on the top face, box frame
     if abs(u) > sx / 2 or abs(v) > sy / 2:
         return "off"
@@ -790,50 +809,57 @@ def under_cup_label(priv: dict, cup_radius: float | None = None, strap_half_widt
         du, dv = max(abs(u - cx) - w / 2, 0.0), max(abs(v - cy) - h / 2, 0.0)
         if du * du + dv * dv < r * r:                            # disc meets the hole rectangle
             return "hole"
-    hw = ZIP_TIE_HALF_WIDTH if strap_half_width is None else strap_half_width
     for off, yaw in box.zip_ties:
-        n = (-math.sin(math.radians(yaw)), math.cos(math.radians(yaw)))  # strap normal (strap runs along yaw)
-        if abs(u * n[0] + v * n[1] - off) < r + hw:
+        y = math.radians(yaw)
+        if abs(-math.sin(y) * u + math.cos(y) * v - off) < r + tie_w / 2:   # distance to the strap's centre line
             return "zip_tie"
-    if box.dent > 0:
-        rd = min(sx, sy) / 4 if dent_radius is None else dent_radius
-        if math.hypot(u, v) < rd + r:
-            return "dent"
-    if abs(box.tilt) >= TILT_MIN_DEG:
+    if box.dent > 0 and (abs(u) < sx / 6 + r or abs(v) < sy / 6 + r):
+        return "dent"
+    if math.degrees(math.acos(min(1.0, -float(axis[2])))) > seal_angle_deg + SEAL_ANGLE_SOFT_DEG * (1 - box.rigidity):
         return "tilt"
     return "flat"
 
 
-def generate_sim_voxels(samples: int, seed: int = 0, boxes: str = "seen", offset_xy: float = 0.07,
-                        offset_z: tuple = (-0.015, 0.02), offset_rot: float = 0.1, progress: bool = True,
-                        env_kwargs: dict | None = None) -> tuple[np.ndarray, np.ndarray, dict]:
-    """Voxel grids from the sim with labels of what lies under the cup: sample i resets box i % n_boxes at a start
-    offset drawn uniformly (xy +-offset_xy m, z in offset_z m, rotation +-offset_rot per MRP-scaled axis as env.py's
-    start_offset takes it) and keeps obs["voxel"] and under_cup_label(privileged()). Returns grids (N, 50, 50, 40)
-    uint8, labels (N,) int64 indexing UNDER_CUP_CLASSES, and a dict of per-sample box names/offsets."""
+def generate_sim_voxels(samples: int, seed: int = 0, boxes: str = "seen", margin: float = 0.02,
+                        focus_frac: float = 0.5, focus_xy: float = 0.035, offset_z: tuple = (-0.015, 0.02),
+                        offset_rot: float = 0.2, progress: bool = True) -> tuple[np.ndarray, np.ndarray, dict]:
+    """Voxel grids from the sim, labelled with what lies under the cup (under_cup_label).
+
+    Sample i resets box i % n_boxes with a start_offset [dx, dy, dz, rx, ry, rz] (start frame, m / rotation vector rad):
+    dx, dy uniform over the box top plus `margin` (so edges and off-box views are common) or, for a `focus_frac`
+    share, within +-focus_xy of the top's centre (where holes, straps and dents sit); dz uniform in offset_z;
+    rx, ry uniform in +-offset_rot (some views exceed the 12 deg seal angle: "tilt"), rz uniform in +-pi.
+    One env.reset per sample (no physics stepping). Returns grids (N, 50, 50, 40) uint8, labels (N,) int64 into
+    UNDER_CUP_CLASSES and {"box": names, "offsets": (N, 6)}."""
     import env as env_mod  # the sim (ENV helper); imported only here
     from tqdm import tqdm
-    e = env_mod.BoxPickEnv(obs=("voxel",), boxes=boxes, seed=seed, **(env_kwargs or {}))
+    e = env_mod.BoxPickEnv(obs=("voxel",), boxes=boxes, seed=seed)
     rng = np.random.default_rng(seed)
-    n_boxes = e.unwrapped.n_boxes
+    specs = env_mod.load_boxes(boxes)
+    tie_w = float(getattr(env_mod, "TIE_W", TIE_W_FALLBACK))
+    seal_angle = float(getattr(env_mod, "SEAL_ANGLE_DEG", SEAL_ANGLE_FALLBACK))
     grids = np.zeros((samples, *VOXEL_GRID), dtype=np.uint8)
     labels = np.zeros(samples, dtype=np.int64)
     names, offsets = [], np.zeros((samples, 6), dtype=np.float32)
-    helper = {k: getattr(env_mod, k) for k in ("ZIP_TIE_HALF_WIDTH", "DENT_RADIUS") if hasattr(env_mod, k)}
     try:
         for i in tqdm(range(samples), desc="sim voxels", disable=not progress):
-            off = np.concatenate([rng.uniform(-offset_xy, offset_xy, 2), rng.uniform(*offset_z, 1),
-                                  rng.uniform(-offset_rot, offset_rot, 3)])
-            obs, _ = e.reset(seed=seed + i, options={"box_index": i % n_boxes, "start_offset": off.tolist()})
+            bi = i % len(specs)
+            sx, sy, _ = specs[bi].size
+            half = np.array([sx / 2 + margin, sy / 2 + margin]) if rng.random() >= focus_frac else np.full(2, focus_xy)
+            off = np.concatenate([rng.uniform(-half, half), rng.uniform(*offset_z, 1),
+                                  rng.uniform(-offset_rot, offset_rot, 2), rng.uniform(-np.pi, np.pi, 1)])
+            obs, _ = e.reset(seed=seed + i, options={"box_index": bi, "start_offset": off.tolist()})
             priv = e.unwrapped.privileged()
             grids[i] = obs["voxel"]
-            labels[i] = UNDER_CUP_CLASSES.index(under_cup_label(priv, strap_half_width=helper.get("ZIP_TIE_HALF_WIDTH"),
-                                                                dent_radius=helper.get("DENT_RADIUS")))
+            labels[i] = UNDER_CUP_CLASSES.index(under_cup_label(priv, tie_w, seal_angle))
             names.append(priv["box"].name)
             offsets[i] = off
     finally:
         e.close()
-    return grids, labels, {"box": names, "offsets": offsets}
+    import hashlib
+    with open(env_mod.__file__, "rb") as f:
+        env_sha1 = hashlib.sha1(f.read()).hexdigest()
+    return grids, labels, {"box": names, "offsets": offsets, "env_sha1": env_sha1}
 
 
 # ---------------------------------------------------------------------------------------------- CLI
@@ -848,7 +874,6 @@ class PretrainConfig:
     samples: int = field(default=3000, metadata={"help": "sim: number of voxel grids to generate"})
     data: str = field(default="", metadata={"help": "sim: .npz cache of generated grids (read if it exists, else written)"})
     boxes: str = field(default="seen", metadata={"help": "sim: box set (env.load_boxes argument)"})
-    offset_xy: float = field(default=0.07, metadata={"help": "sim: start xy offsets uniform in +- this (m)"})
     epochs: int = field(default=15, metadata={"help": "training epochs"})
     batch: int = field(default=32, metadata={"help": "batch size"})
     lr: float = field(default=1e-3, metadata={"help": "Adam learning rate"})
@@ -876,18 +901,20 @@ def pretrain_voxnet(cfg: PretrainConfig) -> dict:
         grids, labels, classes = load_modelnet_folder(cfg.root, "train", max_per_class=cfg.max_per_class or None)
         extra = {}
     elif cfg.source == "sim":
+        extra = {}
         classes = list(UNDER_CUP_CLASSES)
         if cfg.data and os.path.isfile(cfg.data):
             z = np.load(cfg.data)
             grids, labels = z["grids"], z["labels"]
+            extra = {"env_sha1": str(z["env_sha1"])} if "env_sha1" in z.files else {}
             if list(z["classes"]) != classes:
                 raise ValueError(f"{cfg.data}: classes {list(z['classes'])} differ from {classes}")
         else:
-            grids, labels, extra = generate_sim_voxels(cfg.samples, cfg.seed, cfg.boxes, cfg.offset_xy)
+            grids, labels, extra = generate_sim_voxels(cfg.samples, cfg.seed, cfg.boxes)
             if cfg.data:
                 tmp = cfg.data + f".{os.getpid()}.tmp.npz"
                 np.savez_compressed(tmp, grids=grids, labels=labels, classes=np.array(classes), box=np.array(extra["box"]),
-                                    offsets=extra["offsets"])
+                                    offsets=extra["offsets"], env_sha1=np.array(extra["env_sha1"]))
                 os.replace(tmp, cfg.data)
     else:
         raise ValueError(f"pretrain-voxnet: --source must be sim or modelnet, got {cfg.source!r}")
@@ -897,10 +924,15 @@ def pretrain_voxnet(cfg: PretrainConfig) -> dict:
     enc, hist = train_voxnet_classifier(grids, labels, classes, epochs=cfg.epochs, batch=cfg.batch, lr=cfg.lr,
                                         val_frac=cfg.val_frac, seed=cfg.seed, rot90=cfg.source == "sim")
     majority = max(counts.values()) / max(len(labels), 1)
+    cm = np.array(hist.get("val_confusion", np.zeros((len(classes),) * 2)))
+    per_class = {c: (float(cm[i, i] / cm[i].sum()) if cm[i].sum() else None) for i, c in enumerate(classes)}
+    print(f"pretrain-voxnet: held-out accuracy per class {per_class}", flush=True)
     meta = {"config": asdict(cfg), "command": "python encoders.py pretrain-voxnet " + " ".join(sys.argv[2:]),
             "classes": classes, "class_counts": counts, "val_acc": hist["val_acc"][-1], "majority_baseline": majority,
-            "loss": hist["loss"], "val_acc_history": hist["val_acc"], "data_seconds": round(t_data),
-            "train_seconds": round(time.time() - t0 - t_data), "torch": torch.__version__}
+            "loss": hist["loss"], "val_acc_history": hist["val_acc"], "val_per_class": per_class,
+            "val_confusion": cm.tolist(), "data_seconds": round(t_data),
+            "train_seconds": round(time.time() - t0 - t_data), "torch": torch.__version__,
+            "env_sha1": extra.get("env_sha1")}
     enc.save_pt(cfg.out, meta)
     print(f"pretrain-voxnet: wrote {cfg.out} ({os.path.getsize(cfg.out) / 1e6:.1f} MB), val acc "
           f"{hist['val_acc'][-1]:.3f} (majority class {majority:.3f})", flush=True)
