@@ -252,6 +252,30 @@ def test_enc_modelnet_pretraining_runs_and_loss_falls(tmp_path):
                                                  lr=3e-3, val_frac=0.0, seed=0, progress=False)
     assert hist["loss"][-1] < 0.7 * hist["loss"][0], hist["loss"]
     assert isinstance(enc, encoders.VoxNet) and enc.widths == (8, 8, 4)
+
+
+def test_enc_under_cup_label_geometry():
+    import encoders
+    from types import SimpleNamespace
+    from scipy.spatial.transform import Rotation
+    down = Rotation.from_euler("x", 180, degrees=True)          # tool +z pointing down (world z up)
+
+    def label(x, y, box=None, tool_rot=down, box_rot=Rotation.identity()):
+        box = box or SimpleNamespace(size=(0.30, 0.20, 0.10), hole=None, zip_ties=[], dent=0.0, tilt=0.0, rigidity=1.0)
+        top = box_rot.apply([x, y, 0.05])                         # the tool 4 cm above the top point (x, y)
+        priv = {"box": box, "box_pos": np.zeros(3), "box_quat": box_rot.as_quat(), "cup_radius": 0.015,
+                "tool_pos": top + np.array([0, 0, 0.04]), "tool_quat": tool_rot.as_quat()}
+        return encoders.under_cup_label(priv)
+    assert label(0.0, 0.0) == "flat" and label(0.14, 0.0) == "edge" and label(0.0, -0.09) == "edge"
+    assert label(0.16, 0.0) == "off" and label(0.0, 0.2) == "off"
+    holed = SimpleNamespace(size=(0.30, 0.20, 0.10), hole=(0.05, 0.0, 0.02, 0.02), zip_ties=[], dent=0.0, tilt=0.0, rigidity=1.0)
+    assert label(0.05, 0.0, holed) == "hole" and label(0.074, 0.0, holed) == "hole" and label(0.09, 0.0, holed) == "flat"
+    tied = SimpleNamespace(size=(0.30, 0.20, 0.10), hole=None, zip_ties=[(0.03, 0.0)], dent=0.0, tilt=0.0, rigidity=1.0)
+    assert label(0.0, 0.03, tied) == "zip_tie" and label(0.0, 0.045, tied) == "zip_tie" and label(0.0, 0.05, tied) == "flat"
+    dented = SimpleNamespace(size=(0.30, 0.30, 0.10), hole=None, zip_ties=[], dent=0.01, tilt=0.0, rigidity=1.0)
+    assert label(0.0, 0.0, dented) == "dent" and label(0.10, 0.10, dented) == "flat"
+    assert label(0.0, 0.0, tool_rot=Rotation.from_euler("y", 15, degrees=True) * down) == "tilt"
+    assert label(0.0, 0.0, tool_rot=Rotation.from_euler("y", 8, degrees=True) * down) == "flat"
 # ==== end encoders ====
 
 # ==== agents ====
