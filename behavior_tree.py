@@ -22,7 +22,7 @@ CONTACT_FORCE_N = -3.0      # state[11] (force z, N, x1) below this = contact; c
 STATUS_GRIPPED = 0.5        # state[8] (grip status) above this = object attached
 STATUS_EMPTY = -0.5         # state[8] below this = sucking with nothing attached
 N_UP, N_SIDE, N_SUCK = 4, 6, 3   # failed grip: 4x up then 6x a random unit xy step; contact: 3x suck
-I_STATUS, I_FORCE_Z = 8, 11  # indices in the 27-D state (env.STATE_LAYOUT: gripper 7:9, force 9:12)
+I_PRESSURE, I_STATUS, I_FORCE_Z = 7, 8, 11  # 27-D state indices (env.STATE_LAYOUT: gripper 7:9, force 9:12)
 
 
 @dataclass
@@ -80,13 +80,17 @@ ACTION_SCALE_ROT = 0.1 / 4   # MRP per unit action (env contract)
 TIE_HALF_WIDTH = 0.0045      # m: half of a 4.8 mm strap plus its ~7 mm locking head (sim.md §5), conservative
 GRID_STEP = 0.004            # m, candidate spacing on the top face
 HOVER = 0.015                # m above the chosen point (along the top's normal) before the final descent
-PRESS = 0.006                # m, descent target below the top face (a light press seals the lip)
+PRESS = 0.003                # m, descent target below the top face (a light press seals the lip)
 SLOW_ZONE = 0.02             # m above the face: descend at half speed there (keeps the contact force low)
 ALIGN_TOL_POS = 0.003        # m, hover reached
 ALIGN_TOL_ROT = np.deg2rad(1.5)
 SUCK_STEPS = 8               # steps of sucking before a grasp attempt counts as failed
 RETRY_UP = 0.03              # m to back off along the normal after a failed attempt
 EXCLUDE_R = 0.02             # m, a failed point excludes candidates this close
+SEALED_REGISTER = (0.1, 0.9)  # pressure register of a real seal: abs 10..88 kPa (< -12 kPa relative)
+HOLD_REGISTER = 0.5          # lift once the register reads < 0.5 (abs < 49 kPa: near the -60 kPa setpoint) ...
+HOLD_STEPS = 6               # ... or after this many steps of holding still
+LIFT_SPEED = (0.3, 0.6, 1.0)  # lift speed ramp (fraction of 2 cm/step): a jerk tears heavy boxes off the cup
 CLEAR_ENOUGH = 0.012         # m of rim clearance beyond which the expert prefers points nearer the centre
 
 
@@ -129,14 +133,18 @@ def safe_grasp_points(box, cup_radius: float, margin: float) -> tuple[np.ndarray
 
 
 def _dent_clearance(box, p: np.ndarray) -> np.ndarray:
-    """Distance (N,) from the dented region of the top. The env lowers the central tiles of a 3x3 top; the cup
-    should sit on an outer tile, away from the creases between tiles."""
-    sx, sy = box.size[0], box.size[1]
-    tx, ty = sx / 3, sy / 3                                           # tile size
-    # distance to the nearest crease line (tile borders at +-t/2) and to the central tile
-    d_crease = np.minimum(np.abs(np.abs(p[:, 0]) - tx / 2), np.abs(np.abs(p[:, 1]) - ty / 2))
-    inside_centre = (np.abs(p[:, 0]) < tx / 2) & (np.abs(p[:, 1]) < ty / 2)
-    return np.where(inside_centre, -1.0, d_crease)
+    """Distance (N,) from the creases of a dented top. The env builds it as 3x3 flat tiles (centre lowered by the
+    dent, edge-middles by half of it, corners full height); each tile is flat, the steps between them leak."""
+    tx, ty = box.size[0] / 3, box.size[1] / 3                        # tile size; borders at +-t/2
+    return np.minimum(np.abs(np.abs(p[:, 0]) - tx / 2), np.abs(np.abs(p[:, 1]) - ty / 2))
+
+
+def surface_drop(box, p: np.ndarray) -> np.ndarray:
+    """How far (N,) m the top surface at p (N, 2) lies below the nominal top: the dented 3x3 tiles (see above)."""
+    if box.dent <= 0:
+        return np.zeros(len(p))
+    mid = (np.abs(p[:, 0]) < box.size[0] / 6).astype(int) + (np.abs(p[:, 1]) < box.size[1] / 6).astype(int)
+    return box.dent * np.array([0.0, 0.5, 1.0])[mid]
 
 
 class ScriptedExpert:
@@ -174,7 +182,8 @@ class ScriptedExpert:
         if not len(pts):
             return False
         self.uv = pts[0]
-        self.point = centre + rb.apply([self.uv[0], self.uv[1], 0.0])        # world, on the top face
+        drop = surface_drop(box, self.uv[None])[0]                          # dented tiles sit lower
+        self.point = centre + rb.apply([self.uv[0], self.uv[1], -drop])      # world, on the top face
         self.normal = rb.apply([0, 0, 1.0])                                  # outward, up-ish
         return True
 
@@ -208,6 +217,8 @@ class ScriptedExpert:
         return float((rot_target * R.from_quat(pr["tool_quat"]).inv()).magnitude())
 
     def act(self, obs: dict) -> np.ndarray:
+        """phases: plan -> approach (hover over the point, cup turned to the top's normal) -> descend -> suck ->
+        hold (vacuum builds) -> lift; a failed seal or a lost grip -> retry (release, back off) -> plan."""
         pr = self.env.unwrapped.privileged()
         state = np.asarray(obs["state"], dtype=np.float32)
         status, fz = float(state[I_STATUS]), float(state[I_FORCE_Z])
@@ -217,8 +228,17 @@ class ScriptedExpert:
                 return self._fallback().act(obs)                             # no safe point: behave like the BT
             self.rot = self._desired_rot(pr)
             self._go("approach")
-        if self.phase in ("approach", "descend", "suck") and status > STATUS_GRIPPED:
-            self._go("lift")
+        if self.phase in ("approach", "descend", "suck") and status > STATUS_GRIPPED and SEALED_REGISTER[0] < \
+                state[I_PRESSURE] < SEALED_REGISTER[1]:
+            self._go("hold")                                                  # real vacuum, not just a leak
+        if self.phase == "hold":                                              # let the vacuum build before lifting
+            if state[I_PRESSURE] < HOLD_REGISTER or self.t_phase > HOLD_STEPS:
+                self._go("lift")
+            elif status <= STATUS_GRIPPED:
+                self.failed.append(self.uv.copy())
+                self._go("retry")
+            else:
+                return self._action(pr, pr["tool_pos"], self.rot, 1.0)
         if self.phase == "approach":
             hover = self.point + self.normal * HOVER
             if (np.linalg.norm(np.asarray(pr["tool_pos"]) - hover) < ALIGN_TOL_POS
@@ -245,7 +265,7 @@ class ScriptedExpert:
                 self._go("retry")
             else:
                 up = np.asarray(pr["tool_pos"]) + np.array([0, 0, 0.05])
-                return self._action(pr, up, self.rot, 0.0)
+                return self._action(pr, up, self.rot, 0.0, LIFT_SPEED[min(self.t_phase, len(LIFT_SPEED) - 1)])
         if self.phase == "retry":
             back = self.point + self.normal * (HOVER + RETRY_UP)
             if self._height(pr) > HOVER + RETRY_UP - 0.005 or self.t_phase > 8:
