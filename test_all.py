@@ -597,6 +597,267 @@ def test_agents_train_cli_help_and_bad_values(capsys):
 # ==== end agents ====
 
 # ==== baselines ====
+import os as _bl_os
+import subprocess as _bl_sp
+import sys as _bl_sys
+
+import gymnasium as _bl_gym
+
+_BL_ROOT = _bl_os.path.dirname(_bl_os.path.abspath(__file__))   # the repo: scripts run from here
+
+
+class _BLFakeEnv(_bl_gym.Env):
+    """A tiny stand-in with the contract's spaces (state 27-D, optional voxel): the tool descends along start z
+    to a box top at 4-6 cm; contact pushes back (force z -8 N); sucking seals unless the cup is at x < 0 on box 1
+    ("hole" side: status -1); a held box lifted 1 cm above the start ends the episode with reward 100."""
+    n_boxes = 3
+
+    def __init__(self, keys=("state",)):
+        sp = {"state": _bl_gym.spaces.Box(-np.inf, np.inf, (27,), np.float32),
+              "voxel": _bl_gym.spaces.Box(0, 1, (50, 50, 40), np.uint8)}
+        self.observation_space = _bl_gym.spaces.Dict({k: sp[k] for k in keys})
+        self.action_space = _bl_gym.spaces.Box(-1, 1, (7,), np.float32)
+
+    def _obs(self):
+        s = np.zeros(27, np.float32)
+        s[0:7] = self.last_a
+        s[7:9] = [0.5 if self.held else 0.0, self.status]
+        s[11] = -8.0 if self.contact else 0.0
+        s[12:15] = self.pos * 100
+        out = {"state": s}
+        if "voxel" in self.observation_space.spaces:
+            v = np.zeros((50, 50, 40), np.uint8)
+            v[:, :, min(39, max(0, int((self.top - self.pos[2]) / 0.002)))] = 1
+            out["voxel"] = v
+        return out
+
+    def reset(self, seed=None, options=None):
+        super().reset(seed=seed)
+        self.box = int((options or {}).get("box_index", 0))
+        self.top = 0.04 + 0.02 * self.np_random.random()
+        self.pos = np.array([*(0.01 * (self.np_random.random(2) - 0.5)), 0.0])
+        self.last_a, self.status, self.held, self.contact, self.t = np.zeros(7, np.float32), 0.0, False, False, 0
+        return self._obs(), {"box": f"fake{self.box}", "success": False}
+
+    def step(self, a):
+        a = np.clip(np.asarray(a, np.float32), -1, 1)
+        self.t += 1
+        self.pos = self.pos + 0.02 * a[:3]
+        self.contact = not self.held and self.pos[2] >= self.top
+        if self.contact:
+            self.pos[2] = self.top
+        if self.pos[2] < self.top - 0.01 and not self.held:
+            self.status = 0.0
+        if a[6] > 0.5 and self.contact:
+            self.held = not (self.box == 1 and self.pos[0] < 0)
+            self.status = 1.0 if self.held else -1.0
+        self.last_a = a
+        success = self.held and self.pos[2] < -0.01
+        r = 100.0 if success else -0.1 - 0.1 * float(np.sum(a ** 2))
+        info = {"box": f"fake{self.box}", "success": success, "seal_fail": "", "force_truncated": False}
+        return self._obs(), r, success, self.t >= 100, info
+
+
+def _bl_fake_demos(tmp_path, keys=("state", "voxel"), n=3):
+    import episodes
+    from behavior_tree import BehaviorTree
+    e = _BLFakeEnv(keys)
+    eps = [episodes.rollout(BehaviorTree(0), e, seed=i, options={"box_index": i % 3}, keep_obs=True) for i in range(n)]
+    path = str(tmp_path / "d.npz")
+    episodes.save_demos(path, eps, {"boxes": "fake", "seed": 0, "env": {}})
+    return e, eps, path
+
+
+def test_bl_bt_logic_on_hand_made_states():
+    from behavior_tree import BTMemory, bt_action, DOWN, UP, SUCK
+    rng, mem, s = np.random.default_rng(0), BTMemory(), np.zeros(27, np.float32)
+    assert np.array_equal(bt_action(s, mem, rng), DOWN)                       # free air: full-speed descent
+    s[11] = -2.9
+    assert np.array_equal(bt_action(s, mem, rng), DOWN)                       # -2.9 N is not contact yet
+    s[11], s[8] = -3.5, 0.0                                                   # contact, nothing sucking: 3x suck
+    got = [bt_action(s, mem, rng) for _ in range(3)]
+    assert all(np.array_equal(g, SUCK) for g in got) and not mem.queue
+    s[8] = -1.0                                                               # still contact, sucking nothing
+    got = [bt_action(s, mem, rng) for _ in range(10)]
+    assert all(np.array_equal(g, UP) for g in got[:4])
+    xy = np.array([g[:2] for g in got[4:]])
+    assert np.allclose(xy, xy[0]) and np.isclose(np.linalg.norm(xy[0]), 1.0)  # 6x one random unit xy direction
+    assert np.allclose(np.array(got[4:])[:, 2:], 0)
+    s[8], s[11] = 1.0, 0.0                                                    # gripped: up ...
+    assert np.array_equal(bt_action(s, mem, rng), UP)
+    s[8], s[11] = -1.0, -5.0                                                  # ... and up for good
+    assert np.array_equal(bt_action(s, mem, rng), UP) and mem.gripped
+
+
+def test_bl_bt_policy_retries_and_is_seeded():
+    import episodes
+    from behavior_tree import BehaviorTree
+    e = _BLFakeEnv()
+    ep = episodes.rollout(BehaviorTree(0), e, seed=0, options={"box_index": 0})
+    assert ep["success"] and ep["steps"] < 15                                # plain box: down, suck, up
+    runs = [episodes.rollout(BehaviorTree(0), e, seed=s, options={"box_index": 1}) for s in range(6)]
+    retried = [r for r in runs if (r["actions"][:, 2] < 0).sum() > 4 and r["steps"] > 12]
+    assert retried, "the hole side never made the BT back up and move sideways"
+    a1 = episodes.rollout(BehaviorTree(3), e, seed=3, options={"box_index": 1})["actions"]
+    a2 = episodes.rollout(BehaviorTree(3), e, seed=3, options={"box_index": 1})["actions"]
+    assert np.array_equal(a1, a2)
+
+
+def test_bl_demo_round_trip(tmp_path):
+    import episodes
+    e, eps, path = _bl_fake_demos(tmp_path)
+    d = episodes.load_demos(path, e.observation_space)
+    assert d["meta"]["obs"] == ["state", "voxel"] and list(d["episode_lengths"]) == [len(x["actions"]) for x in eps]
+    assert d["obs"]["voxel"].dtype == np.uint8 and d["actions"].dtype == np.float32 and d["terminated"].dtype == bool
+    j0 = 0
+    for i, ep in enumerate(eps):
+        T = len(ep["actions"])
+        for t in (0, T - 1):
+            j = j0 + t
+            assert np.array_equal(d["obs"]["state"][d["obs_index"][j]], ep["obs"]["state"][t])
+            assert np.array_equal(d["obs"]["voxel"][d["next_obs_index"][j]], ep["obs"]["voxel"][t + 1])
+            assert np.array_equal(d["actions"][j], ep["actions"][t]) and d["rewards"][j] == ep["rewards"][t]
+        assert d["success"][i] == ep["success"] and d["terminated"][j0 + T - 1] == ep["terminated"][-1]
+        j0 += T
+    only_state = _bl_gym.spaces.Dict({"state": e.observation_space["state"]})
+    assert set(episodes.load_demos(path, only_state)["obs"]) == {"state"}    # extra keys are dropped
+
+
+def test_bl_demo_bad_files_one_line_errors(tmp_path):
+    import episodes
+    e, eps, path = _bl_fake_demos(tmp_path, keys=("state",), n=1)
+    raw = open(path, "rb").read()
+    cases = {}
+    (tmp_path / "cut.npz").write_bytes(raw[: len(raw) // 2])
+    cases["cut.npz"] = "truncated or corrupt"
+    np.savez(tmp_path / "foreign.npz", x=np.zeros(3))
+    cases["foreign.npz"] = "not a suction-serl demo file"
+    (tmp_path / "text.npz").write_text("hello")
+    cases["text.npz"] = "not an .npz archive"
+    for name, what in cases.items():
+        with pytest.raises(ValueError) as ei:
+            episodes.load_demos(str(tmp_path / name))
+        msg = str(ei.value)
+        assert msg.startswith(str(tmp_path / name) + ":") and what in msg and "\n" not in msg, msg
+    voxel_env = _BLFakeEnv(("state", "voxel"))
+    with pytest.raises(ValueError, match="another observation layout") as ei:
+        episodes.load_demos(path, voxel_env.observation_space)               # state-only file, env wants voxel
+    assert path in str(ei.value) and "voxel" in str(ei.value)
+    wide = _bl_gym.spaces.Dict({"state": _bl_gym.spaces.Box(-np.inf, np.inf, (30,), np.float32)})
+    with pytest.raises(ValueError, match="another observation layout"):
+        episodes.load_demos(path, wide)
+    with pytest.raises(FileNotFoundError):
+        episodes.load_demos(str(tmp_path / "missing.npz"))
+    assert not [p for p in tmp_path.iterdir() if p.name.endswith(".tmp")]    # atomic write left no temp file
+
+
+def test_bl_temporal_ensemble_math():
+    import episodes
+
+    class Seq:
+        def reset(self, seed=None):
+            self.t = 0
+
+        def act(self, obs):
+            self.t += 1
+            return np.full(7, float(self.t), np.float32)                    # a^s_t = t + 1 in every dim
+
+    te = episodes.TemporalEnsemble(Seq())
+    te.reset(0)
+    got = [te.act({})[0] for _ in range(5)]
+    want = [0.5 * 1, 0.5 * 2 + 0.3 * 1, 0.5 * 3 + 0.3 * 2 + 0.2 * 1, 0.5 * 4 + 0.3 * 3 + 0.2 * 2 + 0.1 * 1,
+            0.5 * 5 + 0.3 * 4 + 0.2 * 3 + 0.1 * 2]
+    assert np.allclose(got, want)                                            # unnormalised: weights sum to 1.1
+    te.reset(0)
+    assert np.isclose(te.act({})[6], 0.5)                                    # buffer zeroed, suction ensembled too
+    ten = episodes.TemporalEnsemble(Seq(), normalize=True)
+    ten.reset(0)
+    vals = [ten.act({})[0] for _ in range(4)]
+    assert np.isclose(vals[3], (0.5 * 4 + 0.3 * 3 + 0.2 * 2 + 0.1 * 1) / 1.1)
+
+
+def test_bl_smoothness_and_summary_by_hand():
+    import episodes
+    a = np.zeros((4, 7), np.float32)
+    a[:, 0] = [0, 1, 1, 3]                    # diffs 1, 0, 2 -> L2 sqrt(5)
+    a[:, 2] = [1, 1, 1, 1]                    # constant -> 0
+    a[:, 6] = [0, 1, 0, 1]                    # suction is not a motion dim
+    assert np.isclose(episodes.smoothness(a), np.sqrt(5) / 6)
+    assert np.isclose(episodes.action_difference(a), np.sqrt(2) + 1 + np.sqrt(5))
+    assert episodes.smoothness(a[:1]) == 0.0
+    rows = [dict(success=s, time=t, smoothness=0.0, action_difference=0.0, **{"return": r})
+            for s, t, r in [(True, 2.0, 90.0), (True, 4.0, 70.0), (False, 10.0, -30.0)]]
+    m = episodes.summarize(rows)
+    assert np.isclose(m["success_rate"], 2 / 3) and np.isclose(m["return_mean"], 130 / 3)
+    assert np.isclose(m["return_std"], 10.0) and np.isclose(m["time_std"], 1.0)       # std over successes only
+    assert np.isclose(m["time_mean"], 16 / 3) and np.isclose(m["time_std_all"], np.std([2, 4, 10]))
+
+
+def test_bl_evaluate_same_seed_same_numbers():
+    import episodes
+    from behavior_tree import BehaviorTree
+    e = _BLFakeEnv()
+    r1 = episodes.evaluate(BehaviorTree(0), e, episodes=6, seed=5, progress=False)
+    r2 = episodes.evaluate(BehaviorTree(0), e, episodes=6, seed=5, progress=False)
+    assert r1 == r2 and r1["episodes"] == 6 and [r["box"] for r in r1["rows"]][:4] == ["fake0", "fake1", "fake2", "fake0"]
+    assert [r["seed"] for r in r1["rows"]] == list(range(5, 11))
+    r3 = episodes.evaluate(BehaviorTree(0), e, episodes=6, seed=5, temporal_ensemble=True, progress=False)
+    assert r3["smoothness"] < r1["smoothness"]                                # ensembling smooths the BT's steps
+
+
+def test_bl_expert_grasp_points_avoid_ties_holes_edges():
+    import env
+    from behavior_tree import safe_grasp_points, TIE_HALF_WIDTH
+    b = env.BoxSpec("t", (0.30, 0.24, 0.16), zip_ties=[(0.03, 0.0), (0.0, 60.0)], hole=(-0.06, -0.05, 0.05, 0.04))
+    pts, clear = safe_grasp_points(b, 0.015, 0.004)
+    assert len(pts) > 20 and (clear > 0.004).all()
+    assert (np.abs(pts[:, 1] - 0.03) > 0.015 + TIE_HALF_WIDTH).all()                   # tie along x at y = 3 cm
+    n60 = np.array([-np.sin(np.pi / 3), np.cos(np.pi / 3)])
+    assert (np.abs(pts @ n60) > 0.015 + TIE_HALF_WIDTH).all()                          # tie through the centre at 60 deg
+    gap = np.hypot(np.maximum(np.abs(pts[:, 0] + 0.06) - 0.025, 0), np.maximum(np.abs(pts[:, 1] + 0.05) - 0.02, 0))
+    assert (gap > 0.015).all() and (np.abs(pts) < np.array([0.15, 0.12]) - 0.015).all()  # hole rim and edges
+
+
+def test_bl_real_env_bt_and_expert_pick():
+    import env, episodes
+    from behavior_tree import BehaviorTree, ScriptedExpert
+    e = env.BoxPickEnv(obs=("state",), boxes="seen")
+    try:
+        names = [b.name for b in e.boxes]
+        plain, tie = names.index("brown_medium"), names.index("zip_tie_cross")
+        ep = episodes.rollout(BehaviorTree(0), e, seed=0, options={"box_index": plain})
+        assert ep["success"] and ep["return"] > 50, (ep["steps"], ep["info"])
+        ex = ScriptedExpert(e, 0)
+        for i in (plain, tie):                                         # the tie crosses the start pose
+            ep = episodes.rollout(ex, e, seed=1, options={"box_index": i})
+            assert ep["success"] and ep["steps"] < 40, (names[i], ep["steps"], ep["info"])
+        r1 = episodes.evaluate(BehaviorTree(0), e, episodes=3, seed=4, progress=False)
+        r2 = episodes.evaluate(BehaviorTree(0), e, episodes=3, seed=4, progress=False)
+        assert r1["rows"] == r2["rows"]                                # same seed -> identical numbers
+    finally:
+        e.close()
+
+
+def test_bl_cli_bad_values_one_line(tmp_path):
+    for cmd in (["evaluate.py", "--policy", "bt", "--boxes", "nope"], ["evaluate.py", "--policy", "no_such_run"],
+                ["teleop.py", "--device", "glove"]):
+        p = _bl_sp.run([_bl_sys.executable, *cmd], capture_output=True, text=True, timeout=60, cwd=_BL_ROOT)
+        lines = [l for l in p.stderr.splitlines() if l.strip() and not l.startswith(("pybullet build", "argv"))]
+        assert p.returncode == 2 and len(lines) == 1 and cmd[-1] in lines[0], (cmd, p.stderr)
+
+
+def test_bl_teleop_scripted_records_loadable_demos(tmp_path):
+    import env, episodes
+    out = tmp_path / "demo.npz"
+    p = _bl_sp.run([_bl_sys.executable, "teleop.py", "--device", "scripted", "--episodes", "2", "--obs", "voxel",
+                    "--boxes", "seen", "--seed", "0", "--out", str(out)], capture_output=True, text=True, timeout=120,
+                   cwd=_BL_ROOT)
+    assert p.returncode == 0 and "kept 2 of 2" in p.stdout, p.stdout + p.stderr
+    e = env.BoxPickEnv(obs=("state", "voxel"), boxes="seen")
+    d = episodes.load_demos(str(out), e.observation_space)
+    e.close()
+    assert d["success"].all() and d["obs"]["voxel"].shape[1:] == (50, 50, 40) and d["obs"]["voxel"].max() == 1
+    assert d["meta"]["obs"] == ["state", "voxel"] and len(d["obs"]["state"]) == d["episode_lengths"].sum() + 2
 # ==== end baselines ====
 
 # ==== real ====
