@@ -68,17 +68,26 @@ def pick_device(device: str | torch.device | None = None) -> torch.device:
     return torch.device("cuda" if torch.cuda.is_available() else "cpu")
 
 
+_CPU_BF16: bool | None = None
+
+
 def bf16_supported(device: str | torch.device) -> bool:
-    """True where bf16 autocast runs natively: CUDA with bf16, or a CPU with AVX-512-BF16/AMX (oneDNN says so)."""
+    """True where bf16 runs natively: CUDA with bf16, or a CPU with AMX-BF16 / AVX512-BF16 (elsewhere oneDNN emulates
+    bf16 and it is slower than fp32, so autocast stays off)."""
+    global _CPU_BF16
     device = torch.device(device)
     if device.type == "cuda":
         return torch.cuda.is_available() and torch.cuda.is_bf16_supported()
-    if device.type == "cpu":
+    if device.type != "cpu":
+        return False
+    if _CPU_BF16 is None:
         try:
-            return bool(torch.ops.mkldnn._is_mkldnn_bf16_supported())
-        except (AttributeError, RuntimeError):
-            return False
-    return False
+            with open("/proc/cpuinfo") as f:
+                flags = set(next((ln for ln in f if ln.startswith("flags")), "").split())
+            _CPU_BF16 = bool(flags & {"amx_bf16", "avx512_bf16"})
+        except OSError:  # not Linux: trust oneDNN
+            _CPU_BF16 = bool(getattr(torch.ops.mkldnn, "_is_mkldnn_bf16_supported", lambda: False)())
+    return _CPU_BF16
 
 
 def autocast_context(device: str | torch.device, enabled: bool = True):
@@ -539,18 +548,13 @@ def _draw_shift(n: int, dims: int, pad: int, generator: torch.Generator | None) 
     return pad - s
 
 
-def _shift_axis(x: torch.Tensor, d: torch.Tensor, axis: int, replicate: bool) -> torch.Tensor:
-    """out[b, ..., i, ...] = x[b, ..., i - d[b], ...] along `axis` (edge-replicated or zero outside), one gather."""
+def _shift_axis_replicate(x: torch.Tensor, d: torch.Tensor, axis: int) -> torch.Tensor:
+    """out[b, ..., i, ...] = x[b, ..., clamp(i - d[b]), ...] along `axis` (edge-replicated): one gather."""
     n = x.shape[axis]
-    src = torch.arange(n, device=x.device).unsqueeze(0) - d.unsqueeze(1)   # (B, n)
+    src = (torch.arange(n, device=x.device).unsqueeze(0) - d.unsqueeze(1)).clamp(0, n - 1)  # (B, n)
     shape = [x.shape[0]] + [1] * (x.dim() - 1)
     shape[axis] = n
-    idx = src.clamp(0, n - 1).view(shape).expand(x.shape)                   # broadcast view, not materialised
-    out = torch.gather(x, axis, idx)
-    if not replicate:
-        valid = ((src >= 0) & (src < n)).view(shape)
-        out = out * valid.to(out.dtype)
-    return out
+    return torch.gather(x, axis, src.view(shape).expand(x.shape))           # broadcast index view, not materialised
 
 
 def random_shift_2d(x: torch.Tensor, pad: int = 4, generator: torch.Generator | None = None,
@@ -565,7 +569,7 @@ def random_shift_2d(x: torch.Tensor, pad: int = 4, generator: torch.Generator | 
     lead = x.shape[:-3]
     flat = x.reshape(-1, *x.shape[-3:])                                     # (B*N, H, W, C)
     d = _draw_shift(flat.shape[0], 2, pad, generator).to(x.device)
-    out = _shift_axis(_shift_axis(flat, d[:, 0], 1, True), d[:, 1], 2, True).reshape(x.shape)
+    out = _shift_axis_replicate(_shift_axis_replicate(flat, d[:, 0], 1), d[:, 1], 2).reshape(x.shape)
     return (out, d.reshape(*lead, 2)) if return_shift else out
 
 
@@ -662,8 +666,8 @@ def train_voxnet_classifier(grids: np.ndarray, labels: np.ndarray, classes: list
                             progress: bool = True) -> tuple[VoxNet, dict]:
     """Train VoxNetClassifier on uint8 grids (N, X, Y, Z) with integer labels (N,); returns (encoder, history).
 
-    Augmentation: random_shift_3d (pad shift_pad) and, with rot90, a random k*90 deg turn about the grid's z axis
-    (the sim's voxel grid has that symmetry; ModelNet objects stand upright, so it is also label-preserving there).
+    Augmentation: random_shift_3d (pad shift_pad) and, with rot90 (square X/Y grids only), a random k*90 deg turn
+    about the grid's z axis per sample (used for the sim: what lies under the cup does not change with the turn).
     A fixed, seeded split keeps val_frac of the samples out for the accuracy history["val_acc"]."""
     from tqdm import tqdm
     if len(grids) != len(labels) or len(grids) == 0:
@@ -677,6 +681,8 @@ def train_voxnet_classifier(grids: np.ndarray, labels: np.ndarray, classes: list
     val_idx, tr_idx = perm[:n_val], perm[n_val:]
     x_all = torch.as_tensor(np.asarray(grids, dtype=np.uint8))
     y_all = torch.as_tensor(np.asarray(labels, dtype=np.int64))
+    if rot90 and x_all.shape[1] != x_all.shape[2]:
+        raise ValueError(f"train_voxnet_classifier: rot90 needs a square X/Y grid, got {tuple(x_all.shape[1:])}")
     model = VoxNetClassifier(len(classes), widths, tuple(x_all.shape[1:]), amp=amp).to(dev)
     opt = torch.optim.Adam(model.parameters(), lr=lr)
     hist = {"loss": [], "train_acc": [], "val_acc": [], "classes": list(classes), "n_train": len(tr_idx), "n_val": n_val}
@@ -688,9 +694,11 @@ def train_voxnet_classifier(grids: np.ndarray, labels: np.ndarray, classes: list
         for i in range(0, len(order), batch):
             idx = order[i:i + batch]
             xb, yb = x_all[idx], y_all[idx]
-            if rot90:
-                k = int(torch.randint(0, 4, (1,), generator=g))
-                xb = torch.rot90(xb, k, dims=(1, 2)) if xb.shape[1] == xb.shape[2] else xb
+            if rot90:                                   # a k*90 deg turn about z per sample (loop over k, not samples)
+                ks = torch.randint(0, 4, (len(idx),), generator=g)
+                xb = xb.clone()
+                for k in (1, 2, 3):
+                    xb[ks == k] = torch.rot90(xb[ks == k], k, dims=(1, 2))
             xb = random_shift_3d(xb, shift_pad, generator=g) if shift_pad > 0 else xb
             xb, yb = xb.to(dev), yb.to(dev)
             logits = model(xb)
