@@ -240,6 +240,7 @@ def save_demos(path: str, episodes: list[dict], meta: dict) -> str:
     try:
         with os.fdopen(fd, "wb") as f:
             np.savez_compressed(f, **arrays)
+        os.chmod(tmp, 0o644)                                              # mkstemp makes 0600
         os.replace(tmp, path)
     except BaseException:
         if os.path.exists(tmp):
@@ -348,4 +349,5 @@ def write_json(path: str, obj) -> None:
     fd, tmp = tempfile.mkstemp(dir=d, prefix=os.path.basename(path) + ".", suffix=".tmp")
     with os.fdopen(fd, "w") as f:
         json.dump(json_safe(obj), f, indent=1)
+    os.chmod(tmp, 0o644)
     os.replace(tmp, path)

@@ -12,7 +12,7 @@ starts (episodes.evaluate). Success: last reward > 50 (or info["success"]); retu
 / 10 Hz (sim seconds); mean over all episodes, +- std over the successful ones (as the paper's tables);
 smoothness d = mean over the 6 motion dims of the L2 norm of the action differences (Sec. V-D, Table V).
 --video writes the wrist RGB view beside a third-person view for the first --video-episodes episodes;
---plot writes the voxel grid and both depth images at three moments of episode 0 (like the paper's Fig. 3).
+--plot writes the voxel grid and both depth images at three moments of one episode (like the paper's Fig. 3).
 """
 from __future__ import annotations
 
@@ -41,6 +41,7 @@ class Args:
     video: str = field(default="", metadata=dict(help="write an mp4: wrist view beside a third-person view"))
     video_episodes: int = field(default=3, metadata=dict(help="episodes in the video"))
     plot: str = field(default="", metadata=dict(help="write a Fig.3-like PNG: voxel grid + depth images at 3 moments"))
+    plot_episode: int = field(default=0, metadata=dict(help="which episode of the protocol --plot shows"))
     curves: str = field(default="", metadata=dict(help="RUN_DIR: plot its progress.csv as PNG"))
     curves_out: str = field(default="", metadata=dict(help="output PNG of --curves (default RUN_DIR/curves.png)"))
     table: list = field(default_factory=list, metadata=dict(help="policies/runs to evaluate on seen and unseen; prints a markdown table", nargs="+"))
@@ -241,7 +242,7 @@ def _save_fig(fig, out: str):
 
 
 def plot_fig3(spec: str, boxes: str, args: Args, out: str):
-    """Episode 0 of the protocol: the voxel grid (3-D scatter of occupied voxels) and both depth images at the
+    """Episode --plot-episode of the protocol: the voxel grid (3-D scatter of occupied voxels) and both depth images at the
     start, at first contact (or halfway) and at the end — like the paper's Fig. 3."""
     import matplotlib
     matplotlib.use("Agg")
@@ -250,11 +251,13 @@ def plot_fig3(spec: str, boxes: str, args: Args, out: str):
     e = make_env(boxes, tuple(keys) + ("voxel", "depth"))
     try:
         pol = build_policy(spec, loaded, e, args.seed, keys)
-        ep = episodes.rollout(pol, e, seed=args.seed, options={"box_index": 0}, keep_obs=True)
+        i = args.plot_episode
+        ep = episodes.rollout(pol, e, seed=args.seed + i, options={"box_index": i % episodes._n_boxes(e)},
+                              keep_obs=True)
     finally:
         e.close()
     st = ep["obs"]["state"]
-    contact = np.nonzero(st[:, 11] < CONTACT_FORCE_N)[0]
+    contact = np.nonzero((st[:, 11] < CONTACT_FORCE_N) | (st[:, 8] > 0.5))[0]   # first contact or grip
     mid = int(contact[0]) if len(contact) else len(st) // 2
     moments = [("start", 0), ("contact" if len(contact) else "halfway", mid), ("end", len(st) - 1)]
     fig = plt.figure(figsize=(12, 11))
@@ -265,13 +268,14 @@ def plot_fig3(spec: str, boxes: str, args: Args, out: str):
         ax.scatter(ix * 2, iy * 2, iz * 2, c=iz, cmap="viridis_r", s=2, marker="s")
         ax.set_xlim(0, 100); ax.set_ylim(0, 100); ax.set_zlim(80, 0)
         ax.set_xlabel("x [mm]"); ax.set_ylabel("y [mm]"); ax.set_zlabel("approach [mm]")
-        ax.set_title(f"{name} (t = {t / episodes.HZ:.1f} s): voxel grid, {len(ix)} occupied")
+        ax.set_title(f"{name}, t = {t / episodes.HZ:.1f} s\nvoxel grid: {len(ix)} of 50x50x40 occupied", fontsize=10)
         for cam in range(2):
             a2 = fig.add_subplot(3, 3, 4 + 3 * cam + c)
             a2.imshow(ep["obs"]["depth"][t, cam, :, :, 0], cmap="gray", vmin=0, vmax=255)
-            a2.set_title(f"depth camera {cam + 1} (near = bright, 20 cm cap)"); a2.axis("off")
-    fig.suptitle(f"{spec} on {ep['box']} ({boxes} boxes, seed {args.seed}): "
-                 f"{'success' if ep['success'] else 'failure'} in {ep['time']:.1f} s")
+            a2.set_title(f"depth camera {cam + 1}", fontsize=10); a2.axis("off")
+    fig.suptitle(f"{spec} on {ep['box']} ({boxes} boxes, episode {i}, seed {args.seed + i}): "
+                 f"{'success' if ep['success'] else 'failure'} in {ep['time']:.1f} s\n"
+                 "voxel grid 2 mm, tool frame; depth: near = bright, capped at 20 cm, black = invalid")
     _save_fig(fig, out)
     plt.close(fig)
     print(f"plot: {out}")
