@@ -61,23 +61,27 @@ class ControllerConfig:
 SIM_CONTROLLER_CONFIG = ControllerConfig(kp=3000.0, kd=300.0, kp_rot=100.0, kd_rot=6.0, hz=200.0)
 
 
+def _clip(x: np.ndarray, lim) -> np.ndarray:
+    """Symmetric clip to +-lim (np.minimum/np.maximum: np.clip's dispatch overhead matters at 200 Hz)."""
+    return np.minimum(np.maximum(x, -lim), lim)
+
+
 def rotvec_error(q_target, q_current) -> np.ndarray:
     """rotvec(R_target * R_current^T) (base frame), for xyzw quaternions. Same as scipy's
     (R.from_quat(qt) * R.from_quat(qc).inv()).as_rotvec() (tested), written out because scipy's per-call overhead
     (~0.1 ms) would dominate the 100-200 Hz control loop."""
-    x1, y1, z1, w1 = np.asarray(q_target, float) / np.linalg.norm(q_target)
-    x2, y2, z2, w2 = np.asarray(q_current, float) / np.linalg.norm(q_current)
+    x1, y1, z1, w1 = (float(c) for c in q_target)
+    x2, y2, z2, w2 = (float(c) for c in q_current)
     x2, y2, z2 = -x2, -y2, -z2  # conjugate = inverse of a unit quaternion
     w = w1 * w2 - x1 * x2 - y1 * y2 - z1 * z2
-    v = np.array([w1 * x2 + x1 * w2 + y1 * z2 - z1 * y2,
-                  w1 * y2 - x1 * z2 + y1 * w2 + z1 * x2,
-                  w1 * z2 + x1 * y2 - y1 * x2 + z1 * w2])
+    vx = w1 * x2 + x1 * w2 + y1 * z2 - z1 * y2
+    vy = w1 * y2 - x1 * z2 + y1 * w2 + z1 * x2
+    vz = w1 * z2 + x1 * y2 - y1 * x2 + z1 * w2
     if w < 0:
-        w, v = -w, -v
-    n = float(np.linalg.norm(v))
-    if n < 1e-12:
-        return 2.0 * v
-    return v * (2.0 * math.atan2(n, w) / n)
+        w, vx, vy, vz = -w, -vx, -vy, -vz
+    n = math.sqrt(vx * vx + vy * vy + vz * vz)
+    k = 2.0 if n < 1e-12 else 2.0 * math.atan2(n, w) / n  # unit quaternions assumed (as pybullet/scipy give)
+    return np.array([vx * k, vy * k, vz * k])
 
 
 class ImpedanceController:
@@ -122,14 +126,14 @@ class ImpedanceController:
         raw = np.asarray(state.force if raw_force is None else raw_force, float)
         self.filter(raw, state.torque)
         d = c.error_delta
-        e = np.clip(self.target_pos - np.asarray(state.pos, float), -d, d)
-        v = np.clip(-np.asarray(state.lin_vel, float), -2.0 * d * 100.0, 2.0 * d * 100.0)
+        e = _clip(self.target_pos - np.asarray(state.pos, float), d)
+        v = _clip(-np.asarray(state.lin_vel, float), 2.0 * d * 100.0)
         f = c.kp * e + c.kd * v
         # contact softening (§4): pushing down (F_z < 0) while the raw base-z contact force exceeds 3.5 N
         flp = self.force_lp[2]
         if raw[2] > c.soften_raw_n and f[2] < 0.0:
             f[2] = max(1.5 - flp, 0.0) * f[2] + min(flp - 0.5, 1.0) * 20.0
-        er = np.clip(rotvec_error(self.target_quat, state.quat), -c.rot_error_delta, c.rot_error_delta)
+        er = _clip(rotvec_error(self.target_quat, state.quat), c.rot_error_delta)
         tau = c.kp_rot * er - c.kd_rot * np.asarray(state.ang_vel, float)
         if self.force_lp[2] > c.force_truncation_n:
             self.truncated = True

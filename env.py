@@ -77,10 +77,13 @@ CUP_RADIUS = 0.015            # m, lip radius of the 30 mm cup: F = dP*A = 60 kP
 CUP_AREA = math.pi * CUP_RADIUS ** 2
 VACUUM_MAX_KPA = -60.0        # EPick max-vacuum setpoint (relative kPa)
 VACUUM_MIN_KPA = -10.0        # EPick min-vacuum ("object detected") threshold
-PRESSURE_TAU_S = 0.15         # first-order lag of the pressure read-back (sim.md §6: 0.1-0.3 s)
+PRESSURE_TAU_S = 0.10         # first-order lag of the pressure read-back (sim.md §6: 0.1-0.3 s)
 GRIP_TIMEOUT_S = 1.0          # EPick grip timeout: no object by then -> gOBJ 3, pump off (sim choice)
-LEAK_KPA = {"no_contact": -0.5, "edge": -1.5, "hole": -2.0, "tilt": -4.0, "zip_tie": -6.0, "leak": -8.0}
+# steady pressure while pumping without a seal: open leaks (nothing / edge / hole) stay above -1 kPa, i.e. the
+# register reads 0 and the status -1 ("sucking, nothing"); partial seals (tie, tilt, crease) read weak vacuum
+LEAK_KPA = {"no_contact": -0.3, "edge": -0.6, "hole": -0.8, "tilt": -4.0, "zip_tie": -6.0, "leak": -8.0}
 CUP_MU = 0.8                  # cup-on-cardboard friction for the shear part of the hold limit (sim.md §5: 0.5-1.0)
+CUP_BEND = 4.0                # peel moment capacity, in units of r * f_N (sim choice: 1.5 kg holds ~5 cm off-centre)
 
 
 def _mrp(rot: R) -> np.ndarray:
@@ -134,7 +137,7 @@ def _seen_set():
         B("dented_soft", (0.27, 0.27, 0.18), 0.5, (0.76, 0.60, 0.40), 0.6, 0.6, dent=0.012),
         B("zip_tie_offset", (0.30, 0.24, 0.16), 0.9, (0.55, 0.40, 0.28), 0.5, 1.0, [(0.012, 0.0), (0.0, 90.0)]),
         B("hole_top", (0.28, 0.22, 0.15), 0.5, (0.80, 0.66, 0.46), 0.6, 1.0, hole=(0.0, 0.0, 0.025, 0.02)),
-        B("heavy_grey", (0.24, 0.20, 0.20), 2.0, (0.55, 0.55, 0.55), 0.8, 1.0),
+        B("heavy_grey", (0.24, 0.20, 0.20), 1.6, (0.55, 0.55, 0.55), 0.8, 1.0),
         B("soft_light", (0.22, 0.18, 0.12), 0.2, (0.85, 0.75, 0.55), 0.4, 0.5),
         B("red_tall", (0.20, 0.20, 0.26), 1.0, (0.70, 0.20, 0.18), 0.6, 0.9),
     ]
@@ -224,9 +227,10 @@ def voxelize(points_tool, lo=VOXEL_LO, size=VOXEL_SIZE, shape=VOXEL_SHAPE) -> np
     grid = np.zeros(shape, np.uint8)
     if len(pts) == 0:
         return grid
-    idx = np.floor((pts - np.asarray(lo, np.float32)) / np.float32(size)).astype(np.int64)
-    ok = np.all((idx >= 0) & (idx < np.asarray(shape)), axis=1)
-    idx = idx[ok]
+    q = (pts - np.asarray(lo, np.float32)) * np.float32(1.0 / size)
+    ok = (q[:, 0] >= 0) & (q[:, 0] < shape[0]) & (q[:, 1] >= 0) & (q[:, 1] < shape[1]) \
+        & (q[:, 2] >= 0) & (q[:, 2] < shape[2])
+    idx = q[ok].astype(np.int32)  # non-negative here, so truncation == floor
     grid.reshape(-1)[(idx[:, 0] * shape[1] + idx[:, 1]) * shape[2] + idx[:, 2]] = 1
     return grid
 
@@ -295,6 +299,7 @@ SEAL_TOL_PLANE = 0.0010       # m, max ring residual from its best-fit plane
 SEAL_ANGLE_DEG = 12.0         # max angle between the surface normal and the cup axis (+8 deg when very soft)
 SEAL_GAP = 0.004              # m, the vacuum pulls the surface in from this far below the lip
 SEAL_TOL_HOLE = 0.005         # m, a disc ray deeper than the ring plane by this -> hole
+SEAL_DRIFT = 0.004            # m, the box slipped this far from where it was sealed -> the seal is lost
 SEAL_TOL_OBST = 0.0008        # m, a disc ray above the ring plane by this -> obstruction (zip-tie)
 
 
@@ -535,10 +540,9 @@ class SimBackend(Backend):
             f += fc
             tq += np.cross(np.asarray(c[5]) - tcp_pos, fc)
         if self.cid is not None:
-            cf = np.asarray(p.getConstraintState(self.cid)[:3])
-            f += cf  # reaction of the box on the tool (sign calibrated: holding a box still reads -m g z)
-            bpos = np.asarray(p.getBasePositionAndOrientation(self.box_ids[self.cur])[0])
-            tq += np.cross(bpos - tcp_pos, cf) * 0.0
+            cs = p.getConstraintState(self.cid)  # [F, tau] on the tool, world frame, about the TCP (calibrated:
+            f += np.asarray(cs[:3])              # holding a box still reads -m g z and m g x offset-arm torque)
+            tq += np.asarray(cs[3:6])
         return f, tq
 
     def _substep(self):
@@ -555,11 +559,11 @@ class SimBackend(Backend):
         st = RobotState(pos, np.array(ls[5]), np.array(ls[6]), np.array(ls[7]), f, tq)
         w = self.ctrl.wrench(st)
         vel = np.concatenate([st.lin_vel, st.ang_vel])
-        w = w - FORCEMODE_LIMIT_DAMPING * (vel - np.clip(vel, -FORCEMODE_SPEED_LIMIT, FORCEMODE_SPEED_LIMIT))
+        w = w - FORCEMODE_LIMIT_DAMPING * (vel - np.minimum(np.maximum(vel, -FORCEMODE_SPEED_LIMIT), FORCEMODE_SPEED_LIMIT))
         jl, ja = p.calculateJacobian(self.robot, self.TCP, [0, 0, 0], q, dq, [0.0] * 6)
         jac = np.vstack([np.asarray(jl), np.asarray(ja)])
         g = np.asarray(p.calculateInverseDynamics(self.robot, q, dq, [0.0] * 6))
-        tau = np.clip(jac.T @ w + g - JOINT_DAMPING * np.asarray(dq), -JOINT_EFFORT, JOINT_EFFORT)
+        tau = np.minimum(np.maximum(jac.T @ w + g - JOINT_DAMPING * np.asarray(dq), -JOINT_EFFORT), JOINT_EFFORT)
         p.setJointMotorControlArray(self.robot, self.J6, self.pb.TORQUE_CONTROL, forces=list(tau))
         p.stepSimulation()
 
@@ -593,12 +597,13 @@ class SimBackend(Backend):
         self.grip_t0 = 0.0
         self.seal_quality = 0.0
         self.seal_fail = ""
+        self.torn = False
+        self.seal_t = 0.0
         self._f_acc, self._t_acc, self._n_acc = np.zeros(3), np.zeros(3), 0
 
     def _detach(self):
         if getattr(self, "cid", None) is not None:
             self.p.removeConstraint(self.cid)
-            self.p.setCollisionFilterPair(self.robot, self.box_ids[self.cur], self.FLANGE, -1, 1)
             self.cid = None
 
     def _grip(self):
@@ -606,6 +611,7 @@ class SimBackend(Backend):
         self.grip_t0 = self.t
         self.gobj = 0
         self.seal_fail = ""
+        self.torn = False
         self._try_seal()
 
     def _release(self):
@@ -624,29 +630,36 @@ class SimBackend(Backend):
             cp, cq = p.multiplyTransforms(inv_p, inv_q, tp, tq)  # TCP pose in the box frame
             self.cid = p.createConstraint(self.robot, self.TCP, self.box_ids[self.cur], -1, self.pb.JOINT_FIXED,
                                           [0, 0, 0], [0, 0, 0], cp, [0, 0, 0, 1], cq)
-            p.changeConstraint(self.cid, maxForce=1000.0)
-            p.setCollisionFilterPair(self.robot, self.box_ids[self.cur], self.FLANGE, -1, 0)
+            p.changeConstraint(self.cid, maxForce=1.0)
+            self.attach_rel = (np.asarray(p.invertTransform(cp, cq)[0]), np.asarray(p.invertTransform(cp, cq)[1]))
             self.seal_quality = q
+            self.seal_t = self.t
             self.seal_fail = ""
             self.p_target = VACUUM_MAX_KPA * q
         else:
-            self.seal_fail = fail
+            # within one grip attempt a later "no_contact" (cup lifted away) keeps the more telling earlier reason
+            if not (fail == "no_contact" and self.seal_fail):
+                self.seal_fail = fail
             self.p_target = LEAK_KPA[fail]
 
     def _gripper_tick(self):
         dt = 1.0 / CONTROL_HZ
-        if self.pump and self.cid is None and self.gobj != 3:
+        if self.pump and self.cid is None and self.gobj != 3 and not self.torn:
             self._try_seal()
         if not self.pump:
             self.p_target = 0.0
         self.pressure += (self.p_target - self.pressure) * (1.0 - math.exp(-dt / PRESSURE_TAU_S))
         if self.cid is not None:
             # hold limit: vacuum force dP*A (the lagged pressure already carries the seal quality)
-            hold = -self.pressure * 1e3 * CUP_AREA
-            if self._hold_load() > hold and self.t - self.grip_t0 > 0.05:
+            # the constraint can pull with at most the vacuum force dP*A (the lagged pressure carries the seal
+            # quality); a heavier load makes the box slip off the lip -> drift -> torn seal
+            vacuum_n = -self.pressure * 1e3 * CUP_AREA
+            self.p.changeConstraint(self.cid, maxForce=max(vacuum_n, 1.0))
+            if self._drift() > SEAL_DRIFT or self._hold_ratio(vacuum_n) > 1.0:
                 self._detach()
+                self.torn = True
                 self.p_target = 0.0
-                self.seal_fail = "leak"
+                self.seal_fail = "leak"  # the load tore the seal (too heavy / badly sealed)
         if self.pump:
             if self.cid is not None or self.pressure < VACUUM_MIN_KPA:
                 if self.pressure <= VACUUM_MAX_KPA + 5.0:
@@ -662,20 +675,37 @@ class SimBackend(Backend):
                 self.gobj = 3
                 self.pump = False
 
-    def _hold_load(self) -> float:
-        """Equivalent pull load on the cup: pull along the axis + shear / mu + peel moment / r (N)."""
+    def _drift(self) -> float:
+        """How far (m; + 0.02 m per rad) the box has slipped off the lip since it was sealed (TCP frame)."""
         p = self.p
-        cs = np.asarray(p.getConstraintState(self.cid))
-        f = cs[:3]
         tp, tq = self._link_pose(self.TCP)
-        rt = R.from_quat(tq)
-        fl = rt.inv().apply(f)           # force on the tool from the box, tool frame (+z = away from the cup, down)
-        pull = max(fl[2], 0.0)
-        shear = math.hypot(fl[0], fl[1])
-        bp = np.asarray(p.getBasePositionAndOrientation(self.box_ids[self.cur])[0])
-        arm = rt.inv().apply(bp - tp)
-        moment = math.hypot(*(np.cross(arm, fl)[:2]))
-        return pull + shear / CUP_MU + moment / CUP_RADIUS * 0.5
+        bp, bq = p.getBasePositionAndOrientation(self.box_ids[self.cur])
+        ip, iq = p.invertTransform(tp.tolist(), tq.tolist())
+        rp, rq = p.multiplyTransforms(ip, iq, bp, bq)  # box in the TCP frame now
+        d = np.asarray(rp) - self.attach_rel[0]
+        ang = 2 * math.acos(min(1.0, abs(float(np.dot(rq, self.attach_rel[1])))))
+        return float(max(d[2], 0.0) + math.hypot(d[0], d[1]) + 0.02 * ang)  # pressing in (d_z < 0) is no slip
+
+    def _hold_ratio(self, vacuum_n: float) -> float:
+        """Load / capacity of the seal (> 1 tears it) for a free-hanging box, after Dex-Net 3.0's suction contact
+        (sim.md §2) with f_N = V - pull: shear <= mu f_N, bending |tau_xy| <= CUP_BEND r f_N (bellows lip + stiff backing), torsion <= mu r f_N
+        (the pull itself is capped at V by the constraint's maxForce and shows up as drift).
+        Forces/torques: the constraint's (world, on the tool, about the TCP) in the tool frame."""
+        cs = np.asarray(self.p.getConstraintState(self.cid), float)
+        _, tq = self._link_pose(self.TCP)
+        rinv = R.from_quat(tq).inv()
+        fl, tl = rinv.apply(cs[:3]), rinv.apply(cs[3:6])
+        pull = fl[2]                      # + = the box pulls the tool towards it (away from the cup)
+        fn = vacuum_n - pull
+        box = self.box_ids[self.cur]
+        if any(c[2] != self.robot for c in self.p.getContactPoints(bodyA=box)):
+            # resting on something: the rigid constraint also carries the arm-vs-support torques that a real
+            # bellows would absorb by bending; the pull is capped by the constraint's maxForce (-> drift)
+            return 0.0
+        if fn <= 0:
+            return np.inf
+        return max(math.hypot(fl[0], fl[1]) / (CUP_MU * fn),
+                   math.hypot(tl[0], tl[1]) / (CUP_BEND * CUP_RADIUS * fn), abs(tl[2]) / (CUP_MU * CUP_RADIUS * fn))
 
     @staticmethod
     def _in_hole(spec, lp) -> bool:
@@ -760,7 +790,7 @@ class SimBackend(Backend):
             return False, 0.0, "zip_tie"
         if float(np.mean(rd)) > gap:
             return False, 0.0, "no_contact"
-        q = (1 - 0.3 * (angle / lim) ** 2) * (1 - 0.3 * (resid / tol) ** 2) * (0.8 + 0.2 * spec.rigidity)
+        q = (1 - 0.15 * (angle / lim) ** 2) * (1 - 0.15 * (resid / tol) ** 2) * (0.85 + 0.15 * spec.rigidity)
         return True, float(q), ""
 
     def info(self) -> dict:
