@@ -15,6 +15,7 @@ import dataclasses
 import json
 import math
 import os
+import time
 from dataclasses import dataclass, field
 
 import gymnasium as gym
@@ -161,6 +162,16 @@ class SymmetryWrapper(gym.Wrapper):
 # ---------------------------------------------------------------------------------------------------------------------
 # Networks
 # ---------------------------------------------------------------------------------------------------------------------
+def fast_dropout(x: torch.Tensor, p: float) -> torch.Tensor:
+    """Dropout whose mask comes from random BYTES (8 per int64 draw): ~3x cheaper than F.dropout on CPU, where
+    the RNG dominates these small MLPs. p is quantised to 1/256 (0.1 -> 26/256 = 0.1016); scale 1/(1-p')."""
+    t = max(1, min(255, round(p * 256)))
+    n = x.numel()
+    r = torch.randint(-2 ** 63, 2 ** 63 - 1, ((n + 7) // 8,), dtype=torch.int64, device=x.device)
+    keep = r.view(torch.uint8)[:n].view(x.shape) >= t
+    return x * keep * (256.0 / (256 - t))
+
+
 class EnsembleLinear(nn.Module):
     """E independent Linear layers as one batched op: (E, B, in) -> (E, B, out) with torch.baddbmm."""
 
@@ -200,12 +211,14 @@ class EnsembleMLP(nn.Module):
         self.head = EnsembleLinear(e, dims[-1], d_out)
 
     def forward(self, x):
-        if x.dim() == 2:  # (B, in) -> (E, B, in), a view, no copy
-            x = x.unsqueeze(0).expand(self.e, -1, -1)
-        for lin, norm in zip(self.linears, self.norms):
-            x = lin(x)
-            if self.dropout > 0:
-                x = F.dropout(x, self.dropout, self.training)
+        for i, (lin, norm) in enumerate(zip(self.linears, self.norms)):
+            if i == 0 and x.dim() == 2:  # input shared by all members: one (B, in) @ (in, E*out) matmul
+                w = lin.weight.permute(1, 0, 2).reshape(x.shape[-1], -1)            # (in, E*out)
+                x = (x @ w).view(x.shape[0], self.e, -1).transpose(0, 1) + lin.bias  # (E, B, out)
+            else:
+                x = lin(x if x.dim() == 3 else x.unsqueeze(0).expand(self.e, -1, -1))
+            if self.dropout > 0 and self.training:
+                x = fast_dropout(x, self.dropout)
             x = torch.tanh(norm(x))
         return self.head(x)
 
@@ -335,6 +348,17 @@ class AgentConfig:
     augment: bool = True             # DrQ random shifts on image-like keys (no effect on state-only)
     bf16: bool | None = None         # bf16 autocast in the conv encoders; None = encoders.py's auto table (CPU AMX / CUDA)
     squash: bool = True              # tanh-squashed policy (SAC); BC uses False (reference bc_noimg)
+    bc_weight: float = 0.0           # NOT in the paper (0 = off): TD3+BC-style term on the batch's demo rows,
+                                     # actor loss += bc_weight * mean|Q| * ||tanh(mean) - a_demo||^2
+
+
+def _adam(params, lr: float) -> torch.optim.Optimizer:
+    """Adam with the fused (one kernel for all tensors) implementation where this torch has it, else foreach."""
+    params = list(params)
+    try:
+        return torch.optim.Adam(params, lr=lr, fused=True)
+    except (RuntimeError, TypeError, ValueError):
+        return torch.optim.Adam(params, lr=lr, foreach=True)
 
 
 def _inv_softplus(x: float) -> float:
@@ -366,9 +390,11 @@ class SACAgent:
             p.requires_grad_(False)
         self.temp_param = torch.tensor(_inv_softplus(cfg.init_temperature), device=self.device, requires_grad=True)
         enc_params = [p for p in self.encoder.parameters() if p.requires_grad]  # frozen trunks excluded
-        self.critic_opt = torch.optim.Adam(list(self.critic.parameters()) + enc_params, lr=cfg.lr)  # critic loss trains encoder
-        self.actor_opt = torch.optim.Adam(self.actor.parameters(), lr=cfg.lr)
-        self.temp_opt = torch.optim.Adam([self.temp_param], lr=cfg.lr)
+        self.critic_opt = _adam(list(self.critic.parameters()) + enc_params, cfg.lr)  # the critic loss trains the encoder
+        self.actor_opt = _adam(self.actor.parameters(), cfg.lr)
+        self.temp_opt = _adam([self.temp_param], cfg.lr)
+        self._critic_params = list(self.critic.parameters())
+        self._target_params = list(self.critic_target.parameters())
         self.gen = torch.Generator().manual_seed(seed)  # ensemble subsample draws
         self.updates = 0
 
@@ -387,14 +413,17 @@ class SACAgent:
         return a[0].float().cpu().numpy().astype(np.float32)
 
     # -- learning -----------------------------------------------------------------------------------------------------
-    def critic_loss(self, batch: dict):
+    def critic_loss(self, batch: dict, feat=None, next_feat=None, next_pi=None):
         """-> (loss, features of obs (with grad into the encoder), metrics). batch: torch dict of obs, action (B,7),
-        reward (B,), mask (B,) = 1 - terminated, next_obs."""
+        reward (B,), mask (B,) = 1 - terminated, next_obs. feat / next_feat / next_pi (next action, logp): optional
+        precomputed values (update() shares one actor pass between the TD target and the actor loss)."""
         cfg = self.cfg
-        feat = self.encoder(augment_obs(batch["obs"], cfg.augment))                  # (B, D), grad -> encoder
+        if feat is None:
+            feat = self.encoder(augment_obs(batch["obs"], cfg.augment))              # (B, D), grad -> encoder
         with torch.no_grad():
-            next_feat = self.encoder(augment_obs(batch["next_obs"], cfg.augment))   # (B, D)
-            next_a, next_logp = self.actor(next_feat)                               # (B, 7), (B,)
+            if next_feat is None:
+                next_feat = self.encoder(augment_obs(batch["next_obs"], cfg.augment))  # (B, D), online encoder
+            next_a, next_logp = self.actor(next_feat) if next_pi is None else next_pi  # (B, 7), (B,)
             q_next = self.critic_target(next_feat, next_a)                          # (E, B)
             idx = torch.randperm(cfg.ensemble, generator=self.gen)[:cfg.subsample].to(self.device)  # no replacement
             q_next = q_next.index_select(0, idx).min(0).values                      # (B,)
@@ -404,58 +433,79 @@ class SACAgent:
                 target = target - cfg.discount * batch["mask"] * alpha * next_logp
         q = self.critic(feat, batch["action"])                                      # (E, B)
         loss = (q - target.unsqueeze(0)).pow(2).mean()                              # mean over ensemble and batch
-        return loss, feat, {"critic_loss": loss.item(), "q": q.mean().item()}
+        return loss, feat, {"critic_loss": loss.detach(), "q": q.detach().mean()}
 
-    def actor_loss(self, feat: torch.Tensor):
-        """feat must already be detached: the actor never trains the encoder. -> (actor loss, temperature loss, metrics)."""
-        a, logp = self.actor(feat)
+    def actor_loss(self, feat: torch.Tensor, pi=None):
+        """feat must already be detached: the actor never trains the encoder. -> (actor loss, temperature loss, metrics).
+        pi: optional precomputed (action, logp) of the actor on feat (with grad)."""
+        a, logp = self.actor(feat) if pi is None else pi
         q = self.critic(feat, a).mean(0)                                            # mean over ensemble (SERL, RLPD)
         alpha = self.alpha
         loss = (alpha.detach() * logp - q).mean()
         entropy = -logp.detach().mean()
         temp_loss = alpha * (entropy - self.cfg.target_entropy)
-        return loss, temp_loss, {"actor_loss": loss.item(), "entropy": entropy.item(), "alpha": alpha.item()}
+        return loss, temp_loss, {"actor_loss": loss.detach(), "entropy": entropy, "alpha": alpha.detach(),
+                                 "q_abs": q.detach().abs().mean()}
 
-    def _critic_step(self, batch):
-        loss, feat, m = self.critic_loss(batch)
+    def _critic_step(self, batch, feat=None, next_feat=None, next_pi=None):
+        loss, feat, m = self.critic_loss(batch, feat, next_feat, next_pi)
         self.critic_opt.zero_grad(set_to_none=True)
         loss.backward()
         self.critic_opt.step()
-        with torch.no_grad():  # Polyak after every critic step
-            for p, tp in zip(self.critic.parameters(), self.critic_target.parameters()):
-                tp.lerp_(p, self.cfg.tau)
+        with torch.no_grad():  # Polyak after every critic step (one foreach kernel over all tensors)
+            torch._foreach_lerp_(self._target_params, self._critic_params, self.cfg.tau)
         self.updates += 1
         return feat, m
 
     def update(self, batches: list) -> dict:
         """One learner step: len(batches)-1 critic-only updates, then critic + actor + temperature on the last batch
-        (reference: utd-1 update_critics + 1 update_high_utd). Each batch is a fresh sample."""
+        (reference: utd-1 update_critics + 1 update_high_utd). Each batch is a fresh sample. -> metrics (floats)."""
+        cfg = self.cfg
         for b in batches[:-1]:
             self._critic_step(b)
-        feat, m = self._critic_step(batches[-1])
-        feat = feat.detach()  # the actor sees detached features: the encoder is trained by the critic loss only
-        for p in self.critic.parameters():
+        b = batches[-1]
+        feat = self.encoder(augment_obs(b["obs"], cfg.augment))                      # (B, D), grad -> encoder
+        with torch.no_grad():
+            next_feat = self.encoder(augment_obs(b["next_obs"], cfg.augment))
+        # ONE actor pass on [next features; detached features] serves the TD target (its first half, detached) and
+        # the actor loss (second half); the actor does not change in between, so this equals two separate passes
+        n = next_feat.shape[0]
+        a_all, logp_all = self.actor(torch.cat([next_feat, feat.detach()]))          # (2B, 7), (2B,)
+        _, m = self._critic_step(b, feat, next_feat, (a_all[:n].detach(), logp_all[:n].detach()))
+        for p in self._critic_params:  # the actor loss needs dQ/da only, not critic weight grads
             p.requires_grad_(False)
-        a_loss, t_loss, m2 = self.actor_loss(feat)
+        # the actor sees detached features: the encoder is trained by the critic loss only
+        a_loss, t_loss, m2 = self.actor_loss(feat.detach(), (a_all[n:], logp_all[n:]))
+        if cfg.bc_weight > 0 and "is_demo" in b and bool(b["is_demo"].any()):
+            d = b["is_demo"] > 0
+            mean, _ = self.actor.dist_params(feat.detach()[d])
+            bc = (torch.tanh(mean) - b["action"][d]).pow(2).sum(-1).mean()
+            a_loss = a_loss + cfg.bc_weight * m2.pop("q_abs") * bc
+            m2["bc_mse"] = bc.detach()
+        m2.pop("q_abs", None)
         self.actor_opt.zero_grad(set_to_none=True)
         a_loss.backward()
         self.actor_opt.step()
-        for p in self.critic.parameters():
+        for p in self._critic_params:
             p.requires_grad_(True)
         self.temp_opt.zero_grad(set_to_none=True)
         t_loss.backward()
         self.temp_opt.step()
         m.update(m2)
-        return m
+        return {k: float(v) for k, v in m.items()}
 
     def bc_pretrain_step(self, batch) -> float:
-        """Actor-only maximum-likelihood step on demo actions (warm start; encoder features detached)."""
-        with torch.no_grad():
-            feat = self.encoder(batch["obs"])
+        """Warm start (NOT in the paper): one maximum-likelihood step of the tanh-Gaussian actor on demo actions.
+        Here the BC loss also trains the trainable encoder (own Adam), so the actor starts from useful features;
+        once RL starts, only the critic trains the encoder again."""
+        if not hasattr(self, "_bc_opt"):
+            self._bc_opt = _adam(list(self.actor.parameters()) + [p for p in self.encoder.parameters() if p.requires_grad],
+                                 self.cfg.lr)
+        feat = self.encoder(augment_obs(batch["obs"], self.cfg.augment))
         loss = -self.actor.log_prob(feat, batch["action"]).mean()
-        self.actor_opt.zero_grad(set_to_none=True)
+        self._bc_opt.zero_grad(set_to_none=True)
         loss.backward()
-        self.actor_opt.step()
+        self._bc_opt.step()
         return loss.item()
 
     # -- state --------------------------------------------------------------------------------------------------------
@@ -622,8 +672,9 @@ class ReplayBuffer:
     # -- persistence --------------------------------------------------------------------------------------------------
     def save(self, path: str):
         """Atomic npz (uncompressed: voxels are already bit-packed)."""
-        arrays = {f"obs.{k}": v for k, v in self.obs.items()}
-        arrays.update(action=self.action, reward=self.reward, terminated=self.terminated, valid=self.valid,
+        n = self.size  # slots 0..size-1 are the filled ones (writes start at 0 and wrap only when full)
+        arrays = {f"obs.{k}": v[:n] for k, v in self.obs.items()}
+        arrays.update(action=self.action[:n], reward=self.reward[:n], terminated=self.terminated[:n], valid=self.valid[:n],
                       meta=np.array(json.dumps({"capacity": self.capacity, "shapes": self.shapes, "head": self.head,
                                                 "size": self.size, "open": self._open})))
         arrays["rng"] = np.array(json.dumps(self.rng.bit_generator.state))
@@ -639,10 +690,11 @@ class ReplayBuffer:
         with np.load(path) as z:
             meta = json.loads(str(z["meta"]))
             buf = cls({k: tuple(v) for k, v in meta["shapes"].items()}, meta["capacity"])
+            n = meta["size"]
             for k in buf.obs:
-                buf.obs[k][:] = z[f"obs.{k}"]
-            buf.action[:], buf.reward[:] = z["action"], z["reward"]
-            buf.terminated[:], buf.valid[:] = z["terminated"], z["valid"]
+                buf.obs[k][:n] = z[f"obs.{k}"]
+            buf.action[:n], buf.reward[:n] = z["action"], z["reward"]
+            buf.terminated[:n], buf.valid[:n] = z["terminated"], z["valid"]
             buf.rng.bit_generator.state = json.loads(str(z["rng"]))
         buf.head, buf.size, buf._open = meta["head"], meta["size"], meta["open"]
         return buf
@@ -708,18 +760,24 @@ class Sampler:
         n = self.batch_size
         use_demo = self.mode == "symmetric" and self.demo is not None and len(self.demo) > 0
         if not use_demo:
-            return self.online.sample(n)
+            out = self.online.sample(n)
+            out["is_demo"] = np.zeros(n, np.float32)
+            return out
         if len(self.online) == 0:
-            return self.demo.sample(n)
+            out = self.demo.sample(n)
+            out["is_demo"] = np.ones(n, np.float32)
+            return out
         a, b = self.online.sample(n - n // 2), self.demo.sample(n // 2)
-        return _concat(a, b)
+        out = _concat(a, b)
+        out["is_demo"] = np.r_[np.zeros(n - n // 2, np.float32), np.ones(n // 2, np.float32)]
+        return out
 
     def sample(self) -> dict:
         b = self.sample_numpy()
         dev = self.device
         return {"obs": to_torch(b["obs"], dev), "next_obs": to_torch(b["next_obs"], dev),
                 "action": torch.as_tensor(b["action"], device=dev), "reward": torch.as_tensor(b["reward"], device=dev),
-                "mask": torch.as_tensor(b["mask"], device=dev)}
+                "mask": torch.as_tensor(b["mask"], device=dev), "is_demo": torch.as_tensor(b["is_demo"], device=dev)}
 
 
 def _concat(a, b):
@@ -763,6 +821,11 @@ class LoadedPolicy:
         self.encoder.load_state_dict(encoder_sd)
         self.actor.load_state_dict(actor_sd)
         self.sym = Symmetry(0) if symmetry else None
+        self.deterministic = True  # the async actor process samples (False); evaluation uses the mode
+
+    def load_weights(self, encoder_sd, actor_sd):
+        self.encoder.load_state_dict(encoder_sd)
+        self.actor.load_state_dict(actor_sd)
 
     def reset(self, seed: int | None = None):
         if self.sym is not None:
@@ -773,7 +836,7 @@ class LoadedPolicy:
         if self.sym is not None:
             obs = self.sym.obs(obs)
         o = {k: torch.as_tensor(np.asarray(obs[k])[None], device=self.device) for k in self.cfg.obs_keys}
-        a, _ = self.actor(self.encoder(o), deterministic=True)
+        a, _ = self.actor(self.encoder(o), deterministic=self.deterministic)
         a = np.clip(a[0].float().cpu().numpy(), -1, 1).astype(np.float32)
         return self.sym.action_to_env(a) if self.sym is not None else a
 
@@ -800,3 +863,66 @@ def load_policy(path: str, device=None) -> LoadedPolicy:
         raise ValueError(f"{path}: not a suction-serl policy (format {pol.get('format')!r})")
     return LoadedPolicy(pol["agent"], _cfg_from_dict(pol["agent_config"]), pol["encoder"], pol["actor"],
                         bool(pol["symmetry"]), device)
+
+
+# ---------------------------------------------------------------------------------------------------------------------
+# Asynchronous actor (train.py --async, bench.py async row): env + policy in their own process
+# ---------------------------------------------------------------------------------------------------------------------
+def shared_policy_weights(agent) -> dict:
+    """Encoder + actor weights copied into shared memory (the learner writes, the actor process reads)."""
+    sd = {f"encoder.{k}": v for k, v in agent.encoder.state_dict().items()}
+    sd.update({f"actor.{k}": v for k, v in agent.actor.state_dict().items()})
+    return {k: v.detach().cpu().clone().share_memory_() for k, v in sd.items()}
+
+
+def push_policy_weights(agent, shared: dict, version, lock):
+    """Learner side: copy the current encoder + actor weights into the shared tensors, bump the version."""
+    with lock, torch.no_grad():
+        for k, v in agent.encoder.state_dict().items():
+            shared[f"encoder.{k}"].copy_(v)
+        for k, v in agent.actor.state_dict().items():
+            shared[f"actor.{k}"].copy_(v)
+        version.value += 1
+
+
+def run_actor(env_kwargs: dict, symmetry: bool, agent_cfg: dict, shared: dict, version, lock, queue, stop,
+              seed: int, episode0: int = 0, max_steps: int | None = None, random_steps: int = 0):
+    """Actor process: runs episodes with the latest shared weights (stochastic actions) and sends
+    ("transition", obs, action, reward, next_obs, terminated, truncated, info_summary) through `queue`;
+    ("rate", env steps/s) every 50 steps; ("done",) on exit. Stops on `stop` or after max_steps."""
+    torch.set_num_threads(1)  # one core for env + B=1 inference; the learner has the other
+    import env as envmod
+    e = envmod.BoxPickEnv(**env_kwargs)
+    if symmetry:
+        e = SymmetryWrapper(e, seed=seed)
+    cfg = _cfg_from_dict(agent_cfg)
+    split = lambda pre: {k[len(pre):]: v for k, v in shared.items() if k.startswith(pre)}
+    with lock:
+        pol = LoadedPolicy("async", cfg, split("encoder."), split("actor."), False, "cpu")
+    pol.deterministic = False
+    seen_version, rng, steps, episode = version.value, np.random.default_rng(seed), 0, episode0
+    n_boxes = e.unwrapped.n_boxes
+    t_rate, s_rate = time.perf_counter(), 0
+    try:
+        while not stop.is_set() and (max_steps is None or steps < max_steps):
+            obs, _ = e.reset(seed=seed * 100_000 + episode, options={"box_index": episode % n_boxes})
+            done = False
+            while not done and not stop.is_set() and (max_steps is None or steps < max_steps):
+                if version.value != seen_version:
+                    with lock:
+                        seen_version = version.value
+                        pol.load_weights(split("encoder."), split("actor."))
+                a = rng.uniform(-1, 1, ACTION_DIM).astype(np.float32) if steps < random_steps else pol.act(obs)
+                nxt, r, term, trunc, info = e.step(a)
+                done = bool(term or trunc)
+                queue.put(("transition", obs, a, float(r), nxt, bool(term), bool(trunc),
+                           {"success": bool(info.get("success", False))} if done else None))
+                obs, steps = nxt, steps + 1
+                if steps % 50 == 0:
+                    now = time.perf_counter()
+                    queue.put(("rate", 50 / (now - t_rate)))
+                    t_rate = now
+            episode += 1
+    finally:
+        queue.put(("done",))
+        e.close()

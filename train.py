@@ -80,6 +80,7 @@ class TrainConfig:
     updates_per_step: float = F(1.0, "learner steps per env step (each = utd critic updates + 1 actor update)")
     bc_warmstart: int = F(300, "actor maximum-likelihood steps on the demos before RL (0 = off; not in the paper)")
     critic_warmup: int = F(100, "critic-only learner steps on the demos before RL (0 = off; not in the paper)")
+    bc_weight: float = F(0.0, "TD3+BC-style actor term on the demo half of each batch (0 = off; not in the paper)")
     # --- logging / eval / checkpoints ---
     eval_every: int = F(1000, "evaluate every N env steps (0 = only at the end)")
     eval_episodes: int = F(10, "episodes per periodic evaluation")
@@ -96,7 +97,7 @@ class TrainConfig:
 
 
 PAPER_PRESET = dict(utd=8, batch_size=128, steps=20_000, eval_every=2000, eval_episodes=10, training_starts=500,
-                    bc_warmstart=0, critic_warmup=0, checkpoint_every=1000, updates_per_step=1.0)
+                    bc_warmstart=0, critic_warmup=0, bc_weight=0.0, checkpoint_every=1000, updates_per_step=1.0)
 
 
 # --------------------------------------------------------------------------------------------- dataclass -> argparse
@@ -165,7 +166,7 @@ def agent_config(cfg: TrainConfig) -> agents.AgentConfig:
         layer_norm=cfg.layer_norm if cfg.agent != "bc" else False, dropout=cfg.dropout if cfg.agent != "bc" else 0.0,
         discount=cfg.discount, tau=cfg.tau, init_temperature=cfg.init_temperature, target_entropy=cfg.target_entropy,
         backup_entropy=cfg.backup_entropy, lr=cfg.lr, utd=cfg.utd, batch_size=cfg.batch_size,
-        augment=cfg.augment and cfg.agent == "drq", bf16=cfg.bf16, squash=cfg.agent != "bc")
+        augment=cfg.augment and cfg.agent == "drq", bf16=cfg.bf16, squash=cfg.agent != "bc", bc_weight=cfg.bc_weight)
 
 
 def make_env(cfg: TrainConfig, boxes: str, seed: int):
@@ -332,20 +333,29 @@ def setup(cfg: TrainConfig):
     return run_dir, agent, online, demo, sampler, state
 
 
-def warm_start(cfg, agent, demo, sampler, logger, state):
-    """Optional, not in the paper: actor max-likelihood on demos, then critic-only steps (so the first actor
-    updates see a critic that knows the demos)."""
-    if state["warm"] or cfg.agent == "bc" or demo is None:
-        return
+def warm_start(cfg, agent, demo, logger, state) -> bool:
+    """Optional, not in the paper: actor (+ encoder) max-likelihood on the demos, then critic-only steps on the
+    demos (so the first actor updates see a critic that has seen the demos' returns). -> True if it ran."""
+    from tqdm import tqdm
+    if state["warm"] or cfg.agent == "bc" or demo is None or not (cfg.bc_warmstart or cfg.critic_warmup):
+        return False
     dsam = agents.Sampler(demo, None, cfg.batch_size, "shared", agent.device)
+    bar = tqdm(total=cfg.bc_warmstart + cfg.critic_warmup, desc="warm start (BC, then critic)", disable=not cfg.progress)
+    loss = float("nan")
     for i in range(cfg.bc_warmstart):
         loss = agent.bc_pretrain_step(dsam.sample())
+        bar.update(1)
+        if i % 50 == 0:
+            bar.set_postfix(bc_nll=f"{loss:.2f}")
+    m = {}
     for i in range(cfg.critic_warmup):
-        agent._critic_step(dsam.sample())
-    if cfg.bc_warmstart or cfg.critic_warmup:
-        logger.log({"step": 0, "kind": "warmstart", "actor_loss": loss if cfg.bc_warmstart else float("nan"),
-                    "updates": agent.updates})
+        _, m = agent._critic_step(dsam.sample())
+        bar.update(1)
+    bar.close()
+    logger.log({"step": 0, "kind": "warmstart", "actor_loss": loss, "updates": agent.updates,
+                **{k: float(v) for k, v in m.items()}})
     state["warm"] = True
+    return True
 
 
 def evaluate_agent(cfg, agent, n: int, progress: bool) -> dict:
@@ -364,7 +374,14 @@ def train(cfg: TrainConfig) -> dict:
     t_start = time.time() - state["wall_s"]
     if cfg.agent == "bc":
         return train_bc(cfg, run_dir, agent, online, demo, sampler, state, logger)
-    warm_start(cfg, agent, demo, sampler, logger, state)
+    if warm_start(cfg, agent, demo, logger, state):
+        save_checkpoint(run_dir, cfg, agent, online, demo, state)
+        if cfg.eval_every:
+            ev = evaluate_agent(cfg, agent, cfg.eval_episodes, False)
+            logger.log({"step": 0, "kind": "eval", "eval_success_rate": ev["success_rate"],
+                        "eval_return_mean": ev["return_mean"], "eval_time_mean": ev["time_mean"],
+                        "updates": agent.updates, "wall_s": time.time() - t_start})
+            print(f"after warm start: eval success {ev['success_rate']:.2f} return {ev['return_mean']:.1f}", flush=True)
     env = make_env(cfg, cfg.boxes, cfg.seed)
     rng = np.random.default_rng(cfg.seed + state["step"])
     obs, _ = env.reset(seed=cfg.seed * 100_000 + state["episode"], options={"box_index": state["episode"] % env.unwrapped.n_boxes})
@@ -475,8 +492,101 @@ def finish(cfg, run_dir, agent, state, logger, t_start) -> dict:
     return out
 
 
+def env_kwargs(cfg: TrainConfig, boxes: str, seed: int) -> dict:
+    return dict(backend="pybullet", obs=obs_keys(cfg), boxes=boxes, seed=seed)
+
+
 def train_async(cfg: TrainConfig) -> dict:
-    raise ValueError("--async is not implemented yet")
+    """Actor process (env + policy, 1 thread) and learner (this process): transitions flow through a queue, the
+    encoder + actor weights go back through shared memory every `weights_every` learner steps. The learner runs as
+    fast as it can (one learner step = utd critic updates + 1 actor update), as in the reference's agentlace split."""
+    import queue as queue_mod
+    import torch.multiprocessing as tmp
+    from tqdm import tqdm
+    run_dir, agent, online, demo, sampler, state = setup(cfg)
+    if cfg.agent == "bc":
+        raise ValueError("--async needs an RL agent (sac or drq); bc trains offline")
+    if not cfg.threads:
+        torch.set_num_threads(1)  # the actor process has the other core
+    logger = Logger(run_dir)
+    t_start = time.time() - state["wall_s"]
+    if warm_start(cfg, agent, demo, logger, state):
+        save_checkpoint(run_dir, cfg, agent, online, demo, state)
+    ctx = tmp.get_context("spawn")
+    q, stop, lock = ctx.Queue(maxsize=256), ctx.Event(), ctx.Lock()
+    version = ctx.Value("i", 0)
+    shared = agents.shared_policy_weights(agent)
+    actor = ctx.Process(target=agents.run_actor, daemon=True,
+                        args=(env_kwargs(cfg, cfg.boxes, cfg.seed), cfg.symmetry, dataclasses.asdict(agent.cfg), shared,
+                              version, lock, q, stop, cfg.seed, state["episode"], cfg.steps - state["step"],
+                              max(0, cfg.random_steps - state["step"])))
+    actor.start()
+    bar = tqdm(total=cfg.steps, initial=state["step"], desc=os.path.basename(run_dir) + " [async]",
+               disable=not cfg.progress, dynamic_ncols=True)
+    ep_ret, ep_len, m, actor_sps, learner_steps = 0.0, 0, {}, float("nan"), 0
+    interrupted, actor_done = False, False
+    try:
+        while state["step"] < cfg.steps and not actor_done:
+            got = 0
+            while True:  # drain what the actor sent; block briefly only when there is nothing to learn from yet
+                try:
+                    msg = q.get(timeout=0.5) if (got == 0 and not sampler.ready(cfg.training_starts)) else q.get_nowait()
+                except queue_mod.Empty:
+                    break
+                if msg[0] == "done":
+                    actor_done = True
+                    break
+                if msg[0] == "rate":
+                    actor_sps = msg[1]
+                    continue
+                _, o, a, r, o2, term, trunc, summ = msg
+                online.add(o, a, r, o2, term, trunc)
+                got += 1
+                state["step"] += 1
+                ep_ret, ep_len = ep_ret + r, ep_len + 1
+                bar.update(1)
+                if summ is not None:
+                    state["episode"] += 1
+                    state["successes"] = (state["successes"] + [summ["success"]])[-20:]
+                    state["returns"] = (state["returns"] + [ep_ret])[-20:]
+                    logger.log({"step": state["step"], "episode": state["episode"], "kind": "train", "return": ep_ret,
+                                "success": int(summ["success"]), "success_rate_20": float(np.mean(state["successes"])),
+                                "ep_steps": ep_len, "sps": actor_sps, "updates": agent.updates,
+                                "wall_s": time.time() - t_start, **m})
+                    bar.set_postfix(success=f"{np.mean(state['successes']):.2f}",
+                                    ret=f"{np.mean(state['returns']):.1f}", sps=f"{actor_sps:.1f}", upd=agent.updates)
+                    ep_ret, ep_len = 0.0, 0
+                if state["step"] % cfg.checkpoint_every == 0:
+                    state["wall_s"] = time.time() - t_start
+                    save_checkpoint(run_dir, cfg, agent, online, demo, state)
+            if sampler.ready(cfg.training_starts):
+                m = agent.update([sampler.sample() for _ in range(cfg.utd)])
+                learner_steps += 1
+                if learner_steps % cfg.weights_every == 0:
+                    agents.push_policy_weights(agent, shared, version, lock)
+    except KeyboardInterrupt:
+        interrupted = True
+    finally:
+        stop.set()
+        bar.close()
+        try:  # let the actor exit cleanly: drain so its last put() does not block
+            while actor.is_alive():
+                try:
+                    q.get(timeout=0.2)
+                except queue_mod.Empty:
+                    pass
+                actor.join(timeout=0.1)
+        except KeyboardInterrupt:
+            actor.terminate()
+    online.end_episode()
+    state["wall_s"] = time.time() - t_start
+    save_checkpoint(run_dir, cfg, agent, online, demo, state)
+    if interrupted:
+        logger.close()
+        print(f"train.py: interrupted at step {state['step']}; saved {run_dir}/checkpoint.pt "
+              f"(continue with: python train.py --resume {run_dir})", flush=True)
+        raise SystemExit(130)
+    return finish(cfg, run_dir, agent, state, logger, t_start)
 
 
 def main(argv=None):
