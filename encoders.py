@@ -685,6 +685,7 @@ def train_voxnet_classifier(grids: np.ndarray, labels: np.ndarray, classes: list
         raise ValueError(f"train_voxnet_classifier: rot90 needs a square X/Y grid, got {tuple(x_all.shape[1:])}")
     model = VoxNetClassifier(len(classes), widths, tuple(x_all.shape[1:]), amp=amp).to(dev)
     opt = torch.optim.Adam(model.parameters(), lr=lr)
+    sched = torch.optim.lr_scheduler.CosineAnnealingLR(opt, T_max=max(1, epochs * math.ceil(len(tr_idx) / batch)))
     hist = {"loss": [], "train_acc": [], "val_acc": [], "classes": list(classes), "n_train": len(tr_idx), "n_val": n_val}
     bar = tqdm(range(epochs), desc="pretrain-voxnet", disable=not progress)
     for _ in bar:
@@ -706,6 +707,7 @@ def train_voxnet_classifier(grids: np.ndarray, labels: np.ndarray, classes: list
             opt.zero_grad(set_to_none=True)
             loss.backward()
             opt.step()
+            sched.step()                                # cosine decay of lr over all steps
             tot += loss.item() * len(idx)
             correct += int((logits.argmax(1) == yb).sum())
             seen += len(idx)
@@ -884,7 +886,7 @@ class PretrainConfig:
     boxes: str = field(default="seen", metadata={"help": "sim: box set (env.load_boxes argument)"})
     epochs: int = field(default=15, metadata={"help": "training epochs"})
     batch: int = field(default=32, metadata={"help": "batch size"})
-    lr: float = field(default=1e-3, metadata={"help": "Adam learning rate"})
+    lr: float = field(default=1e-3, metadata={"help": "Adam learning rate (cosine-decayed to 0 over the run)"})
     val_frac: float = field(default=0.2, metadata={"help": "held-out fraction for the accuracy"})
     seed: int = field(default=0, metadata={"help": "seed (data generation and training)"})
     threads: int = field(default=0, metadata={"help": "torch threads (0 = torch's default)"})
