@@ -174,6 +174,26 @@ def test_enc_missing_weights_give_clear_error(tmp_path, monkeypatch):
     encoders._WARNED.clear()
     with pytest.warns(UserWarning, match="RANDOM"):
         encoders.make_encoder("resnet18", allow_random=True)
+    with pytest.raises(ValueError, match="takes no pretrained weights"):
+        encoders.make_encoder("voxnet", pretrained=str(tmp_path / "x.pt"))
+
+
+def test_enc_bf16_autocast_close_to_fp32_and_returns_fp32():
+    torch = _enc_setup()
+    import encoders
+    if not encoders.bf16_supported("cpu"):
+        pytest.skip("CPU without native bf16: autocast stays off")
+    x = torch.zeros(2, 50, 50, 40, dtype=torch.uint8)
+    x[:, :, :, 20:22] = 1
+    x[1, 30:, :, 18:] = 1
+    for kind in ("voxnet", "depth"):
+        enc = _enc_make(kind, amp=False).eval()
+        inp = x if kind == "voxnet" else torch.randint(0, 256, (2, 2, 128, 128, 1), dtype=torch.uint8)
+        ref = enc(inp)
+        enc._amp = True
+        with torch.no_grad():
+            y = enc(inp)
+        assert y.dtype == torch.float32 and (y - ref).abs().max() < 0.1 and not torch.equal(y, ref)
 
 
 def test_enc_voxnet_npz_and_pt_weights_load(tmp_path):
