@@ -177,9 +177,9 @@ def markdown_table(results: list[tuple[str, dict, dict]]) -> str:
     def b(txt, is_best):
         return f"**{txt}**" if is_best else txt
 
-    lines = ["| ID | Policy | seen: Success [%] | seen: Reward | seen: Time [s] || unseen: Success [%] | "
+    lines = ["| ID | Policy | seen: Success [%] | seen: Reward | seen: Time [s] | unseen: Success [%] | "
              "unseen: Reward | unseen: Time [s] |",
-             "|---|---|---:|---:|---:||---:|---:|---:|"]
+             "|---|---|---:|---:|---:|---:|---:|---:|"]
     for i, (label, *rs) in enumerate(results, 1):
         cells = []
         for j, r in enumerate(rs):
@@ -187,7 +187,7 @@ def markdown_table(results: list[tuple[str, dict, dict]]) -> str:
             cells += [b(f"{100 * r['success_rate']:.1f}", r["success_rate"] == best_s),
                       b(fmt_pm(r["return_mean"], r["return_std"]), r["return_mean"] == best_r),
                       b(fmt_pm(r["time_mean"], r["time_std"], 2), r["time_mean"] == best_t)]
-        lines.append(f"| ({i}) | {label} | " + " | ".join(cells[:3]) + " || " + " | ".join(cells[3:]) + " |")
+        lines.append(f"| ({i}) | {label} | " + " | ".join(cells) + " |")
     return "\n".join(lines)
 
 

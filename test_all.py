@@ -878,6 +878,29 @@ def test_bl_teleop_scripted_records_loadable_demos(tmp_path):
     e.close()
     assert d["success"].all() and d["obs"]["voxel"].shape[1:] == (50, 50, 40) and d["obs"]["voxel"].max() == 1
     assert d["meta"]["obs"] == ["state", "voxel"] and len(d["obs"]["state"]) == d["episode_lengths"].sum() + 2
+
+
+def test_bl_evaluate_cli_outputs(tmp_path):
+    import json
+    run = tmp_path / "run"
+    run.mkdir()
+    (run / "progress.csv").write_text("env_steps,episode_return,success\n100,-20,0\n200,10,0.5\n300,60,1\n")
+    out = {k: str(tmp_path / f"o.{k}") for k in ("json", "mp4", "png")}
+    p = _bl_sp.run([_bl_sys.executable, "evaluate.py", "--policy", "expert", "--boxes", "seen", "--episodes", "2",
+                    "--json", out["json"], "--video", out["mp4"], "--video-episodes", "1", "--plot", out["png"],
+                    "--curves", str(run), "--no-progress"], capture_output=True, text=True, timeout=180, cwd=_BL_ROOT)
+    assert p.returncode == 0, p.stderr
+    assert "| Success [%] | Return | Time [s] | Smoothness d̄ |" in p.stdout and "| 100.0 |" in p.stdout, p.stdout
+    res = json.load(open(out["json"]))
+    assert {"success_rate", "return_mean", "return_std", "time_mean", "time_std", "smoothness", "episodes",
+            "rows"} <= set(res) and res["episodes"] == 2 and len(res["rows"]) == 2 and res["success_rate"] == 1.0
+    for f in (out["mp4"], out["png"], str(run / "curves.png")):
+        assert _bl_os.path.getsize(f) > 1000, f
+    p = _bl_sp.run([_bl_sys.executable, "evaluate.py", "--table", "bt", "expert", "--episodes", "1", "--no-progress"],
+                   capture_output=True, text=True, timeout=180, cwd=_BL_ROOT)
+    rows = [l for l in p.stdout.splitlines() if l.startswith("| (")]
+    assert p.returncode == 0 and len(rows) == 2 and "unseen: Success [%]" in p.stdout, p.stdout + p.stderr
+    assert rows[1].count("**") >= 2                                   # the expert's best values are bold
 # ==== end baselines ====
 
 # ==== real ====
