@@ -662,13 +662,15 @@ class VoxNetClassifier(nn.Module):
 def train_voxnet_classifier(grids: np.ndarray, labels: np.ndarray, classes: list[str], *,
                             widths=VOXNET_WIDTHS["voxnet-pretrained"], epochs: int = 10, batch: int = 32,
                             lr: float = 1e-3, val_frac: float = 0.2, seed: int = 0, shift_pad: int = 3,
-                            rot90: bool = False, device: str | None = None, amp: bool | None = None,
-                            progress: bool = True) -> tuple[VoxNet, dict]:
+                            rot90: bool = False, balanced: bool = True, device: str | None = None,
+                            amp: bool | None = None, progress: bool = True) -> tuple[VoxNet, dict]:
     """Train VoxNetClassifier on uint8 grids (N, X, Y, Z) with integer labels (N,); returns (encoder, history).
 
     Augmentation: random_shift_3d (pad shift_pad) and, with rot90 (square X/Y grids only), a random k*90 deg turn
     about the grid's z axis per sample (used for the sim: what lies under the cup does not change with the turn).
-    A fixed, seeded split keeps val_frac of the samples out for the accuracy history["val_acc"]."""
+    balanced: cross-entropy weighted by inverse class frequency (the sim's classes are far from balanced).
+    A fixed, seeded split keeps val_frac of the samples out for history["val_acc"] (and, at the end, the confusion
+    matrix history["val_confusion"] and the mean per-class recall history["val_balanced_acc"])."""
     from tqdm import tqdm
     if len(grids) != len(labels) or len(grids) == 0:
         raise ValueError(f"train_voxnet_classifier: {len(grids)} grids but {len(labels)} labels")
@@ -685,6 +687,8 @@ def train_voxnet_classifier(grids: np.ndarray, labels: np.ndarray, classes: list
         raise ValueError(f"train_voxnet_classifier: rot90 needs a square X/Y grid, got {tuple(x_all.shape[1:])}")
     model = VoxNetClassifier(len(classes), widths, tuple(x_all.shape[1:]), amp=amp).to(dev)
     opt = torch.optim.Adam(model.parameters(), lr=lr)
+    counts = torch.bincount(y_all[tr_idx], minlength=len(classes)).float()
+    weight = (counts.sum() / (len(classes) * counts.clamp(min=1))).clamp(max=10.0).to(dev) if balanced else None
     sched = torch.optim.lr_scheduler.CosineAnnealingLR(opt, T_max=max(1, epochs * math.ceil(len(tr_idx) / batch)))
     hist = {"loss": [], "train_acc": [], "val_acc": [], "classes": list(classes), "n_train": len(tr_idx), "n_val": n_val}
     bar = tqdm(range(epochs), desc="pretrain-voxnet", disable=not progress)
@@ -703,7 +707,7 @@ def train_voxnet_classifier(grids: np.ndarray, labels: np.ndarray, classes: list
             xb = random_shift_3d(xb, shift_pad, generator=g) if shift_pad > 0 else xb
             xb, yb = xb.to(dev), yb.to(dev)
             logits = model(xb)
-            loss = F.cross_entropy(logits, yb)
+            loss = F.cross_entropy(logits.float(), yb, weight=weight)
             opt.zero_grad(set_to_none=True)
             loss.backward()
             opt.step()
@@ -716,7 +720,9 @@ def train_voxnet_classifier(grids: np.ndarray, labels: np.ndarray, classes: list
         hist["val_acc"].append(evaluate_classifier(model, x_all[val_idx], y_all[val_idx], batch, dev) if n_val else float("nan"))
         bar.set_postfix(loss=f"{hist['loss'][-1]:.3f}", val_acc=f"{hist['val_acc'][-1]:.3f}")
     if n_val:
-        hist["val_confusion"] = confusion_matrix(model, x_all[val_idx], y_all[val_idx], len(classes), batch, dev).tolist()
+        cm = confusion_matrix(model, x_all[val_idx], y_all[val_idx], len(classes), batch, dev)
+        recall = [cm[i, i] / cm[i].sum() for i in range(len(classes)) if cm[i].sum()]
+        hist["val_confusion"], hist["val_balanced_acc"] = cm.tolist(), float(np.mean(recall))
     model.encoder.cpu()
     return model.encoder, hist
 
@@ -940,12 +946,14 @@ def pretrain_voxnet(cfg: PretrainConfig) -> dict:
     meta = {"config": asdict(cfg), "command": "python encoders.py pretrain-voxnet " + " ".join(sys.argv[2:]),
             "classes": classes, "class_counts": counts, "val_acc": hist["val_acc"][-1], "majority_baseline": majority,
             "loss": hist["loss"], "val_acc_history": hist["val_acc"], "val_per_class": per_class,
+            "val_balanced_acc": hist.get("val_balanced_acc"),
             "val_confusion": cm.tolist(), "data_seconds": round(t_data),
             "train_seconds": round(time.time() - t0 - t_data), "torch": torch.__version__,
             "env_sha1": extra.get("env_sha1")}
     enc.save_pt(cfg.out, meta)
-    print(f"pretrain-voxnet: wrote {cfg.out} ({os.path.getsize(cfg.out) / 1e6:.1f} MB), val acc "
-          f"{hist['val_acc'][-1]:.3f} (majority class {majority:.3f})", flush=True)
+    print(f"pretrain-voxnet: wrote {cfg.out} ({os.path.getsize(cfg.out) / 1e6:.1f} MB), held-out accuracy "
+          f"{hist['val_acc'][-1]:.3f} (majority class {majority:.3f}), mean per-class recall "
+          f"{hist.get('val_balanced_acc', float('nan')):.3f} (chance {1 / len(classes):.3f})", flush=True)
     return hist
 
 
