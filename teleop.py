@@ -157,17 +157,11 @@ class SpaceMouseTeleop:
         self.button_steps, self.button_value, self.last_input_t = 0, 0.0, -1e9
 
     def _poses(self):
-        """(tcp_pos, start_quat) in the base frame: privileged() in sim, else the backend state + env start pose."""
+        """(tcp_pos, start_quat) in the base frame, from the backend's state and the env's start pose."""
         u = self.env.unwrapped
-        if hasattr(u, "privileged") and getattr(u, "backend_name", "pybullet") != "real":
-            try:
-                pr = u.privileged()
-                return np.asarray(pr["tool_pos"]), np.asarray(pr["start_quat"])
-            except Exception:
-                pass
         st = u.backend.state()
-        q = getattr(u, "start_quat", None)
-        return np.asarray(st.pos), (np.asarray(q) if q is not None else np.array([0, 0, 0, 1.0]))
+        rs = getattr(u, "start_rot", None)                            # scipy Rotation of the start frame
+        return np.asarray(st.pos), (rs.as_quat() if rs is not None else np.array([0, 0, 0, 1.0]))
 
     @property
     def intervening(self) -> bool:
@@ -194,8 +188,8 @@ class SpaceMouseTeleop:
             self.button_steps -= 1
         if not self.intervening:
             a[:] = 0.0
-        if getattr(self.env.unwrapped, "backend_name", "pybullet") != "real":
-            time.sleep(1.0 / episodes.HZ)            # the sim does not pace itself; the real env does
+        if type(self.env.unwrapped.backend).__name__ == "SimBackend":
+            time.sleep(1.0 / episodes.HZ)            # the sim does not pace itself; the real backend does
         return np.clip(a, -1, 1)
 
     def close(self):
