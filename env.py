@@ -441,8 +441,9 @@ class SimBackend(Backend):
         p.setCollisionFilterGroupMask(bid, -1, GROUP_WORLD, GROUP_WORLD | GROUP_ROBOT)
         wid = None
         if spec.tilt:
-            wc = p.createCollisionShape(pb.GEOM_BOX, halfExtents=[0.3, 0.3, 0.1])
-            wv = p.createVisualShape(pb.GEOM_BOX, halfExtents=[0.3, 0.3, 0.1], rgbaColor=[0.35, 0.3, 0.25, 1])
+            whe = [sx / 2 + 0.01, sy / 2 + 0.01, 0.1]  # no wider than the box, so it never towers over its top
+            wc = p.createCollisionShape(pb.GEOM_BOX, halfExtents=whe)
+            wv = p.createVisualShape(pb.GEOM_BOX, halfExtents=whe, rgbaColor=[0.35, 0.3, 0.25, 1])
             wid = p.createMultiBody(0, wc, wv, [PARK[0] + i, PARK[1] + 3, -0.5])
             p.changeDynamics(wid, -1, lateralFriction=1.0)
             p.setCollisionFilterGroupMask(wid, -1, GROUP_WORLD, GROUP_WORLD | GROUP_ROBOT)

@@ -6,6 +6,264 @@ import numpy as np
 import pytest
 
 # ==== env ====
+def _env_mod():
+    import env
+    return env
+
+
+def _env_bt(e, obs, max_steps=40, suck_steps=3):
+    """Straight down, suck on contact (force z < -3 N), then lift; returns the list of infos."""
+    infos, phase, n = [], "down", 0
+    for _ in range(max_steps):
+        s = obs["state"]
+        a = np.zeros(7, np.float32)
+        if phase == "down":
+            a[2] = 1.0
+            if s[11] < -3.0:
+                phase = "suck"
+        if phase == "suck":
+            a[2], a[6] = 1.0, 1.0
+            n += 1
+            if s[8] > 0.5 or n > suck_steps:
+                phase = "up"
+        if phase == "up":
+            a[:] = 0.0
+            a[2] = -1.0
+        obs, r, term, trunc, info = e.step(a)
+        info["reward"] = r
+        infos.append(info)
+        if term or trunc:
+            break
+    return infos
+
+
+def test_env_check_env_all_keys():
+    from gymnasium.utils.env_checker import check_env
+    env = _env_mod()
+    e = env.BoxPickEnv(obs=("state", "rgb", "depth", "voxel"), seed=0)
+    check_env(e, skip_render_check=True)
+    o, info = e.reset(seed=3)
+    assert set(o) == {"state", "rgb", "depth", "voxel"}
+    assert o["depth"].shape == (2, 128, 128, 1) and o["voxel"].shape == (50, 50, 40) and o["rgb"].dtype == np.uint8
+    assert set(np.unique(o["voxel"])) <= {0, 1} and o["voxel"].sum() > 100  # the box top is in the grid
+    assert o["depth"].max() > 0
+    for k in ("success", "grasped", "pressure_kpa", "seal", "seal_fail", "box", "force_truncated", "step"):
+        assert k in info
+    e.close()
+
+
+def test_env_plain_box_seal_then_success():
+    env = _env_mod()
+    e = env.BoxPickEnv(obs=("state",), boxes=[env.BoxSpec("plain", (0.25, 0.20, 0.15), mass=0.8)], seed=0)
+    o, _ = e.reset(seed=0, options={"box_index": 0, "start_offset": [0, 0, 0, 0, 0, 0]})
+    infos = _env_bt(e, o)
+    assert any(i["seal"] for i in infos) and infos[-1]["success"] and infos[-1]["grasped"]
+    assert infos[-1]["reward"] > 90 and -100 < infos[-1]["pressure_kpa"] < -30
+    assert infos[-1]["seal_fail"] == "" and not infos[-1]["force_truncated"]
+    assert "reward_terms" in infos[-1] and infos[-1]["reward_terms"]["goal"] == 100.0
+    st = e.unwrapped.privileged()
+    assert st["tool_pos"][2] > st["start_pos"][2] + 0.01
+    e.close()
+
+
+@pytest.fixture(scope="module")
+def _env_fail_env():
+    env = _env_mod()
+    B = env.BoxSpec
+    boxes = [B("hole", (0.25, 0.20, 0.15), hole=(0.0, 0.0, 0.02, 0.02)),
+             B("tie", (0.25, 0.20, 0.15), zip_ties=[(0.0, 0.0)]),
+             B("plain", (0.25, 0.20, 0.15)),
+             B("tilt30", (0.25, 0.20, 0.15), friction=0.9, tilt=30.0),
+             B("heavy", (0.25, 0.20, 0.15), mass=6.0)]
+    e = env.BoxPickEnv(obs=("state",), boxes=boxes, seed=0)
+    yield e
+    e.close()
+
+
+@pytest.mark.parametrize("box,offset,reason", [(0, [0, 0, 0], "hole"), (1, [0, 0, 0], "zip_tie"),
+                                               (2, [0.12, 0, 0], "edge"), (3, [0, 0, 0], "tilt")])
+def test_env_seal_fails_and_says_why(_env_fail_env, box, offset, reason):
+    e = _env_fail_env
+    o, _ = e.reset(seed=0, options={"box_index": box, "start_offset": list(offset) + [0, 0, 0]})
+    infos = _env_bt(e, o, max_steps=22)
+    assert not any(i["seal"] or i["grasped"] or i["success"] for i in infos)
+    assert reason in [i["seal_fail"] for i in infos], [i["seal_fail"] for i in infos]
+
+
+def test_env_heavy_box_drops_during_lift(_env_fail_env):
+    e = _env_fail_env
+    o, _ = e.reset(seed=0, options={"box_index": 4, "start_offset": [0] * 6})
+    infos = _env_bt(e, o, max_steps=25)
+    sealed = [k for k, i in enumerate(infos) if i["grasped"]]
+    assert sealed, "the 6 kg box should seal first"
+    assert not infos[-1]["grasped"] and not any(i["success"] for i in infos)
+    assert infos[-1]["seal_fail"] == "leak"
+    assert e.unwrapped.privileged()["box_pos"][2] < 0.1  # still on the floor
+
+
+def test_env_plus_x_moves_along_start_x_for_any_yaw():
+    env = _env_mod()
+    from scipy.spatial.transform import Rotation as R
+    e = env.BoxPickEnv(obs=("state",), boxes=[env.BoxSpec("plain", (0.3, 0.3, 0.15))], seed=0)
+    for yaw in (0.0, 0.8, np.pi / 2, -2.0):
+        o, _ = e.reset(seed=0, options={"box_index": 0, "start_offset": [0, 0, 0, 0, 0, yaw]})
+        p0 = e.unwrapped.privileged()
+        for _ in range(3):
+            o, *_ = e.step(np.array([1, 0, 0, 0, 0, 0, 0], np.float32))
+        pos = o["state"][12:15] / 100.0
+        assert pos[0] > 0.025 and abs(pos[1]) < 0.15 * pos[0] and abs(pos[2]) < 0.15 * pos[0], (yaw, pos)
+        world = e.unwrapped.privileged()["tool_pos"] - p0["start_pos"]
+        sx = R.from_quat(p0["start_quat"]).apply([1.0, 0, 0])
+        assert world @ sx / np.linalg.norm(world) > 0.97
+        assert np.allclose(o["state"][0:7], [1, 0, 0, 0, 0, 0, 0])
+    e.close()
+
+
+def test_env_mrp_round_trip_and_rotation_action():
+    env = _env_mod()
+    import controller
+    from scipy.spatial.transform import Rotation as R
+    rots = R.random(50, random_state=0)
+    back = R.from_mrp(env._mrp(rots))
+    assert np.allclose((back * rots.inv()).magnitude(), 0, atol=1e-9)
+    assert np.all(np.linalg.norm(env._mrp(rots), axis=1) <= 1 + 1e-9)
+    for k in range(20):
+        a, b = R.random(random_state=k), R.random(random_state=100 + k)
+        assert np.allclose(controller.rotvec_error(a.as_quat(), b.as_quat()), (a * b.inv()).as_rotvec(), atol=1e-9)
+    e = env.BoxPickEnv(obs=("state",), boxes=[env.BoxSpec("plain", (0.3, 0.3, 0.15))], seed=0)
+    o, _ = e.reset(seed=0, options={"box_index": 0, "start_offset": [0, 0, 0, 0, 0, 0.4]})
+    for _ in range(4):  # +yaw about the start z: ~0.1 rad per step
+        o, *_ = e.step(np.array([0, 0, 0, 0, 0, 1, 0], np.float32))
+    rel = R.from_mrp(o["state"][15:18] / 10.0).as_rotvec()
+    assert rel[2] > 0.2 and abs(rel[0]) < 0.05 and abs(rel[1]) < 0.05, rel
+    e.close()
+
+
+def _env_iou(a, b):
+    a, b = a.astype(bool), b.astype(bool)
+    return (a & b).sum() / max((a | b).sum(), 1)
+
+
+def test_env_voxel_and_state_rotation_statement():
+    """Starting with yaw +90 deg turns the scene by -90 deg about the start z: voxel ~ rot90(voxel, -1) (up to the
+    cameras' own viewpoints: they turn with the tool) and state 3-vectors rotate by Rz(-90) for the same world motion."""
+    env = _env_mod()
+    box = env.BoxSpec("asym", (0.26, 0.20, 0.15), hole=(-0.03, 0.02, 0.025, 0.02), zip_ties=[(0.025, 0.0)])
+    e = env.BoxPickEnv(obs=("state", "voxel"), boxes=[box], seed=0, camera_noise=False)
+    out = {}
+    rz = np.array([[0, -1, 0], [1, 0, 0], [0, 0, 1.0]])  # +90 deg about z
+    for k, yaw in ((0, 0.0), (1, np.pi / 2)):
+        o, _ = e.reset(seed=0, options={"box_index": 0, "start_offset": [0.09, 0.0, 0, 0, 0, yaw]})
+        a = np.array([0.5, 0.3, 1.0, 0, 0, 0, 0], np.float32)
+        a[:3] = np.linalg.matrix_power(rz.T, k) @ a[:3]   # same world motion in both episodes
+        for _ in range(2):
+            o, *_ = e.step(a)
+        out[k] = o
+    v0, v1 = out[0]["voxel"], out[1]["voxel"]
+    assert v0.sum() > 500
+    # footprint of what lies below the lip (the box top with its edge in view; the cup itself is above index 8)
+    f0, f1 = v0[:, :, 8:].any(2), v1[:, :, 8:].any(2)
+    assert 0.5 < f0.mean() < 0.95  # the box edge is in view
+    ious = [_env_iou(np.rot90(f0, k, axes=(0, 1)), f1) for k in range(4)]
+    assert int(np.argmax(ious)) == 3 and ious[3] > 0.9, ious  # k = -1 == 3
+    p0, p1 = out[0]["state"][12:15], out[1]["state"][12:15]
+    assert np.allclose(rz.T @ p0, p1, atol=0.15), (p0, p1)  # cm
+    assert np.allclose(rz.T @ out[0]["state"][21:24], out[1]["state"][21:24], atol=0.6)
+    e.close()
+
+
+def test_env_same_seed_same_actions_same_obs():
+    env = _env_mod()
+    acts = np.random.default_rng(0).uniform(-1, 1, (6, 7)).astype(np.float32)
+    acts[:, 6] = [0, 0, 1, 1, 0, -1]
+
+    def run(e, seed):
+        o, _ = e.reset(seed=seed)
+        obs, rews = [o], []
+        for a in acts:
+            o, r, *_ = e.step(a)
+            obs.append(o)
+            rews.append(r)
+        return obs, rews
+    e1 = env.BoxPickEnv(obs=("state", "depth", "voxel"), seed=0)
+    e2 = env.BoxPickEnv(obs=("state", "depth", "voxel"), seed=0)
+    a, ra = run(e1, 5)
+    b, rb = run(e2, 5)
+    c, rc = run(e1, 5)   # and the same env again
+    assert ra == rb == rc
+    for x, y, z in zip(a, b, c):
+        for k in x:
+            assert np.array_equal(x[k], y[k]) and np.array_equal(x[k], z[k]), k
+    d, _ = run(e2, 6)
+    assert not np.array_equal(d[0]["depth"], a[0]["depth"])  # another seed, another episode
+    e1.close()
+    e2.close()
+
+
+def test_env_bad_box_json_one_clear_error(tmp_path):
+    env = _env_mod()
+    p = tmp_path / "boxes.json"
+    p.write_text('[{"name": "a", "size": [0.2, 0.2, 0.1], "colour": [1, 0, 0]}]')
+    with pytest.raises(ValueError, match=r"boxes\.json.*'colour'"):
+        env.load_boxes(str(p))
+    p.write_text("[{not json")
+    with pytest.raises(ValueError, match=r"boxes\.json"):
+        env.load_boxes(str(p))
+    p.write_text('[{"name": "a"}]')
+    with pytest.raises(ValueError, match=r"boxes\.json.*'size'"):
+        env.load_boxes(str(p))
+    with pytest.raises(FileNotFoundError, match="nope.json"):
+        env.load_boxes(str(tmp_path / "nope.json"))
+    p.write_text('[{"name": "a", "size": [0.2, 0.2, 0.1], "mass": 1.0, "zip_ties": [[0.0, 45.0]]}]')
+    boxes = env.load_boxes(str(p))
+    assert boxes[0].zip_ties == [(0.0, 45.0)] and boxes[0].mass == 1.0
+    assert len(env.load_boxes("seen")) == 10 and len(env.load_boxes("unseen")) == 5
+
+
+def test_env_box_sets_match_the_paper():
+    env = _env_mod()
+    seen, unseen = env.BOX_SETS["seen"], env.BOX_SETS["unseen"]
+    assert len(seen) == 10 and len(unseen) == 5
+    assert sum(1 for b in seen if b.zip_ties) == 2 and sum(1 for b in seen if b.dent > 0) == 1
+    assert sum(1 for b in seen if b.hole) == 1
+    assert any(b.tilt for b in unseen) and any(b.hole and b.zip_ties for b in unseen)
+    assert any(b.name in env.START_ANGLE_ERROR for b in unseen)
+    assert len({b.color for b in seen + unseen}) == 15
+
+
+def test_env_obs_helpers():
+    env = _env_mod()
+    d = np.array([[0.0, 0.05, 0.19, 0.21]], np.float32)
+    u = env.depth_to_uint8(d)
+    assert u[0, 0] == 0 and u[0, 3] == 0 and u[0, 1] > u[0, 2] > 0  # invalid/beyond = 0, near = bright
+    pts = np.array([[-0.049, -0.049, -0.0099], [0.0499, 0.0, 0.0], [0.2, 0, 0], [0, 0, 0.0699]], np.float32)
+    g = env.voxelize(pts)
+    assert g.shape == (50, 50, 40) and g.sum() == 3 and g[0, 0, 0] == 1 and g[49, 25, 5] == 1 and g[25, 25, 39] == 1
+    assert env.pressure_register(0.0) == 0.0 and abs(env.pressure_register(-60.0) - 40 / 98) < 1e-9
+    assert env.grip_status(0, -0.2) == -1.0 and env.grip_status(3, 0.0) == 0.0 and env.grip_status(0, -30) == 1.0
+    assert env.STATE_LAYOUT["force"] == slice(9, 12) and env.STATE_LAYOUT["ang_vel"] == slice(24, 27)
+
+
+def test_env_controller_law_and_suction_logic():
+    import controller
+    c = controller.ImpedanceController(controller.ControllerConfig())
+    st = controller.RobotState(np.zeros(3), np.array([0, 0, 0, 1.0]), np.zeros(3), np.zeros(3), np.zeros(3),
+                               np.zeros(3))
+    c.reset(st)
+    c.set_target([1.0, 0, -0.01], [0, 0, 0, 1.0])
+    w = c.wrench(st)
+    assert np.isclose(w[0], 15000 * 0.05) and np.isclose(w[2], -150.0) and not c.truncated  # |e| <= Delta
+    for _ in range(100):  # pushing into something with 30 N: low-pass base-z force > 20 N -> truncated
+        st.force = np.array([0, 0, 30.0])
+        c.wrench(st)
+    assert c.truncated
+    s = controller.SuctionLogic()
+    assert s.tick(1.0, -1.0, 0.0) == "grip" and s.tick(1.0, -1.0, 1.0) is None  # 2 s re-grip timeout
+    assert s.tick(1.0, 0.0, 2.1) == "grip" and s.tick(1.0, 1.0, 5.0) is None    # status >= 0.5: no grip
+    assert s.tick(-1.0, 0.0, 5.0) is None and s.tick(-1.0, 1.0, 5.0) == "release"
+    assert s.tick(0.3, -1.0, 9.0) is None
+
+
 # ==== end env ====
 
 # ==== encoders ====
