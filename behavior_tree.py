@@ -148,10 +148,11 @@ def surface_drop(box, p: np.ndarray) -> np.ndarray:
 
 
 class ScriptedExpert:
-    """Privileged expert (sim only): chooses the safe top-face point nearest the top's centre (clear of edges, ties,
-    holes and dent creases by more than cup radius + margin), moves there in the start frame, turns the cup normal
-    to a tilted top, descends until contact, sucks, lifts; on a failed or lost grip it releases, backs off and
-    tries the next safe point at least 2 cm away. Seeded only to break ties; deterministic given the env state."""
+    """Privileged expert (sim only): chooses a safe top-face point (clear of edges, ties, holes and dent creases by
+    more than cup radius + margin; most clearance up to 12 mm, then nearest the top's centre), moves there in the
+    start frame, turns the cup axis onto the top's normal, descends until contact, sucks, waits for the vacuum,
+    lifts; on a failed or lost grip it releases, backs off and tries the next safe point at least 2 cm away.
+    Deterministic given the env state (the seed is accepted for the policy contract; its BT fallback uses it)."""
     obs_keys = ("state",)
 
     def __init__(self, env, seed: int | None = None, margin: float = 0.004):
@@ -161,8 +162,8 @@ class ScriptedExpert:
         self.reset(seed)
 
     def reset(self, seed: int | None = None):
-        self.rng = np.random.default_rng(self.seed if seed is None else seed)
-        self.phase, self.failed, self.target, self.t_phase = "plan", [], None, 0
+        self.phase, self.failed, self.t_phase = "plan", [], 0
+        self._bt = BehaviorTree(self.seed if seed is None else seed)   # only if no safe point exists at all
 
     # -- geometry (world frame, z up) --
     def _top(self, pr):
@@ -225,7 +226,7 @@ class ScriptedExpert:
         self.t_phase += 1
         if self.phase == "plan":
             if not self._plan(pr):
-                return self._fallback().act(obs)                             # no safe point: behave like the BT
+                return self._bt.act(obs)                                     # no safe point: behave like the BT
             self.rot = self._desired_rot(pr)
             self._go("approach")
         if self.phase in ("approach", "descend", "suck") and status > STATUS_GRIPPED and SEALED_REGISTER[0] < \
@@ -276,8 +277,3 @@ class ScriptedExpert:
 
     def _go(self, phase: str):
         self.phase, self.t_phase = phase, 0
-
-    def _fallback(self):
-        if not hasattr(self, "_bt"):
-            self._bt = BehaviorTree(self.seed)
-        return self._bt
