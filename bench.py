@@ -37,6 +37,74 @@ def print_table(title, rows):
 
 
 # ==== env ====
+ENV_OBS_SETS = [("state",), ("state", "rgb"), ("state", "depth"), ("state", "voxel")]
+
+
+def _env_best_mean(fn, n=20, batches=5):
+    """Best batch mean of fn() over `batches` batches of n calls (s): the batch least disturbed by other processes."""
+    fn()
+    best = float("inf")
+    for _ in range(batches):
+        t0 = time.perf_counter()
+        for _ in range(n):
+            fn()
+        best = min(best, (time.perf_counter() - t0) / n)
+    return best
+
+
+def _env_stepper(e, seed=0):
+    """A step function with small random actions that resets when an episode ends (reset cost excluded)."""
+    import numpy as np
+    rng = np.random.default_rng(seed)
+    e.reset(seed=seed)
+    state = {"n": 0}
+
+    def step():
+        a = rng.uniform(-0.3, 0.3, 7).astype(np.float32)
+        a[2] = 0.3 if state["n"] % 20 < 10 else -0.3   # hover over the box, in and out of view
+        _, _, term, trunc, _ = e.step(a)
+        state["n"] += 1
+        if term or trunc:
+            e.reset()
+    return step
+
+
+@section("env")
+def env_rows():
+    import numpy as np
+    import env
+    rows = []
+    for keys in ENV_OBS_SETS:
+        e = env.BoxPickEnv(obs=keys, seed=0)
+        dt = _env_best_mean(_env_stepper(e))
+        note = "goal <= 5 ms/step (bar 10 ms) with voxels" if "voxel" in keys else ""
+        rows.append((f"env step, obs={'+'.join(keys)}", 1.0 / dt, "steps/s", f"{dt * 1e3:.1f} ms/step; {note}"))
+        e.close()
+    e = env.BoxPickEnv(obs=("state",), seed=0)
+    b = e.unwrapped.backend
+    step = _env_stepper(e)
+    for _ in range(5):
+        step()
+    st = b.state()
+    b.set_target(st.pos, st.quat)
+    rows.append(("physics + control per env step (10 ticks x 2 substeps @ 200 Hz)",
+                 _env_best_mean(lambda: b.advance(10)) * 1e3, "ms", "torque control, contacts, suction model"))
+    rows.append(("render 1 camera 128x128 (rgb obs)", _env_best_mean(lambda: b.frames(True, False, False)) * 1e3,
+                 "ms", "TinyRenderer, no shadows"))
+    rows.append(("render 2 cameras + stereo noise (depth obs)",
+                 _env_best_mean(lambda: b.frames(False, True, False)) * 1e3, "ms", ""))
+    fr = b.frames(False, False, True)
+    rows.append(("deproject + fuse 2 clouds (render excluded)",
+                 (_env_best_mean(lambda: b.frames(False, False, True)) - _env_best_mean(lambda: b.frames(False, True, False))) * 1e3,
+                 "ms", f"{sum(len(p) for p in fr['points'])} points"))
+    rows.append(("voxelize (numpy) 50x50x40", _env_best_mean(lambda: env.voxelize(fr["points"])) * 1e3, "ms", ""))
+    rows.append(("seal check (48 rays)", _env_best_mean(lambda: b.seal_check()) * 1e3, "ms", "rayTestBatch"))
+    rows.append(("reset (restore, IK teleport, 0.15 s settle)", _env_best_mean(lambda: e.reset(), n=5, batches=3) * 1e3,
+                 "ms", ""))
+    e.close()
+    return rows
+
+
 # ==== end env ====
 
 # ==== encoders ====

@@ -286,6 +286,7 @@ CAM_C = (IMG - 1) / 2.0
 CAM_FOV_DEG = math.degrees(2 * math.atan(IMG / 2 / CAM_F))
 CAM_NEAR, CAM_FAR = 0.07, 0.50    # m: D405 min-Z at 848x480; beyond 0.5 m invalid
 D405_F_NATIVE, D405_BASELINE, D405_SUBPIXEL = 426.564, 0.018, 0.08   # RMS_z = z^2 s / (f B)
+VOXEL_RENDER_PX = 96          # render size for the point clouds (voxel obs): 1.8 mm/px at 16 cm, 58 % of 128 px's cost
 DEPTH_DROPOUT = 0.02          # random invalid pixels (passive stereo on low texture)
 DEPTH_EDGE_DROP = 0.5         # probability to drop a pixel at a depth edge (> 1 cm jump)
 BOX_PLACE_XY_NOISE = 0.01     # m, boxes never go back exactly where they were (paper V)
@@ -330,11 +331,13 @@ class SimBackend(Backend):
         p.setGravity(0, 0, -9.81)
         p.setTimeStep(1.0 / PHYSICS_HZ)
         p.setPhysicsEngineParameter(deterministicOverlappingPairs=1, numSolverIterations=SOLVER_ITERATIONS)
-        # ground: plane collision, thin box visual (TinyRenderer-friendly)
+        # ground: an infinite collision plane without visual; what the cameras see is a 0.6 m floor tile that follows
+        # the current box (TinyRenderer gets very slow on big triangles reaching behind the camera: 3x3 m cost 4 ms)
+        # (a body without a visual shape would be drawn from its collision shape: the infinite plane)
         gcol = p.createCollisionShape(pb.GEOM_PLANE)
-        gvis = p.createVisualShape(pb.GEOM_BOX, halfExtents=[3, 3, 0.001], visualFramePosition=[0, 0, -0.001],
+        tvis = p.createVisualShape(pb.GEOM_BOX, halfExtents=[0.3, 0.3, 0.001], visualFramePosition=[0, 0, -0.0011],
                                    rgbaColor=[0.42, 0.42, 0.40, 1])
-        self.ground = p.createMultiBody(0, gcol, gvis, [0, 0, 0])
+        self.ground = p.createMultiBody(0, gcol, tvis, [0, 0, 0])
         p.changeDynamics(self.ground, -1, lateralFriction=0.6)
         self.robot = p.loadURDF(URDF_PATH, useFixedBase=True, flags=pb.URDF_USE_INERTIA_FROM_FILE)
         names = {p.getJointInfo(self.robot, j)[12].decode(): j for j in range(p.getNumJoints(self.robot))}
@@ -370,7 +373,7 @@ class SimBackend(Backend):
         for c in self.CAMS:
             cp, cq = self._link_pose(c)
             self.cam_in_tool.append((rt.inv().apply(cp - tp), (rt.inv() * R.from_quat(cq)).as_matrix()))
-        self.proj = p.computeProjectionMatrixFOV(CAM_FOV_DEG, 1.0, CAM_NEAR, CAM_FAR)
+        self._cam_cache = {}
         self.state_id = p.saveState()
         # seal ray pattern in the tool xy plane: ring just inside the lip, sunflower disc inside it
         th = np.arange(SEAL_RING_N) * 2 * np.pi / SEAL_RING_N
@@ -485,6 +488,7 @@ class SimBackend(Backend):
             rb = rz
             bpos = np.array([x, y, h + 0.0005])
         p.resetBasePositionAndOrientation(self.box_ids[i], bpos, rb.as_quat())
+        p.resetBasePositionAndOrientation(self.ground, [x, y, 0.0], rz.as_quat())  # plane: only the tile moves
         p.resetBaseVelocity(self.box_ids[i], [0, 0, 0], [0, 0, 0])
         top = bpos + rb.apply([0, 0, h])
         start_pos = top + np.array([0, 0, START_HEIGHT])
@@ -729,33 +733,34 @@ class SimBackend(Backend):
         soft = 1.0 - spec.rigidity
         gap = SEAL_GAP * (1 + soft)
         bp, bq = p.getBasePositionAndOrientation(box)
-        rb = R.from_quat(bq)
+        rbm = R.from_quat(bq).as_matrix()  # box -> world; world -> box is x @ rbm
         n = len(xy)
-        depth = np.full(n, np.inf)
-        cat = []
-        hp = np.zeros((n, 3))
         sx, sy, sz = spec.size
-        lf, lt = rb.inv().apply(fr - bp), rb.inv().apply(to - bp)
-        for k, h in enumerate(hits):
-            if h[0] != box:
-                # where the ray crosses the top plane decides: inside the hole -> "hole", else off the box
-                s_top = (sz / 2 - lf[k, 2]) / (lt[k, 2] - lf[k, 2]) if abs(lt[k, 2] - lf[k, 2]) > 1e-9 else 0.0
-                xt = lf[k] + s_top * (lt[k] - lf[k])
-                cat.append("hole" if self._in_hole(spec, xt) else "off")
-                continue
-            hp[k] = h[3]
-            depth[k] = -0.03 + 0.06 * h[2]
-            lp = rb.inv().apply(np.asarray(h[3]) - bp)
-            if abs(lp[0]) > sx / 2 + 1e-4 or abs(lp[1]) > sy / 2 + 1e-4 or lp[2] < sz / 2 - 0.05:
-                cat.append("off")
-            elif self._in_hole(spec, lp):
-                cat.append("hole")
-            elif lp[2] > sz / 2 + 0.0004 and any(
-                    abs(-math.sin(math.radians(yw)) * lp[0] + math.cos(math.radians(yw)) * lp[1] - off) < 0.005
-                    for off, yw in spec.zip_ties):
-                cat.append("tie")
-            else:
-                cat.append("top")
+        obj = np.array([h[0] for h in hits])
+        frac = np.array([h[2] for h in hits])
+        hp = np.array([h[3] for h in hits], float)
+        onbox = obj == box
+        depth = np.where(onbox, -0.03 + 0.06 * frac, np.inf)
+        lf, lt = (fr - bp) @ rbm, (to - bp) @ rbm          # ray ends in the box frame
+        lp = (hp - bp) @ rbm                                # hit points in the box frame
+        dz = lt[:, 2] - lf[:, 2]
+        s_top = np.where(np.abs(dz) > 1e-9, (sz / 2 - lf[:, 2]) / np.where(np.abs(dz) > 1e-9, dz, 1.0), 0.0)
+        xt = lf + s_top[:, None] * (lt - lf)                # where each ray crosses the top plane
+        # misses / other bodies: inside the hole -> "hole", else off the box
+        loc = np.where(onbox[:, None], lp, xt)
+        if spec.hole is not None:
+            cx, cy, w, h = spec.hole
+            in_hole = (np.abs(loc[:, 0] - cx) < w / 2) & (np.abs(loc[:, 1] - cy) < h / 2)
+        else:
+            in_hole = np.zeros(n, bool)
+        off = onbox & ((np.abs(lp[:, 0]) > sx / 2 + 1e-4) | (np.abs(lp[:, 1]) > sy / 2 + 1e-4) | (lp[:, 2] < sz / 2 - 0.05))
+        tie = np.zeros(n, bool)
+        for o, yw in spec.zip_ties:
+            yr = math.radians(yw)
+            tie |= np.abs(-math.sin(yr) * lp[:, 0] + math.cos(yr) * lp[:, 1] - o) < 0.005
+        tie &= onbox & (lp[:, 2] > sz / 2 + 0.0004)
+        cat = np.where(~onbox, np.where(in_hole, "hole", "off"),
+                       np.where(off, "off", np.where(in_hole, "hole", np.where(tie, "tie", "top")))).tolist()
         ring = slice(0, SEAL_RING_N)
         rcat = cat[ring]
         rd = depth[ring]
@@ -798,50 +803,68 @@ class SimBackend(Backend):
         return {"seal": self.cid is not None, "seal_fail": self.seal_fail, "grasped": self.cid is not None}
 
     # ---- cameras -----------------------------------------------------------------------------------------------
-    def _render(self, cam):
+    def _cam_setup(self, res: int):
+        """Projection matrix and per-pixel unit-depth rays in the tool frame for a res x res render (same FOV)."""
+        if res not in self._cam_cache:
+            f = CAM_F * res / IMG
+            c = (res - 1) / 2.0
+            proj = self.p.computeProjectionMatrixFOV(CAM_FOV_DEG, 1.0, CAM_NEAR, CAM_FAR)
+            v, u = np.mgrid[0:res, 0:res]
+            rays = np.stack([(u - c) / f, (v - c) / f, np.ones_like(u, float)], -1).reshape(-1, 3)
+            dirs = [(rays @ rmat.T).astype(np.float32) for _, rmat in self.cam_in_tool]  # (res*res, 3) per camera
+            self._cam_cache[res] = (proj, dirs)
+        return self._cam_cache[res]
+
+    def _render(self, k: int, res: int = IMG):
+        """Camera k (0/1) at res x res: rgb (res, res, 3) uint8 and metric z-depth (res, res) float32, 0 = nothing."""
         p = self.p
-        cp, cq = self._link_pose(cam)
+        proj, _ = self._cam_setup(res)
+        cp, cq = self._link_pose(self.CAMS[k])
         rm = R.from_quat(cq).as_matrix()
         view = p.computeViewMatrix(cp.tolist(), (cp + rm[:, 2]).tolist(), (-rm[:, 1]).tolist())
-        _, _, rgba, dbuf, _ = p.getCameraImage(IMG, IMG, view, self.proj, shadow=0,
-                                               renderer=self.pb.ER_TINY_RENDERER,
+        _, _, rgba, dbuf, _ = p.getCameraImage(res, res, view, proj, shadow=0, renderer=self.pb.ER_TINY_RENDERER,
                                                flags=self.pb.ER_NO_SEGMENTATION_MASK)
-        rgba = np.asarray(rgba, np.uint8).reshape(IMG, IMG, 4)
-        d = np.asarray(dbuf, np.float32).reshape(IMG, IMG)
-        z = CAM_FAR * CAM_NEAR / (CAM_FAR - (CAM_FAR - CAM_NEAR) * d)
+        rgba = np.asarray(rgba, np.uint8).reshape(res, res, 4)
+        d = np.asarray(dbuf, np.float32).reshape(res, res)
+        z = CAM_FAR * CAM_NEAR / (CAM_FAR - (CAM_FAR - CAM_NEAR) * d)  # z-buffer -> metric depth (sim.md §4c)
         z[d >= 1.0 - 1e-6] = 0.0
         return rgba[..., :3], z
 
     def _noisy(self, z):
         """Passive-stereo depth: RMS_z = z^2 s/(f B) noise, random dropout, dropped depth edges, 0.1 mm steps."""
+        if not self.camera_noise:
+            return z
         rng = self.rng
         valid = z > 0
-        z = z + rng.standard_normal(z.shape).astype(np.float32) * (z * z * D405_SUBPIXEL / (D405_F_NATIVE * D405_BASELINE))
-        drop = rng.random(z.shape) < DEPTH_DROPOUT
-        gx = np.zeros_like(z, bool)
-        gx[:, 1:] |= np.abs(np.diff(z, axis=1)) > 0.01
-        gx[1:, :] |= np.abs(np.diff(z, axis=0)) > 0.01
-        drop |= gx & (rng.random(z.shape) < DEPTH_EDGE_DROP)
-        z = np.round(z * 1e4) / 1e4
+        z = z + rng.standard_normal(z.shape, dtype=np.float32) * (z * z * (D405_SUBPIXEL / (D405_F_NATIVE * D405_BASELINE)))
+        drop = rng.random(z.shape, dtype=np.float32) < DEPTH_DROPOUT
+        edge = np.zeros(z.shape, bool)
+        edge[:, 1:] |= np.abs(np.diff(z, axis=1)) > 0.01
+        edge[1:, :] |= np.abs(np.diff(z, axis=0)) > 0.01
+        drop |= edge & (rng.random(z.shape, dtype=np.float32) < DEPTH_EDGE_DROP)
+        z = np.round(z * 1e4) * np.float32(1e-4)
         return np.where(valid & ~drop & (z <= CAM_FAR), z, 0.0).astype(np.float32)
 
     def frames(self, need_rgb: bool, need_depth: bool, need_points: bool) -> dict:
+        """rgb: camera 1 at 128 px; depth_m: both cameras at 128 px; points: both cameras rendered at VOXEL_RENDER_PX
+        (pixel footprint <= 2 mm at 16 cm), deprojected into the tool frame."""
         out = {}
-        cams = [0, 1] if (need_depth or need_points) else ([0] if need_rgb else [])
-        zs = []
-        for k in cams:
-            rgb, z = self._render(self.CAMS[k])
-            if k == 0 and need_rgb:
-                out["rgb"] = rgb
-            zs.append(self._noisy(z) if self.camera_noise else z)
-        if need_depth:
-            out["depth_m"] = np.stack(zs).astype(np.float32)
+        if need_rgb or need_depth:
+            zs = []
+            for k in ([0, 1] if need_depth else [0]):
+                rgb, z = self._render(k, IMG)
+                if k == 0 and need_rgb:
+                    out["rgb"] = rgb
+                zs.append(self._noisy(z))
+            if need_depth:
+                out["depth_m"] = np.stack(zs).astype(np.float32)
         if need_points:
+            _, dirs = self._cam_setup(VOXEL_RENDER_PX)
             pts = []
-            for k, z in zip(cams, zs):
-                pc = deproject(z, CAM_F, CAM_F, CAM_C, CAM_C)
-                t, rmat = self.cam_in_tool[k]
-                pts.append((pc @ rmat.T + t).astype(np.float32))
+            for k in (0, 1):
+                z = self._noisy(self._render(k, VOXEL_RENDER_PX)[1]).reshape(-1)
+                idx = np.flatnonzero(z)
+                pts.append(z[idx, None] * dirs[k][idx] + self.cam_in_tool[k][0].astype(np.float32))
             out["points"] = pts
         return out
 
