@@ -41,15 +41,17 @@ ENV_OBS_SETS = [("state",), ("state", "rgb"), ("state", "depth"), ("state", "vox
 
 
 def _env_best_mean(fn, n=20, batches=5):
-    """Best batch mean of fn() over `batches` batches of n calls (s): the batch least disturbed by other processes."""
+    """(wall s, cpu s) per call of fn(): best batch mean over `batches` batches of n calls. The CPU time of this
+    process is what one idle core would need; the wall time on 2 shared cores includes the other processes' load."""
     fn()
-    best = float("inf")
+    best_w = best_c = float("inf")
     for _ in range(batches):
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.process_time()
         for _ in range(n):
             fn()
-        best = min(best, (time.perf_counter() - t0) / n)
-    return best
+        best_w = min(best_w, (time.perf_counter() - t0) / n)
+        best_c = min(best_c, (time.process_time() - c0) / n)
+    return best_w, best_c
 
 
 def _env_stepper(e, seed=0):
@@ -71,14 +73,18 @@ def _env_stepper(e, seed=0):
 
 @section("env")
 def env_rows():
-    import numpy as np
     import env
     rows = []
+
+    def row(what, wc, note=""):
+        w, c = wc
+        rows.append((what, c * 1e3, "ms cpu", f"{w * 1e3:.1f} ms wall{'; ' + note if note else ''}"))
     for keys in ENV_OBS_SETS:
         e = env.BoxPickEnv(obs=keys, seed=0)
-        dt = _env_best_mean(_env_stepper(e))
-        note = "goal <= 5 ms/step (bar 10 ms) with voxels" if "voxel" in keys else ""
-        rows.append((f"env step, obs={'+'.join(keys)}", 1.0 / dt, "steps/s", f"{dt * 1e3:.1f} ms/step; {note}"))
+        w, c = _env_best_mean(_env_stepper(e))
+        note = "; goal <= 5 ms/step (bar 10 ms) with voxels" if "voxel" in keys else ""
+        rows.append((f"env steps/s, obs={'+'.join(keys)}", 1.0 / c, "steps/s (cpu)",
+                     f"{c * 1e3:.1f} ms cpu, {w * 1e3:.1f} ms wall per step{note}"))
         e.close()
     e = env.BoxPickEnv(obs=("state",), seed=0)
     b = e.unwrapped.backend
@@ -87,20 +93,16 @@ def env_rows():
         step()
     st = b.state()
     b.set_target(st.pos, st.quat)
-    rows.append(("physics + control per env step (10 ticks x 2 substeps @ 200 Hz)",
-                 _env_best_mean(lambda: b.advance(10)) * 1e3, "ms", "torque control, contacts, suction model"))
-    rows.append(("render 1 camera 128x128 (rgb obs)", _env_best_mean(lambda: b.frames(True, False, False)) * 1e3,
-                 "ms", "TinyRenderer, no shadows"))
-    rows.append(("render 2 cameras + stereo noise (depth obs)",
-                 _env_best_mean(lambda: b.frames(False, True, False)) * 1e3, "ms", ""))
+    row("physics + control per env step (10 ticks x 2 substeps @ 200 Hz)", _env_best_mean(lambda: b.advance(10)),
+        "torque control, contacts, suction model")
+    row("render camera 1, 128 px (rgb obs)", _env_best_mean(lambda: b.frames(True, False, False)), "TinyRenderer")
+    row("render 2 cameras, 128 px + stereo noise (depth obs)", _env_best_mean(lambda: b.frames(False, True, False)))
     fr = b.frames(False, False, True)
-    rows.append(("deproject + fuse 2 clouds (render excluded)",
-                 (_env_best_mean(lambda: b.frames(False, False, True)) - _env_best_mean(lambda: b.frames(False, True, False))) * 1e3,
-                 "ms", f"{sum(len(p) for p in fr['points'])} points"))
-    rows.append(("voxelize (numpy) 50x50x40", _env_best_mean(lambda: env.voxelize(fr["points"])) * 1e3, "ms", ""))
-    rows.append(("seal check (48 rays)", _env_best_mean(lambda: b.seal_check()) * 1e3, "ms", "rayTestBatch"))
-    rows.append(("reset (restore, IK teleport, 0.15 s settle)", _env_best_mean(lambda: e.reset(), n=5, batches=3) * 1e3,
-                 "ms", ""))
+    row(f"render 2 cameras, {env.VOXEL_RENDER_PX} px + noise + deproject (voxel clouds)",
+        _env_best_mean(lambda: b.frames(False, False, True)), f"{sum(len(p) for p in fr['points'])} points")
+    row("voxelize (numpy) 50x50x40", _env_best_mean(lambda: env.voxelize(fr["points"])))
+    row("seal check (48 rays)", _env_best_mean(lambda: b.seal_check()), "rayTestBatch + numpy")
+    row("reset (restore, IK teleport, 0.15 s settle)", _env_best_mean(lambda: e.reset(), n=5, batches=3))
     e.close()
     return rows
 

@@ -328,6 +328,7 @@ class SimBackend(Backend):
         self.boxes = list(boxes)
         self.n_boxes = len(self.boxes)
         self.camera_noise = camera_noise
+        self.gui = gui
         p.setGravity(0, 0, -9.81)
         p.setTimeStep(1.0 / PHYSICS_HZ)
         p.setPhysicsEngineParameter(deterministicOverlappingPairs=1, numSolverIterations=SOLVER_ITERATIONS)
@@ -374,6 +375,16 @@ class SimBackend(Backend):
             cp, cq = self._link_pose(c)
             self.cam_in_tool.append((rt.inv().apply(cp - tp), (rt.inv() * R.from_quat(cq)).as_matrix()))
         self._cam_cache = {}
+        self._rgba = {(self.ground, -1): [0.42, 0.42, 0.40, 1.0]}
+        self._visible = {}
+        # the arm behind the wrist cameras is never in their view: hide it (TinyRenderer would still draw its
+        # triangles); render_third_person shows it again
+        self._arm_rgba = {}  # (link, shape index) -> rgba
+        for vs in p.getVisualShapeData(self.robot):
+            if vs[1] < self.FLANGE:
+                k = sum(1 for (j, _) in self._arm_rgba if j == vs[1])
+                self._arm_rgba[(vs[1], k)] = list(vs[7])
+        self._show_arm(gui)
         self.state_id = p.saveState()
         # seal ray pattern in the tool xy plane: ring just inside the lip, sunflower disc inside it
         th = np.arange(SEAL_RING_N) * 2 * np.pi / SEAL_RING_N
@@ -847,10 +858,17 @@ class SimBackend(Backend):
 
     def frames(self, need_rgb: bool, need_depth: bool, need_points: bool) -> dict:
         """rgb: camera 1 at 128 px; depth_m: both cameras at 128 px; points: both cameras rendered at VOXEL_RENDER_PX
-        (pixel footprint <= 2 mm at 16 cm), deprojected into the tool frame."""
+        (pixel footprint <= 2 mm at 16 cm), deprojected into the tool frame. The floor tile is left out of renders
+        that cannot show it (no rgb, and the floor beyond the 20 cm depth cap / below the voxel grid): same
+        observations, half the pixels to draw."""
         out = {}
+        tcp_z = float(self._link_pose(self.TCP)[0][2])
         if need_rgb or need_depth:
             zs = []
+            # depth cap 20 cm: the nearest floor point seen is >= 0.87 * camera height (FOV edge 29 deg off the
+            # 31 deg-tilted axis); the cameras sit 8.5 cm above the lip; 2 cm margin for tool tilt
+            hide = not need_rgb and 0.87 * (tcp_z + 0.085) > DEPTH_CAP_M + 0.02
+            self._set_visible(self.ground, -1, not hide)
             for k in ([0, 1] if need_depth else [0]):
                 rgb, z = self._render(k, IMG)
                 if k == 0 and need_rgb:
@@ -860,15 +878,35 @@ class SimBackend(Backend):
                 out["depth_m"] = np.stack(zs).astype(np.float32)
         if need_points:
             _, dirs = self._cam_setup(VOXEL_RENDER_PX)
+            # the grid reaches 7 cm below the lip and 7 cm aside: the floor is out of it when the lip is this high
+            self._set_visible(self.ground, -1, not tcp_z > 0.07 + 0.05 + 0.01)
             pts = []
             for k in (0, 1):
                 z = self._noisy(self._render(k, VOXEL_RENDER_PX)[1]).reshape(-1)
                 idx = np.flatnonzero(z)
                 pts.append(z[idx, None] * dirs[k][idx] + self.cam_in_tool[k][0].astype(np.float32))
             out["points"] = pts
+        self._set_visible(self.ground, -1, True)
         return out
 
+    def _set_visible(self, body, link, visible: bool):
+        """TinyRenderer skips fully transparent shapes, so hiding what a camera cannot see saves its triangles."""
+        if self._visible.get((body, link), True) != visible:
+            self.p.changeVisualShape(body, link, rgbaColor=self._rgba[(body, link)][:3] + [1.0 if visible else 0.0])
+            self._visible[(body, link)] = visible
+
+    def _show_arm(self, visible: bool):
+        for (j, k), rgba in self._arm_rgba.items():
+            self.p.changeVisualShape(self.robot, j, shapeIndex=k, rgbaColor=rgba[:3] + [rgba[3] if visible else 0.0])
+
     def render_third_person(self, width=320, height=240) -> np.ndarray:
+        self._show_arm(True)
+        try:
+            return self._render_third_person(width, height)
+        finally:
+            self._show_arm(self.gui)
+
+    def _render_third_person(self, width, height) -> np.ndarray:
         p = self.p
         tp, _ = self._link_pose(self.TCP)
         bp = np.asarray(p.getBasePositionAndOrientation(self.box_ids[self.cur])[0])
