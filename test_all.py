@@ -872,6 +872,49 @@ def test_agents_train_cli_help_and_bad_values(capsys):
     assert "critic ensemble size" in train.build_parser().format_help()
     with pytest.raises(SystemExit, match="train.py: .*no config.json"):
         train.main(["--resume", "/nonexistent/run"])
+def test_agents_drq_voxel_smoke_checkpoint_resume_evaluate(tmp_path, monkeypatch):
+    """A few hundred DrQ-voxel env steps at tiny settings: trains, is interrupted (Ctrl-C -> checkpoint), resumes
+    with its step counter and replay buffer restored, finishes, evaluates; load_policy reads the run."""
+    torch, agents = _ag_setup()
+    pytest.importorskip("pybullet")
+    import train
+    cfg = train.TrainConfig(agent="drq", obs="voxel", steps=120, batch_size=8, utd=2, hidden=(32, 32), ensemble=2,
+                            n_demos=2, eval_every=0, final_eval_episodes=1, training_starts=20, bc_warmstart=5,
+                            critic_warmup=2, checkpoint_every=40, runs_dir=str(tmp_path), run_name="smoke",
+                            progress=False, threads=1, demos=str(tmp_path / "demos.npz"))
+    train.record_demos(cfg, cfg.demos)
+    real_act, calls = agents.SACAgent.act, {"n": 0}
+
+    def act_then_interrupt(self, obs, deterministic=False):
+        calls["n"] += 1
+        if calls["n"] == 71:
+            raise KeyboardInterrupt
+        return real_act(self, obs, deterministic)
+    monkeypatch.setattr(agents.SACAgent, "act", act_then_interrupt)
+    with pytest.raises(SystemExit) as ex:
+        train.train(cfg)
+    assert ex.value.code == 130
+    run = tmp_path / "smoke"
+    ck = torch.load(run / "checkpoint.pt", weights_only=False)
+    assert ck["step"] == 70 and ck["agent_state"]["updates"] > 0
+    assert len(agents.ReplayBuffer.load(str(run / "online.npz"))) == 70
+    monkeypatch.setattr(agents.SACAgent, "act", real_act)
+    cfg2 = train.load_config(str(run))
+    cfg2.resume, cfg2.steps = str(run), 100
+    out = train.train(cfg2)
+    assert out["step"] == 100 and out["updates"] > ck["agent_state"]["updates"]
+    assert len(agents.ReplayBuffer.load(str(run / "online.npz"))) == 100   # 70 restored + 30 new
+    assert 0.0 <= out["success_rate"] <= 1.0 and (run / "eval.json").exists()
+    rows = (run / "progress.csv").read_text().splitlines()
+    assert rows[0].startswith("step,episode,kind") and any(",final_eval," in r for r in rows)
+    pol = agents.load_policy(str(run))
+    import env as envmod
+    e = envmod.BoxPickEnv(backend="pybullet", obs=("state", "voxel"), boxes="seen", seed=0)
+    obs, _ = e.reset(seed=0)
+    pol.reset(seed=0)
+    a = pol.act(obs)
+    e.close()
+    assert a.shape == (7,) and a.dtype == np.float32 and np.all(np.abs(a) <= 1)
 # ==== end agents ====
 
 # ==== baselines ====
@@ -1136,6 +1179,22 @@ def test_bl_teleop_scripted_records_loadable_demos(tmp_path):
     e.close()
     assert d["success"].all() and d["obs"]["voxel"].shape[1:] == (50, 50, 40) and d["obs"]["voxel"].max() == 1
     assert d["meta"]["obs"] == ["state", "voxel"] and len(d["obs"]["state"]) == d["episode_lengths"].sum() + 2
+
+
+def test_bl_teleop_ctrl_c_keeps_finished_episodes(tmp_path):
+    import signal
+    import episodes
+    out = tmp_path / "cut.npz"
+    p = _bl_sp.Popen([_bl_sys.executable, "teleop.py", "--device", "scripted", "--episodes", "100000", "--obs", "state",
+                      "--out", str(out)], stdout=_bl_sp.PIPE, stderr=_bl_sp.STDOUT, text=True, cwd=_BL_ROOT)
+    for line in p.stdout:                                             # interrupt once two episodes are done
+        if line.startswith("episode 1 "):
+            p.send_signal(signal.SIGINT)
+            break
+    rest = p.communicate(timeout=60)[0]
+    assert p.returncode == 0 and "interrupted" in rest, rest
+    d = episodes.load_demos(str(out))
+    assert 2 <= len(d["episode_lengths"]) < 100000 and d["meta"]["episodes_run"] == len(d["episode_lengths"])
 
 
 def test_bl_evaluate_cli_outputs(tmp_path):
