@@ -23,6 +23,12 @@ Deliberate deviations from the reference (documented, each for a reason):
   register in (0.1, 1)) but holds nothing.
 - the position safety box is relative to the start pose (xy +-0.12 m, z from the floor to 0.15 m above the start),
   because sim boxes sit at varying places; orientation limits are the reference's, relative to the start orientation.
+- the sim controller gains differ from the robot's (controller.SIM_CONTROLLER_CONFIG, reasons there) and the law runs
+  at the 200 Hz physics rate; UR force mode's speed limits are emulated as extra damping above the limit.
+- voxel point clouds come from 96 px renders (the depth/rgb observations are 128 px): 98 % of the 128 px occupancy at
+  58 % of the cost. Sim-only: the wrist renders leave out what they cannot see (identical observations, fewer pixels).
+- the suction constraint's force is capped at the vacuum force dP*A; the seal tears when the box slips off the lip
+  (pull > dP*A) or, hanging free, on shear/peel/torsion beyond Dex-Net 3.0's contact limits (see SimBackend).
 """
 from __future__ import annotations
 
@@ -36,7 +42,6 @@ import numpy as np
 from gymnasium import spaces
 from scipy.spatial.transform import Rotation as R
 
-import controller
 from controller import ControllerConfig, ImpedanceController, RobotState, SuctionLogic, SIM_CONTROLLER_CONFIG
 
 __all__ = ["BoxPickEnv", "BoxSpec", "BOX_SETS", "load_boxes", "STATE_LAYOUT", "RobotState", "Backend", "SimBackend",

@@ -37,11 +37,14 @@ def _env_bt(e, obs, max_steps=40, suck_steps=3):
     return infos
 
 
+@pytest.mark.filterwarnings("ignore:.*infinity")  # the 27-D state is unbounded by design
 def test_env_check_env_all_keys():
+    import gymnasium as gym
     from gymnasium.utils.env_checker import check_env
     env = _env_mod()
-    e = env.BoxPickEnv(obs=("state", "rgb", "depth", "voxel"), seed=0)
+    e = env.BoxPickEnv(obs=("state", "rgb", "depth", "voxel"), seed=0, render_mode="rgb_array")
     check_env(e, skip_render_check=True)
+    assert e.render().shape == (240, 320, 3)
     o, info = e.reset(seed=3)
     assert set(o) == {"state", "rgb", "depth", "voxel"}
     assert o["depth"].shape == (2, 128, 128, 1) and o["voxel"].shape == (50, 50, 40) and o["rgb"].dtype == np.uint8
@@ -50,6 +53,10 @@ def test_env_check_env_all_keys():
     for k in ("success", "grasped", "pressure_kpa", "seal", "seal_fail", "box", "force_truncated", "step"):
         assert k in info
     e.close()
+    g = gym.make("SuctionSERL/BoxPick-v0", obs=("state",), boxes="unseen")
+    o, info = g.reset(seed=0)
+    assert o["state"].shape == (27,) and info["box"] == "green_large" and g.unwrapped.n_boxes == 5
+    g.close()
 
 
 def test_env_plain_box_seal_then_success():
