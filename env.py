@@ -557,7 +557,9 @@ class SimBackend(Backend):
         for c in p.getContactPoints(bodyA=self.robot):
             if c[3] < 5:
                 continue
-            fc = c[9] * np.asarray(c[7])
+            # normal force along the normal on B (towards A) + both friction components (sign checked: dragging the
+            # cup along +x over a box reads -x)
+            fc = c[9] * np.asarray(c[7]) + c[10] * np.asarray(c[11]) + c[12] * np.asarray(c[13])
             f += fc
             tq += np.cross(np.asarray(c[5]) - tcp_pos, fc)
         if self.cid is not None:
@@ -620,6 +622,7 @@ class SimBackend(Backend):
         self.seal_fail = ""
         self.torn = False
         self.seal_t = 0.0
+        self._seal_key, self._seal_last = None, None
         self._f_acc, self._t_acc, self._n_acc = np.zeros(3), np.zeros(3), 0
 
     def _detach(self):
@@ -642,7 +645,15 @@ class SimBackend(Backend):
         self.gobj = 3
 
     def _try_seal(self):
-        ok, q, fail = self.seal_check()
+        # the rays only need recasting when the cup or the box moved (> 0.2 mm / 0.002 rad) since the last test
+        tp, tq = self._link_pose(self.TCP)
+        bp, bq = self.p.getBasePositionAndOrientation(self.box_ids[self.cur])
+        key = np.concatenate([tp, tq, bp, bq])
+        if self._seal_key is not None and np.max(np.abs(key - self._seal_key)) < 2e-4:
+            ok, q, fail = self._seal_last
+        else:
+            ok, q, fail = self.seal_check()
+            self._seal_key, self._seal_last = key, (ok, q, fail)
         if ok:
             p = self.p
             tp, tq = self._link_pose(self.TCP)
