@@ -16,7 +16,8 @@ Constructor (env.py does `RealBackend(**kw)` with the kwargs given to `BoxPickEn
                 calibration=None,                   # fusion extrinsics file written by `calibrate` (.npy or .json)
                 config=None,                        # RealConfig or path to its JSON (reset poses, limits, ...)
                 dry_run=False,                      # connect + read + print wrenches; never moves the arm or the gripper
-                obs=None,                           # env obs keys; cameras are opened only for rgb/depth/voxel
+                obs=None,                           # env obs keys: cameras opened only for rgb/depth/voxel;
+                                                    #   None: serials checked now, streams opened at first frames()
                 controller_config=None)             # controller.ControllerConfig (defaults = the robot's values)
 
 Explicit arguments override the config's fields. Tests inject fakes with the keyword-only `rtde_factory(kind, ip)`,
@@ -612,12 +613,15 @@ class _Camera:
 
 
 class RealSenseCameras:
-    """The wrist D405s by serial (camera 1 first: it gives the rgb), their processing and the fusion into the TOOL frame."""
+    """The wrist D405s by serial (camera 1 first: it gives the rgb), their processing and the fusion into the TOOL frame.
+    The serials are checked at construction; the streams open then (open_now) or at the first `frames` call, with
+    colour only if rgb is needed and the point-cloud filters only if points are (reopened if a later call needs more)."""
 
     def __init__(self, serials: Sequence[str], cfg: RealConfig | None = None, rs=None, need_rgb: bool = True,
-                 need_points: bool = True, calibration: str | np.ndarray | None = None):
+                 need_points: bool = True, calibration: str | np.ndarray | None = None, open_now: bool = True):
         self.cfg = cfg or RealConfig()
-        rs = rs or _require("pyrealsense2", "pyrealsense2")
+        self.rs = rs = rs or _require("pyrealsense2", "pyrealsense2")
+        self.serials = [str(s) for s in serials]
         found = [d.get_info(rs.camera_info.serial_number) for d in rs.context().query_devices()]
         for s in serials:
             if str(s) not in found:
@@ -633,22 +637,29 @@ class RealSenseCameras:
         self.fused_to_tool = np.eye(4)
         self.fused_to_tool[2, 3] = -self.cfg.cup_lip_z_in_fused_m
         self.cams: list[_Camera] = []
+        self.has_rgb = self.has_points = False
+        if open_now:
+            self.open(need_rgb, need_points)
+
+    def open(self, need_rgb: bool, need_points: bool) -> None:
+        self.close()
         try:
-            for i, s in enumerate(serials):
-                self.cams.append(_Camera(rs, str(s), self.cfg, color=(i == 0 and need_rgb), points=need_points))
+            for i, s in enumerate(self.serials):
+                self.cams.append(_Camera(self.rs, s, self.cfg, color=(i == 0 and need_rgb), points=need_points))
         except BaseException:
             self.close()
             raise
+        self.has_rgb, self.has_points = bool(need_rgb), bool(need_points)
 
     def raw(self) -> list[dict]:
         return [c.get() for c in self.cams]
 
     def frames(self, need_rgb: bool, need_depth: bool, need_points: bool) -> dict:
+        if not self.cams or (need_rgb and not self.has_rgb) or (need_points and not self.has_points):
+            self.open(need_rgb or self.has_rgb, need_points or self.has_points)
         latest = self.raw()
         out = {}
         if need_rgb:
-            if "color" not in latest[0]:
-                raise ValueError("rgb requested but camera 1 was opened without colour (obs had no 'rgb')")
             out["rgb"] = rgb_to_128(latest[0]["color"])                                        # (128, 128, 3)
         if need_depth:
             d = [depth_to_128(f["depth"]) for f in latest]
@@ -656,8 +667,6 @@ class RealSenseCameras:
                 d.append(np.zeros((128, 128), np.float32))
             out["depth_m"] = np.stack(d[:2])                                                    # (2, 128, 128)
         if need_points:
-            if "filtered" not in latest[0]:
-                raise ValueError("points requested but the cameras were opened without the point-cloud filters")
             out["points"] = [transform_points(self.fused_to_tool @ self.camera_to_fused[i], deproject(f["filtered"], *f["intrinsics"]))
                              for i, f in enumerate(latest)]                                     # [(N_i, 3)] tool frame
         return out
@@ -742,7 +751,7 @@ class RealBackend:
         if not cfg.robot_ip:
             raise ValueError("robot_ip is not set: pass robot_ip=... (or --robot-ip) or set it in the config JSON")
         self.cfg, self.dry_run, self.log = cfg, bool(dry_run), log
-        obs = tuple(obs) if obs is not None else ("state", "rgb", "depth", "voxel")
+        obs = tuple(obs) if obs is not None else None      # None: serials checked now, streams opened on first use
         self.n_boxes = max(1, len(cfg.reset_poses))
         self._rtde_r = self._rtde_c = None
         self.gripper: Gripper | None = None
@@ -765,9 +774,11 @@ class RealBackend:
                 rtde_factory = default_rtde_factory
             self._rtde_factory = rtde_factory
             self.gripper = gripper_driver if gripper_driver is not None else make_gripper(cfg)
-            if cfg.camera_serials and any(k in obs for k in ("rgb", "depth", "voxel")):
-                self.cameras = RealSenseCameras(cfg.camera_serials, cfg, realsense, need_rgb="rgb" in obs,
-                                                need_points="voxel" in obs, calibration=cfg.calibration or None)
+            if cfg.camera_serials and (obs is None or any(k in obs for k in ("rgb", "depth", "voxel"))):
+                keys = obs or ()
+                self.cameras = RealSenseCameras(cfg.camera_serials, cfg, realsense, need_rgb="rgb" in keys,
+                                                need_points="voxel" in keys, calibration=cfg.calibration or None,
+                                                open_now=obs is not None)
             # 2. connect (dry run: no control interface -> no script on the robot, nothing can move)
             self._rtde_r = rtde_factory("receive", cfg.robot_ip)
             if not self.dry_run:
