@@ -1872,6 +1872,14 @@ def test_real_cameras_frames_from_a_fake_pipeline():
     finally:
         cams.close()
     assert not any(c.thread.is_alive() for c in cams.cams)
+    lazy = real_robot.RealSenseCameras(["111", "222"], rs=rs, open_now=False)      # serials checked, nothing streams
+    try:
+        assert rs.started == ["111", "222"] and lazy.cams == []
+        assert set(lazy.frames(False, True, False)) == {"depth_m"} and not lazy.has_rgb
+        assert lazy.frames(True, False, False)["rgb"].shape == (128, 128, 3)      # reopened with colour
+        assert rs.started == ["111", "222"] * 3
+    finally:
+        lazy.close()
 
 
 def test_real_icp_calibration_recovers_a_small_misalignment(tmp_path):
@@ -1911,11 +1919,13 @@ def test_real_env_episode_through_the_backend_flag():
     grip = _FakeGripper()
     import real_robot
     cfg = real_robot.RealConfig(reset_poses=[[0.1, -0.4, 0.05, 3.1, 0.1, 0.0]], box_names=["shelf_box"])
+    rs = _FakeRealSense()
     e = _env.BoxPickEnv(backend="real", obs=("state", "rgb", "depth", "voxel"), robot_ip="127.0.0.1", config=cfg,
-                        camera_serials=("111", "222"), realsense=_FakeRealSense(), gripper_driver=grip,
+                        camera_serials=("111", "222"), realsense=rs, gripper_driver=grip,
                         rtde_factory=lambda kind, ip: recv if kind == "receive" else ctrl, handle_sigint=False)
     try:
         obs, info = e.reset(seed=0)
+        assert rs.started == ["111", "222"]                          # each camera opened once, with what obs needs
         assert info["box"] == "shelf_box" and "moveL" in ctrl.names()
         assert obs["rgb"].shape == (128, 128, 3) and obs["depth"].shape == (2, 128, 128, 1)
         assert obs["voxel"].shape == (50, 50, 40) and obs["state"].shape == (27,)
