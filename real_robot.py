@@ -542,7 +542,11 @@ class _Camera:
         self.filters = [rs.decimation_filter(cfg.decimation), rs.threshold_filter(cfg.depth_min_m, cfg.depth_max_m),
                         rs.temporal_filter(*cfg.temporal)] if points else []
         self.pipe = rs.pipeline()
-        profile = self.pipe.start(self.conf)
+        try:
+            profile = self.pipe.start(self.conf)
+        except RuntimeError as e:
+            raise HardwareUnavailable(f"camera {serial}: the streams did not start ({e}); is it on a USB 3 port and "
+                                      f"not open in another program?") from None
         self.depth_scale = float(profile.get_device().first_depth_sensor().get_depth_scale())
         self.latest: dict | None = None
         self.error: BaseException | None = None
@@ -587,6 +591,7 @@ class _Camera:
                     self.error = RuntimeError(f"camera {self.serial} stopped delivering frames: {e}")
                     self._cv.notify_all()
                 break
+            restarted = False
             with self._cv:
                 self.latest = frame
                 self._cv.notify_all()
