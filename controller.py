@@ -4,7 +4,13 @@ Owns: `RobotState` (what a backend reports, base frame, SI units), `ControllerCo
 robot's values from voxel-serl's `ur5_controller.py`, reference voxel-serl.md §4), `ImpedanceController` (wrench from
 state and target: clipped pose error, damping on velocity, contact softening, low-pass base-z force truncation) and
 `SuctionLogic` (grip/release thresholds and the 2 s re-grip timeout, reference §2 "Action space").
-Pure numpy + scipy Rotation: real_robot.py imports this without pulling in pybullet.
+Pure numpy (the rotation error is written out, tested against scipy's Rotation): real_robot.py imports this
+without pulling in pybullet.
+
+F/T input: `wrench(state)` treats `state.force` as the latest F/T sample and keeps its own low-pass (`force_lp`,
+EMA 0.1/0.9 at 100 Hz) for the softening and the truncation test; a backend that has the raw sample and reports a
+filtered `state.force` passes `wrench(state, raw_force=...)`. The sim hands the raw per-substep sample in
+`state.force` and reports `force_lp` from its `state()`.
 
 Sim vs robot gains (`SIM_CONTROLLER_CONFIG`, used by env.SimBackend):
   the real UR5e turns the wrench into motion through `forceMode`, an internal force/admittance loop with its own
@@ -23,10 +29,9 @@ Sim vs robot gains (`SIM_CONTROLLER_CONFIG`, used by env.SimBackend):
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
 import numpy as np
-from scipy.spatial.transform import Rotation as R
 
 
 @dataclass
