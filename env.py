@@ -32,6 +32,7 @@ Deliberate deviations from the reference (documented, each for a reason):
 """
 from __future__ import annotations
 
+import dataclasses
 import json
 import math
 import os
@@ -337,9 +338,9 @@ class SimBackend(Backend):
         p.setGravity(0, 0, -9.81)
         p.setTimeStep(1.0 / PHYSICS_HZ)
         p.setPhysicsEngineParameter(deterministicOverlappingPairs=1, numSolverIterations=SOLVER_ITERATIONS)
-        # ground: an infinite collision plane without visual; what the cameras see is a 0.6 m floor tile that follows
-        # the current box (TinyRenderer gets very slow on big triangles reaching behind the camera: 3x3 m cost 4 ms)
-        # (a body without a visual shape would be drawn from its collision shape: the infinite plane)
+        # ground: an infinite collision plane whose visual is a 0.6 m floor tile that follows the current box
+        # (TinyRenderer draws a body without a visual from its collision shape, and big floor triangles reaching
+        # behind the camera cost it several ms per image)
         gcol = p.createCollisionShape(pb.GEOM_PLANE)
         tvis = p.createVisualShape(pb.GEOM_BOX, halfExtents=[0.3, 0.3, 0.001], visualFramePosition=[0, 0, -0.0011],
                                    rgbaColor=[0.42, 0.42, 0.40, 1])
@@ -365,7 +366,7 @@ class SimBackend(Backend):
             self.box_ids.append(bid)
             self.wedge_ids.append(wid)
         self.cur = 0
-        self.ctrl = ImpedanceController(controller_cfg or SIM_CONTROLLER_CONFIG)
+        self.ctrl = ImpedanceController(dataclasses.replace(controller_cfg or SIM_CONTROLLER_CONFIG))
         self.logic = SuctionLogic()
         self.rng = np.random.default_rng(0)
         self.t = 0.0
@@ -682,7 +683,6 @@ class SimBackend(Backend):
             self.p_target = 0.0
         self.pressure += (self.p_target - self.pressure) * (1.0 - math.exp(-dt / PRESSURE_TAU_S))
         if self.cid is not None:
-            # hold limit: vacuum force dP*A (the lagged pressure already carries the seal quality)
             # the constraint can pull with at most the vacuum force dP*A (the lagged pressure carries the seal
             # quality); a heavier load makes the box slip off the lip -> drift -> torn seal
             vacuum_n = -self.pressure * 1e3 * CUP_AREA
