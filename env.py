@@ -506,6 +506,8 @@ class SimBackend(Backend):
             bpos = np.array([x, y, h + 0.0005])
         p.resetBasePositionAndOrientation(self.box_ids[i], bpos, rb.as_quat())
         p.resetBasePositionAndOrientation(self.ground, [x, y, 0.0], rz.as_quat())  # plane: only the tile moves
+        if self.gui:
+            p.resetDebugVisualizerCamera(0.9, math.degrees(math.atan2(y, x)) - 90.0, -35.0, [x, y, 0.15])
         p.resetBaseVelocity(self.box_ids[i], [0, 0, 0], [0, 0, 0])
         top = bpos + rb.apply([0, 0, h])
         start_pos = top + np.array([0, 0, START_HEIGHT])

@@ -246,6 +246,10 @@ def test_env_obs_helpers():
     pts = np.array([[-0.049, -0.049, -0.0099], [0.0499, 0.0, 0.0], [0.2, 0, 0], [0, 0, 0.0699]], np.float32)
     g = env.voxelize(pts)
     assert g.shape == (50, 50, 40) and g.sum() == 3 and g[0, 0, 0] == 1 and g[49, 25, 5] == 1 and g[25, 25, 39] == 1
+    z = np.zeros((4, 6), np.float32)
+    z[1, 5], z[3, 0] = 0.2, 0.1
+    pc = env.deproject(z, fx=100.0, fy=100.0, cx=2.5, cy=1.5)   # camera frame: x right, y down, z forward
+    assert np.allclose(pc, [[(5 - 2.5) * 0.002, (1 - 1.5) * 0.002, 0.2], [-2.5 * 0.001, 1.5 * 0.001, 0.1]])
     assert env.pressure_register(0.0) == 0.0 and abs(env.pressure_register(-60.0) - 40 / 98) < 1e-9
     assert env.grip_status(0, -0.2) == -1.0 and env.grip_status(3, 0.0) == 0.0 and env.grip_status(0, -30) == 1.0
     assert env.STATE_LAYOUT["force"] == slice(9, 12) and env.STATE_LAYOUT["ang_vel"] == slice(24, 27)
