@@ -885,7 +885,7 @@ class SimBackend(Backend):
             zs = []
             # depth cap 20 cm: the nearest floor point seen is >= 0.87 * camera height (FOV edge 29 deg off the
             # 31 deg-tilted axis); the cameras sit 8.5 cm above the lip; 2 cm margin for tool tilt
-            hide = not need_rgb and 0.87 * (tcp_z + 0.085) > DEPTH_CAP_M + 0.02
+            hide = not need_rgb and not self.gui and 0.87 * (tcp_z + 0.085) > DEPTH_CAP_M + 0.02
             self._set_visible(self.ground, -1, not hide)
             for k in ([0, 1] if need_depth else [0]):
                 rgb, z = self._render(k, IMG)
@@ -897,7 +897,7 @@ class SimBackend(Backend):
         if need_points:
             _, dirs = self._cam_setup(VOXEL_RENDER_PX)
             # the grid reaches 7 cm below the lip and 7 cm aside: the floor is out of it when the lip is this high
-            self._set_visible(self.ground, -1, not tcp_z > 0.07 + 0.05 + 0.01)
+            self._set_visible(self.ground, -1, self.gui or not tcp_z > 0.07 + 0.05 + 0.01)
             pts = []
             for k in (0, 1):
                 z = self._noisy(self._render(k, VOXEL_RENDER_PX)[1]).reshape(-1)
