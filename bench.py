@@ -232,6 +232,7 @@ def learner_rows():
     import torch
     import agents
     rows = []
+    torch.set_num_threads(1)  # 1 thread: on 2 shared cores, 2 OpenMP threads per process oversubscribe and collapse
     threads = torch.get_num_threads()
     cases = [("SAC state (E=10, B=2048, UTD 8)", "state", "none", 2048, 3),
              ("SAC state (E=10, B=128, UTD 8)", "state", "none", 128, 5),
@@ -250,7 +251,7 @@ def learner_rows():
         t_f = _ln_best(lambda: ag.update([sam.sample()]), n)                 # critic + actor + temperature
         utd = 2 if "UTD 2" in name else 8
         t_step = (utd - 1) * t_c + t_f
-        rows.append((f"{name}: critic updates/s", 1.0 / t_c, "1/s", f"{threads} threads, incl. sampling + augmentation"))
+        rows.append((f"{name}: critic updates/s", 1.0 / t_c, "1/s", f"{threads} thread, incl. sampling + augmentation"))
         rows.append((f"{name}: learner steps/s", 1.0 / t_step, "1/s", f"= 1 / ({utd - 1}*{1e3 * t_c:.0f} + {1e3 * t_f:.0f} ms)"))
     rows += _ln_sb3_rows()
     for obs, shapes in LN_SHAPES.items():
@@ -300,13 +301,83 @@ def _ln_sb3_rows(batch=256, n=30):
                                 np.zeros(1, bool), [{}])
     t_sb3 = _ln_best(lambda: model.train(gradient_steps=10, batch_size=batch), 3) / 10
     rows.append((f"SB3 SAC update (B={batch}, 256x256, 2 critics)", 1.0 / t_sb3, "1/s", "stable-baselines3 " +
-                 __import__("stable_baselines3").__version__ + ", same thread count"))
+                 __import__("stable_baselines3").__version__ + ", 1 thread (both)"))
     for name, t in t_ours.items():
         rows.append((f"this project's SAC update, {name}", 1.0 / t, "1/s", f"{t_sb3 / t:.2f}x SB3 (goal 2x)"))
     return rows
 # ==== end learner ====
 
 # ==== async ====
+def _as_actor_rate(agent, env_kw, busy: bool, steps: int):
+    """Median env steps/s the actor process reports while this process idles or runs learner updates."""
+    import queue as queue_mod
+    import dataclasses
+    import numpy as np
+    import torch.multiprocessing as tmp
+    import agents
+    ctx = tmp.get_context("spawn")
+    q, stop, lock, version = ctx.Queue(maxsize=256), ctx.Event(), ctx.Lock(), ctx.Value("i", 0)
+    shared = agents.shared_policy_weights(agent)
+    p = ctx.Process(target=agents.run_actor, daemon=True, args=(env_kw, False, dataclasses.asdict(agent.cfg), shared,
+                                                                 version, lock, q, stop, 0, 0, steps, 0))
+    p.start()
+    buf = agents.ReplayBuffer({"state": (27,), "voxel": (50, 50, 40)}, steps + 200)
+    sam = agents.Sampler(buf, None, agent.cfg.batch_size)
+    rates, n_upd, done = [], 0, False
+    while not done:
+        while True:
+            try:
+                msg = q.get(timeout=0.05) if not busy or len(buf) < 16 else q.get_nowait()
+            except queue_mod.Empty:
+                break
+            if msg[0] == "done":
+                done = True
+                break
+            if msg[0] == "rate":
+                rates.append(msg[1])
+            else:
+                buf.add(*msg[1:7])
+        if busy and len(buf) >= 16:
+            agent.update([sam.sample() for _ in range(agent.cfg.utd)])
+            n_upd += 1
+            if n_upd % 10 == 0:
+                agents.push_policy_weights(agent, shared, version, lock)
+    p.join(timeout=10)
+    return float(np.median(rates[1:] if len(rates) > 2 else rates)), n_upd
+
+
+@section("async")
+def async_rows():
+    """train.py --async on the sim: the actor process's env step rate (env + B=1 DrQ-voxel inference, 1 thread)
+    with the learner idle and with the learner busy (DrQ voxel, B=32, UTD 2, 1 thread), vs the env alone."""
+    import time as _t
+    import numpy as np
+    import torch
+    import agents
+    import env as envmod
+    torch.set_num_threads(1)
+    env_kw = dict(backend="pybullet", obs=("state", "voxel"), boxes="seen", seed=0)
+    e = envmod.BoxPickEnv(**env_kw)
+    e.reset(seed=0, options={"box_index": 0})
+    a = np.zeros(7, np.float32)
+    a[2] = 0.3
+    n, t0 = 0, _t.perf_counter()
+    for i in range(150):
+        _, _, term, trunc, _ = e.step(a)
+        n += 1
+        if term or trunc:
+            e.reset(seed=i)
+    env_rate = n / (_t.perf_counter() - t0)
+    e.close()
+    agent = agents.SACAgent(agents.AgentConfig(obs_keys=("state", "voxel"), encoder="voxnet", batch_size=32, utd=2),
+                            "cpu")
+    idle, _ = _as_actor_rate(agent, env_kw, False, 200)
+    busy, n_upd = _as_actor_rate(agent, env_kw, True, 200)
+    return [("env alone (state + voxel obs, fixed action, in-process)", env_rate, "steps/s", "1 thread"),
+            ("actor process, learner idle", idle, "steps/s", f"{idle / env_rate:.2f}x env alone"),
+            ("actor process, learner busy (DrQ voxel B=32 UTD 2)", busy, "steps/s",
+             f"{busy / env_rate:.2f}x env alone, {busy / idle:.2f}x idle (goal >= 0.9); {n_upd} learner steps"),
+            ("(2 cores shared by everything on this machine)", float(torch.get_num_threads()), "learner threads", "")]
 # ==== end async ====
 
 

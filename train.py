@@ -90,10 +90,13 @@ class TrainConfig:
     runs_dir: str = F("runs", "where run dirs go")
     resume: str | None = F(None, "continue the run in this dir (its config; --steps may raise the budget)")
     device: str = F("auto", "auto (CUDA if available) | cpu | cuda")
-    threads: int = F(0, "torch CPU threads (0 = torch default)")
+    threads: int = F(0, "torch CPU threads (0 = half the cores, at least 1: on 2 shared cores 2 threads oversubscribe)")
     progress: bool = F(True, "tqdm progress bar")
     async_: bool = F(False, "actor and learner in two processes (torch.multiprocessing)", flag="--async")
     weights_every: int = F(10, "async: learner steps between weight pushes to the actor")
+    plot: str | None = F(None, "only plot this run dir's progress.csv (learning curve PNG) and exit")
+    plot_out: str | None = F(None, "PNG path for --plot (default RUN_DIR/curve.png)")
+    baseline: float | None = F(None, "--plot: draw this success rate (e.g. the behaviour tree's) as a line")
 
 
 PAPER_PRESET = dict(utd=8, batch_size=128, steps=20_000, eval_every=2000, eval_episodes=10, training_starts=500,
@@ -287,8 +290,7 @@ def load_config(run_dir: str) -> TrainConfig:
 # --------------------------------------------------------------------------------------------- training
 def setup(cfg: TrainConfig):
     """-> run_dir, agent, online buffer, demo buffer (or None), sampler, resume state dict."""
-    if cfg.threads:
-        torch.set_num_threads(cfg.threads)
+    torch.set_num_threads(cfg.threads or max(1, (os.cpu_count() or 2) // 2))
     device = None if cfg.device == "auto" else cfg.device
     run_dir = cfg.resume or os.path.join(cfg.runs_dir, cfg.run_name or default_run_name(cfg))
     os.makedirs(run_dir, exist_ok=True)
@@ -507,7 +509,7 @@ def train_async(cfg: TrainConfig) -> dict:
     if cfg.agent == "bc":
         raise ValueError("--async needs an RL agent (sac or drq); bc trains offline")
     if not cfg.threads:
-        torch.set_num_threads(1)  # the actor process has the other core
+        torch.set_num_threads(max(1, (os.cpu_count() or 2) // 2))  # the actor process has its own core
     logger = Logger(run_dir)
     t_start = time.time() - state["wall_s"]
     if warm_start(cfg, agent, demo, logger, state):
@@ -589,9 +591,48 @@ def train_async(cfg: TrainConfig) -> dict:
     return finish(cfg, run_dir, agent, state, logger, t_start)
 
 
+def plot_curve(run_dir: str, out: str | None = None, baseline: float | None = None) -> str:
+    """Learning curve of a run: training success (last 20 episodes) and evaluation success vs env steps, and the
+    training return; warm-start / final evaluations marked. -> PNG path."""
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    path = os.path.join(run_dir, "progress.csv")
+    if not os.path.exists(path):
+        raise FileNotFoundError(f"{run_dir}: no progress.csv")
+    rows = list(csv.DictReader(open(path, newline="")))
+    num = lambda r, k: float(r[k]) if r.get(k) not in (None, "") else float("nan")
+    tr = [r for r in rows if r["kind"] == "train"]
+    ev = [r for r in rows if r["kind"] in ("eval", "final_eval")]
+    fig, (a1, a2) = plt.subplots(1, 2, figsize=(11, 3.8))
+    a1.plot([num(r, "step") for r in tr], [num(r, "success_rate_20") for r in tr], label="train (last 20 episodes)")
+    a1.plot([num(r, "step") for r in ev], [num(r, "eval_success_rate") for r in ev], "o-", label="evaluation (deterministic)")
+    fin = [r for r in ev if r["kind"] == "final_eval"]
+    if fin:
+        a1.plot([num(fin[-1], "step")], [num(fin[-1], "eval_success_rate")], "r*", ms=14, label="final evaluation")
+    if baseline is not None:
+        a1.axhline(baseline, color="k", ls="--", label=f"behaviour tree ({100 * baseline:.1f} %)")
+    a1.set(xlabel="env steps", ylabel="success rate", ylim=(-0.02, 1.02), title=os.path.basename(run_dir.rstrip("/")))
+    a1.legend(fontsize=8)
+    a2.plot([num(r, "step") for r in tr], [num(r, "return") for r in tr], ".", ms=3, label="train episode return")
+    a2.plot([num(r, "step") for r in ev], [num(r, "eval_return_mean") for r in ev], "o-", label="evaluation mean return")
+    a2.set(xlabel="env steps", ylabel="return")
+    a2.legend(fontsize=8)
+    fig.tight_layout()
+    out = out or os.path.join(run_dir, "curve.png")
+    os.makedirs(os.path.dirname(os.path.abspath(out)), exist_ok=True)
+    fig.savefig(out + ".tmp.png", dpi=110)
+    os.replace(out + ".tmp.png", out)
+    plt.close(fig)
+    return out
+
+
 def main(argv=None):
     cfg, given = parse_config(argv)
     try:
+        if cfg.plot:
+            print(plot_curve(cfg.plot, cfg.plot_out, cfg.baseline))
+            return None
         if cfg.resume:
             steps = cfg.steps if "steps" in given else None
             resume = cfg.resume
