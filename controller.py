@@ -55,7 +55,7 @@ class ControllerConfig:
     kp_rot: float = 100.0            # N m/rad (hard-coded 100 in _calculate_force)
     kd_rot: float = 22.0             # N m s/rad (hard-coded 22)
     error_delta: float = 0.05        # m, |e| <= Delta per axis (ERROR_DELTA)
-    rot_error_delta: float = 0.2     # rad, rotation error clipped likewise (per rotvec axis; reference clips position only)
+    rot_error_delta: float = 0.2     # rad, rotation error clipped likewise, per rotvec axis (reference: position only)
     force_truncation_n: float = 20.0  # N, low-pass base-z force above this -> truncated
     soften_raw_n: float = 3.5        # N, contact softening engages when the raw base-z force exceeds this (§4)
     hz: float = 100.0                # control-law evaluation rate, Hz

@@ -7,7 +7,8 @@ control, an EPick-like suction cup with a ray-cast Dex-Net-3.0-style seal model,
 dents / tilt, two D405-like wrist cameras). `backend="real"` imports real_robot.RealBackend lazily.
 
 Specification: the paper (Sutter et al., Sec. IV-A..C, V), reference/voxel-serl.md §2-§5 (layout, scaling, reward,
-safety box, controller, cameras, voxel bounds) and reference/sim.md (seal recipe, UR5e DH, D405, boxes, EPick read-back).
+safety box, controller, cameras, voxel bounds) and reference/sim.md (seal recipe, UR5e DH, D405, boxes, EPick
+read-back).
 
 Frames. World/base: z up (sim: world = robot base frame). Tool/TCP frame: origin at the cup lip centre, +z along the
 approach axis (down towards the box). Start frame = tool frame at reset. Actions, the state's 3-vectors and the voxel
@@ -274,7 +275,7 @@ class Backend:
 # ---------------------------------------------------------------------------------------------------------------
 # pybullet backend
 URDF_PATH = os.path.join(os.path.dirname(os.path.abspath(__file__)), "ur5e.urdf")
-PHYSICS_HZ = 200              # physics + control-law rate: stable with SIM_CONTROLLER_CONFIG, 2 substeps per 100 Hz tick
+PHYSICS_HZ = 200              # physics + control-law rate, stable with SIM_CONTROLLER_CONFIG: 2 substeps per tick
 SUBSTEPS = PHYSICS_HZ // CONTROL_HZ
 SOLVER_ITERATIONS = 15
 JOINT_EFFORT = np.array([150.0, 150.0, 150.0, 28.0, 28.0, 28.0])  # N m (UR5e joint_limits.yaml)
@@ -496,7 +497,7 @@ class SimBackend(Backend):
         h = spec.size[2] / 2
         if spec.tilt:
             rb = rz * R.from_euler("y", math.radians(spec.tilt))
-            # wedge: a fixed slab whose top face passes through the slot, tilted like the box, low edge clear of the floor
+            # wedge: a fixed slab whose top face passes through the slot, tilted like the box, low edge above the floor
             rest = np.array([x, y, 0.01 + spec.size[0] / 2 * math.sin(math.radians(spec.tilt))])
             wq = rb.as_quat()
             p.resetBasePositionAndOrientation(self.wedge_ids[i], rest - rb.apply([0, 0, 0.1]), wq)
@@ -522,9 +523,10 @@ class SimBackend(Backend):
             p.resetJointState(self.robot, j, rest[j])
         ranges = list(self.upper - self.lower)
         for _ in range(6):
-            sol = p.calculateInverseKinematics(self.robot, self.TCP, list(pos), list(quat), lowerLimits=list(self.lower),
-                                               upperLimits=list(self.upper), jointRanges=ranges, restPoses=rest,
-                                               maxNumIterations=200, residualThreshold=1e-7)
+            sol = p.calculateInverseKinematics(self.robot, self.TCP, list(pos), list(quat),
+                                               lowerLimits=list(self.lower), upperLimits=list(self.upper),
+                                               jointRanges=ranges, restPoses=rest, maxNumIterations=200,
+                                               residualThreshold=1e-7)
             for j in self.J6:
                 p.resetJointState(self.robot, j, sol[j], 0.0)
         return np.array(sol[:6])
@@ -585,7 +587,8 @@ class SimBackend(Backend):
         st = RobotState(pos, np.array(ls[5]), np.array(ls[6]), np.array(ls[7]), f, tq)
         w = self.ctrl.wrench(st)
         vel = np.concatenate([st.lin_vel, st.ang_vel])
-        w = w - FORCEMODE_LIMIT_DAMPING * (vel - np.minimum(np.maximum(vel, -FORCEMODE_SPEED_LIMIT), FORCEMODE_SPEED_LIMIT))
+        lim = FORCEMODE_SPEED_LIMIT
+        w = w - FORCEMODE_LIMIT_DAMPING * (vel - np.minimum(np.maximum(vel, -lim), lim))
         jl, ja = p.calculateJacobian(self.robot, self.TCP, [0, 0, 0], q, dq, [0.0] * 6)
         jac = np.vstack([np.asarray(jl), np.asarray(ja)])
         g = np.asarray(p.calculateInverseDynamics(self.robot, q, dq, [0.0] * 6))
@@ -722,7 +725,8 @@ class SimBackend(Backend):
 
     def _hold_ratio(self, vacuum_n: float) -> float:
         """Load / capacity of the seal (> 1 tears it) for a free-hanging box, after Dex-Net 3.0's suction contact
-        (sim.md §2) with f_N = V - pull: shear <= mu f_N, bending |tau_xy| <= CUP_BEND r f_N (bellows lip + stiff backing), torsion <= mu r f_N
+        (sim.md §2) with f_N = V - pull: shear <= mu f_N, bending |tau_xy| <= CUP_BEND r f_N (bellows lip + stiff
+        backing), torsion <= mu r f_N
         (the pull itself is capped at V by the constraint's maxForce and shows up as drift).
         Forces/torques: the constraint's (world, on the tool, about the TCP) in the tool frame."""
         cs = np.asarray(self.p.getConstraintState(self.cid), float)
@@ -782,7 +786,8 @@ class SimBackend(Backend):
             in_hole = (np.abs(loc[:, 0] - cx) < w / 2) & (np.abs(loc[:, 1] - cy) < h / 2)
         else:
             in_hole = np.zeros(n, bool)
-        off = onbox & ((np.abs(lp[:, 0]) > sx / 2 + 1e-4) | (np.abs(lp[:, 1]) > sy / 2 + 1e-4) | (lp[:, 2] < sz / 2 - 0.05))
+        off = onbox & ((np.abs(lp[:, 0]) > sx / 2 + 1e-4) | (np.abs(lp[:, 1]) > sy / 2 + 1e-4)
+                       | (lp[:, 2] < sz / 2 - 0.05))
         tie = np.zeros(n, bool)
         for o, yw in spec.zip_ties:
             yr = math.radians(yw)
@@ -865,7 +870,8 @@ class SimBackend(Backend):
             return z
         rng = self.rng
         valid = z > 0
-        z = z + rng.standard_normal(z.shape, dtype=np.float32) * (z * z * (D405_SUBPIXEL / (D405_F_NATIVE * D405_BASELINE)))
+        rms = z * z * (D405_SUBPIXEL / (D405_F_NATIVE * D405_BASELINE))
+        z = z + rng.standard_normal(z.shape, dtype=np.float32) * rms
         drop = rng.random(z.shape, dtype=np.float32) < DEPTH_DROPOUT
         edge = np.zeros(z.shape, bool)
         edge[:, 1:] |= np.abs(np.diff(z, axis=1)) > 0.01
@@ -1068,7 +1074,8 @@ class BoxPickEnv(gym.Env):
     def _info(self, st: RobotState, success: bool, force_trunc: bool) -> dict:
         bi = self.backend.info()
         return {"success": bool(success), "grasped": bool(bi["grasped"]), "pressure_kpa": float(st.pressure_kpa),
-                "seal": bool(bi["seal"]), "seal_fail": str(bi["seal_fail"]), "box": self.backend.box_name(self.box_index),
+                "seal": bool(bi["seal"]), "seal_fail": str(bi["seal_fail"]),
+                "box": self.backend.box_name(self.box_index),
                 "force_truncated": bool(force_trunc), "step": int(self.step_count)}
 
     # ---- gym API -----------------------------------------------------------------------------------------------
