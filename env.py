@@ -1131,7 +1131,10 @@ class BoxPickEnv(gym.Env):
         return pos, R.from_mrp(rel) * self.start_rot
 
     def step(self, action):
-        a = np.clip(np.asarray(action, np.float32).reshape(7), -1.0, 1.0)
+        a = np.asarray(action, np.float32)
+        if a.size != 7 or not np.all(np.isfinite(a)):
+            raise ValueError(f"step: action must be 7 finite numbers in [-1, 1], got {np.asarray(action).tolist()}")
+        a = np.clip(a.reshape(7), -1.0, 1.0)
         st = self.backend.state()
         rs = self.start_rot
         tpos = np.asarray(st.pos) + rs.apply(a[:3] * ACTION_SCALE_POS)

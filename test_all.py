@@ -203,6 +203,8 @@ def test_env_same_seed_same_actions_same_obs():
             assert np.array_equal(x[k], y[k]) and np.array_equal(x[k], z[k]), k
     d, _ = run(e2, 6)
     assert not np.array_equal(d[0]["depth"], a[0]["depth"])  # another seed, another episode
+    with pytest.raises(ValueError, match="action"):
+        e1.step(np.full(7, np.nan, np.float32))
     e1.close()
     e2.close()
 
