@@ -97,6 +97,18 @@ def test_env_seal_fails_and_says_why(_env_fail_env, box, offset, reason):
     assert reason in [i["seal_fail"] for i in infos], [i["seal_fail"] for i in infos]
 
 
+def test_env_gripper_read_back_in_free_air(_env_fail_env):
+    """Pumping on nothing: ~0 kPa, status -1 (sucking, nothing: suction cost) until the grip timeout, then 0."""
+    e = _env_fail_env
+    o, _ = e.reset(seed=0, options={"box_index": 2, "start_offset": [0] * 6})
+    o, r, *_, info = e.step(np.array([0, 0, 0, 0, 0, 0, 1], np.float32))
+    assert o["state"][7] == 0.0 and o["state"][8] == -1.0 and info["seal_fail"] == "no_contact"
+    assert -1.0 < info["pressure_kpa"] <= 0.0 and r < -3.0
+    for _ in range(10):
+        o, *_ = e.step(np.zeros(7, np.float32))
+    assert o["state"][8] == 0.0  # EPick gOBJ 3 after the 1 s grip timeout
+
+
 def test_env_heavy_box_drops_during_lift(_env_fail_env):
     e = _env_fail_env
     o, _ = e.reset(seed=0, options={"box_index": 4, "start_offset": [0] * 6})
