@@ -304,7 +304,9 @@ def plot_curves(run_dir: str, out: str):
     cols = {k: v for k, v in cols.items() if np.isfinite(v).any()}
     xk = next((k for k in ("env_steps", "env_step", "step", "steps", "global_step") if k in cols), None)
     x = cols.pop(xk) if xk else np.arange(len(rows))
-    ys = list(cols)[:12]
+    first = ("eval_success_rate", "eval_return_mean", "success_rate_20", "return", "success", "critic_loss",
+             "actor_loss", "q", "alpha", "entropy", "eval_time_mean", "ep_steps", "sps")   # most telling first
+    ys = ([k for k in first if k in cols] + [k for k in cols if k not in first and k not in ("episode", "wall_s")])[:12]
     if not ys:
         die(f"--curves '{run_dir}': {path} has no numeric columns")
     n = len(ys)
@@ -313,7 +315,7 @@ def plot_curves(run_dir: str, out: str):
     fig, axs = plt.subplots(nr, nc, figsize=(4.5 * nc, 3.2 * nr), squeeze=False)
     for ax, k in zip(axs.flat, ys):
         m = np.isfinite(cols[k])
-        ax.plot(x[m], cols[k][m], lw=1.2)
+        ax.plot(x[m], cols[k][m], lw=1.2, marker="o" if m.sum() < 40 else None, ms=3)
         ax.set_title(k); ax.set_xlabel(xk or "row"); ax.grid(alpha=0.3)
     for ax in list(axs.flat)[n:]:
         ax.axis("off")
