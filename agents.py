@@ -348,8 +348,9 @@ class AgentConfig:
     augment: bool = True             # DrQ random shifts on image-like keys (no effect on state-only)
     bf16: bool | None = None         # bf16 autocast in the conv encoders; None = encoders.py's auto table (CPU AMX / CUDA)
     squash: bool = True              # tanh-squashed policy (SAC); BC uses False (reference bc_noimg)
+    bc_feature_dropout: float = 0.0  # NOT in the paper: warm start only, zero the encoder features of this share of samples
     bc_weight: float = 0.0           # NOT in the paper (0 = off): TD3+BC-style term on the batch's demo rows,
-                                     # actor loss += bc_weight * mean|Q| * ||tanh(mean) - a_demo||^2
+                                     # actor loss += bc_weight * max(mean|Q|, 10) * ||tanh(mean) - a_demo||^2
 
 
 def _adam(params, lr: float) -> torch.optim.Optimizer:
@@ -480,7 +481,7 @@ class SACAgent:
             d = b["is_demo"] > 0
             mean, _ = self.actor.dist_params(feat.detach()[d])
             bc = (torch.tanh(mean) - b["action"][d]).pow(2).sum(-1).mean()
-            a_loss = a_loss + cfg.bc_weight * m2.pop("q_abs") * bc
+            a_loss = a_loss + cfg.bc_weight * max(float(m2.pop("q_abs")), 10.0) * bc  # floor: early Q is ~0
             m2["bc_mse"] = bc.detach()
         m2.pop("q_abs", None)
         self.actor_opt.zero_grad(set_to_none=True)
@@ -502,7 +503,17 @@ class SACAgent:
             self._bc_opt = _adam(list(self.actor.parameters()) + [p for p in self.encoder.parameters() if p.requires_grad],
                                  self.cfg.lr)
         feat = self.encoder(augment_obs(batch["obs"], self.cfg.augment))
-        loss = -self.actor.log_prob(feat, batch["action"]).mean()
+        if self.encoder.net is not None and self.cfg.bc_feature_dropout > 0:
+            # modality dropout: drop the image/voxel features of some samples so that 20 demos cannot be memorised
+            # through them alone (the state part of the features is always kept)
+            d = self.encoder.net.out_dim
+            keep = (torch.rand(feat.shape[0], 1, device=feat.device) >= self.cfg.bc_feature_dropout).to(feat.dtype)
+            feat = torch.cat([feat[:, :d] * keep, feat[:, d:]], -1)
+        # NLL alone lets the std head absorb rare, sharp decisions (suction on at contact: ~12 % of demo steps);
+        # the MSE of the deterministic action tanh(mean) makes the mean itself fit them
+        mean, _ = self.actor.dist_params(feat)
+        loss = -self.actor.log_prob(feat, batch["action"]).mean() * 0.01 + \
+            (torch.tanh(mean) - batch["action"]).pow(2).sum(-1).mean()
         self._bc_opt.zero_grad(set_to_none=True)
         loss.backward()
         self._bc_opt.step()

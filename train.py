@@ -54,7 +54,7 @@ class TrainConfig:
     n_demos: int = F(20, "successful scripted-expert demos to record when the demo file is missing")
     boxes: str = F("seen", "box set for training (seen | unseen | JSON path)")
     eval_boxes: str = F("seen", "box set for the periodic and final evaluation")
-    steps: int = F(3000, "env steps (agent bc: gradient steps)")
+    steps: int = F(1000, "env steps (agent bc: gradient steps)")
     seed: int = F(1, "seed of networks, env starts and sampling")
     # --- agent (reference voxel-serl.md §9) ---
     ensemble: int = F(10, "critic ensemble size")
@@ -77,15 +77,16 @@ class TrainConfig:
     buffer_capacity: int = F(100_000, "online replay capacity in observations (shared mode: the reference used 10000)")
     training_starts: int = F(300, "learning starts when the buffers hold this many transitions (demos count)")
     random_steps: int = F(0, "uniform random actions for the first N env steps")
-    updates_per_step: float = F(1.0, "learner steps per env step (each = utd critic updates + 1 actor update)")
-    bc_warmstart: int = F(300, "actor maximum-likelihood steps on the demos before RL (0 = off; not in the paper)")
-    critic_warmup: int = F(100, "critic-only learner steps on the demos before RL (0 = off; not in the paper)")
-    bc_weight: float = F(0.0, "TD3+BC-style actor term on the demo half of each batch (0 = off; not in the paper)")
+    updates_per_step: float = F(0.5, "learner steps per env step (each = utd critic updates + 1 actor update)")
+    bc_warmstart: int = F(500, "actor maximum-likelihood steps on the demos before RL (0 = off; not in the paper)")
+    bc_feature_dropout: float = F(0.5, "warm start: zero the encoder features of this share of samples (modality dropout; not in the paper)")
+    critic_warmup: int = F(0, "critic-only learner steps on the demos before RL (0 = off; not in the paper)")
+    bc_weight: float = F(1.0, "TD3+BC-style actor term on the demo half of each batch (0 = off; not in the paper)")
     # --- logging / eval / checkpoints ---
-    eval_every: int = F(1000, "evaluate every N env steps (0 = only at the end)")
+    eval_every: int = F(250, "evaluate every N env steps (0 = only at the end)")
     eval_episodes: int = F(10, "episodes per periodic evaluation")
     final_eval_episodes: int = F(30, "episodes of the final evaluation (the paper: 30)")
-    checkpoint_every: int = F(500, "checkpoint every N env steps")
+    checkpoint_every: int = F(250, "checkpoint every N env steps")
     run_name: str | None = F(None, "run dir name under runs_dir (default: <agent>-<obs>-<encoder>[-sym]-s<seed>)")
     runs_dir: str = F("runs", "where run dirs go")
     resume: str | None = F(None, "continue the run in this dir (its config; --steps may raise the budget)")
@@ -100,7 +101,7 @@ class TrainConfig:
 
 
 PAPER_PRESET = dict(utd=8, batch_size=128, steps=20_000, eval_every=2000, eval_episodes=10, training_starts=500,
-                    bc_warmstart=0, critic_warmup=0, bc_weight=0.0, checkpoint_every=1000, updates_per_step=1.0)
+                    bc_warmstart=0, critic_warmup=0, bc_weight=0.0, bc_feature_dropout=0.0, checkpoint_every=1000, updates_per_step=1.0)
 
 
 # --------------------------------------------------------------------------------------------- dataclass -> argparse
@@ -169,7 +170,8 @@ def agent_config(cfg: TrainConfig) -> agents.AgentConfig:
         layer_norm=cfg.layer_norm if cfg.agent != "bc" else False, dropout=cfg.dropout if cfg.agent != "bc" else 0.0,
         discount=cfg.discount, tau=cfg.tau, init_temperature=cfg.init_temperature, target_entropy=cfg.target_entropy,
         backup_entropy=cfg.backup_entropy, lr=cfg.lr, utd=cfg.utd, batch_size=cfg.batch_size,
-        augment=cfg.augment and cfg.agent == "drq", bf16=cfg.bf16, squash=cfg.agent != "bc", bc_weight=cfg.bc_weight)
+        augment=cfg.augment and cfg.agent == "drq", bf16=cfg.bf16, squash=cfg.agent != "bc", bc_weight=cfg.bc_weight,
+        bc_feature_dropout=cfg.bc_feature_dropout)
 
 
 def make_env(cfg: TrainConfig, boxes: str, seed: int):
@@ -378,6 +380,8 @@ def train(cfg: TrainConfig) -> dict:
         return train_bc(cfg, run_dir, agent, online, demo, sampler, state, logger)
     if warm_start(cfg, agent, demo, logger, state):
         save_checkpoint(run_dir, cfg, agent, online, demo, state)
+        import shutil
+        shutil.copyfile(os.path.join(run_dir, "policy.pt"), os.path.join(run_dir, "policy_warmstart.pt"))
         if cfg.eval_every:
             ev = evaluate_agent(cfg, agent, cfg.eval_episodes, False)
             logger.log({"step": 0, "kind": "eval", "eval_success_rate": ev["success_rate"],
@@ -432,6 +436,10 @@ def train(cfg: TrainConfig) -> dict:
                             "eval_return_mean": ev["return_mean"], "eval_time_mean": ev["time_mean"],
                             "updates": agent.updates, "wall_s": time.time() - t_start})
                 bar.write(f"step {state['step']}: eval success {ev['success_rate']:.2f} return {ev['return_mean']:.1f}")
+                if ev["success_rate"] >= state.get("best_eval", -1.0):  # keep the best periodic-eval policy too
+                    state["best_eval"] = ev["success_rate"]
+                    agents.atomic_torch_save(agents.policy_payload(cfg.agent, agent, cfg.symmetry, {"step": state["step"]}),
+                                             os.path.join(run_dir, "policy_best.pt"))
             if state["step"] % cfg.checkpoint_every == 0:
                 state["wall_s"] = time.time() - t_start
                 save_checkpoint(run_dir, cfg, agent, online, demo, state)
