@@ -319,7 +319,7 @@ def plot_curves(run_dir: str, out: str):
         ax.set_title(k); ax.set_xlabel(xk or "row"); ax.grid(alpha=0.3)
     for ax in list(axs.flat)[n:]:
         ax.axis("off")
-    fig.suptitle(f"training progress: {run_dir}")
+    fig.suptitle(f"training progress: {os.path.normpath(run_dir)} ({os.path.basename(path)})")
     fig.tight_layout()
     _save_fig(fig, out)
     plt.close(fig)
