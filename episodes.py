@@ -106,7 +106,8 @@ class TemporalEnsemble:
 
 
 # ------------------------------------------------------------------------------------------------ rollout
-def _n_boxes(env) -> int:
+def n_boxes(env) -> int:
+    """How many boxes the env cycles through (env.unwrapped.n_boxes, or its backend's)."""
     u = env.unwrapped
     n = getattr(u, "n_boxes", None)
     if n is None and getattr(u, "backend", None) is not None:
@@ -179,7 +180,7 @@ def evaluate(policy, env, episodes: int = 30, seed: int = 0, temporal_ensemble: 
     if episodes < 1:
         raise ValueError(f"evaluate: episodes must be >= 1, got {episodes}")
     pol = TemporalEnsemble(policy) if temporal_ensemble else policy
-    n_boxes = _n_boxes(env)
+    n_box = n_boxes(env)
     rows = []
     it = range(episodes)
     bar = None
@@ -188,7 +189,7 @@ def evaluate(policy, env, episodes: int = 30, seed: int = 0, temporal_ensemble: 
         bar = tqdm(it, desc="evaluate", unit="ep", leave=False)
         it = bar
     for i in it:
-        ep = rollout(pol, env, seed=seed + i, options={"box_index": i % n_boxes}, record=record, episode=i)
+        ep = rollout(pol, env, seed=seed + i, options={"box_index": i % n_box}, record=record, episode=i)
         rows.append(episode_row(i, seed + i, ep))
         if bar is not None:
             bar.set_postfix(success=f"{np.mean([r['success'] for r in rows]):.2f}")

@@ -216,7 +216,7 @@ def write_video(spec: str, boxes: str, args: Args, out: str):
         pol = build_policy(spec, loaded, e, args.seed, keys)
         if args.temporal_ensemble:
             pol = episodes.TemporalEnsemble(pol)
-        n_boxes = episodes._n_boxes(e)
+        n_boxes = episodes.n_boxes(e)
         for i in range(max(1, args.video_episodes)):
             episodes.rollout(pol, e, seed=args.seed + i, options={"box_index": i % n_boxes}, record=record, episode=i)
     finally:
@@ -252,7 +252,7 @@ def plot_fig3(spec: str, boxes: str, args: Args, out: str):
     try:
         pol = build_policy(spec, loaded, e, args.seed, keys)
         i = args.plot_episode
-        ep = episodes.rollout(pol, e, seed=args.seed + i, options={"box_index": i % episodes._n_boxes(e)},
+        ep = episodes.rollout(pol, e, seed=args.seed + i, options={"box_index": i % episodes.n_boxes(e)},
                               keep_obs=True)
     finally:
         e.close()

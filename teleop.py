@@ -229,7 +229,7 @@ def main(argv=None):
         print(__doc__.split("Keyboard")[1].split("SpaceMouse")[0], flush=True)
     else:
         device = SpaceMouseTeleop(e)
-    n_boxes = episodes._n_boxes(e)
+    n_boxes = episodes.n_boxes(e)
     kept, n_ok, tries = [], 0, 0
     max_tries = 3 * args.episodes if args.until_successes else args.episodes
     try:
