@@ -36,7 +36,8 @@ class Args:
     boxes: str = field(default="seen", metadata=dict(help="seen | unseen | FILE.json"))
     episodes: int = field(default=30, metadata=dict(help="episodes (paper: 30)"))
     seed: int = field(default=0, metadata=dict(help="episode i uses env seed seed + i"))
-    temporal_ensemble: bool = field(default=False, metadata=dict(help="temporal ensembling, weights 0.5/0.3/0.2/0.1 (Eq. 4)"))
+    temporal_ensemble: bool = field(default=False, metadata=dict(
+        help="temporal ensembling, weights 0.5/0.3/0.2/0.1 (Eq. 4)"))
     json: str = field(default="", metadata=dict(help="write the results (and per-episode rows) to this JSON file"))
     video: str = field(default="", metadata=dict(help="write an mp4: wrist view beside a third-person view"))
     video_episodes: int = field(default=3, metadata=dict(help="episodes in the video"))
@@ -44,7 +45,8 @@ class Args:
     plot_episode: int = field(default=0, metadata=dict(help="which episode of the protocol --plot shows"))
     curves: str = field(default="", metadata=dict(help="RUN_DIR: plot its progress.csv as PNG"))
     curves_out: str = field(default="", metadata=dict(help="output PNG of --curves (default RUN_DIR/curves.png)"))
-    table: list = field(default_factory=list, metadata=dict(help="policies/runs to evaluate on seen and unseen; prints a markdown table", nargs="+"))
+    table: list = field(default_factory=list, metadata=dict(
+        help="policies/runs to evaluate on seen and unseen; prints a markdown table", nargs="+"))
     no_progress: bool = field(default=False, metadata=dict(help="no progress bar"))
 
 
@@ -64,7 +66,8 @@ def parse_args(argv=None) -> Args:
             ap.add_argument(name, nargs=f.metadata["nargs"], default=[], help=h)
         else:
             typ = {"int": int, "str": str}[f.type] if isinstance(f.type, str) else f.type
-            ap.add_argument(name, type=typ, default=f.default, help=h + (f" (default {f.default})" if f.default != "" else ""))
+            dflt = f" (default {f.default})" if f.default != "" else ""
+            ap.add_argument(name, type=typ, default=f.default, help=h + dflt)
     return Args(**vars(ap.parse_args(argv)))
 
 
@@ -242,8 +245,8 @@ def _save_fig(fig, out: str):
 
 
 def plot_fig3(spec: str, boxes: str, args: Args, out: str):
-    """Episode --plot-episode of the protocol: the voxel grid (3-D scatter of occupied voxels) and both depth images at the
-    start, at first contact (or halfway) and at the end — like the paper's Fig. 3."""
+    """Episode --plot-episode of the protocol: the voxel grid (3-D scatter of occupied voxels) and both depth images
+    at the start, at first contact (or halfway) and at the end — like the paper's Fig. 3."""
     import matplotlib
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt

@@ -45,19 +45,24 @@ ACTION_SCALE_ROT = 0.1 / 4                        # MRP per unit rotation action
 class Args:
     """Command line of teleop.py (every default here)."""
     device: str = field(default="scripted", metadata=dict(help="keyboard | spacemouse | scripted"))
-    episodes: int = field(default=20, metadata=dict(help="episodes to run (or successes to reach with --until-successes)"))
-    obs: str = field(default="voxel", metadata=dict(help="comma-separated obs keys besides state: voxel, depth, rgb, state"))
+    episodes: int = field(default=20, metadata=dict(
+        help="episodes to run (or successes to reach with --until-successes)"))
+    obs: str = field(default="voxel", metadata=dict(
+        help="comma-separated obs keys besides state: voxel, depth, rgb, state"))
     boxes: str = field(default="seen", metadata=dict(help="seen | unseen | FILE.json"))
     seed: int = field(default=0, metadata=dict(help="episode i uses env seed seed + i"))
     out: str = field(default="demos/demos.npz", metadata=dict(help="output .npz"))
     keep_failures: bool = field(default=False, metadata=dict(help="also keep failed episodes"))
-    until_successes: bool = field(default=False, metadata=dict(help="run until --episodes successful episodes (at most 3x as many tries)"))
+    until_successes: bool = field(default=False, metadata=dict(
+        help="run until --episodes successful episodes (at most 3x as many tries)"))
     backend: str = field(default="pybullet", metadata=dict(help="pybullet | real"))
-    env_kw: str = field(default="{}", metadata=dict(help="extra BoxPickEnv keyword arguments as JSON (real robot: IPs, serials)"))
+    env_kw: str = field(default="{}", metadata=dict(
+        help="extra BoxPickEnv keyword arguments as JSON (real robot: IPs, serials)"))
 
 
 def parse_args(argv=None) -> Args:
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0], formatter_class=argparse.RawDescriptionHelpFormatter,
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0],
+                                 formatter_class=argparse.RawDescriptionHelpFormatter,
                                  epilog="\n".join(__doc__.splitlines()[1:]))
     for f in fields(Args):
         name = "--" + f.name.replace("_", "-")
