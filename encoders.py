@@ -19,7 +19,13 @@ Weight file formats:
 - VoxNet: (i) the reference's `c-11.npz` (keys `voxnet/conv{1,2,3}/conv3d/{kernel,bias}:0`, TF layout DHWIO, plus the
   BN `beta:0`/`gamma:0` of conv1/conv2 that become LayerNorm 0/1 bias/scale); (ii) our own .pt,
   `{"format": "suction-serl-voxnet-v1", "widths": [64, 64, 32], "grid": [50, 50, 40], "state_dict": {...}, "meta": {...}}`
-  written by `python encoders.py pretrain-voxnet ...` (see `weights/` and the README).
+  written by `python encoders.py pretrain-voxnet ...`.
+
+Shipped: weights/voxnet_sim.pt (2.2 MB), the default of "voxnet-pretrained", made by
+  python encoders.py pretrain-voxnet --source sim --samples 8000 --epochs 6 --seed 0 --threads 2 \
+      --out weights/voxnet_sim.pt --data /tmp/enc/sim8000.npz
+(8000 sim grids of seen boxes labelled with what lies under the cup; held-out accuracy 0.721, majority 0.562,
+mean per-class recall 0.776 over 7 classes; the file's meta holds the full record). README: "Encoders".
 """
 from __future__ import annotations
 
@@ -610,7 +616,7 @@ def make_encoder(kind: str, *, pretrained: str | None = None, allow_random: bool
         if path is not None:
             enc.load_weights(path)
         elif allow_random:
-            _warn_once(kind, f"{kind}: no pretrained weights found, using RANDOM frozen weights (allow_random=True)")
+            _warn_once(kind, f"{kind}: no pretrained weights found, using RANDOM frozen weights (allow_random=True; fine when a checkpoint restores them)")
         elif kind == "resnet18":
             raise FileNotFoundError(f"resnet18: ImageNet weights not found; download {RESNET18_URL} into "
                                     f"{os.path.join(torch.hub.get_dir(), 'checkpoints')}/ (or pass pretrained=PATH, or allow_random=True)")
