@@ -147,7 +147,8 @@ def encoder_rows():
     import torch
     import encoders
     torch.manual_seed(0)
-    threads = torch.get_num_threads()
+    threads = 1  # 1 thread for every row: with 2 threads on the 2 shared cores, B=128 times swung 3x between runs
+    prev_threads = torch.get_num_threads()
     rows = []
     for kind in encoders.ENCODER_KINDS:
         variants = [("fp32", dict(amp=False, channels_last=False)), ("fp32+cl", dict(amp=False, channels_last=True)),
@@ -174,11 +175,13 @@ def encoder_rows():
                 enc(xb).square().mean().backward()
             tb = _enc_best(step, n=2, warmup=1)
             rows.append((f"{kind} {name} fwd B=1 (1 thread)", t1 * 1e3, "ms", "actor step"))
-            rows.append((f"{kind} {name} fwd+bwd B={ENC_BATCH} ({threads} threads)", tb * 1e3, "ms",
-                         "reference style.md: 637 fp32 -> 443 cl -> 342 bf16+cl" if kind == "voxnet" else ""))
+            rows.append((f"{kind} {name} fwd+bwd B={ENC_BATCH} ({threads} thread)", tb * 1e3, "ms",
+                         "reference style.md (2 threads): 637 fp32 -> 443 cl -> 342 bf16+cl" if kind == "voxnet" else ""))
+    torch.set_num_threads(1)
     xv, xd = _enc_input("voxnet", ENC_BATCH), _enc_input("depth", ENC_BATCH)
     rows.append((f"random_shift_3d B={ENC_BATCH} (50x50x40 uint8)", _enc_best(lambda: encoders.random_shift_3d(xv), n=5, warmup=1) * 1e3, "ms", "pad 3, zeros"))
     rows.append((f"random_shift_2d B={ENC_BATCH} (2x128x128x1 uint8)", _enc_best(lambda: encoders.random_shift_2d(xd), n=5, warmup=1) * 1e3, "ms", "pad 4, replicate"))
+    torch.set_num_threads(prev_threads)
     return rows
 # ==== end encoders ====
 
