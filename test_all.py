@@ -513,6 +513,18 @@ def test_enc_voxnet_npz_and_pt_weights_load(tmp_path):
         encoders.make_encoder("voxnet-pretrained", pretrained=str(tmp_path / "bad.npz"))
 
 
+def test_enc_shipped_voxnet_weights_are_the_default():
+    torch = _enc_setup()
+    import encoders
+    obj = torch.load(encoders.VOXNET_SIM_WEIGHTS, weights_only=True)
+    assert obj["format"] == "suction-serl-voxnet-v1" and obj["widths"] == [64, 64, 32]
+    meta = obj["meta"]
+    assert meta["command"].startswith("python encoders.py pretrain-voxnet") and meta["val_acc"] > meta["majority_baseline"]
+    enc = encoders.make_encoder("voxnet-pretrained")              # no path: the shipped file
+    assert torch.equal(enc.conv2.weight, obj["state_dict"]["conv2.weight"])
+    assert torch.equal(enc.ln1.bias, obj["state_dict"]["ln1.bias"])
+
+
 def test_enc_pointnet_points_deterministic_and_empty_grid():
     torch = _enc_setup()
     enc = _enc_make("pointnet", max_points=64).eval()
