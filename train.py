@@ -81,7 +81,7 @@ class TrainConfig:
     bc_warmstart: int = F(500, "actor maximum-likelihood steps on the demos before RL (0 = off; not in the paper)")
     bc_feature_dropout: float = F(0.5, "warm start: zero the encoder features of this share of samples (modality dropout; not in the paper)")
     critic_warmup: int = F(0, "critic-only learner steps on the demos before RL (0 = off; not in the paper)")
-    bc_weight: float = F(1.0, "TD3+BC-style actor term on the demo half of each batch (0 = off; not in the paper)")
+    bc_weight: float = F(4.0, "TD3+BC-style actor term on the demo half of each batch (0 = off; not in the paper)")
     # --- logging / eval / checkpoints ---
     eval_every: int = F(250, "evaluate every N env steps (0 = only at the end)")
     eval_episodes: int = F(10, "episodes per periodic evaluation")
