@@ -15,7 +15,6 @@ import dataclasses
 import json
 import os
 import random
-import sys
 import time
 import types
 import typing
