@@ -973,6 +973,9 @@ def _chord(p0, u, hx, hy):
 
 # ---------------------------------------------------------------------------------------------------------------
 # the environment
+BACKEND_METHODS = ("nominal_start", "reset", "set_target", "suction", "advance", "state", "frames", "info", "close")
+
+
 class BoxPickEnv(gym.Env):
     """Last-inch vacuum box picking (paper Sec. IV-B). See the module docstring and README for the layout."""
     metadata = {"render_modes": ["human", "rgb_array"], "render_fps": HZ}
@@ -1003,12 +1006,12 @@ class BoxPickEnv(gym.Env):
                 raise RuntimeError(f"BoxPickEnv(backend='real'): cannot import real_robot.RealBackend ({e}); "
                                    "install requirements-real.txt on the robot PC") from e
             self.boxes = None
-            self.backend = RealBackend(**kw)
-        elif isinstance(backend, Backend):
+            self.backend = RealBackend(obs=obs, **kw)  # opens only the camera streams these obs need
+        elif all(hasattr(backend, m) for m in BACKEND_METHODS):  # any object with the Backend interface
             self.boxes = None
             self.backend = backend
         else:
-            raise ValueError(f"BoxPickEnv: backend must be 'pybullet' or 'real', got {backend!r}")
+            raise ValueError(f"BoxPickEnv: backend must be 'pybullet' or 'real', or an object with the Backend methods {BACKEND_METHODS}, got {backend!r}")
         self.n_boxes = self.backend.n_boxes
         sp = {}
         if "state" in obs:
@@ -1125,7 +1128,9 @@ class BoxPickEnv(gym.Env):
         lo = self.start_pos - np.array([POS_LIMIT_XY, POS_LIMIT_XY, np.inf])
         hi = self.start_pos + np.array([POS_LIMIT_XY, POS_LIMIT_XY, POS_LIMIT_UP])
         pos = np.clip(pos, lo, hi)
-        pos[2] = max(pos[2], 0.005)  # never below the floor
+        if isinstance(self.backend, SimBackend):
+            pos[2] = max(pos[2], 0.005)  # never below the sim floor (on the robot z is the UR base frame:
+            #                              RealBackend clips to its own absolute workspace box)
         rel = _mrp(rot * self.start_rot.inv())
         rel = np.clip(rel, -self.rot_limit, self.rot_limit)
         return pos, R.from_mrp(rel) * self.start_rot
