@@ -1011,7 +1011,8 @@ class BoxPickEnv(gym.Env):
             self.boxes = None
             self.backend = backend
         else:
-            raise ValueError(f"BoxPickEnv: backend must be 'pybullet' or 'real', or an object with the Backend methods {BACKEND_METHODS}, got {backend!r}")
+            raise ValueError(f"BoxPickEnv: backend must be 'pybullet', 'real' or an object with the Backend "
+                             f"methods {BACKEND_METHODS}, got {backend!r}")
         self.n_boxes = self.backend.n_boxes
         sp = {}
         if "state" in obs:
