@@ -53,6 +53,10 @@ class TrainConfig:
     n_demos: int = F(20, "successful scripted-expert demos to record when the demo file is missing")
     boxes: str = F("seen", "box set for training (seen | unseen | JSON path)")
     eval_boxes: str = F("seen", "box set for the periodic and final evaluation")
+    backend: Literal["pybullet", "real"] = F("pybullet", "pybullet (the sim) | real (UR5e + EPick + 2 D405s: needs --env-kw "
+                                             "and --demos; no in-run evaluation, use evaluate.py --backend real)")
+    env_kw: str = F("", "JSON object of extra BoxPickEnv / backend kwargs, e.g. "
+                        "'{\"robot_ip\": \"192.168.1.10\", \"camera_serials\": [\"...\", \"...\"]}'")
     steps: int = F(1000, "env steps (agent bc: gradient steps)")
     seed: int = F(1, "seed of networks, env starts and sampling")
     # --- agent (reference voxel-serl.md §9) ---
@@ -145,6 +149,12 @@ def parse_config(argv=None) -> tuple[TrainConfig, set]:
         if isinstance(v, list):
             v = tuple(v)
         setattr(cfg, k, v)
+    extra_env_kwargs(cfg)  # a bad --env-kw is one line now, not after minutes of setup
+    if cfg.backend == "real":
+        if not cfg.demos and not cfg.resume:
+            raise SystemExit("train.py: --backend real needs --demos (record them with teleop.py --device spacemouse "
+                             "--backend real); the scripted expert is sim-only")
+        cfg.eval_every, cfg.final_eval_episodes = 0, 0  # one robot: evaluate afterwards with evaluate.py --backend real
     return cfg, set(ns)
 
 
@@ -175,7 +185,7 @@ def agent_config(cfg: TrainConfig) -> agents.AgentConfig:
 
 def make_env(cfg: TrainConfig, boxes: str, seed: int):
     import env as envmod  # library module (ENV helper); imported here so agents-only tools stay light
-    e = envmod.BoxPickEnv(backend="pybullet", obs=obs_keys(cfg), boxes=boxes, seed=seed)
+    e = envmod.BoxPickEnv(**env_kwargs(cfg, boxes, seed))
     return agents.SymmetryWrapper(e, seed=seed) if cfg.symmetry else e
 
 
@@ -377,6 +387,7 @@ def train(cfg: TrainConfig) -> dict:
     t_start = time.time() - state["wall_s"]
     if cfg.agent == "bc":
         return train_bc(cfg, run_dir, agent, online, demo, sampler, state, logger)
+    env = make_env(cfg, cfg.boxes, cfg.seed)  # before the warm start: unreachable hardware fails in seconds, not minutes
     if warm_start(cfg, agent, demo, logger, state):
         save_checkpoint(run_dir, cfg, agent, online, demo, state)
         import shutil
@@ -387,7 +398,6 @@ def train(cfg: TrainConfig) -> dict:
                         "eval_return_mean": ev["return_mean"], "eval_time_mean": ev["time_mean"],
                         "updates": agent.updates, "wall_s": time.time() - t_start})
             print(f"after warm start: eval success {ev['success_rate']:.2f} return {ev['return_mean']:.1f}", flush=True)
-    env = make_env(cfg, cfg.boxes, cfg.seed)
     rng = np.random.default_rng(cfg.seed + state["step"])
     obs, _ = env.reset(seed=cfg.seed * 100_000 + state["episode"], options={"box_index": state["episode"] % env.unwrapped.n_boxes})
     ep_ret, ep_len, m = 0.0, 0, {}
@@ -487,6 +497,11 @@ def train_bc(cfg, run_dir, agent, online, demo, sampler, state, logger):
 
 def finish(cfg, run_dir, agent, state, logger, t_start) -> dict:
     import episodes
+    if cfg.final_eval_episodes <= 0:
+        logger.close()
+        print(f"done: {state['step']} steps, no final evaluation; run: python evaluate.py --policy {run_dir}"
+              + (" --backend real --env-kw '...'" if cfg.backend == "real" else ""), flush=True)
+        return dict(run_dir=run_dir, step=state["step"], updates=agent.updates, wall_s=time.time() - t_start)
     ev = evaluate_agent(cfg, agent, cfg.final_eval_episodes, cfg.progress)
     logger.log({"step": state["step"], "kind": "final_eval", "eval_success_rate": ev["success_rate"],
                 "eval_return_mean": ev["return_mean"], "eval_time_mean": ev["time_mean"], "updates": agent.updates,
@@ -501,8 +516,21 @@ def finish(cfg, run_dir, agent, state, logger, t_start) -> dict:
     return out
 
 
+def extra_env_kwargs(cfg: TrainConfig) -> dict:
+    """--env-kw parsed: a JSON object, or one clear line."""
+    if not cfg.env_kw:
+        return {}
+    try:
+        kw = json.loads(cfg.env_kw)
+    except json.JSONDecodeError as e:
+        raise SystemExit(f"train.py: --env-kw is not valid JSON ({e.msg} at char {e.pos}): {cfg.env_kw!r}") from None
+    if not isinstance(kw, dict):
+        raise SystemExit(f"train.py: --env-kw must be a JSON object, got {cfg.env_kw!r}")
+    return kw
+
+
 def env_kwargs(cfg: TrainConfig, boxes: str, seed: int) -> dict:
-    return dict(backend="pybullet", obs=obs_keys(cfg), boxes=boxes, seed=seed)
+    return dict(backend=cfg.backend, obs=obs_keys(cfg), boxes=boxes, seed=seed, **extra_env_kwargs(cfg))
 
 
 def train_async(cfg: TrainConfig) -> dict:
@@ -650,7 +678,7 @@ def main(argv=None):
         if cfg.async_:
             return train_async(cfg)
         return train(cfg)
-    except (ValueError, FileNotFoundError) as e:
+    except (ValueError, FileNotFoundError, ConnectionError) as e:  # bad input / unreachable hardware: one line
         raise SystemExit(f"train.py: {e}") from None
 
 
