@@ -32,36 +32,49 @@ class BTMemory:
     gripped: bool = False
 
 
-def bt_action(state: np.ndarray, memory: BTMemory, rng: np.random.Generator) -> np.ndarray:
-    """One tick of the paper's behaviour tree (reference §10), on the 27-D state. Mutates `memory`.
-    1. a queued action is returned first; 2. grip status > 0.5 -> up, for good; 3. force z < -3 N (contact):
+def _retry_queue(rng: np.random.Generator) -> list:
+    """A failed grip: 4x up, then 6x one random unit xy direction (reference: uniform in a square, normalised)."""
+    d = rng.random(2) - 0.5
+    d = d / max(np.linalg.norm(d), 1e-9)
+    side = np.array([d[0], d[1], 0, 0, 0, 0, 0], dtype=np.float32)
+    return [UP.copy() for _ in range(N_UP)] + [side.copy() for _ in range(N_SIDE)]
+
+
+def bt_action(state: np.ndarray, memory: BTMemory, rng: np.random.Generator,
+              retry_lost_grip: bool = False) -> np.ndarray:
+    """One tick of the paper's behaviour tree (Sec. III-A, reference §10), on the 27-D state. Mutates `memory`.
+    1. a queued action is returned first; 2. grip status > 0.5 -> up (latched); 3. force z < -3 N (contact):
     status < -0.5 (sucking, nothing attached) -> queue 4x up then 6x a random unit xy direction, else queue
-    3x suck; 4. otherwise down."""
+    3x suck; 4. otherwise down.
+    Default: the public code's latch (once gripped, up for good) — the code that produced the paper's BT numbers.
+    `retry_lost_grip=True` follows the paper's prose (Sec. III-A: "moves up and is finished if the grasp is still
+    active, else it ascends, changes its position randomly in the XY-plane and reattempts"): a grip lost on the
+    way up (status back <= 0.5, e.g. a leaky seal over a zip tie letting go) counts as a failed grip -> the retry."""
     state = np.asarray(state, dtype=np.float32).reshape(-1)
     if memory.queue:
         return memory.queue.pop(0).copy()
-    if memory.gripped or state[I_STATUS] > STATUS_GRIPPED:
+    gripped_now = state[I_STATUS] > STATUS_GRIPPED
+    if memory.gripped and not gripped_now and retry_lost_grip:
+        memory.gripped = False                          # the grasp was lost on the lift: re-attempt elsewhere
+        memory.queue = _retry_queue(rng)
+        return memory.queue.pop(0).copy()
+    if memory.gripped or gripped_now:
         memory.gripped = True
         return UP.copy()
     if state[I_FORCE_Z] < CONTACT_FORCE_N:
-        if state[I_STATUS] < STATUS_EMPTY:
-            d = rng.random(2) - 0.5                     # as the reference: uniform in a square, normalised
-            d = d / max(np.linalg.norm(d), 1e-9)
-            side = np.array([d[0], d[1], 0, 0, 0, 0, 0], dtype=np.float32)
-            memory.queue = [UP.copy() for _ in range(N_UP)] + [side.copy() for _ in range(N_SIDE)]
-        else:
-            memory.queue = [SUCK.copy() for _ in range(N_SUCK)]
+        memory.queue = _retry_queue(rng) if state[I_STATUS] < STATUS_EMPTY else [SUCK.copy() for _ in range(N_SUCK)]
         return memory.queue.pop(0).copy()
     return DOWN.copy()
 
 
 class BehaviorTree:
     """The BT as a policy: reset(seed) re-seeds the retry directions and clears the memory; act(obs) reads
-    obs["state"]."""
+    obs["state"]. `retry_lost_grip=True` re-attempts after a grip lost on the lift (paper III-A; see bt_action)."""
     obs_keys = ("state",)
 
-    def __init__(self, seed: int | None = None):
+    def __init__(self, seed: int | None = None, retry_lost_grip: bool = False):
         self.seed = seed
+        self.retry_lost_grip = retry_lost_grip
         self.reset(seed)
 
     def reset(self, seed: int | None = None):
@@ -71,7 +84,7 @@ class BehaviorTree:
     def act(self, obs: dict) -> np.ndarray:
         if "state" not in obs:
             raise ValueError(f"BehaviorTree needs obs['state'] (27-D), got keys {sorted(obs)}")
-        return bt_action(obs["state"], self.memory, self.rng)
+        return bt_action(obs["state"], self.memory, self.rng, self.retry_lost_grip)
 
 
 # ------------------------------------------------------------------------------------- scripted expert

@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import argparse
 import csv
+import json
 import os
 import sys
 from dataclasses import dataclass, field, fields
@@ -32,7 +33,7 @@ CONTACT_FORCE_N = -3.0   # force z below this = contact (reference §10), used t
 @dataclass
 class Args:
     """Command line of evaluate.py (every default here)."""
-    policy: str = field(default="", metadata=dict(help="bt | expert | RUN_DIR_OR_CHECKPOINT"))
+    policy: str = field(default="", metadata=dict(help="bt | bt-retry | expert | RUN_DIR_OR_CHECKPOINT"))
     boxes: str = field(default="seen", metadata=dict(help="seen | unseen | FILE.json"))
     episodes: int = field(default=30, metadata=dict(help="episodes (paper: 30)"))
     seed: int = field(default=0, metadata=dict(help="episode i uses env seed seed + i"))
@@ -48,6 +49,9 @@ class Args:
     table: list = field(default_factory=list, metadata=dict(
         help="policies/runs to evaluate on seen and unseen; prints a markdown table", nargs="+"))
     no_progress: bool = field(default=False, metadata=dict(help="no progress bar"))
+    backend: str = field(default="pybullet", metadata=dict(help="pybullet | real (then give --env-kw)"))
+    env_kw: str = field(default="", metadata=dict(help="JSON object of extra BoxPickEnv / backend kwargs, e.g. "
+                                                       "'{\"robot_ip\": \"192.168.1.10\"}'"))
 
 
 class _OneLineParser(argparse.ArgumentParser):
@@ -100,10 +104,10 @@ def _check_boxes(spec: str):
 
 def policy_obs_keys(spec: str):
     """Observation keys a policy needs; loads agent policies (lazily imports agents). Returns (keys, policy|None)."""
-    if spec in ("bt", "expert"):
+    if spec in ("bt", "bt-retry", "expert"):
         return ("state",), None
     if not os.path.exists(spec):
-        die(f"--policy '{spec}': not bt, expert, or an existing run directory / checkpoint file")
+        die(f"--policy '{spec}': not bt, bt-retry, expert, or an existing run directory / checkpoint file")
     try:
         import agents
         pol = agents.load_policy(spec)
@@ -115,15 +119,32 @@ def policy_obs_keys(spec: str):
     return tuple(keys), pol
 
 
-def make_env(boxes: str, keys, render_mode=None):
+def env_extra(args: Args) -> dict:
+    """--backend / --env-kw as BoxPickEnv kwargs (one clear line on bad JSON)."""
+    if args.backend not in ("pybullet", "real"):
+        die(f"--backend '{args.backend}': choose pybullet or real")
+    try:
+        kw = json.loads(args.env_kw) if args.env_kw else {}
+    except json.JSONDecodeError as e:
+        die(f"--env-kw is not valid JSON ({e.msg} at char {e.pos}): {args.env_kw!r}")
+    if not isinstance(kw, dict):
+        die(f"--env-kw must be a JSON object, got {args.env_kw!r}")
+    return dict(backend=args.backend, **kw)
+
+
+def make_env(boxes: str, keys, args: Args, render_mode=None):
     import env as env_mod
-    return env_mod.BoxPickEnv(backend="pybullet", obs=tuple(dict.fromkeys(keys)), boxes=boxes, render_mode=render_mode)
+    try:
+        return env_mod.BoxPickEnv(obs=tuple(dict.fromkeys(keys)), boxes=boxes, render_mode=render_mode,
+                                  **env_extra(args))
+    except (ConnectionError, ImportError, RuntimeError) as e:  # unreachable / missing hardware: one line
+        die(str(e))
 
 
 def build_policy(spec: str, loaded, env, seed: int, keys):
-    if spec == "bt":
+    if spec in ("bt", "bt-retry"):  # bt: the public code's latch; bt-retry: paper III-A, re-attempt on a lost grip
         from behavior_tree import BehaviorTree
-        pol = BehaviorTree(seed)
+        pol = BehaviorTree(seed, retry_lost_grip=spec == "bt-retry")
     elif spec == "expert":
         from behavior_tree import ScriptedExpert
         pol = ScriptedExpert(env, seed)
@@ -135,7 +156,7 @@ def build_policy(spec: str, loaded, env, seed: int, keys):
 def run_eval(spec: str, boxes: str, args: Args, loaded=None, keys=None) -> dict:
     if keys is None:
         keys, loaded = policy_obs_keys(spec)
-    e = make_env(boxes, keys)
+    e = make_env(boxes, keys, args)
     try:
         pol = build_policy(spec, loaded, e, args.seed, keys)
         res = episodes.evaluate(pol, e, episodes=args.episodes, seed=args.seed,
@@ -207,7 +228,7 @@ def write_video(spec: str, boxes: str, args: Args, out: str):
     """First --video-episodes episodes of the protocol: wrist RGB (left) beside env.render() (right), 10 fps."""
     import imageio.v2 as imageio
     keys, loaded = policy_obs_keys(spec)
-    e = make_env(boxes, tuple(keys) + ("rgb",), render_mode="rgb_array")
+    e = make_env(boxes, tuple(keys) + ("rgb",), args, render_mode="rgb_array")
     frames = []
 
     def record(i, t, obs, a, r, info):
@@ -251,7 +272,7 @@ def plot_fig3(spec: str, boxes: str, args: Args, out: str):
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
     keys, loaded = policy_obs_keys(spec)
-    e = make_env(boxes, tuple(keys) + ("voxel", "depth"))
+    e = make_env(boxes, tuple(keys) + ("voxel", "depth"), args)
     try:
         pol = build_policy(spec, loaded, e, args.seed, keys)
         i = args.plot_episode
@@ -347,7 +368,7 @@ def main(argv=None):
             keys, loaded = policy_obs_keys(spec)
             seen = run_eval(spec, "seen", args, loaded, keys)
             unseen = run_eval(spec, "unseen", args, loaded, keys)
-            label = {"bt": "BT", "expert": "scripted expert"}.get(spec, os.path.basename(os.path.normpath(spec)))
+            label = {"bt": "BT", "bt-retry": "BT (retry lost grip)", "expert": "scripted expert"}.get(spec, os.path.basename(os.path.normpath(spec)))
             results.append((label + (" + TE" if args.temporal_ensemble else ""), seen, unseen))
             print_result(seen)
             print_result(unseen)

@@ -1042,9 +1042,16 @@ def test_bl_bt_logic_on_hand_made_states():
     assert np.allclose(xy, xy[0]) and np.isclose(np.linalg.norm(xy[0]), 1.0)  # 6x one random unit xy direction
     assert np.allclose(np.array(got[4:])[:, 2:], 0)
     s[8], s[11] = 1.0, 0.0                                                    # gripped: up ...
-    assert np.array_equal(bt_action(s, mem, rng), UP)
-    s[8], s[11] = -1.0, -5.0                                                  # ... and up for good
     assert np.array_equal(bt_action(s, mem, rng), UP) and mem.gripped
+    s[8], s[11] = -1.0, -5.0                                                  # ... and up for good (public code)
+    assert np.array_equal(bt_action(s, mem, rng), UP) and mem.gripped
+    mem = BTMemory()                                                          # paper III-A variant:
+    s[8], s[11] = 1.0, 0.0
+    assert np.array_equal(bt_action(s, mem, rng, retry_lost_grip=True), UP) and mem.gripped
+    s[8] = 0.0                                                                # grip lost on the lift -> re-attempt:
+    got = [bt_action(s, mem, rng, retry_lost_grip=True) for _ in range(10)]   # 4x up, 6x one random unit xy
+    assert not mem.gripped and all(np.array_equal(g, UP) for g in got[:4])
+    assert np.isclose(np.linalg.norm(got[4][:2]), 1.0) and np.allclose(np.array(got[4:])[:, 2:], 0)
 
 
 def test_bl_bt_policy_retries_and_is_seeded():
