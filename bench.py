@@ -27,6 +27,18 @@ def timeit(fn, n=50, warmup=5):
     return (time.perf_counter() - t0) / n
 
 
+def best_time(fn, n, warmup=1):
+    """Fastest of n timed calls after warmup (s): the least disturbed by other processes on 2 shared cores."""
+    for _ in range(warmup):
+        fn()
+    best = float("inf")
+    for _ in range(n):
+        t0 = time.perf_counter()
+        fn()
+        best = min(best, time.perf_counter() - t0)
+    return best
+
+
 def print_table(title, rows):
     print(f"\n## {title}\n")
     print("| what | value | unit | goal / note |")
@@ -127,16 +139,6 @@ def _enc_input(kind, b):
     return torch.randint(0, 256, shape, dtype=torch.uint8, generator=g)
 
 
-def _enc_best(fn, n, warmup):
-    """Fastest of n timed calls after warmup (seconds): the least disturbed by the other processes on 2 shared cores."""
-    for _ in range(warmup):
-        fn()
-    best = float("inf")
-    for _ in range(n):
-        t0 = time.perf_counter()
-        fn()
-        best = min(best, time.perf_counter() - t0)
-    return best
 
 
 @section("encoders")
@@ -166,36 +168,26 @@ def encoder_rows():
             enc.eval()
             torch.set_num_threads(1)                    # actor processes run 1 thread (env-scout §4)
             with torch.no_grad():
-                t1 = _enc_best(lambda: enc(x1), n=10, warmup=2)
+                t1 = best_time(lambda: enc(x1), n=10, warmup=2)
             torch.set_num_threads(threads)
             enc.train()
 
             def step():
                 enc.zero_grad(set_to_none=True)
                 enc(xb).square().mean().backward()
-            tb = _enc_best(step, n=2, warmup=1)
+            tb = best_time(step, n=2, warmup=1)
             rows.append((f"{kind} {name} fwd B=1 (1 thread)", t1 * 1e3, "ms", "actor step"))
             rows.append((f"{kind} {name} fwd+bwd B={ENC_BATCH} ({threads} thread)", tb * 1e3, "ms",
                          "reference style.md (2 threads): 637 fp32 -> 443 cl -> 342 bf16+cl" if kind == "voxnet" else ""))
     torch.set_num_threads(1)
     xv, xd = _enc_input("voxnet", ENC_BATCH), _enc_input("depth", ENC_BATCH)
-    rows.append((f"random_shift_3d B={ENC_BATCH} (50x50x40 uint8)", _enc_best(lambda: encoders.random_shift_3d(xv), n=5, warmup=1) * 1e3, "ms", "pad 3, zeros"))
-    rows.append((f"random_shift_2d B={ENC_BATCH} (2x128x128x1 uint8)", _enc_best(lambda: encoders.random_shift_2d(xd), n=5, warmup=1) * 1e3, "ms", "pad 4, replicate"))
+    rows.append((f"random_shift_3d B={ENC_BATCH} (50x50x40 uint8)", best_time(lambda: encoders.random_shift_3d(xv), n=5, warmup=1) * 1e3, "ms", "pad 3, zeros"))
+    rows.append((f"random_shift_2d B={ENC_BATCH} (2x128x128x1 uint8)", best_time(lambda: encoders.random_shift_2d(xd), n=5, warmup=1) * 1e3, "ms", "pad 4, replicate"))
     torch.set_num_threads(prev_threads)
     return rows
 # ==== end encoders ====
 
 # ==== learner ====
-def _ln_best(fn, n, warmup=1):
-    """Fastest of n timed calls after warmup (s): least disturbed by other processes on shared cores."""
-    for _ in range(warmup):
-        fn()
-    best = float("inf")
-    for _ in range(n):
-        t0 = time.perf_counter()
-        fn()
-        best = min(best, time.perf_counter() - t0)
-    return best
 
 
 def _ln_filled(agents, shapes, n=600, seed=0):
@@ -250,8 +242,8 @@ def learner_rows():
             ag = agents.SACAgent(agents.AgentConfig(obs_keys=keys, encoder=enc, batch_size=batch, allow_random=True),
                                  "cpu")
         sam = agents.Sampler(_ln_filled(agents, LN_SHAPES[obs], 300 if obs != "state" else 2100), None, batch)
-        t_c = _ln_best(lambda: ag._critic_step(sam.sample()), n)             # critic-only update
-        t_f = _ln_best(lambda: ag.update([sam.sample()]), n)                 # critic + actor + temperature
+        t_c = best_time(lambda: ag._critic_step(sam.sample()), n)             # critic-only update
+        t_f = best_time(lambda: ag.update([sam.sample()]), n)                 # critic + actor + temperature
         utd = 2 if "UTD 2" in name else 8
         t_step = (utd - 1) * t_c + t_f
         rows.append((f"{name}: critic updates/s", 1.0 / t_c, "1/s", f"{threads} thread, incl. sampling + augmentation"))
@@ -278,7 +270,7 @@ def _ln_sb3_rows(batch=256, n=30):
     for name, kw in cfgs:
         ag = agents.SACAgent(agents.AgentConfig(ensemble=2, subsample=2, batch_size=batch, **kw), "cpu")
         sam = agents.Sampler(_ln_filled(agents, LN_SHAPES["state"], 2100), None, batch)
-        t_ours[name] = _ln_best(lambda: [ag.update([sam.sample()]) for _ in range(10)], 3) / 10
+        t_ours[name] = best_time(lambda: [ag.update([sam.sample()]) for _ in range(10)], 3) / 10
     try:
         from stable_baselines3 import SAC
         from stable_baselines3.common.logger import configure
@@ -302,7 +294,7 @@ def _ln_sb3_rows(batch=256, n=30):
         model.replay_buffer.add(rng.normal(size=(1, 27)).astype(np.float32), rng.normal(size=(1, 27)).astype(np.float32),
                                 rng.uniform(-1, 1, (1, 7)).astype(np.float32), np.zeros(1, np.float32),
                                 np.zeros(1, bool), [{}])
-    t_sb3 = _ln_best(lambda: model.train(gradient_steps=10, batch_size=batch), 3) / 10
+    t_sb3 = best_time(lambda: model.train(gradient_steps=10, batch_size=batch), 3) / 10
     rows.append((f"SB3 SAC update (B={batch}, 256x256, 2 critics)", 1.0 / t_sb3, "1/s", "stable-baselines3 " +
                  __import__("stable_baselines3").__version__ + ", 1 thread (both)"))
     for name, t in t_ours.items():

@@ -457,14 +457,7 @@ def train(cfg: TrainConfig) -> dict:
     finally:
         bar.close()
         env.close()
-    state["wall_s"] = time.time() - t_start
-    save_checkpoint(run_dir, cfg, agent, online, demo, state)
-    if interrupted:
-        logger.close()
-        print(f"train.py: interrupted at step {state['step']}; saved {run_dir}/checkpoint.pt "
-              f"(continue with: python train.py --resume {run_dir})", flush=True)
-        raise SystemExit(130)
-    return finish(cfg, run_dir, agent, state, logger, t_start)
+    return save_and_finish(cfg, run_dir, agent, online, demo, state, logger, t_start, interrupted)
 
 
 def train_bc(cfg, run_dir, agent, online, demo, sampler, state, logger):
@@ -492,6 +485,18 @@ def train_bc(cfg, run_dir, agent, online, demo, sampler, state, logger):
         bar.close()
     state["wall_s"] = time.time() - t_start
     save_checkpoint(run_dir, cfg, agent, online, demo, state)
+    return finish(cfg, run_dir, agent, state, logger, t_start)
+
+
+def save_and_finish(cfg, run_dir, agent, online, demo, state, logger, t_start, interrupted: bool) -> dict:
+    """Last checkpoint; on Ctrl-C say how to resume and exit 130, else the final evaluation."""
+    state["wall_s"] = time.time() - t_start
+    save_checkpoint(run_dir, cfg, agent, online, demo, state)
+    if interrupted:
+        logger.close()
+        print(f"train.py: interrupted at step {state['step']}; saved {run_dir}/checkpoint.pt "
+              f"(continue with: python train.py --resume {run_dir})", flush=True)
+        raise SystemExit(130)
     return finish(cfg, run_dir, agent, state, logger, t_start)
 
 
@@ -616,14 +621,7 @@ def train_async(cfg: TrainConfig) -> dict:
         except KeyboardInterrupt:
             actor.terminate()
     online.end_episode()
-    state["wall_s"] = time.time() - t_start
-    save_checkpoint(run_dir, cfg, agent, online, demo, state)
-    if interrupted:
-        logger.close()
-        print(f"train.py: interrupted at step {state['step']}; saved {run_dir}/checkpoint.pt "
-              f"(continue with: python train.py --resume {run_dir})", flush=True)
-        raise SystemExit(130)
-    return finish(cfg, run_dir, agent, state, logger, t_start)
+    return save_and_finish(cfg, run_dir, agent, online, demo, state, logger, t_start, interrupted)
 
 
 def plot_curve(run_dir: str, out: str | None = None, baseline: float | None = None) -> str:
