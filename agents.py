@@ -896,10 +896,24 @@ def push_policy_weights(agent, shared: dict, version, lock):
         version.value += 1
 
 
+def pack_for_queue(obs: dict) -> dict:
+    """An observation as the actor sends it: the voxel grid bit-packed (100 KB -> 12.5 KB of pickling per step)."""
+    return {k: (np.packbits(v.reshape(-1)) if k == "voxel" else v) for k, v in obs.items()}
+
+
+def unpack_from_queue(obs: dict | None) -> dict | None:
+    """Inverse of pack_for_queue (None passes through: the actor sends an episode's first obs only once)."""
+    if obs is None:
+        return None
+    return {k: (np.unpackbits(v, count=int(np.prod(VOXEL_SHAPE))).reshape(VOXEL_SHAPE) if k == "voxel" else v)
+            for k, v in obs.items()}
+
+
 def run_actor(env_kwargs: dict, symmetry: bool, agent_cfg: dict, shared: dict, version, lock, queue, stop,
               seed: int, episode0: int = 0, max_steps: int | None = None, random_steps: int = 0):
     """Actor process: runs episodes with the latest shared weights (stochastic actions) and sends
-    ("transition", obs, action, reward, next_obs, terminated, truncated, info_summary) through `queue`;
+    ("transition", obs | None, action, reward, next_obs, terminated, truncated, info_summary) through `queue`
+    (obs only at an episode's first step, observations packed by pack_for_queue);
     ("rate", env steps/s) every 50 steps; ("done",) on exit. Stops on `stop` or after max_steps."""
     torch.set_num_threads(1)  # one core for env + B=1 inference; the learner has the other
     import env as envmod
@@ -917,7 +931,7 @@ def run_actor(env_kwargs: dict, symmetry: bool, agent_cfg: dict, shared: dict, v
     try:
         while not stop.is_set() and (max_steps is None or steps < max_steps):
             obs, _ = e.reset(seed=seed * 100_000 + episode, options={"box_index": episode % n_boxes})
-            done = False
+            done, first = False, True
             while not done and not stop.is_set() and (max_steps is None or steps < max_steps):
                 if version.value != seen_version:
                     with lock:
@@ -926,9 +940,11 @@ def run_actor(env_kwargs: dict, symmetry: bool, agent_cfg: dict, shared: dict, v
                 a = rng.uniform(-1, 1, ACTION_DIM).astype(np.float32) if steps < random_steps else pol.act(obs)
                 nxt, r, term, trunc, info = e.step(a)
                 done = bool(term or trunc)
-                queue.put(("transition", obs, a, float(r), nxt, bool(term), bool(trunc),
-                           {"success": bool(info.get("success", False))} if done else None))
-                obs, steps = nxt, steps + 1
+                # each observation crosses the queue once (obs only at an episode's start: ReplayBuffer.add reads it
+                # only then), voxels bit-packed
+                queue.put(("transition", pack_for_queue(obs) if first else None, a, float(r), pack_for_queue(nxt),
+                           bool(term), bool(trunc), {"success": bool(info.get("success", False))} if done else None))
+                obs, steps, first = nxt, steps + 1, False
                 if steps % 50 == 0:
                     now = time.perf_counter()
                     queue.put(("rate", 50 / (now - t_rate)))

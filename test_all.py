@@ -952,6 +952,43 @@ def test_agents_drq_voxel_smoke_checkpoint_resume_evaluate(tmp_path, monkeypatch
     a = pol.act(obs)
     e.close()
     assert a.shape == (7,) and a.dtype == np.float32 and np.all(np.abs(a) <= 1)
+def test_agents_async_actor_sends_each_obs_once_and_the_learner_rebuilds_the_episode():
+    """train.py --async's protocol, run in-process: the actor sends an episode's first obs once, every next obs
+    bit-packed; unpacked into the learner's ReplayBuffer they equal a replay of the same actions in a fresh env."""
+    import dataclasses
+    import queue
+    import threading
+    import types
+    import torch
+    import agents
+    import env as envmod
+    torch.set_num_threads(1)
+    agent = agents.SACAgent(agents.AgentConfig(obs_keys=("state", "voxel"), encoder="voxnet", batch_size=8, utd=1),
+                            "cpu")
+    env_kw = dict(backend="pybullet", obs=("state", "voxel"), boxes="seen", seed=0)
+    q = queue.Queue()
+    agents.run_actor(env_kw, False, dataclasses.asdict(agent.cfg), agents.shared_policy_weights(agent),
+                     types.SimpleNamespace(value=0), threading.Lock(), q, threading.Event(), 0, 0, 8, 0)
+    msgs = [q.get_nowait() for _ in range(q.qsize())]
+    tr = [m for m in msgs if m[0] == "transition"]
+    assert len(tr) == 8 and msgs[-1] == ("done",)
+    assert tr[0][1] is not None and all(m[1] is None for m in tr[1:])          # 8 steps: one episode, obs sent once
+    assert tr[0][4]["voxel"].nbytes == 50 * 50 * 40 // 8                        # bit-packed on the wire
+    buf = agents.ReplayBuffer({"state": (27,), "voxel": (50, 50, 40)}, 64)
+    for _, o, a, r, o2, te, trunc, _ in tr:
+        buf.add(agents.unpack_from_queue(o), a, r, agents.unpack_from_queue(o2), te, trunc)
+    e = envmod.BoxPickEnv(**env_kw)
+    obs, _ = e.reset(seed=0, options={"box_index": 0})                          # the actor's episode 0 start
+    got = buf._gather(np.arange(9))
+    try:
+        for t, m in enumerate(tr):
+            assert np.array_equal(got["voxel"][t], obs["voxel"]) and np.allclose(got["state"][t], obs["state"])
+            obs, *_ = e.step(m[2])
+        assert np.array_equal(got["voxel"][8], obs["voxel"])
+    finally:
+        e.close()
+
+
 # ==== end agents ====
 
 # ==== baselines ====
