@@ -373,6 +373,8 @@ def async_rows():
             ("actor process, learner idle", idle, "steps/s", f"{idle / env_rate:.2f}x env alone"),
             ("actor process, learner busy (DrQ voxel B=32 UTD 2)", busy, "steps/s",
              f"{busy / env_rate:.2f}x env alone, {busy / idle:.2f}x idle (goal >= 0.9); {n_upd} learner steps"),
+            ("actor step (env + B=1 policy) with the learner busy", 1e3 / busy, "ms",
+             f"the real arm's 10 Hz step is 100 ms: {100 - 1e3 / busy:.0f} ms slack"),
             ("(2 cores shared by everything on this machine)", float(torch.get_num_threads()), "learner threads", "")]
 # ==== end async ====
 
