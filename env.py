@@ -168,6 +168,19 @@ BOX_SETS = {"seen": _seen_set(), "unseen": _unseen_set()}
 START_ANGLE_ERROR = {"yellow_angle_error": (0.25, 0.0, 0.0)}
 
 
+def parse_env_kw(text: str) -> dict:
+    """The scripts' `--env-kw`: a JSON object of extra BoxPickEnv / backend kwargs ('' -> {}), else one ValueError."""
+    if not text:
+        return {}
+    try:
+        kw = json.loads(text)
+    except json.JSONDecodeError as e:
+        raise ValueError(f"--env-kw is not valid JSON ({e.msg} at char {e.pos}): {text!r}") from None
+    if not isinstance(kw, dict):
+        raise ValueError(f"--env-kw must be a JSON object, got {text!r}")
+    return kw
+
+
 def load_boxes(arg) -> list:
     """A set name ("seen" / "unseen"), a list of BoxSpec (or dicts), or a path to a JSON file holding a list of dicts
     with BoxSpec's keys. Bad input -> one ValueError/FileNotFoundError naming the file and the key."""

@@ -18,7 +18,6 @@ from __future__ import annotations
 
 import argparse
 import csv
-import json
 import os
 import sys
 from dataclasses import dataclass, field, fields
@@ -123,13 +122,11 @@ def env_extra(args: Args) -> dict:
     """--backend / --env-kw as BoxPickEnv kwargs (one clear line on bad JSON)."""
     if args.backend not in ("pybullet", "real"):
         die(f"--backend '{args.backend}': choose pybullet or real")
+    import env as env_mod
     try:
-        kw = json.loads(args.env_kw) if args.env_kw else {}
-    except json.JSONDecodeError as e:
-        die(f"--env-kw is not valid JSON ({e.msg} at char {e.pos}): {args.env_kw!r}")
-    if not isinstance(kw, dict):
-        die(f"--env-kw must be a JSON object, got {args.env_kw!r}")
-    return dict(backend=args.backend, **kw)
+        return dict(backend=args.backend, **env_mod.parse_env_kw(args.env_kw))
+    except ValueError as e:
+        die(str(e))
 
 
 def make_env(boxes: str, keys, args: Args, render_mode=None):

@@ -22,7 +22,6 @@ for 0.5 s after the last non-zero reading (zero action otherwise).
 from __future__ import annotations
 
 import argparse
-import json
 import math
 import sys
 import threading
@@ -212,14 +211,13 @@ def main(argv=None):
     bad = [k for k in keys if k not in ("state", "voxel", "depth", "rgb")]
     if bad:
         die(f"--obs: unknown observation key(s) {bad}; choose from state, voxel, depth, rgb")
-    try:
-        env_kw = json.loads(args.env_kw)
-        assert isinstance(env_kw, dict)
-    except Exception:
-        die(f"--env-kw '{args.env_kw}': not a JSON object")
     if args.device == "scripted" and args.backend != "pybullet":
         die("--device scripted needs the pybullet backend (it reads the sim's box geometry)")
     import env as env_mod
+    try:
+        env_kw = env_mod.parse_env_kw(args.env_kw)
+    except ValueError as e:
+        die(str(e))
     try:
         env_mod.load_boxes(args.boxes)
     except (ValueError, FileNotFoundError, KeyError) as e:

@@ -522,16 +522,12 @@ def finish(cfg, run_dir, agent, state, logger, t_start) -> dict:
 
 
 def extra_env_kwargs(cfg: TrainConfig) -> dict:
-    """--env-kw parsed: a JSON object, or one clear line."""
-    if not cfg.env_kw:
-        return {}
+    """--env-kw parsed (env.parse_env_kw), or one clear line."""
+    import env as envmod
     try:
-        kw = json.loads(cfg.env_kw)
-    except json.JSONDecodeError as e:
-        raise SystemExit(f"train.py: --env-kw is not valid JSON ({e.msg} at char {e.pos}): {cfg.env_kw!r}") from None
-    if not isinstance(kw, dict):
-        raise SystemExit(f"train.py: --env-kw must be a JSON object, got {cfg.env_kw!r}")
-    return kw
+        return envmod.parse_env_kw(cfg.env_kw)
+    except ValueError as e:
+        raise SystemExit(f"train.py: {e}") from None
 
 
 def env_kwargs(cfg: TrainConfig, boxes: str, seed: int) -> dict:
