@@ -371,6 +371,18 @@ def to_torch(batch_obs: dict, device) -> dict:
     return {k: torch.as_tensor(v, device=device) for k, v in batch_obs.items()}
 
 
+@torch.no_grad()
+def act_once(encoder: nn.Module, actor: nn.Module, obs_keys, obs: dict, device, deterministic: bool) -> np.ndarray:
+    """Unbatched numpy obs dict -> action (7,) float32 in [-1, 1]; both nets in eval mode (no dropout) for the
+    call, then back in the mode they were in. The one acting path of SACAgent, BCAgent and loaded policies."""
+    modes = encoder.training, actor.training
+    encoder.eval(); actor.eval()
+    o = {k: torch.as_tensor(np.asarray(obs[k])[None], device=device) for k in obs_keys}
+    a, _ = actor(encoder(o), deterministic)
+    encoder.train(modes[0]); actor.train(modes[1])
+    return np.clip(a[0].float().cpu().numpy(), -1, 1).astype(np.float32)
+
+
 class SACAgent:
     """SAC (encoder 'none'), RLPD (ensemble 10/2, LayerNorm, UTD, 50/50 demo sampling in the sampler) and DrQ
     (+ an encoder and random-shift augmentation) from one AgentConfig."""
@@ -404,14 +416,9 @@ class SACAgent:
         return F.softplus(self.temp_param)
 
     # -- acting -------------------------------------------------------------------------------------------------------
-    @torch.no_grad()
     def act(self, obs: dict, deterministic: bool = False) -> np.ndarray:
         """Unbatched obs dict (numpy) -> action (7,) float32. Deterministic = tanh of the mean."""
-        self.encoder.eval(); self.actor.eval()
-        o = {k: torch.as_tensor(np.asarray(obs[k])[None], device=self.device) for k in self.cfg.obs_keys}
-        a, _ = self.actor(self.encoder(o), deterministic)
-        self.encoder.train(); self.actor.train()
-        return a[0].float().cpu().numpy().astype(np.float32)
+        return act_once(self.encoder, self.actor, self.cfg.obs_keys, obs, self.device, deterministic)
 
     # -- learning -----------------------------------------------------------------------------------------------------
     def critic_loss(self, batch: dict, feat=None, next_feat=None, next_pi=None):
@@ -567,13 +574,8 @@ class BCAgent:
         self.updates += 1
         return {"bc_loss": loss.item()}
 
-    @torch.no_grad()
     def act(self, obs: dict, deterministic: bool = True) -> np.ndarray:
-        self.encoder.eval(); self.actor.eval()
-        o = {k: torch.as_tensor(np.asarray(obs[k])[None], device=self.device) for k in self.cfg.obs_keys}
-        a, _ = self.actor(self.encoder(o), deterministic)
-        self.encoder.train(); self.actor.train()
-        return np.clip(a[0].float().cpu().numpy(), -1, 1).astype(np.float32)
+        return act_once(self.encoder, self.actor, self.cfg.obs_keys, obs, self.device, deterministic)
 
     def state_dict(self) -> dict:
         return {"encoder": self.encoder.state_dict(), "actor": self.actor.state_dict(), "opt": self.opt.state_dict(),
@@ -842,13 +844,10 @@ class LoadedPolicy:
         if self.sym is not None:
             self.sym.reset(seed)
 
-    @torch.no_grad()
     def act(self, obs: dict) -> np.ndarray:
         if self.sym is not None:
             obs = self.sym.obs(obs)
-        o = {k: torch.as_tensor(np.asarray(obs[k])[None], device=self.device) for k in self.cfg.obs_keys}
-        a, _ = self.actor(self.encoder(o), deterministic=self.deterministic)
-        a = np.clip(a[0].float().cpu().numpy(), -1, 1).astype(np.float32)
+        a = act_once(self.encoder, self.actor, self.cfg.obs_keys, obs, self.device, self.deterministic)
         return self.sym.action_to_env(a) if self.sym is not None else a
 
 
