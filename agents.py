@@ -908,6 +908,14 @@ def unpack_from_queue(obs: dict | None) -> dict | None:
             for k, v in obs.items()}
 
 
+def store_actor_transition(buffer, msg: tuple) -> tuple[float, dict | None]:
+    """The learner's side of run_actor's protocol: one ("transition", ...) message into `buffer` (unpacked).
+    Returns (reward, episode summary or None)."""
+    _, o, a, r, o2, term, trunc, summ = msg
+    buffer.add(unpack_from_queue(o), a, r, unpack_from_queue(o2), term, trunc)
+    return r, summ
+
+
 def run_actor(env_kwargs: dict, symmetry: bool, agent_cfg: dict, shared: dict, version, lock, queue, stop,
               seed: int, episode0: int = 0, max_steps: int | None = None, random_steps: int = 0):
     """Actor process: runs episodes with the latest shared weights (stochastic actions) and sends

@@ -331,8 +331,7 @@ def _as_actor_rate(agent, env_kw, busy: bool, steps: int):
             if msg[0] == "rate":
                 rates.append(msg[1])
             else:
-                _, o, a, r, o2, te, tr = msg[:7]
-                buf.add(agents.unpack_from_queue(o), a, r, agents.unpack_from_queue(o2), te, tr)
+                agents.store_actor_transition(buf, msg)
         if busy and len(buf) >= 16:
             agent.update([sam.sample() for _ in range(agent.cfg.utd)])
             n_upd += 1

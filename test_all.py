@@ -975,8 +975,8 @@ def test_agents_async_actor_sends_each_obs_once_and_the_learner_rebuilds_the_epi
     assert tr[0][1] is not None and all(m[1] is None for m in tr[1:])          # 8 steps: one episode, obs sent once
     assert tr[0][4]["voxel"].nbytes == 50 * 50 * 40 // 8                        # bit-packed on the wire
     buf = agents.ReplayBuffer({"state": (27,), "voxel": (50, 50, 40)}, 64)
-    for _, o, a, r, o2, te, trunc, _ in tr:
-        buf.add(agents.unpack_from_queue(o), a, r, agents.unpack_from_queue(o2), te, trunc)
+    for m in tr:
+        agents.store_actor_transition(buf, m)
     e = envmod.BoxPickEnv(**env_kw)
     obs, _ = e.reset(seed=0, options={"box_index": 0})                          # the actor's episode 0 start
     got = buf._gather(np.arange(9))

@@ -577,8 +577,7 @@ def train_async(cfg: TrainConfig) -> dict:
                 if msg[0] == "rate":
                     actor_sps = msg[1]
                     continue
-                _, o, a, r, o2, term, trunc, summ = msg
-                online.add(agents.unpack_from_queue(o), a, r, agents.unpack_from_queue(o2), term, trunc)
+                r, summ = agents.store_actor_transition(online, msg)
                 got += 1
                 state["step"] += 1
                 ep_ret, ep_len = ep_ret + r, ep_len + 1
