@@ -162,14 +162,15 @@ class SymmetryWrapper(gym.Wrapper):
 # ---------------------------------------------------------------------------------------------------------------------
 # Networks
 # ---------------------------------------------------------------------------------------------------------------------
-def fast_dropout(x: torch.Tensor, p: float) -> torch.Tensor:
-    """Dropout whose mask comes from random BYTES (8 per int64 draw): ~3x cheaper than F.dropout on CPU, where
-    the RNG dominates these small MLPs. p is quantised to 1/256 (0.1 -> 26/256 = 0.1016); scale 1/(1-p')."""
+def dropout_mask(x: torch.Tensor, p: float, scale: bool = True) -> torch.Tensor:
+    """A dropout mask for x (same shape and dtype: 0 or 1/(1-p')) drawn from random BYTES (8 per int64 draw): ~3x
+    cheaper than F.dropout on CPU, where the RNG dominates these small MLPs. p is quantised to 1/256 (0.1 -> 26/256 =
+    0.1016). scale=False leaves the kept values at 1: right before a LayerNorm the 1/(1-p) factor cancels anyway."""
     t = max(1, min(255, round(p * 256)))
     n = x.numel()
     r = torch.randint(-2 ** 63, 2 ** 63 - 1, ((n + 7) // 8,), dtype=torch.int64, device=x.device)
-    keep = r.view(torch.uint8)[:n].view(x.shape) >= t
-    return x * keep * (256.0 / (256 - t))
+    keep = (r.view(torch.uint8)[:n].view(x.shape) >= t).to(x.dtype)
+    return keep.mul_(256.0 / (256 - t)) if scale else keep
 
 
 class EnsembleLinear(nn.Module):
@@ -195,7 +196,7 @@ class EnsembleLayerNorm(nn.Module):
         self.bias = nn.Parameter(torch.zeros(e, 1, d))
 
     def forward(self, x):  # (E, B, d)
-        return F.layer_norm(x, x.shape[-1:]) * self.weight + self.bias
+        return torch.addcmul(self.bias, F.layer_norm(x, x.shape[-1:]), self.weight)  # one op for * weight + bias
 
 
 class EnsembleMLP(nn.Module):
@@ -218,7 +219,9 @@ class EnsembleMLP(nn.Module):
             else:
                 x = lin(x if x.dim() == 3 else x.unsqueeze(0).expand(self.e, -1, -1))
             if self.dropout > 0 and self.training:
-                x = fast_dropout(x, self.dropout)
+                # Dense -> Dropout -> LayerNorm: the LayerNorm removes the per-row 1/(1-p) scale, so the unscaled
+                # 0/1 mask gives the same output (up to LayerNorm's eps) with one multiply less
+                x = x * dropout_mask(x, self.dropout, scale=isinstance(norm, nn.Identity))
             x = torch.tanh(norm(x))
         return self.head(x)
 

@@ -384,6 +384,12 @@ class ChannelLayerNorm(nn.LayerNorm):
     """LayerNorm over the channel axis only (Flax LayerNorm on channels-last): (B, C, D, H, W) in and out."""
 
     def forward(self, x):
+        if x.dtype == torch.bfloat16:
+            # bf16 in (under autocast): normalise in bf16 (the kernel accumulates in fp32) and stay bf16 for the next
+            # leaky-ReLU and conv; autocast would cast to fp32 and back, two full copies of the largest activation
+            with torch.autocast(x.device.type, enabled=False):
+                return F.layer_norm(x.movedim(1, -1), self.normalized_shape, self.weight.to(x.dtype),
+                                    self.bias.to(x.dtype), self.eps).movedim(-1, 1)
         return super().forward(x.movedim(1, -1)).movedim(-1, 1)
 
 
@@ -418,12 +424,34 @@ class VoxNet(_Encoder):
             self.freeze("conv1", "ln0", "conv2")
         self.out_dim = BOTTLENECK
 
+    def _conv1_space_to_depth(self, x: torch.Tensor) -> torch.Tensor:
+        """conv1 (1 channel, k5, stride 2) computed as the equal k3 stride-1 conv over 2x2x2 blocks folded into 8
+        channels: (B, X, Y, Z) uint8 -> (B, F1, 23, 23, 18) bf16. Same sums (the kernel is zero-padded to 6^3 and
+        split the same way), but 8 input channels instead of 1 let oneDNN's bf16/AMX kernels work: at B=64 on this
+        CPU 134 -> 9 ms for the conv (bench.py encoders). Used under bf16 autocast only; in fp32 the plain conv is
+        faster. conv1.weight keeps its (F1, 1, 5, 5, 5) shape, so weights files and the reference's c-11 load as is."""
+        b, nx, ny, nz = x.shape
+        x = F.pad(x, (0, nz % 2, 0, ny % 2, 0, nx % 2))                        # even grid (extra cells meet 0 taps)
+        hx, hy, hz = x.shape[1] // 2, x.shape[2] // 2, x.shape[3] // 2
+        # uint8 (B, X, Y, Z) -> (B, X/2, Y/2, Z/2, 2, 2, 2): the block offsets become the (channels-last) channel axis
+        x = x.view(b, hx, 2, hy, 2, hz, 2).permute(0, 1, 3, 5, 2, 4, 6).reshape(b, hx, hy, hz, 8)
+        x = x.to(torch.bfloat16).permute(0, 4, 1, 2, 3)                      # (B, 8, X/2, Y/2, Z/2) channels_last_3d
+        w = F.pad(self.conv1.weight, (0, 1, 0, 1, 0, 1))                      # (F1, 1, 6, 6, 6), last taps 0
+        f1 = w.shape[0]
+        w = w.view(f1, 3, 2, 3, 2, 3, 2).permute(0, 2, 4, 6, 1, 3, 5).reshape(f1, 8, 3, 3, 3)  # w'[o, r, p] = w[o, 2p+r]
+        w = w.to(torch.bfloat16).contiguous(memory_format=torch.channels_last_3d)
+        return F.conv3d(x, w, self.conv1.bias.to(torch.bfloat16))
+
     def trunk(self, x: torch.Tensor) -> torch.Tensor:
         """(B, 50, 50, 40) uint8 -> (B, 100*F3) flattened conv features (before the Dense head)."""
         _check_shape(self.kind, x, self.grid, "voxel")
-        x = x.unsqueeze(1).float().contiguous(memory_format=self.memory_format)  # (B, 1, 50, 50, 40)
+        s2d = torch.is_autocast_enabled(x.device.type) and torch.get_autocast_dtype(x.device.type) == torch.bfloat16
         with torch.no_grad() if self.frozen else contextlib.nullcontext():
-            x = F.leaky_relu(self.ln0(self.conv1(x)), LEAKY_SLOPE)    # (B, F1, 23, 23, 18)
+            if s2d:
+                x = self._conv1_space_to_depth(x)                        # (B, F1, 23, 23, 18)
+            else:
+                x = self.conv1(x.unsqueeze(1).float().contiguous(memory_format=self.memory_format))
+            x = F.leaky_relu(self.ln0(x), LEAKY_SLOPE)               # (B, F1, 23, 23, 18)
             x = F.max_pool3d(self.conv2(x), 2)                        # (B, F2, 21, 21, 16) -> (B, F2, 10, 10, 8)
         x = F.leaky_relu(self.ln1(x), LEAKY_SLOPE)
         x = F.leaky_relu(self.ln2(self.conv3(x)), LEAKY_SLOPE)        # (B, F3, 5, 5, 4)

@@ -479,6 +479,30 @@ def test_enc_bf16_autocast_close_to_fp32_and_returns_fp32():
         assert y.dtype == torch.float32 and (y - ref).abs().max() < 0.1 and not torch.equal(y, ref)
 
 
+
+def test_enc_voxnet_space_to_depth_conv1_equals_plain_conv():
+    """The bf16 path computes conv1 as a k3 conv over 2x2x2 blocks: same sums as the k5 stride-2 conv, also on odd grids,
+    and the conv1 weight gets the same gradient."""
+    torch = _enc_setup()
+    import encoders
+    for grid in ((50, 50, 40), (21, 18, 15)):
+        enc = encoders.VoxNet(grid=grid)
+        with torch.no_grad():
+            enc.conv1.bias.normal_()
+        x = (torch.rand(3, *grid) < 0.1).to(torch.uint8)
+        ref = enc.conv1(x.unsqueeze(1).float())                      # fp32, plain layout
+        with torch.autocast("cpu", torch.bfloat16):
+            y = enc._conv1_space_to_depth(x)
+        assert y.shape == ref.shape and y.dtype == torch.bfloat16
+        # bf16 weights and output: error of a few bf16 ulps of the values (|ref| ~ 1)
+        assert (y.float() - ref).abs().max() < 0.02 * ref.abs().max()
+        g = torch.randn_like(ref)
+        enc.zero_grad(); (ref * g).sum().backward(); g_ref = enc.conv1.weight.grad.clone()
+        enc.zero_grad()
+        with torch.autocast("cpu", torch.bfloat16):
+            (enc._conv1_space_to_depth(x).float() * g).sum().backward()
+        assert (enc.conv1.weight.grad - g_ref).abs().max() < 0.02 * g_ref.abs().max()
+
 def test_enc_voxnet_npz_and_pt_weights_load(tmp_path):
     torch = _enc_setup()
     import encoders
