@@ -478,15 +478,12 @@ class SACAgent:
         feat = self.encoder(augment_obs(b["obs"], cfg.augment))                      # (B, D), grad -> encoder
         with torch.no_grad():
             next_feat = self.encoder(augment_obs(b["next_obs"], cfg.augment))
-        # ONE actor pass on [next features; detached features] serves the TD target (its first half, detached) and
-        # the actor loss (second half); the actor does not change in between, so this equals two separate passes
-        n = next_feat.shape[0]
-        a_all, logp_all = self.actor(torch.cat([next_feat, feat.detach()]))          # (2B, 7), (2B,)
-        _, m = self._critic_step(b, feat, next_feat, (a_all[:n].detach(), logp_all[:n].detach()))
+            next_pi = self.actor(next_feat)                                          # (B, 7), (B,) for the TD target
+        _, m = self._critic_step(b, feat, next_feat, next_pi)
         for p in self._critic_params:  # the actor loss needs dQ/da only, not critic weight grads
             p.requires_grad_(False)
         # the actor sees detached features: the encoder is trained by the critic loss only
-        a_loss, t_loss, m2 = self.actor_loss(feat.detach(), (a_all[n:], logp_all[n:]))
+        a_loss, t_loss, m2 = self.actor_loss(feat.detach())
         if cfg.bc_weight > 0 and "is_demo" in b and bool(b["is_demo"].any()):
             d = b["is_demo"] > 0
             mean, _ = self.actor.dist_params(feat.detach()[d])
