@@ -14,11 +14,13 @@ Constructor (env.py does `RealBackend(**kw)` with the kwargs given to `BoxPickEn
                 gripper="urcap",                    # "urcap" (robot_ip:63352) | "modbus" (RS-485) | "none"
                 gripper_port=None,                  # urcap: port or "host:port"; modbus: "/dev/ttyUSB0" or "tcp:HOST:PORT"
                 calibration=None,                   # fusion extrinsics file written by `calibrate` (.npy or .json)
-                config=None,                        # RealConfig or path to its JSON (reset poses, limits, ...)
+                config=None,                        # RealConfig, path to its JSON or a dict (reset poses, limits)
                 dry_run=False,                      # connect + read + print wrenches; never moves the arm or the gripper
                 obs=None,                           # env obs keys: cameras opened only for rgb/depth/voxel;
                                                     #   None: serials checked now, streams opened at first frames()
-                controller_config=None)             # controller.ControllerConfig (defaults = the robot's values)
+                controller_config=None,             # controller.ControllerConfig (defaults = the robot's values)
+                **fields)                           # any other RealConfig field (reset_poses=[...], pos_low=...):
+                                                    #   a flat --env-kw JSON works as is (README real section)
 
 Explicit arguments override the config's fields. Tests inject fakes with the keyword-only `rtde_factory(kind, ip)`,
 `realsense` (a pyrealsense2-like module) and `gripper_driver`. Construction without hardware fails within seconds
@@ -26,9 +28,10 @@ Explicit arguments override the config's fields. Tests inject fakes with the key
 `HardwareUnavailable` error naming the address, serial or port it could not reach; a missing library raises ImportError
 naming its pip package.
 
-Safety (all on): targets clipped to the workspace box and the orientation limits (voxel-serl.md §2), force truncation
-(controller.py), forceMode failure or RTDE drop -> truncate + reconnect, and a clean stop (forceModeStop, speedStop,
-suction released, threads joined) on any exception, on Ctrl-C and at exit.
+Safety (all on): targets clipped to the workspace box and the orientation limits (voxel-serl.md §2), non-finite
+targets refused and non-finite wrenches never sent, force truncation (controller.py), forceMode failure or RTDE drop
+-> truncate + reconnect, the reset's lift by speedJ from the UR5e kinematics near the elbow singularity, and a clean
+stop (forceModeStop, speedStop, suction released, threads joined) on any exception, on Ctrl-C and at exit.
 """
 from __future__ import annotations
 
@@ -93,9 +96,13 @@ class RealConfig:
     hz: float = 100.0                          # control rate
     force_lp_alpha: float = 0.1                # F_lp = 0.1 new + 0.9 old at 100 Hz (voxel-serl.md §3)
     # reset motion (voxel-serl.md §2 "Reset")
-    safe_z: float = 0.1                        # m, move up (speedL) until TCP z >= this
-    up_speed: float = 0.25                     # m/s speedL z
+    safe_z: float = 0.1                        # m, move up (speedL / speedJ) until TCP z >= this
+    up_speed: float = 0.25                     # m/s speedL z (also the speedJ lift's TCP speed before the cap)
     up_acc: float = 0.8                        # m/s^2
+    # near the elbow singularity (Q[2] < SPEEDJ_BELOW_Q2) the lift is a speedJ from the kinematics (ur5e_lift_qd)
+    up_max_joint_speed: float = 1.0            # rad/s, cap on every joint (vector scaled); the reference's speedJ
+                                               #   used 1 rad/s joints, UR5e limit pi rad/s (sim.md §3)
+    up_joint_acc: float = 0.8                  # rad/s^2, speedJ acceleration (reference: speedJ(..., acceleration=0.8))
     movej_speed: float = 1.0                   # rad/s
     movej_acc: float = 0.8                     # rad/s^2
     movel_speed: float = 0.1                   # m/s (task-space variant; our conservative choice)
@@ -140,12 +147,20 @@ class RealConfig:
             raise ValueError(f"{path}: not valid JSON ({e})") from None
         if not isinstance(data, dict):
             raise ValueError(f"{path}: expected a JSON object of RealConfig fields")
+        return cls.from_dict(data, path)
+
+    @classmethod
+    def from_dict(cls, data: dict, where: str = "RealConfig", base: "RealConfig | None" = None) -> "RealConfig":
+        """RealConfig fields from a dict (JSON values: lists become tuples where the field is a tuple) on top of
+        `base` (default: the defaults); unknown keys and invalid values -> one ValueError naming `where`."""
         names = {f.name for f in dataclasses.fields(cls)}
         for k in data:
             if k not in names:
-                raise ValueError(f"{path}: unknown key {k!r} (RealConfig fields: {', '.join(sorted(names))})")
-        cfg = cls(**{k: (tuple(v) if isinstance(getattr(cls, k, None), tuple) else v) for k, v in data.items()})
-        cfg.validate(path)
+                raise ValueError(f"{where}: unknown key {k!r} (RealConfig fields: {', '.join(sorted(names))})")
+        values = {k: (tuple(v) if isinstance(getattr(cls, k, None), tuple) and isinstance(v, list) else v)
+                  for k, v in data.items()}
+        cfg = dataclasses.replace(base or cls(), **values)
+        cfg.validate(where)
         return cfg
 
     def to_json(self, path: str) -> None:
@@ -168,8 +183,30 @@ class RealConfig:
                 raise ValueError(f"{where}: reset_poses[{i}] position {p[:3]} is outside the safety box {low}..{high}")
         if self.gripper not in ("urcap", "modbus", "none"):
             raise ValueError(f"{where}: gripper must be 'urcap', 'modbus' or 'none', got {self.gripper!r}")
+        if isinstance(self.camera_serials, str) or not all(isinstance(c, (str, int)) for c in self.camera_serials):
+            raise ValueError(f"{where}: camera_serials must be a list of serial strings (camera 1 first), "
+                             f"got {self.camera_serials!r}")
         if len(self.forcemode_limits) != 6 or min(self.forcemode_limits) <= 0:
             raise ValueError(f"{where}: forcemode_limits must be 6 positive speeds, got {self.forcemode_limits}")
+
+
+def make_config(config: "RealConfig | str | dict | None" = None, **fields) -> RealConfig:
+    """The backend's configuration: `config` (a RealConfig, a JSON file path, a dict of fields or None = defaults)
+    with `fields` (RealConfig field names, e.g. the flat `--env-kw` JSON) on top. Bad keys/values -> one ValueError."""
+    if isinstance(config, str):
+        base = RealConfig.from_json(config)
+    elif isinstance(config, dict):
+        base = RealConfig.from_dict(config, "config")
+    elif config is None or isinstance(config, RealConfig):
+        base = config or RealConfig()
+    else:
+        raise ValueError(f"config must be a RealConfig, a JSON path or a dict of RealConfig fields, got {config!r}")
+    names = {f.name for f in dataclasses.fields(RealConfig)}
+    unknown = sorted(set(fields) - names)
+    if unknown:
+        raise ValueError(f"real backend: unknown keyword(s) {unknown}; give RealBackend's own (config, dry_run, obs, "
+                         f"controller_config) or RealConfig fields ({', '.join(sorted(names))})")
+    return RealConfig.from_dict(fields, "real backend kwargs", base=base)
 
 
 def _atomic_write_text(path: str, text: str) -> None:
@@ -210,6 +247,65 @@ def grip_status(obj: int, pressure_kpa: float) -> float:
     pressure = absolute / 98.0 if absolute < 99 else 0.0
     status = (-1.0, 1.0, 1.0, 0.0)[int(obj) & 3]
     return 1.0 if pressure > 0 else status
+
+
+# ---------------------------------------------------------------------------------------------------------------------
+# UR5e kinematics: the reset's lift near the elbow singularity (speedJ instead of speedL, voxel-serl.md §2 "Reset")
+# ---------------------------------------------------------------------------------------------------------------------
+# UR's official UR5e DH table (standard DH, theta_i = q_i, no offsets): UR's article "DH parameters for calculations
+# of kinematics and dynamics" via Universal_Robots_ROS2_Description ur5e/default_kinematics.yaml (reference/sim.md §3;
+# ur5e.urdf uses the same). Frame 0 is the controller's base frame, the one getActualTCPPose reports in.
+UR5E_DH_D = (0.1625, 0.0, 0.0, 0.1333, 0.0997, 0.0996)             # m
+UR5E_DH_A = (0.0, -0.425, -0.3922, 0.0, 0.0, 0.0)                  # m
+UR5E_DH_ALPHA = (np.pi / 2, 0.0, 0.0, np.pi / 2, -np.pi / 2, 0.0)  # rad
+SPEEDJ_BELOW_Q2 = 0.5   # rad: lift with speedJ when Q[2] (the elbow; the reference's comment calls it the shoulder)
+                        #   is below this, i.e. the arm is near stretched (voxel-serl.md §2 "Reset")
+LIFT_DLS_DAMPING = 0.02  # m (lambda of the damped least squares below; our choice). Far from singularities the
+                        #   UR5e Jacobian's singular values are ~0.2-1.9, so the lift is the exact inverse within
+                        #   ~1 %; at a singularity |qd| <= up_speed / (2 lambda) = 6.25 rad/s before the joint cap
+
+
+def ur5e_frames(q: Sequence[float]) -> list[np.ndarray]:
+    """[T_0 = I, T_1, .., T_6]: (4, 4) base -> DH frame i at joint positions q (6,) rad; T_6 is the flange (tool0),
+    z along the tool axis. T_i = T_{i-1} Rz(q_i) Tz(d_i) Tx(a_i) Rx(alpha_i)."""
+    out = [np.eye(4)]
+    for th, d, a, al in zip(q, UR5E_DH_D, UR5E_DH_A, UR5E_DH_ALPHA):
+        ct, st, ca, sa = np.cos(th), np.sin(th), np.cos(al), np.sin(al)
+        out.append(out[-1] @ np.array([[ct, -st * ca, st * sa, a * ct],
+                                       [st, ct * ca, -ct * sa, a * st],
+                                       [0.0, sa, ca, d],
+                                       [0.0, 0.0, 0.0, 1.0]]))
+    return out
+
+
+def ur5e_jacobian(q: Sequence[float]) -> np.ndarray:
+    """(6, 6) geometric Jacobian of the flange in the base frame: [v (m/s); w (rad/s)] = J qd. Joint i turns about
+    z of DH frame i-1, so column i = [z_{i-1} x (p_6 - p_{i-1}); z_{i-1}]."""
+    frames = ur5e_frames(q)
+    p6 = frames[-1][:3, 3]
+    J = np.zeros((6, 6))
+    for i, T in enumerate(frames[:6]):
+        J[:3, i] = np.cross(T[:3, 2], p6 - T[:3, 3])
+        J[3:, i] = T[:3, 2]
+    return J
+
+
+def ur5e_lift_qd(q: Sequence[float], speed: float, max_joint_speed: float,
+                 damping: float = LIFT_DLS_DAMPING) -> np.ndarray:
+    """(6,) joint speeds (rad/s) that move the tool straight up at `speed` (m/s) without turning it, from joint
+    positions q: damped least squares qd = J^T (J J^T + lambda^2 I)^-1 [0, 0, speed, 0, 0, 0], then scaled down
+    (direction kept) so that max |qd_i| <= max_joint_speed. With zero angular velocity every point of the tool moves
+    alike, so the flange Jacobian serves whatever TCP is set on the pendant. The resulting TCP z speed is never
+    negative (J J^T (J J^T + lambda^2 I)^-1 is positive semi-definite); at a singularity the unreachable part of
+    the motion is dropped instead of blowing up: where straight up would need more than full reach, the arm stays
+    stretched and the TCP rises on an arc about the shoulder, drifting inwards (at most 11 mm over the lift to
+    z = 0.1 m from the tool-down poses with Q[2] < 0.5 and TCP z in 0..0.1 m, integrated at 100 Hz; orientation
+    < 0.1 deg)."""
+    J = ur5e_jacobian(q)
+    twist = np.array([0.0, 0.0, float(speed), 0.0, 0.0, 0.0])
+    qd = J.T @ np.linalg.solve(J @ J.T + damping ** 2 * np.eye(6), twist)
+    peak = np.max(np.abs(qd))
+    return qd * (max_joint_speed / peak) if peak > max_joint_speed else qd
 
 
 # ---------------------------------------------------------------------------------------------------------------------
@@ -744,15 +840,14 @@ class RealBackend:
                  gripper: str | None = None, gripper_port: str | None = None, calibration: str | None = None,
                  config: RealConfig | str | None = None, dry_run: bool = False, obs: Sequence[str] | None = None,
                  controller_config: ControllerConfig | None = None, *, rtde_factory=None, realsense=None,
-                 gripper_driver=None, log: Callable[[str], None] = print, handle_sigint: bool = True):
-        cfg = RealConfig.from_json(config) if isinstance(config, str) else dataclasses.replace(config or RealConfig())
-        for name, value in (("robot_ip", robot_ip), ("gripper", gripper), ("gripper_port", gripper_port),
-                            ("calibration", calibration)):
-            if value is not None:
-                setattr(cfg, name, value)
-        if camera_serials is not None:
-            cfg.camera_serials = tuple(camera_serials)
-        cfg.validate()
+                 gripper_driver=None, log: Callable[[str], None] = print, handle_sigint: bool = True,
+                 **config_fields):
+        explicit = {name: value for name, value in (("robot_ip", robot_ip), ("gripper", gripper),
+                                                    ("gripper_port", gripper_port), ("calibration", calibration))
+                    if value is not None}
+        if camera_serials is not None:           # (a bare string is left for validate to reject)
+            explicit["camera_serials"] = camera_serials if isinstance(camera_serials, str) else tuple(camera_serials)
+        cfg = make_config(config, **config_fields, **explicit)
         if not cfg.robot_ip:
             raise ValueError("robot_ip is not set: pass robot_ip=... (or --robot-ip) or set it in the config JSON")
         self.cfg, self.dry_run, self.log = cfg, bool(dry_run), log
@@ -876,6 +971,9 @@ class RealBackend:
 
     def set_target(self, pos, quat) -> None:
         self._check()
+        if not (np.all(np.isfinite(pos)) and np.all(np.isfinite(quat))):   # e.g. a NaN action: never to forceMode
+            raise ValueError(f"set_target: non-finite target pos {np.asarray(pos).tolist()}, "
+                             f"quat {np.asarray(quat).tolist()}; the previous target is kept")
         pos, quat = clip_to_safety_box(pos, quat, self._reset_quat, self.cfg)
         with self._lock:
             self.target = (pos, quat)
@@ -1006,7 +1104,7 @@ class RealBackend:
     def _read_state(self) -> RobotState:
         r = self._rtde_r
         try:
-            pose, speed, ft = r.getActualTCPPose(), r.getActualTCPSpeed(), r.getActualTCPForce()
+            pose, speed, ft, q = r.getActualTCPPose(), r.getActualTCPSpeed(), r.getActualTCPForce(), r.getActualQ()
             if hasattr(r, "isConnected") and not r.isConnected():
                 raise ConnectionError("RTDE receive interface disconnected")
         except Exception as e:
@@ -1014,8 +1112,9 @@ class RealBackend:
                 raise
             self._recover(f"RTDE dropped ({e})")
             return self._read_state()
-        if len(pose) != 6 or len(speed) != 6 or len(ft) != 6:
-            raise RuntimeError(f"RTDE returned a malformed state: pose {pose}, speed {speed}, force {ft}")
+        if len(pose) != 6 or len(speed) != 6 or len(ft) != 6 or len(q) != 6:
+            raise RuntimeError(f"RTDE returned a malformed state: pose {pose}, speed {speed}, force {ft}, joints {q}")
+        self._q = np.asarray(q, float)           # joint positions (rad), for the reset's speedJ lift
         pos, quat = ur_pose_to_pos_quat(pose)
         ft = np.asarray(ft, float)
         self._raw_ft = ft
@@ -1052,9 +1151,10 @@ class RealBackend:
                 self._call_c("forceModeSetDamping", self.cfg.forcemode_damping)
                 with self._lock:
                     p, q = ur_pose_to_pos_quat(pose)
-                    self._state = dataclasses.replace(self._state, pos=p, quat=q)
-                    self.ctrl.reset(self._state)        # hold here until the env resets
-                    self.target = (p, q)
+                    if hasattr(self, "_state"):          # (not yet during construction: its first read follows)
+                        self._state = dataclasses.replace(self._state, pos=p, quat=q)
+                        self.ctrl.reset(self._state)    # hold here until the env resets
+                        self.target = (p, q)
                 return
             except Exception as e:
                 self.log(f"[real] reconnect attempt {attempt}/{self.cfg.reconnect_attempts} failed: {e}")
@@ -1105,6 +1205,9 @@ class RealBackend:
             mode = self._mode
             if mode == "force":      # the controller low-passes the raw F/T sample itself (truncation, softening)
                 wrench = np.asarray(self.ctrl.wrench(state, raw_force=self._raw_ft[:3]), float)
+                if not np.all(np.isfinite(wrench)):   # a NaN reading: stop (forceModeStop, speedStop), never send it
+                    raise RuntimeError(f"non-finite wrench {wrench.tolist()} from state pos {state.pos.tolist()}, "
+                                       f"vel {state.lin_vel.tolist()}, force {self._raw_ft.tolist()}")
                 self.last_wrench = wrench
                 if self.ctrl.truncated:
                     self._truncated = True
@@ -1173,19 +1276,34 @@ class RealBackend:
                 self.log(f"[real] {name} failed during stop: {e}")
 
     def _move_to_reset_pose(self) -> None:
+        """Move up to safe_z (voxel-serl.md §2 "Reset"), then moveJ (reset_q) / moveL to the box's reset pose.
+        The lift is a speedL straight up, or, when the elbow Q[2] < SPEEDJ_BELOW_Q2 (arm near stretched, where
+        speedL would run into the singularity), a speedJ whose joint speeds are recomputed every control tick from
+        the current joints (ur5e_lift_qd). Either command is re-sent every tick until the TCP z >= safe_z, within
+        motion_timeout_s; speedStop always follows."""
         cfg, c = self.cfg, self._rtde_c
+        if not cfg.reset_poses:
+            raise ValueError("RealConfig.reset_poses is empty: cannot move to a reset pose")
+        self._wait_ticks(2)                      # a state (pose, joints) read after this call began
         if self._state.pos[2] < cfg.safe_z:
-            c.speedL([0.0, 0.0, cfg.up_speed, 0.0, 0.0, 0.0], cfg.up_acc)
+            use_speedj = self._q[2] < SPEEDJ_BELOW_Q2
             deadline = time.monotonic() + cfg.motion_timeout_s
             try:
                 while self._state.pos[2] < cfg.safe_z:
                     if time.monotonic() > deadline:
-                        raise TimeoutError(f"reset: TCP did not reach z = {cfg.safe_z} m within {cfg.motion_timeout_s:g} s")
+                        raise TimeoutError(f"reset: TCP did not reach z = {cfg.safe_z} m within {cfg.motion_timeout_s:g} s "
+                                           f"({'speedJ' if use_speedj else 'speedL'} lift)")
+                    if use_speedj:
+                        qd = ur5e_lift_qd(self._q, cfg.up_speed, cfg.up_max_joint_speed)
+                        ok = c.speedJ(qd.tolist(), cfg.up_joint_acc)
+                    else:
+                        ok = c.speedL([0.0, 0.0, cfg.up_speed, 0.0, 0.0, 0.0], cfg.up_acc)
+                    if ok is False:
+                        raise RuntimeError(f"reset: the robot refused the {'speedJ' if use_speedj else 'speedL'} "
+                                           f"lift (protective stop?)")
                     self._wait_ticks(1)
             finally:
                 c.speedStop()
-        if not cfg.reset_poses:
-            raise ValueError("RealConfig.reset_poses is empty: cannot move to a reset pose")
         if cfg.reset_q:
             ok = c.moveJ(list(cfg.reset_q[self._box]), cfg.movej_speed, cfg.movej_acc)
         else:
@@ -1210,6 +1328,8 @@ def _cli(argv=None) -> int:
         p.add_argument("--camera-serials", nargs="*", default=None)
         p.add_argument("--gripper", choices=("urcap", "modbus", "none"), default=None)
         p.add_argument("--gripper-port", default=None)
+        p.add_argument("--env-kw", default="", help="the JSON object given to train/evaluate/teleop --env-kw "
+                       "(backend kwargs and RealConfig fields; the flags above override it, env-only keys are ignored)")
         if name == "dry-run":
             p.add_argument("--seconds", type=float, default=5.0)
         if name == "calibrate":
@@ -1217,10 +1337,10 @@ def _cli(argv=None) -> int:
             p.add_argument("--samples", type=int, default=20)
     a = ap.parse_args(argv)
     try:
+        kw = _cli_backend_kwargs(a)
         if a.cmd == "calibrate":
-            cfg = RealConfig.from_json(a.config) if a.config else RealConfig()
-            serials = tuple(a.camera_serials) if a.camera_serials is not None else cfg.camera_serials
-            cams = RealSenseCameras(serials, cfg, need_rgb=False, need_points=True)
+            cfg = make_config(kw.pop("config", None), **kw)
+            cams = RealSenseCameras(cfg.camera_serials, cfg, need_rgb=False, need_points=True)
             try:
                 def sample():
                     return [deproject(f["filtered"], *f["intrinsics"]) for f in cams.raw()]
@@ -1229,7 +1349,7 @@ def _cli(argv=None) -> int:
             finally:
                 cams.close()
             return 0
-        with RealBackend(a.robot_ip, a.camera_serials, a.gripper, a.gripper_port, config=a.config, dry_run=True,
+        with RealBackend(**kw, dry_run=True,
                          obs=("state", "rgb", "depth", "voxel") if a.cmd == "check" else ("state",)) as b:
             s = b.state()
             print(f"robot {b.cfg.robot_ip}: TCP pose {np.round(pos_quat_to_ur_pose(s.pos, s.quat), 4).tolist()}, "
@@ -1249,6 +1369,20 @@ def _cli(argv=None) -> int:
     except (HardwareUnavailable, ImportError, ValueError, FileNotFoundError, TimeoutError, RuntimeError) as e:
         print(f"error: {e}", file=sys.stderr)
         return 1
+
+
+def _cli_backend_kwargs(a: argparse.Namespace) -> dict:
+    """--env-kw (parsed like train/evaluate's, env.parse_env_kw) minus the BoxPickEnv-only keys and the ones the CLI
+    sets itself (dry_run, obs), with the explicit flags on top."""
+    import inspect
+    import env                                   # lazily: the one --env-kw parser; env imports this module lazily too
+    kw = env.parse_env_kw(a.env_kw)
+    env_only = set(inspect.signature(env.BoxPickEnv.__init__).parameters) - {"self", "kw"}
+    kw = {k: v for k, v in kw.items() if k not in env_only | {"dry_run", "obs"}}
+    for name in ("robot_ip", "camera_serials", "gripper", "gripper_port", "config"):
+        if getattr(a, name) is not None:
+            kw[name] = getattr(a, name)
+    return kw
 
 
 if __name__ == "__main__":

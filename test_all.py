@@ -241,6 +241,26 @@ def test_env_bad_box_json_one_clear_error(tmp_path):
     assert len(env.load_boxes("seen")) == 10 and len(env.load_boxes("unseen")) == 5
 
 
+def test_env_realtime_paces_steps_like_the_robot():
+    """realtime=True: a metronome at 10 Hz; the caller's work between steps is absorbed, a too-slow caller is counted."""
+    import time
+    env = _env_mod()
+    e = env.BoxPickEnv(obs=("state",), seed=0, realtime=True)
+    e.reset(seed=0)
+    a = np.zeros(7, np.float32)
+    e.step(a)
+    t0 = time.monotonic()
+    for _ in range(3):
+        time.sleep(0.03)                       # the policy's own work, well inside the 100 ms period
+        e.step(a)
+    dt = time.monotonic() - t0
+    assert 0.29 < dt < 0.5 and e.unwrapped.backend.step_overruns == 0
+    time.sleep(0.15)                           # longer than a period: one overrun, and the beat restarts
+    e.step(a)
+    assert e.unwrapped.backend.step_overruns == 1
+    e.close()
+
+
 def test_env_box_sets_match_the_paper():
     env = _env_mod()
     seen, unseen = env.BOX_SETS["seen"], env.BOX_SETS["unseen"]
@@ -1344,6 +1364,7 @@ class _FakeRTDEReceive:
         self.pose, self.speed, self.force = list(pose), list(speed), list(force)
         self.connected, self.fail_after, self.calls = True, None, 0
         self.reconnects = 0
+        self.q = [0.0, -1.5, 1.5, -1.5, -1.5, 0.0]                 # joint positions, rad (elbow 1.5: not stretched)
 
     def getActualTCPPose(self):
         self.calls += 1
@@ -1358,7 +1379,7 @@ class _FakeRTDEReceive:
         return list(self.force)
 
     def getActualQ(self):
-        return [0.0, -1.5, 1.5, -1.5, -1.5, 0.0]
+        return list(self.q)
 
     def isConnected(self):
         return self.connected
@@ -1377,6 +1398,7 @@ class _FakeRTDEControl:
 
     def __init__(self, recv):
         self.recv, self.calls, self.force_mode_results = recv, [], []
+        self.frozen = False                                         # True: speed commands do not move the fake arm
 
     def _rec(self, name, *args):
         self.calls.append((name, args))
@@ -1390,7 +1412,15 @@ class _FakeRTDEControl:
 
     def speedL(self, xd, acc=0.25, t=0.0):
         self._rec("speedL", list(xd), acc)
-        self.recv.pose[2] = max(self.recv.pose[2], 0.1)
+        if not self.frozen:
+            self.recv.pose[2] = max(self.recv.pose[2], 0.1)
+
+    def speedJ(self, qd, acc=0.5, t=0.0):                           # 2 cm and 10 ms of joint motion per command
+        self._rec("speedJ", list(qd), acc, list(self.recv.q))
+        if not self.frozen:
+            self.recv.q = list(np.asarray(self.recv.q) + 0.01 * np.asarray(qd))
+            self.recv.pose[2] += 0.02
+        return True
 
     def moveL(self, pose, speed=0.25, acc=1.2, asynchronous=False):
         self._rec("moveL", list(pose), speed, acc)
@@ -2081,4 +2111,206 @@ def test_real_config_json_roundtrip(tmp_path):
     open(path, "w").write(json.dumps(bad))
     with pytest.raises(ValueError, match=r"reset_poses\[0\].*outside the safety box"):
         real_robot.RealConfig.from_json(path)
+
+
+# --- reset lift near the elbow singularity: UR5e kinematics and the speedJ fallback -------------------------------
+def _real_tcp(q):
+    """Cup-lip TCP of the FK: 0.1 m along the flange's tool axis (ur5e.urdf tcp_joint) -> (pos (3,), rot (3, 3))."""
+    import real_robot
+    T = real_robot.ur5e_frames(q)[-1]
+    return T[:3, 3] + 0.1 * T[:3, 2], T[:3, :3]
+
+
+def test_real_ur5e_fk_matches_the_zero_pose_and_the_urdf():
+    import pybullet
+    import real_robot
+    from scipy.spatial.transform import Rotation as R
+    T0 = real_robot.ur5e_frames(np.zeros(6))[-1]
+    # q = 0: arm stretched along -x, flange at (a2 + a3, -(d4 + d6), d1 - d5) = UR5e's zero pose, tool axis along -y
+    np.testing.assert_allclose(T0[:3, 3], [-0.8172, -0.2329, 0.0628], atol=1e-12)
+    np.testing.assert_allclose(T0[:3, :3], [[1, 0, 0], [0, 0, -1], [0, 1, 0]], atol=1e-12)
+    cid = pybullet.connect(pybullet.DIRECT)
+    try:
+        urdf = _real_os.path.join(_real_os.path.dirname(_real_os.path.abspath(__file__)), "ur5e.urdf")
+        rob = pybullet.loadURDF(urdf, useFixedBase=True, physicsClientId=cid)
+        joints = {pybullet.getJointInfo(rob, j, physicsClientId=cid)[1].decode(): j
+                  for j in range(pybullet.getNumJoints(rob, physicsClientId=cid))}
+        arm = [joints[n + "_joint"] for n in ("shoulder_pan", "shoulder_lift", "elbow", "wrist_1", "wrist_2", "wrist_3")]
+        for q in np.random.default_rng(0).uniform(-np.pi, np.pi, (5, 6)):
+            for j, qi in zip(arm, q):
+                pybullet.resetJointState(rob, j, qi, physicsClientId=cid)
+            link = pybullet.getLinkState(rob, joints["flange_joint"], computeForwardKinematics=True, physicsClientId=cid)
+            T = real_robot.ur5e_frames(q)[-1]
+            np.testing.assert_allclose(link[4], T[:3, 3], atol=1e-6)
+            np.testing.assert_allclose(R.from_quat(link[5]).as_matrix(), T[:3, :3], atol=1e-6)
+            # the geometric Jacobian is the derivative of that FK (central differences)
+            J, h = real_robot.ur5e_jacobian(q), 1e-6
+            for i in range(6):
+                dq = np.eye(6)[i] * h
+                Tp, Tm = real_robot.ur5e_frames(q + dq)[-1], real_robot.ur5e_frames(q - dq)[-1]
+                np.testing.assert_allclose((Tp[:3, 3] - Tm[:3, 3]) / (2 * h), J[:3, i], atol=1e-6)
+                np.testing.assert_allclose(R.from_matrix(Tp[:3, :3] @ Tm[:3, :3].T).as_rotvec() / (2 * h), J[3:, i],
+                                           atol=1e-6)
+    finally:
+        pybullet.disconnect(cid)
+
+
+def test_real_lift_joint_speeds_move_the_tcp_straight_up():
+    import real_robot
+    from scipy.spatial.transform import Rotation as R
+    # a generic pose (the reference's reset_Q): one finite-difference step along the DLS joint speeds
+    q = np.array([np.pi / 2, -np.pi / 2, np.pi / 2, -np.pi / 2, -np.pi / 2, 0.0])
+    qd, dt = real_robot.ur5e_lift_qd(q, 0.25, 1.0), 1e-5
+    (p0, r0), (p1, r1) = _real_tcp(q), _real_tcp(q + dt * qd)
+    v, w = (p1 - p0) / dt, R.from_matrix(r1 @ r0.T).as_rotvec() / dt
+    assert v[2] == pytest.approx(0.25, rel=0.01)                     # up at the commanded speed (within lambda's 1 %)
+    assert np.linalg.norm(v[:2]) < 0.002 and np.linalg.norm(w) < 0.002
+    # near stretched (elbow 0.15 rad), tool down, 2.6 cm above the table: closed loop at 100 Hz up to z = 0.1 m
+    q = np.array([0.3, -0.15, 0.15, -np.pi / 2 + 0.15 - 0.15, -np.pi / 2, 0.0])
+    p_start, r_start = _real_tcp(q)
+    assert q[2] < real_robot.SPEEDJ_BELOW_Q2 and p_start[2] < 0.03
+    zs = []
+    for _ in range(300):
+        p, r = _real_tcp(q)
+        zs.append(p[2])
+        if p[2] >= 0.1:
+            break
+        qd = real_robot.ur5e_lift_qd(q, 0.25, 1.0)
+        assert np.max(np.abs(qd)) <= 1.0 + 1e-12                     # the joint cap
+        q = q + 0.01 * qd
+    assert zs[-1] >= 0.1 and np.all(np.diff(zs) > 0)                 # reached, never down
+    assert np.linalg.norm(p[:2] - p_start[:2]) < 0.012               # sideways drift < 12 mm over 7.4 cm
+    assert np.degrees(R.from_matrix(r @ r_start.T).magnitude()) < 0.2
+    # exactly at the elbow singularity: finite, capped and still up
+    q = np.array([0.3, -0.1, 0.0, -np.pi / 2 + 0.1, -np.pi / 2, 0.0])
+    J = real_robot.ur5e_jacobian(q)
+    assert np.linalg.svd(J, compute_uv=False)[-1] < 1e-9
+    qd = real_robot.ur5e_lift_qd(q, 0.25, 1.0)
+    assert np.all(np.isfinite(qd)) and np.max(np.abs(qd)) <= 1.0 + 1e-12 and (J @ qd)[2] > 0.05
+
+
+def test_real_reset_lifts_with_speedj_near_the_singularity_else_speedl():
+    import real_robot
+    b, recv, ctrl, _, _ = _real_backend()
+    try:
+        pos, quat = b.nominal_start(0)
+        recv.pose[2], recv.q = 0.02, [0.3, -0.15, 0.15, -np.pi / 2, -np.pi / 2, 0.0]   # low, elbow 0.15 < 0.5
+        b.reset(pos, quat)
+        names = ctrl.names()
+        i0, i_move = names.index("forceModeStop"), names.index("moveL")
+        lift = names[i0:i_move]
+        assert "speedL" not in names and lift.count("speedJ") >= 4    # 2 cm per fake command, 0.02 -> 0.1 m
+        last = max(k for k, n in enumerate(lift) if n == "speedJ")
+        assert "speedStop" in lift[last:]
+        calls = [c[1] for c in ctrl.calls if c[0] == "speedJ"]
+        for k, (qd, acc, _) in enumerate(calls):                     # from the joints of this or the previous tick
+            assert acc == b.cfg.up_joint_acc and max(map(abs, qd)) <= b.cfg.up_max_joint_speed + 1e-12
+            assert any(np.allclose(qd, real_robot.ur5e_lift_qd(c[2], b.cfg.up_speed, b.cfg.up_max_joint_speed))
+                       for c in calls[max(k - 1, 0):k + 1])
+        assert not np.allclose(calls[0][0], calls[-1][0])            # recomputed as the joints move
+        n0 = len(ctrl.calls)                                         # elbow bent (1.5 rad): speedL as before
+        recv.pose[2], recv.q = 0.02, [0.0, -1.5, 1.5, -1.5, -1.5, 0.0]
+        b.reset(pos, quat)
+        names = ctrl.names()[n0:]
+        assert "speedJ" not in names and names.index("speedL") < names.index("speedStop") < names.index("moveL")
+    finally:
+        b.close()
+    cfg = real_robot.RealConfig(reset_poses=[[0.1, -0.4, 0.05, 3.1, 0.1, 0.0]], motion_timeout_s=0.2)
+    b, recv, ctrl, _, _ = _real_backend(config=cfg)                  # an arm that does not move: timeout, speedStop
+    recv.pose[2], recv.q[2], ctrl.frozen = 0.02, 0.2, True
+    with pytest.raises(TimeoutError, match="speedJ lift"):
+        b.reset(*b.nominal_start(0))
+    names = ctrl.names()
+    assert "speedStop" in names[max(k for k, n in enumerate(names) if n == "speedJ"):] and "moveL" not in names
+    assert not any(t.is_alive() for t in b._threads)
+
+
+def test_real_rtde_down_at_construction_reconnects_before_the_first_read():
+    import real_robot
+    recv = _FakeRTDEReceive()
+    recv.connected = False                                           # the receive interface reports a drop at once
+    ctrl, logs = _FakeRTDEControl(recv), []
+    b = real_robot.RealBackend("127.0.0.1", camera_serials=(), gripper_driver=_FakeGripper(), log=logs.append,
+                               rtde_factory=lambda kind, ip: recv if kind == "receive" else ctrl, handle_sigint=False)
+    try:
+        assert recv.reconnects == 1 and b.reconnects == 1 and not any("failed" in m for m in logs)
+        np.testing.assert_allclose(b.state().pos, recv.pose[:3])
+        assert b.advance(1) is False                                 # no episode yet: nothing to truncate
+    finally:
+        b.close()
+
+
+def test_real_non_finite_target_or_wrench_never_reaches_forcemode():
+    b, recv, ctrl, grip, _ = _real_backend()
+    try:
+        b._set_mode("force")
+        b.advance(2)
+        kept = b.target
+        with pytest.raises(ValueError, match="non-finite target"):   # e.g. a NaN action from a diverged policy
+            b.set_target([np.nan, -0.4, 0.05], b.state().quat)
+        assert b.target is kept and b.advance(2) is False            # still holding the previous target
+        recv.speed = [np.nan] + [0.0] * 5                            # a NaN reading: the arm stops
+        with pytest.raises(RuntimeError, match="non-finite wrench"):
+            for _ in range(20):
+                b.advance(2)
+        assert all(np.all(np.isfinite(c[1][2])) for c in ctrl.calls if c[0] == "forceMode")
+        assert "forceModeStop" in ctrl.names() and "speedStop" in ctrl.names() and "release" in grip.calls
+        assert not any(t.is_alive() for t in b._threads)
+    finally:
+        b.close()
+
+
+# --- the README's example configuration, exactly as printed ----------------------------------------------------------
+def _real_readme_example_json() -> str:
+    text = open(_real_os.path.join(_real_os.path.dirname(_real_os.path.abspath(__file__)), "README.md")).read()
+    section = text[text.index("<!-- ==== real ==== -->"):text.index("<!-- ==== end real ==== -->")]
+    return section.split("```json\n", 1)[1].split("```", 1)[0]
+
+
+def test_real_readme_example_config_runs_check_dry_run_and_the_env(monkeypatch, capsys, tmp_path):
+    import json
+    import env as _env
+    import real_robot
+    text = _real_readme_example_json()
+    kw = json.loads(text)
+    assert {"robot_ip", "camera_serials", "gripper", "reset_poses", "pos_low", "pos_high", "rot_limit_mrp"} <= set(kw)
+    assert len(kw["reset_poses"]) == 2
+    cfg = real_robot.make_config(**kw)
+    assert cfg.reset_poses == kw["reset_poses"] and cfg.camera_serials == tuple(kw["camera_serials"])
+    assert cfg.pos_low == tuple(kw["pos_low"]) and cfg.rot_limit_mrp == tuple(kw["rot_limit_mrp"])
+    path = tmp_path / "real.json"
+    path.write_text(text)
+    assert real_robot.RealConfig.from_json(str(path)) == cfg         # the same block as a config file
+    # the CLI with the exact block; the hardware replaced at the library boundary (sockets, ur_rtde, pyrealsense2)
+    rs, seen = _FakeRealSense(kw["camera_serials"]), []
+    monkeypatch.setattr(real_robot, "probe_tcp", lambda host, port, timeout_s, what: seen.append((host, port)))
+    monkeypatch.setattr(real_robot, "default_rtde_factory",   # a fresh receive interface per run (close disconnects)
+                        lambda kind, ip: _FakeRTDEReceive() if kind == "receive" else pytest.fail("dry run: rtde_control"))
+    monkeypatch.setattr(real_robot, "make_gripper", lambda c: seen.append((c.gripper, c.gripper_port)) or _FakeGripper())
+    cams = real_robot.RealSenseCameras
+    monkeypatch.setattr(real_robot, "RealSenseCameras", lambda serials, c=None, r=None, **k: cams(serials, c, rs, **k))
+    assert real_robot._cli(["check", "--env-kw", text]) == 0
+    out = capsys.readouterr().out
+    assert "check OK" in out and f"robot {kw['robot_ip']}" in out
+    assert (kw["robot_ip"], real_robot.RTDE_PORT) in seen and ("urcap", "") in seen
+    assert rs.started[:2] == kw["camera_serials"]
+    assert real_robot._cli(["dry-run", "--env-kw", text, "--seconds", "0.1"]) == 0
+    assert "[dry-run] wrench" in capsys.readouterr().out
+    assert real_robot._cli(["check", "--env-kw", json.dumps({"config": str(path)})]) == 0
+    assert real_robot._cli(["check", "--env-kw", json.dumps(dict(kw, reset_pose=[]))]) == 1   # a typo: one line
+    assert "reset_pose" in capsys.readouterr().err
+    assert real_robot._cli(["check", "--env-kw", json.dumps(dict(kw, camera_serials=kw["camera_serials"][0]))]) == 1
+    assert "camera_serials must be a list" in capsys.readouterr().err
+    # the env (what train/evaluate/teleop build from --env-kw), with the test's fakes added
+    recv = _FakeRTDEReceive()
+    ctrl = _FakeRTDEControl(recv)
+    e = _env.BoxPickEnv(backend="real", obs=("state",), **kw, gripper_driver=_FakeGripper(), handle_sigint=False,
+                        rtde_factory=lambda kind, ip: recv if kind == "receive" else ctrl)
+    try:
+        assert e.unwrapped.n_boxes == 2
+        obs, info = e.reset(seed=0, options={"box_index": 1})
+        assert info["box"] == kw["box_names"][1]
+        assert [c for c in ctrl.calls if c[0] == "moveL"][-1][1][0] == kw["reset_poses"][1]
+    finally:
+        e.close()
 # ==== end real ====
