@@ -921,7 +921,9 @@ def run_actor(env_kwargs: dict, symmetry: bool, agent_cfg: dict, shared: dict, v
     """Actor process: runs episodes with the latest shared weights (stochastic actions) and sends
     ("transition", obs | None, action, reward, next_obs, terminated, truncated, info_summary) through `queue`
     (obs only at an episode's first step, observations packed by pack_for_queue);
-    ("rate", env steps/s) every 50 steps; ("done",) on exit. Stops on `stop` or after max_steps."""
+    ("rate", env steps/s, step overruns so far) every 50 steps (overruns: paced backends, i.e. the real robot or the
+    sim with realtime=True, count the steps that missed their 10 Hz beat); ("done",) on exit. Stops on `stop` or
+    after max_steps."""
     torch.set_num_threads(1)  # one core for env + B=1 inference; the learner has the other
     import env as envmod
     e = envmod.BoxPickEnv(**env_kwargs)
@@ -954,7 +956,7 @@ def run_actor(env_kwargs: dict, symmetry: bool, agent_cfg: dict, shared: dict, v
                 obs, steps, first = nxt, steps + 1, False
                 if steps % 50 == 0:
                     now = time.perf_counter()
-                    queue.put(("rate", 50 / (now - t_rate)))
+                    queue.put(("rate", 50 / (now - t_rate), int(getattr(e.unwrapped.backend, "step_overruns", 0))))
                     t_rate = now
             episode += 1
     finally:

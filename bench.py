@@ -303,8 +303,9 @@ def _ln_sb3_rows(batch=256, n=30):
 # ==== end learner ====
 
 # ==== async ====
-def _as_actor_rate(agent, env_kw, busy: bool, steps: int):
-    """Median env steps/s the actor process reports while this process idles or runs learner updates."""
+def _as_actor_rate(agent, env_kw, busy: bool, steps: int, random_steps: int = 0):
+    """(median env steps/s, learner steps, step overruns) of the actor process while this process idles or runs
+    learner updates of `agent` (its own config: batch, UTD) on what the actor sends."""
     import queue as queue_mod
     import dataclasses
     import numpy as np
@@ -314,11 +315,11 @@ def _as_actor_rate(agent, env_kw, busy: bool, steps: int):
     q, stop, lock, version = ctx.Queue(maxsize=256), ctx.Event(), ctx.Lock(), ctx.Value("i", 0)
     shared = agents.shared_policy_weights(agent)
     p = ctx.Process(target=agents.run_actor, daemon=True, args=(env_kw, False, dataclasses.asdict(agent.cfg), shared,
-                                                                 version, lock, q, stop, 0, 0, steps, 0))
+                                                                 version, lock, q, stop, 0, 0, steps, random_steps))
     p.start()
     buf = agents.ReplayBuffer({"state": (27,), "voxel": (50, 50, 40)}, steps + 200)
     sam = agents.Sampler(buf, None, agent.cfg.batch_size)
-    rates, n_upd, done = [], 0, False
+    rates, n_upd, overruns, done = [], 0, 0, False
     while not done:
         while True:
             try:
@@ -330,50 +331,59 @@ def _as_actor_rate(agent, env_kw, busy: bool, steps: int):
                 break
             if msg[0] == "rate":
                 rates.append(msg[1])
+                overruns = msg[2]
             else:
                 agents.store_actor_transition(buf, msg)
-        if busy and len(buf) >= 16:
+        if busy and len(buf) >= 16 and not done:
             agent.update([sam.sample() for _ in range(agent.cfg.utd)])
             n_upd += 1
             if n_upd % 10 == 0:
                 agents.push_policy_weights(agent, shared, version, lock)
     p.join(timeout=10)
-    return float(np.median(rates[1:] if len(rates) > 2 else rates)), n_upd
+    return float(np.median(rates[1:] if len(rates) > 2 else rates)), n_upd, overruns
 
 
 @section("async")
 def async_rows():
-    """train.py --async on the sim: the actor process's env step rate (env + B=1 DrQ-voxel inference, 1 thread)
-    with the learner idle and with the learner busy (DrQ voxel, B=32, UTD 2, 1 thread), vs the env alone."""
+    """train.py --async on the sim, state + voxel obs, everything at 1 thread. Unpaced (the sim as fast as it can):
+    the env alone vs the actor process (with uniform random actions = no inference, and with B=1 DrQ-voxel
+    inference) while the learner idles or runs the CPU protocol (B=32, UTD 2). Paced at 10 Hz like the robot
+    (realtime=True): the actor's rate while the learner runs the paper's learner (B=128, UTD 8)."""
     import time as _t
     import numpy as np
     import torch
     import agents
     import env as envmod
     torch.set_num_threads(1)
+    n = 400
     env_kw = dict(backend="pybullet", obs=("state", "voxel"), boxes="seen", seed=0)
     e = envmod.BoxPickEnv(**env_kw)
-    e.reset(seed=0, options={"box_index": 0})
-    a = np.zeros(7, np.float32)
-    a[2] = 0.3
-    n, t0 = 0, _t.perf_counter()
-    for i in range(150):
-        _, _, term, trunc, _ = e.step(a)
-        n += 1
+    obs, _ = e.reset(seed=0, options={"box_index": 0})
+    rng = np.random.default_rng(0)
+    t0 = _t.perf_counter()
+    for i in range(n):
+        obs, _, term, trunc, _ = e.step(rng.uniform(-1, 1, 7).astype(np.float32))
         if term or trunc:
-            e.reset(seed=i)
+            obs, _ = e.reset(seed=i)
     env_rate = n / (_t.perf_counter() - t0)
     e.close()
-    agent = agents.SACAgent(agents.AgentConfig(obs_keys=("state", "voxel"), encoder="voxnet", batch_size=32, utd=2),
+    cpu = agents.SACAgent(agents.AgentConfig(obs_keys=("state", "voxel"), encoder="voxnet", batch_size=32, utd=2), "cpu")
+    t_act = best_time(lambda: cpu.act(obs), 30)
+    rnd, _, _ = _as_actor_rate(cpu, env_kw, True, n, random_steps=n)
+    idle, _, _ = _as_actor_rate(cpu, env_kw, False, n)
+    busy, n_upd, _ = _as_actor_rate(cpu, env_kw, True, n)
+    paper = agents.SACAgent(agents.AgentConfig(obs_keys=("state", "voxel"), encoder="voxnet", batch_size=128, utd=8),
                             "cpu")
-    idle, _ = _as_actor_rate(agent, env_kw, False, 200)
-    busy, n_upd = _as_actor_rate(agent, env_kw, True, 200)
-    return [("env alone (state + voxel obs, fixed action, in-process)", env_rate, "steps/s", "1 thread"),
-            ("actor process, learner idle", idle, "steps/s", f"{idle / env_rate:.2f}x env alone"),
-            ("actor process, learner busy (DrQ voxel B=32 UTD 2)", busy, "steps/s",
-             f"{busy / env_rate:.2f}x env alone, {busy / idle:.2f}x idle (goal >= 0.9); {n_upd} learner steps"),
-            ("actor step (env + B=1 policy) with the learner busy", 1e3 / busy, "ms",
-             f"the real arm's 10 Hz step is 100 ms: {100 - 1e3 / busy:.0f} ms slack"),
+    paced, n_paper, over = _as_actor_rate(paper, dict(env_kw, realtime=True), True, 150)
+    return [("env alone (state + voxel obs, random actions, in-process)", env_rate, "steps/s", "1 thread"),
+            ("actor process, random actions (no inference), learner busy", rnd, "steps/s",
+             f"{rnd / env_rate:.2f}x env alone: the process + queue + learner cost (goal >= 0.9)"),
+            ("B=1 DrQ-voxel policy inference (actor's act)", 1e3 * t_act, "ms", "bf16, space-to-depth conv1"),
+            ("actor process, policy, learner idle", idle, "steps/s", f"{idle / env_rate:.2f}x env alone"),
+            ("actor process, policy, learner busy (DrQ voxel B=32 UTD 2)", busy, "steps/s",
+             f"{busy / env_rate:.2f}x env alone (inference included), {busy / idle:.2f}x idle; {n_upd} learner steps"),
+            ("paced at 10 Hz (realtime=True, as the robot): actor, learner busy (B=128 UTD 8)", paced, "steps/s",
+             f"goal >= 9 (10 Hz within 10 %); {over} missed beats in 150 steps; {n_paper} learner steps"),
             ("(2 cores shared by everything on this machine)", float(torch.get_num_threads()), "learner threads", "")]
 # ==== end async ====
 

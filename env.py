@@ -37,6 +37,7 @@ import dataclasses
 import json
 import math
 import os
+import time
 from dataclasses import dataclass, field, fields
 
 import gymnasium as gym
@@ -339,8 +340,13 @@ class SimBackend(Backend):
     """pybullet backend: one BulletClient per env (DIRECT, or GUI for render_mode="human")."""
 
     def __init__(self, boxes: list, gui: bool = False, controller_cfg: ControllerConfig | None = None,
-                 camera_noise: bool = True):
+                 camera_noise: bool = True, realtime: bool = False):
+        """realtime: pace advance() on the wall clock like the real backend (a metronome: each call returns n control
+        ticks after the previous one returned, so the caller's own work between steps counts; an overrun is counted
+        in step_overruns and resets the beat). For the GUI, keyboard teleop and timing the async actor as on the
+        robot. Off (default): the sim runs as fast as it can."""
         import pybullet as pb
+        self.realtime, self.step_overruns, self._beat = bool(realtime), 0, None
         from pybullet_utils.bullet_client import BulletClient
         self.pb = pb
         self.p = BulletClient(pb.GUI if gui else pb.DIRECT)
@@ -546,6 +552,7 @@ class SimBackend(Backend):
 
     def reset(self, pos, quat) -> None:
         """Release suction, teleport the arm by IK to the (perturbed) start pose, settle under control, zero F/T."""
+        self._beat = None                   # realtime: the first step after a reset starts a new beat
         self._detach()
         self._init_gripper()
         self.logic.reset()
@@ -622,7 +629,19 @@ class SimBackend(Backend):
                 self._substep()
             self.t += 1.0 / CONTROL_HZ
             self._gripper_tick()
+        if self.realtime:
+            self._pace(n_ticks / CONTROL_HZ)
         return bool(self.ctrl.truncated)
+
+    def _pace(self, period: float) -> None:
+        """Sleep until the next beat, `period` s after the previous one (see __init__: realtime)."""
+        now = time.monotonic()
+        goal = (now if self._beat is None else self._beat) + period
+        if goal < now:                      # the step (physics + the caller's work) took longer than its period
+            self.step_overruns += 1
+            goal = now
+        time.sleep(max(0.0, goal - now))
+        self._beat = goal
 
     def state(self) -> RobotState:
         ls = self.p.getLinkState(self.robot, self.TCP, computeLinkVelocity=1, computeForwardKinematics=1)

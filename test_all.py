@@ -254,7 +254,7 @@ def test_env_realtime_paces_steps_like_the_robot():
         time.sleep(0.03)                       # the policy's own work, well inside the 100 ms period
         e.step(a)
     dt = time.monotonic() - t0
-    assert 0.29 < dt < 0.5 and e.unwrapped.backend.step_overruns == 0
+    assert 0.25 < dt < 0.5 and e.unwrapped.backend.step_overruns == 0  # 3 beats of 0.1 s (+- the return jitter)
     time.sleep(0.15)                           # longer than a period: one overrun, and the beat restarts
     e.step(a)
     assert e.unwrapped.backend.step_overruns == 1

@@ -561,7 +561,7 @@ def train_async(cfg: TrainConfig) -> dict:
     actor.start()
     bar = tqdm(total=cfg.steps, initial=state["step"], desc=os.path.basename(run_dir) + " [async]",
                disable=not cfg.progress, dynamic_ncols=True)
-    ep_ret, ep_len, m, actor_sps, learner_steps = 0.0, 0, {}, float("nan"), 0
+    ep_ret, ep_len, m, actor_sps, learner_steps, overruns = 0.0, 0, {}, float("nan"), 0, 0
     interrupted, actor_done = False, False
     try:
         while state["step"] < cfg.steps and not actor_done:
@@ -576,6 +576,9 @@ def train_async(cfg: TrainConfig) -> dict:
                     break
                 if msg[0] == "rate":
                     actor_sps = msg[1]
+                    if msg[2] > overruns:  # a paced backend (the robot) missed its 10 Hz beat
+                        overruns = msg[2]
+                        tqdm.write(f"train.py: the actor missed its 10 Hz step period {overruns} time(s) so far")
                     continue
                 r, summ = agents.store_actor_transition(online, msg)
                 got += 1
