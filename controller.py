@@ -58,6 +58,9 @@ class ControllerConfig:
     rot_error_delta: float = 0.2     # rad, rotation error clipped likewise, per rotvec axis (reference: position only)
     force_truncation_n: float = 20.0  # N, low-pass base-z force above this -> truncated
     soften_raw_n: float = 3.5        # N, contact softening engages when the raw base-z force exceeds this (§4)
+    max_force_n: float = 150.0       # N, |F| cap (direction kept): the UR e-Series default safety force limit (Normal
+                                     #   mode); NOT in the reference, whose kp*Delta alone is 750 N. Sim: never binds
+    max_torque_nm: float = 20.0      # N m, |tau| cap (direction kept) = kp_rot * rot_error_delta; NOT in the reference
     hz: float = 100.0                # control-law evaluation rate, Hz
     lp_alpha_100hz: float = 0.1      # EMA weight of the new sample at 100 Hz (0.1 new + 0.9 old)
 
@@ -69,6 +72,12 @@ SIM_CONTROLLER_CONFIG = ControllerConfig(kp=3000.0, kd=300.0, kp_rot=100.0, kd_r
 def _clip(x: np.ndarray, lim) -> np.ndarray:
     """Symmetric clip to +-lim (np.minimum/np.maximum: np.clip's dispatch overhead matters at 200 Hz)."""
     return np.minimum(np.maximum(x, -lim), lim)
+
+
+def _cap_norm(x: np.ndarray, cap: float) -> np.ndarray:
+    """x scaled down to norm `cap` if longer (direction kept); NaN stays NaN (the caller refuses non-finite wrenches)."""
+    n = math.sqrt(float(x @ x))
+    return x * (cap / n) if n > cap else x
 
 
 def rotvec_error(q_target, q_current) -> np.ndarray:
@@ -90,7 +99,8 @@ def rotvec_error(q_target, q_current) -> np.ndarray:
 
 
 class ImpedanceController:
-    """F = kp*clip(p_t - p, +-Delta) + kd*clip(-v, +-2*Delta*100); tau = kp_rot*clip(rotvec(R_t R^T)) - kd_rot*w.
+    """F = kp*clip(p_t - p, +-Delta) + kd*clip(-v, +-2*Delta*100); tau = kp_rot*clip(rotvec(R_t R^T)) - kd_rot*w;
+    then |F| <= max_force_n and |tau| <= max_torque_nm (scaled, direction kept).
 
     `wrench(state)` is called once per control tick; it updates the low-pass force, applies the contact softening
     and latches `truncated` when the low-pass base-z force exceeds cfg.force_truncation_n.
@@ -140,6 +150,7 @@ class ImpedanceController:
             f[2] = max(1.5 - flp, 0.0) * f[2] + min(flp - 0.5, 1.0) * 20.0
         er = _clip(rotvec_error(self.target_quat, state.quat), c.rot_error_delta)
         tau = c.kp_rot * er - c.kd_rot * np.asarray(state.ang_vel, float)
+        f, tau = _cap_norm(f, c.max_force_n), _cap_norm(tau, c.max_torque_nm)   # force caps (safety, see the config)
         if self.force_lp[2] > c.force_truncation_n:
             self.truncated = True
         return np.concatenate([f, tau])

@@ -296,8 +296,17 @@ def test_env_controller_law_and_suction_logic():
                                np.zeros(3))
     c.reset(st)
     c.set_target([1.0, 0, -0.01], [0, 0, 0, 1.0])
-    w = c.wrench(st)
-    assert np.isclose(w[0], 15000 * 0.05) and np.isclose(w[2], -150.0) and not c.truncated  # |e| <= Delta
+    raw = controller.ImpedanceController(controller.ControllerConfig(max_force_n=np.inf, max_torque_nm=np.inf))
+    raw.reset(st)
+    raw.set_target([1.0, 0, -0.01], [0, 0, 0, 1.0])
+    w = raw.wrench(st)
+    assert np.isclose(w[0], 15000 * 0.05) and np.isclose(w[2], -150.0) and not raw.truncated  # |e| <= Delta
+    w = c.wrench(st)                                   # the same law, capped at 150 N with its direction kept
+    assert np.isclose(np.linalg.norm(w[:3]), 150.0) and np.isclose(w[0] / w[2], 750.0 / -150.0)
+    c.set_target([0, 0, 0], [0, 0, 0, 1.0])
+    st.ang_vel = np.array([0, 0, 5.0])                 # spinning: damping alone would give 110 N m, capped at 20
+    assert np.isclose(c.wrench(st)[5], -20.0)
+    st.ang_vel = np.zeros(3)
     for _ in range(100):  # pushing into something with 30 N: low-pass base-z force > 20 N -> truncated
         st.force = np.array([0, 0, 30.0])
         c.wrench(st)
@@ -1513,6 +1522,7 @@ def test_real_controller_sends_the_wrench_the_law_predicts():
         assert limits == list(b.cfg.forcemode_limits) == [0.5, 0.5, 0.1, 1.0, 1.0, 1.0]
         # translation: kp * clip(e, +-0.05) + kd * (-v)   (voxel-serl.md §4, kp 15000, kd 3300)
         expect_f = 15000.0 * np.clip(tpos - state.pos, -0.05, 0.05) - 3300.0 * np.array(recv.speed[:3])
+        expect_f *= min(1.0, 150.0 / np.linalg.norm(expect_f))      # then the 150 N force cap, direction kept
         np.testing.assert_allclose(wrench[:3], expect_f, rtol=1e-6, atol=1e-6)
         ref = controller.ImpedanceController(controller.ControllerConfig())
         ref.reset(b.state())
@@ -1535,8 +1545,10 @@ def test_real_targets_are_clipped_to_the_safety_box():
         np.testing.assert_allclose(mrp, [0.05, 0.0, 0.2], atol=1e-9)
         b._set_mode("force")
         b.advance(2)
-        w = [c for c in ctrl.calls if c[0] == "forceMode"][-1][1][2]
-        assert w[2] == pytest.approx(15000.0 * max(-0.006 - recv.pose[2], -0.05))
+        w = np.array([c for c in ctrl.calls if c[0] == "forceMode"][-1][1][2])
+        e = np.clip(np.array([0.6, 0.1, -0.006]) - np.array(recv.pose[:3]), -0.05, 0.05)  # to the clipped target
+        f = 15000.0 * e
+        np.testing.assert_allclose(w[:3], f * min(1.0, 150.0 / np.linalg.norm(f)), rtol=1e-6)  # 150 N cap
     finally:
         b.close()
 
