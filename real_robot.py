@@ -1101,7 +1101,10 @@ class RealBackend:
             return getattr(self._rtde_c, name)(*args)
         return None
 
-    def _read_state(self) -> RobotState:
+    def _read_state(self, _retries: int | None = None) -> RobotState:
+        """One RTDE read -> RobotState (low-pass F/T). A dropped connection truncates + reconnects (_recover) and reads
+        again, at most cfg.reconnect_attempts times in a row, then HardwareUnavailable (no unbounded recursion when a
+        reconnect 'succeeds' but the reads keep failing)."""
         r = self._rtde_r
         try:
             pose, speed, ft, q = r.getActualTCPPose(), r.getActualTCPSpeed(), r.getActualTCPForce(), r.getActualQ()
@@ -1110,8 +1113,12 @@ class RealBackend:
         except Exception as e:
             if hasattr(r, "isConnected") and r.isConnected() and not isinstance(e, ConnectionError):
                 raise
+            left = self.cfg.reconnect_attempts if _retries is None else _retries
+            if left <= 0:
+                raise HardwareUnavailable(f"RTDE reads from {self.cfg.robot_ip} keep failing after "
+                                          f"{self.cfg.reconnect_attempts} reconnects: {e}") from e
             self._recover(f"RTDE dropped ({e})")
-            return self._read_state()
+            return self._read_state(left - 1)
         if len(pose) != 6 or len(speed) != 6 or len(ft) != 6 or len(q) != 6:
             raise RuntimeError(f"RTDE returned a malformed state: pose {pose}, speed {speed}, force {ft}, joints {q}")
         self._q = np.asarray(q, float)           # joint positions (rad), for the reset's speedJ lift

@@ -2252,6 +2252,22 @@ def test_real_rtde_down_at_construction_reconnects_before_the_first_read():
         b.close()
 
 
+def test_real_reads_that_keep_failing_after_reconnects_end_with_one_clear_error():
+    import real_robot
+
+    class Flaky(_FakeRTDEReceive):                                    # reconnect() says yes, the link stays down
+        def reconnect(self):
+            self.reconnects += 1
+            return True
+    recv = Flaky()
+    recv.connected = False
+    ctrl = _FakeRTDEControl(recv)
+    with pytest.raises(real_robot.HardwareUnavailable, match="keep failing after 3 reconnects"):
+        real_robot.RealBackend("127.0.0.1", camera_serials=(), gripper_driver=_FakeGripper(), log=lambda m: None,
+                               rtde_factory=lambda kind, ip: recv if kind == "receive" else ctrl, handle_sigint=False)
+    assert recv.reconnects == 3
+
+
 def test_real_non_finite_target_or_wrench_never_reaches_forcemode():
     b, recv, ctrl, grip, _ = _real_backend()
     try:
