@@ -925,6 +925,8 @@ def run_actor(env_kwargs: dict, symmetry: bool, agent_cfg: dict, shared: dict, v
     sim with realtime=True, count the steps that missed their 10 Hz beat); ("done",) on exit. Stops on `stop` or
     after max_steps."""
     torch.set_num_threads(1)  # one core for env + B=1 inference; the learner has the other
+    import encoders
+    encoders.reuse_freed_memory()
     import env as envmod
     e = envmod.BoxPickEnv(**env_kwargs)
     if symmetry:

@@ -74,6 +74,22 @@ def pick_device(device: str | torch.device | None = None) -> torch.device:
     return torch.device("cuda" if torch.cuda.is_available() else "cpu")
 
 
+def reuse_freed_memory() -> bool:
+    """Keep freed memory in this process (glibc: M_MMAP_MAX 0, M_TRIM_THRESHOLD 1 GiB) instead of returning every large
+    block to the OS. glibc serves each allocation above 128 KB-32 MB with a fresh mmap, and on a 2-core CPU the page
+    faults of re-touching those pages cost as much as the math in the conv encoders' big activations: a B=128 critic
+    update went 1262 -> 860 ms (VoxNet), 1842 -> 1060 ms (pretrained VoxNet), 971 -> 788 ms (depth CNN); an
+    out-of-place ReLU on a 130 MB tensor 62 -> 21 ms. Large requests still fall back to mmap when the heap cannot
+    grow. Cost: the process keeps its peak memory. Called by train.py, bench.py and the async actor; a no-op (False)
+    where libc has no mallopt."""
+    try:
+        import ctypes
+        libc = ctypes.CDLL("libc.so.6")
+        return bool(libc.mallopt(-4, 0) and libc.mallopt(-1, 1 << 30))  # M_MMAP_MAX = 0, M_TRIM_THRESHOLD = 1 GiB
+    except (OSError, AttributeError):
+        return False
+
+
 _CPU_BF16: bool | None = None
 
 
@@ -347,6 +363,35 @@ class ResNetEncoder(_Encoder):
 
 
 # ---------------------------------------------------------------------------------------------- depth (Conv2D)
+def conv_s2_space_to_depth(x: torch.Tensor, conv: nn.Module, scale: float = 1.0) -> torch.Tensor:
+    """A 1-channel, stride-2, VALID conv (`conv`: nn.Conv2d / nn.Conv3d) of x (B, *S) (no channel axis, e.g. uint8),
+    computed in bf16 as the equal stride-1 conv over 2x2(x2) blocks folded into 4 (8) channels; `scale` multiplies x
+    (folded into the weight). Same sums: the kernel is zero-padded to even size and split like the input,
+    w'[o, r, p] = w[o, 2p + r]. Why: oneDNN's bf16/AMX kernels are slow on 1 input channel (VoxNet conv1 at B=64:
+    134 -> 9 ms). Output (B, O, *S_out) bf16, channels-last; conv.weight keeps its shape (weights files load as is)."""
+    nd = x.dim() - 1
+    b, size = x.shape[0], x.shape[1:]
+    x = F.pad(x, [p for n in reversed(size) for p in (0, n % 2)])        # even sizes (extra cells meet 0 taps)
+    half = [n // 2 for n in x.shape[1:]]
+    # (B, S1, S2[, S3]) -> (B, S1/2, 2, S2/2, 2, ...) -> block offsets last: they become the channels (channels-last)
+    x = x.reshape(b, *[d for h in half for d in (h, 2)])
+    x = x.permute(0, *range(1, 2 * nd, 2), *range(2, 2 * nd + 1, 2)).reshape(b, *half, 2 ** nd)
+    x = x.to(torch.bfloat16).movedim(-1, 1)                              # (B, 2^nd, *S/2), channels-last memory
+    w = conv.weight * scale                                              # (O, 1, k, k[, k])
+    k = w.shape[2:]
+    w = F.pad(w, [p for n in reversed(k) for p in (0, n % 2)])           # (O, 1, k', ...), k' even, last taps 0
+    kh = [n // 2 for n in w.shape[2:]]
+    w = w.reshape(w.shape[0], *[d for h in kh for d in (h, 2)])
+    w = w.permute(0, *range(2, 2 * nd + 1, 2), *range(1, 2 * nd, 2)).reshape(w.shape[0], 2 ** nd, *kh)
+    w = w.to(torch.bfloat16).contiguous(memory_format=torch.channels_last if nd == 2 else torch.channels_last_3d)
+    op = F.conv2d if nd == 2 else F.conv3d
+    return op(x, w, None if conv.bias is None else conv.bias.to(torch.bfloat16))
+
+
+def _bf16_autocast_on(device: torch.device) -> bool:
+    return torch.is_autocast_enabled(device.type) and torch.get_autocast_dtype(device.type) == torch.bfloat16
+
+
 class DepthEncoder(_Encoder):
     """Reference "small" depth CNN, ONE instance shared by all cameras, outputs concatenated.
 
@@ -360,7 +405,7 @@ class DepthEncoder(_Encoder):
         self.num_cameras, self.image_size = num_cameras, image_size
         layers, cin, s = [], 1, image_size
         for cout, stride in zip((64, 64, 32, 32), (2, 2, 1, 1)):
-            layers += [nn.Conv2d(cin, cout, 3, stride), nn.ReLU()]
+            layers += [nn.Conv2d(cin, cout, 3, stride), nn.ReLU(inplace=True)]  # in place: one big tensor less
             cin, s = cout, (s - 3) // stride + 1
         layers += [nn.Conv2d(cin, 32, 1, bias=False)]
         self.convs = nn.Sequential(*layers)
@@ -373,9 +418,13 @@ class DepthEncoder(_Encoder):
         n, s = self.num_cameras, self.image_size
         _check_shape("depth", x, (n, s, s, 1), "depth")
         b = x.shape[0]
-        x = x.reshape(b * n, s, s, 1).permute(0, 3, 1, 2).float().div(255.0)  # (B*N, 1, 128, 128)
-        x = x.contiguous(memory_format=self.memory_format)
-        f = self.head(self.pool(self.convs(x)))               # (B*N, 32, 27, 27) -> (B*N, 128)
+        if _bf16_autocast_on(x.device):  # the first conv over 2x2 blocks (faster in bf16; same sums)
+            x = self.convs[1](conv_s2_space_to_depth(x.reshape(b * n, s, s), self.convs[0], 1.0 / 255.0))
+            x = self.convs[2:](x)                             # (B*N, 64, 63, 63) -> (B*N, 32, 27, 27)
+        else:
+            x = x.reshape(b * n, s, s, 1).permute(0, 3, 1, 2).float().div(255.0)  # (B*N, 1, 128, 128)
+            x = self.convs(x.contiguous(memory_format=self.memory_format))          # -> (B*N, 32, 27, 27)
+        f = self.head(self.pool(x))                           # (B*N, 32, 27, 27) -> (B*N, 128)
         return f.reshape(b, n * BOTTLENECK)                   # (B, N*128), camera 0 first
 
 
@@ -424,31 +473,12 @@ class VoxNet(_Encoder):
             self.freeze("conv1", "ln0", "conv2")
         self.out_dim = BOTTLENECK
 
-    def _conv1_space_to_depth(self, x: torch.Tensor) -> torch.Tensor:
-        """conv1 (1 channel, k5, stride 2) computed as the equal k3 stride-1 conv over 2x2x2 blocks folded into 8
-        channels: (B, X, Y, Z) uint8 -> (B, F1, 23, 23, 18) bf16. Same sums (the kernel is zero-padded to 6^3 and
-        split the same way), but 8 input channels instead of 1 let oneDNN's bf16/AMX kernels work: at B=64 on this
-        CPU 134 -> 9 ms for the conv (bench.py encoders). Used under bf16 autocast only; in fp32 the plain conv is
-        faster. conv1.weight keeps its (F1, 1, 5, 5, 5) shape, so weights files and the reference's c-11 load as is."""
-        b, nx, ny, nz = x.shape
-        x = F.pad(x, (0, nz % 2, 0, ny % 2, 0, nx % 2))                        # even grid (extra cells meet 0 taps)
-        hx, hy, hz = x.shape[1] // 2, x.shape[2] // 2, x.shape[3] // 2
-        # uint8 (B, X, Y, Z) -> (B, X/2, Y/2, Z/2, 2, 2, 2): the block offsets become the (channels-last) channel axis
-        x = x.view(b, hx, 2, hy, 2, hz, 2).permute(0, 1, 3, 5, 2, 4, 6).reshape(b, hx, hy, hz, 8)
-        x = x.to(torch.bfloat16).permute(0, 4, 1, 2, 3)                      # (B, 8, X/2, Y/2, Z/2) channels_last_3d
-        w = F.pad(self.conv1.weight, (0, 1, 0, 1, 0, 1))                      # (F1, 1, 6, 6, 6), last taps 0
-        f1 = w.shape[0]
-        w = w.view(f1, 3, 2, 3, 2, 3, 2).permute(0, 2, 4, 6, 1, 3, 5).reshape(f1, 8, 3, 3, 3)  # w'[o, r, p] = w[o, 2p+r]
-        w = w.to(torch.bfloat16).contiguous(memory_format=torch.channels_last_3d)
-        return F.conv3d(x, w, self.conv1.bias.to(torch.bfloat16))
-
     def trunk(self, x: torch.Tensor) -> torch.Tensor:
         """(B, 50, 50, 40) uint8 -> (B, 100*F3) flattened conv features (before the Dense head)."""
         _check_shape(self.kind, x, self.grid, "voxel")
-        s2d = torch.is_autocast_enabled(x.device.type) and torch.get_autocast_dtype(x.device.type) == torch.bfloat16
         with torch.no_grad() if self.frozen else contextlib.nullcontext():
-            if s2d:
-                x = self._conv1_space_to_depth(x)                        # (B, F1, 23, 23, 18)
+            if _bf16_autocast_on(x.device):  # conv1 over 2x2x2 blocks (faster in bf16; same sums)
+                x = conv_s2_space_to_depth(x, self.conv1)                # (B, F1, 23, 23, 18)
             else:
                 x = self.conv1(x.unsqueeze(1).float().contiguous(memory_format=self.memory_format))
             x = F.leaky_relu(self.ln0(x), LEAKY_SLOPE)               # (B, F1, 23, 23, 18)

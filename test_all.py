@@ -509,28 +509,29 @@ def test_enc_bf16_autocast_close_to_fp32_and_returns_fp32():
 
 
 
-def test_enc_voxnet_space_to_depth_conv1_equals_plain_conv():
-    """The bf16 path computes conv1 as a k3 conv over 2x2x2 blocks: same sums as the k5 stride-2 conv, also on odd grids,
-    and the conv1 weight gets the same gradient."""
+def test_enc_space_to_depth_first_conv_equals_plain_conv():
+    """The bf16 path computes the 1-channel stride-2 first conv (VoxNet k5 3-D, depth CNN k3 2-D) over 2x2(x2) blocks:
+    the same sums as the plain conv, also on odd sizes, and the same weight gradient."""
     torch = _enc_setup()
     import encoders
-    for grid in ((50, 50, 40), (21, 18, 15)):
-        enc = encoders.VoxNet(grid=grid)
+    cases = [(torch.nn.Conv3d(1, 8, 5, 2), (50, 50, 40), 1.0), (torch.nn.Conv3d(1, 8, 5, 2), (21, 18, 15), 1.0),
+             (torch.nn.Conv2d(1, 8, 3, 2), (128, 128), 1 / 255), (torch.nn.Conv2d(1, 8, 3, 2), (33, 30), 1 / 255)]
+    for conv, size, scale in cases:
         with torch.no_grad():
-            enc.conv1.bias.normal_()
-        x = (torch.rand(3, *grid) < 0.1).to(torch.uint8)
-        ref = enc.conv1(x.unsqueeze(1).float())                      # fp32, plain layout
+            conv.bias.normal_()
+        x = (torch.rand(3, *size) < 0.1).to(torch.uint8) * (255 if scale != 1.0 else 1)
+        ref = conv(x.unsqueeze(1).float() * scale)                  # fp32, plain layout
         with torch.autocast("cpu", torch.bfloat16):
-            y = enc._conv1_space_to_depth(x)
+            y = encoders.conv_s2_space_to_depth(x, conv, scale)
         assert y.shape == ref.shape and y.dtype == torch.bfloat16
-        # bf16 weights and output: error of a few bf16 ulps of the values (|ref| ~ 1)
-        assert (y.float() - ref).abs().max() < 0.02 * ref.abs().max()
+        assert (y.float() - ref).abs().max() < 0.02 * ref.abs().max()   # a few bf16 ulps
         g = torch.randn_like(ref)
-        enc.zero_grad(); (ref * g).sum().backward(); g_ref = enc.conv1.weight.grad.clone()
-        enc.zero_grad()
+        conv.zero_grad(); (ref * g).sum().backward(); g_ref = conv.weight.grad.clone()
+        conv.zero_grad()
         with torch.autocast("cpu", torch.bfloat16):
-            (enc._conv1_space_to_depth(x).float() * g).sum().backward()
-        assert (enc.conv1.weight.grad - g_ref).abs().max() < 0.02 * g_ref.abs().max()
+            (encoders.conv_s2_space_to_depth(x, conv, scale).float() * g).sum().backward()
+        assert (conv.weight.grad - g_ref).abs().max() < 0.02 * g_ref.abs().max()
+
 
 def test_enc_voxnet_npz_and_pt_weights_load(tmp_path):
     torch = _enc_setup()
