@@ -352,6 +352,7 @@ class AgentConfig:
     bf16: bool | None = None         # bf16 autocast in the conv encoders; None = encoders.py's auto table (CPU AMX / CUDA)
     squash: bool = True              # tanh-squashed policy (SAC); BC uses False (reference bc_noimg)
     bc_feature_dropout: float = 0.0  # NOT in the paper: warm start only, zero the encoder features of this share of samples
+    bc_nll_weight: float = 0.01      # NOT in the paper: warm start loss = MSE(tanh(mean), a_demo) + this * NLL
     bc_weight: float = 0.0           # NOT in the paper (0 = off): TD3+BC-style term on the batch's demo rows,
                                      # actor loss += bc_weight * max(mean|Q|, 10) * ||tanh(mean) - a_demo||^2
 
@@ -519,7 +520,7 @@ class SACAgent:
         # NLL alone lets the std head absorb rare, sharp decisions (suction on at contact: ~12 % of demo steps);
         # the MSE of the deterministic action tanh(mean) makes the mean itself fit them
         mean, _ = self.actor.dist_params(feat)
-        loss = -self.actor.log_prob(feat, batch["action"]).mean() * 0.01 + \
+        loss = -self.actor.log_prob(feat, batch["action"]).mean() * self.cfg.bc_nll_weight + \
             (torch.tanh(mean) - batch["action"]).pow(2).sum(-1).mean()
         self._bc_opt.zero_grad(set_to_none=True)
         loss.backward()

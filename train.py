@@ -85,6 +85,7 @@ class TrainConfig:
     bc_warmstart: int = F(500, "actor maximum-likelihood steps on the demos before RL (0 = off; not in the paper)")
     bc_feature_dropout: float = F(0.5, "warm start: zero the encoder features of this share of samples (modality dropout; not in the paper)")
     critic_warmup: int = F(0, "critic-only learner steps on the demos before RL (0 = off; not in the paper)")
+    bc_nll_weight: float = F(0.01, "warm start: weight of the NLL next to the MSE of tanh(mean) (fits the exploration std; not in the paper)")
     bc_weight: float = F(4.0, "TD3+BC-style actor term on the demo half of each batch (0 = off; not in the paper)")
     # --- logging / eval / checkpoints ---
     eval_every: int = F(250, "evaluate every N env steps (0 = only at the end)")
@@ -181,7 +182,7 @@ def agent_config(cfg: TrainConfig) -> agents.AgentConfig:
         discount=cfg.discount, tau=cfg.tau, init_temperature=cfg.init_temperature, target_entropy=cfg.target_entropy,
         backup_entropy=cfg.backup_entropy, lr=cfg.lr, utd=cfg.utd, batch_size=cfg.batch_size,
         augment=cfg.augment and cfg.agent == "drq", bf16=cfg.bf16, squash=cfg.agent != "bc", bc_weight=cfg.bc_weight,
-        bc_feature_dropout=cfg.bc_feature_dropout)
+        bc_feature_dropout=cfg.bc_feature_dropout, bc_nll_weight=cfg.bc_nll_weight)
 
 
 def make_env(cfg: TrainConfig, boxes: str, seed: int):
