@@ -38,6 +38,8 @@ STATE_MASKS = {  # name -> kept indices (reference common/encoding.py::create_st
     "none": [],
     "gripper": [7, 8],
     "no_force_torque": [i for i in range(27) if not (9 <= i < 12 or 18 <= i < 21)],
+    # NOT in the reference: gripper 7:9, force 9:12, pos 12:15 only (BC on the scripted demos, README agents: BC)
+    "gripper_force_pos": list(range(7, 15)),
 }
 IMAGE_KEYS = ("rgb", "depth", "voxel")
 VOXEL_SHAPE = (50, 50, 40)  # 2 mm voxels, 10x10x8 cm (paper Sec. V)
@@ -355,6 +357,8 @@ class AgentConfig:
     bc_nll_weight: float = 0.01      # NOT in the paper: warm start loss = MSE(tanh(mean), a_demo) + this * NLL
     bc_weight: float = 0.0           # NOT in the paper (0 = off): TD3+BC-style term on the batch's demo rows,
                                      # actor loss += bc_weight * max(mean|Q|, 10) * ||tanh(mean) - a_demo||^2
+    bc_min_std: float = 1e-5         # BCAgent: the Gaussian's std clipped below at this inside -log pi(a_demo); the reference
+                                     # (bc_noimg) clips at 1e-5, train.py's BC default is 0.1 (README agents: BC)
 
 
 def _adam(params, lr: float) -> torch.optim.Optimizer:
@@ -553,7 +557,8 @@ class SACAgent:
 class BCAgent:
     """Behavioural cloning (paper Sec. III-B): a Gaussian policy on the same encoders trained by maximum likelihood
     of the demo actions. Reference (bc_noimg): MLP [256, 256] tanh, no LayerNorm, NON-squashed Gaussian; acting
-    deterministically returns the mean clipped to [-1, 1]. The encoder is trained by the BC loss here."""
+    deterministically returns the mean clipped to [-1, 1]. The encoder is trained by the BC loss here.
+    Not in the reference: cfg.bc_min_std, the std floor inside the loss (see loss())."""
 
     def __init__(self, cfg: AgentConfig, device=None, seed: int = 0):
         self.cfg = cfg
@@ -565,15 +570,34 @@ class BCAgent:
         self.opt = torch.optim.Adam(params, lr=cfg.lr)
         self.updates = 0
 
+    def loss(self, batch: dict) -> tuple[torch.Tensor, dict]:
+        """-log pi(a_demo | obs), mean over the batch, with the std clipped below at cfg.bc_min_std (non-squashed
+        policy; a squashed one uses Actor.log_prob as is). Why the floor: on deterministic demos some action dims
+        are fitted almost exactly (std -> 1e-5, weight 1/std^2 ~ 1e10 on the shared layers), while the rare, sharp
+        suction decision (a[6] = 1 in ~12 % of steps) is cheaper to absorb in a large std than to fit with the mean:
+        with the reference's 1e-5 the mean of a[6] stays ~0.25 at the demos' suction steps (README agents: BC)."""
+        feat = self.encoder(augment_obs(batch["obs"], self.cfg.augment))          # (B, D)
+        a = batch["action"]                                                       # (B, 7)
+        if self.actor.squash:
+            nll = -self.actor.log_prob(feat, a).mean()
+            mean = torch.tanh(self.actor.dist_params(feat)[0])
+        else:
+            mean, std = self.actor.dist_params(feat)                              # (B, 7) each
+            std = std.clamp_min(self.cfg.bc_min_std)
+            nll = (0.5 * ((a - mean) / std).pow(2) + std.log()).sum(-1).mean() + 0.5 * ACTION_DIM * math.log(2 * math.pi)
+        with torch.no_grad():
+            on = a[:, 6] > 0.5
+            m = {"bc_loss": nll.detach(), "bc_mse": (mean - a).pow(2).sum(-1).mean(),
+                 "suction_on_mean": mean[on, 6].mean() if bool(on.any()) else torch.tensor(float("nan"))}
+        return nll, m
+
     def update(self, batches: list) -> dict:
-        b = batches[-1]
-        feat = self.encoder(augment_obs(b["obs"], self.cfg.augment))
-        loss = -self.actor.log_prob(feat, b["action"]).mean()
+        loss, m = self.loss(batches[-1])
         self.opt.zero_grad(set_to_none=True)
         loss.backward()
         self.opt.step()
         self.updates += 1
-        return {"bc_loss": loss.item()}
+        return {k: float(v) for k, v in m.items()}
 
     def act(self, obs: dict, deterministic: bool = True) -> np.ndarray:
         return act_once(self.encoder, self.actor, self.cfg.obs_keys, obs, self.device, deterministic)

@@ -931,6 +931,60 @@ def test_agents_bc_fits_demo_actions():
     assert np.allclose(ag.act({"state": s})[[0, 1, 2, 6]], [0.4, -0.3, 0.5, 1.0], atol=0.15), ag.act({"state": s})
 
 
+def _ag_suction_demos(rng, n=320):
+    """Synthetic demo states/actions shaped like the scripted expert's: smooth motion dims, one nearly constant but
+    exactly predictable dim (a[5], like rz), and a rare, sharp suction decision a[6] = 1 iff 'force z' s[11] < -1.15
+    (~12 % of steps; states within 0.25 of the threshold left out)."""
+    s = rng.normal(size=(4 * n, 27)).astype(np.float32)
+    s = s[np.abs(s[:, 11] + 1.15) > 0.25][:n]
+    a = np.zeros((len(s), 7), np.float32)
+    a[:, 0], a[:, 1] = 0.5 * np.tanh(s[:, 12]), -0.5 * np.tanh(s[:, 13])
+    a[:, 2] = 0.3 * s[:, 14].clip(-2, 2)
+    a[:, 5] = 0.01 * s[:, 13]
+    a[:, 6] = s[:, 11] < -1.15
+    return s, a
+
+
+def test_agents_bc_std_floor_fits_rare_suction_decision():
+    """BCAgent with the std floor 0.1 (train.py's BC default) turns suction on exactly at the demo's suction states;
+    with the reference's 1e-5 the std absorbs the rare decision and the mean of a[6] stays far below 0.5 there."""
+    torch, agents = _ag_setup()
+    s, a = _ag_suction_demos(np.random.default_rng(0))
+    on = a[:, 6] > 0.5
+    assert 0.08 < on.mean() < 0.2
+    buf = agents.ReplayBuffer({"state": (27,)}, 1000, seed=0)
+    for x, y in zip(s, a):
+        buf.add({"state": x}, y, 0.0, {"state": x}, False, True)
+    got = {}
+    for floor in (0.1, 1e-5):
+        cfg = agents.AgentConfig(hidden=(64, 64), layer_norm=False, dropout=0.0, squash=False, augment=False, lr=3e-3,
+                                 state_mask="gripper_force_pos", bc_min_std=floor)
+        ag = agents.BCAgent(cfg, "cpu", seed=0)
+        sam = agents.Sampler(buf, None, 256)
+        for _ in range(1500):
+            m = ag.update([sam.sample()])
+        got[floor] = np.array([ag.act({"state": x})[6] for x in s])
+        assert np.isfinite(m["bc_loss"]) and np.isfinite(m["bc_mse"])
+    fit = got[0.1]
+    assert (fit[on] > 0.5).all() and (fit[~on] > 0.5).mean() < 0.02, (fit[on].min(), (fit[~on] > 0.5).mean())
+    assert got[1e-5][on].mean() < 0.4, got[1e-5][on].mean()
+
+
+def test_agents_bc_defaults_and_paper_recipe():
+    _ag_setup()
+    import train
+    cfg, _ = train.parse_config(["--agent", "bc", "--obs", "state"])
+    assert (cfg.steps, cfg.batch_size, cfg.state_mask, cfg.bc_min_std) == (2000, 2048, "gripper_force_pos", 0.1)
+    acfg = train.agent_config(cfg)
+    assert (acfg.layer_norm, acfg.dropout, acfg.squash, acfg.bc_min_std) == (False, 0.0, False, 0.1)
+    cfg, _ = train.parse_config(["--agent", "bc", "--obs", "state", "--preset", "paper"])
+    assert (cfg.steps, cfg.batch_size, cfg.state_mask, cfg.bc_min_std) == (5000, 2048, "all", 1e-5)
+    cfg, _ = train.parse_config(["--agent", "bc", "--obs", "state", "--steps", "300", "--state-mask", "all"])
+    assert (cfg.steps, cfg.state_mask) == (300, "all")                      # explicit flags win
+    cfg, _ = train.parse_config([])                                          # the DrQ-voxel default is untouched
+    assert (cfg.agent, cfg.steps, cfg.batch_size, cfg.state_mask) == ("drq", 1000, 32, "all")
+
+
 def test_agents_load_policy_roundtrip_and_errors(tmp_path):
     torch, agents = _ag_setup()
     cfg = agents.AgentConfig(hidden=(16,), ensemble=2)

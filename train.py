@@ -48,7 +48,8 @@ class TrainConfig:
     pretrained: str | None = F(None, "encoder weights file (ResNet ImageNet .pth / VoxNet .pt or .npz)")
     allow_random_weights: bool = F(False, "go on with random encoder weights when no pretrained file is found")
     symmetry: bool = F(False, "4-fold z-rotation symmetry wrapper (paper Sec. IV-E, the 'sym.' policies)")
-    state_mask: Literal["all", "none", "gripper", "no_force_torque"] = F("all", "which of the 27 state dims the nets see")
+    state_mask: Literal["all", "none", "gripper", "no_force_torque", "gripper_force_pos"] = F(
+        "all", "which of the 27 state dims the nets see (agent bc: gripper_force_pos, see BC_DEFAULTS)")
     preset: Literal["cpu", "paper"] = F("cpu", "cpu: the short protocol that fits a 2-core CPU; paper: UTD 8, batch 128, 20k steps")
     demos: str | None = F(None, "demo .npz (contract format); default demos/<obs>_20.npz, recorded with the scripted expert if missing")
     n_demos: int = F(20, "successful scripted-expert demos to record when the demo file is missing")
@@ -87,6 +88,7 @@ class TrainConfig:
     critic_warmup: int = F(0, "critic-only learner steps on the demos before RL (0 = off; not in the paper)")
     bc_nll_weight: float = F(0.01, "warm start: weight of the NLL next to the MSE of tanh(mean) (fits the exploration std; not in the paper)")
     bc_weight: float = F(4.0, "TD3+BC-style actor term on the demo half of each batch (0 = off; not in the paper)")
+    bc_min_std: float = F(0.1, "agent bc: std floor inside -log pi(a_demo) (the reference: 1e-5, = --preset paper)")
     # --- logging / eval / checkpoints ---
     eval_every: int = F(250, "evaluate every N env steps (0 = only at the end)")
     eval_episodes: int = F(10, "episodes per periodic evaluation")
@@ -107,6 +109,15 @@ class TrainConfig:
 
 PAPER_PRESET = dict(utd=8, batch_size=128, steps=20_000, eval_every=2000, eval_episodes=10, training_starts=500,
                     bc_warmstart=0, critic_warmup=0, bc_weight=0.0, bc_feature_dropout=0.0, checkpoint_every=1000, updates_per_step=1.0)
+# --agent bc (steps = gradient steps). The reference (voxel-serl.md §9, bc_noimg): batch 2048, full 27-D state, std floor
+# 1e-5, the checkpoint of step 5000 evaluated = PAPER_BC. That recipe gives 0-20 % on the 20 scripted-expert demos here
+# (README agents: BC); BC_DEFAULTS is what works on them: std floor 0.1 (else the std absorbs the rare suction decision),
+# state = gripper, force, pos (the 320 deterministic demo steps let the net key on the action history and velocities,
+# its own past outputs: "copycat"), 2000 steps (at 5000 the 3 seeds spread 60-100 %, at 2000 87-100 %).
+BC_DEFAULTS = dict(steps=2000, batch_size=2048, state_mask="gripper_force_pos", bc_min_std=0.1, eval_every=500,
+                   eval_episodes=10, checkpoint_every=500)
+PAPER_BC = dict(steps=5000, batch_size=2048, state_mask="all", bc_min_std=1e-5, eval_every=1000, eval_episodes=10,
+                checkpoint_every=1000)
 
 
 # --------------------------------------------------------------------------------------------- dataclass -> argparse
@@ -147,6 +158,8 @@ def parse_config(argv=None) -> tuple[TrainConfig, set]:
         cfg = dataclasses.replace(cfg, **PAPER_PRESET)
         if ns.get("agent", cfg.agent) == "sac":
             cfg = dataclasses.replace(cfg, batch_size=2048)  # reference SAC-on-state batch
+    if ns.get("agent", cfg.agent) == "bc":  # BC's own defaults (flags given explicitly still win below)
+        cfg = dataclasses.replace(cfg, **(PAPER_BC if preset == "paper" else BC_DEFAULTS))
     for k, v in ns.items():
         if isinstance(v, list):
             v = tuple(v)
@@ -182,7 +195,7 @@ def agent_config(cfg: TrainConfig) -> agents.AgentConfig:
         discount=cfg.discount, tau=cfg.tau, init_temperature=cfg.init_temperature, target_entropy=cfg.target_entropy,
         backup_entropy=cfg.backup_entropy, lr=cfg.lr, utd=cfg.utd, batch_size=cfg.batch_size,
         augment=cfg.augment and cfg.agent == "drq", bf16=cfg.bf16, squash=cfg.agent != "bc", bc_weight=cfg.bc_weight,
-        bc_feature_dropout=cfg.bc_feature_dropout, bc_nll_weight=cfg.bc_nll_weight)
+        bc_feature_dropout=cfg.bc_feature_dropout, bc_nll_weight=cfg.bc_nll_weight, bc_min_std=cfg.bc_min_std)
 
 
 def make_env(cfg: TrainConfig, boxes: str, seed: int):
@@ -442,15 +455,7 @@ def train(cfg: TrainConfig) -> dict:
                 obs, _ = env.reset(seed=cfg.seed * 100_000 + state["episode"],
                                    options={"box_index": state["episode"] % env.unwrapped.n_boxes})
             if cfg.eval_every and state["step"] % cfg.eval_every == 0 and state["step"] < cfg.steps:
-                ev = evaluate_agent(cfg, agent, cfg.eval_episodes, False)
-                logger.log({"step": state["step"], "kind": "eval", "eval_success_rate": ev["success_rate"],
-                            "eval_return_mean": ev["return_mean"], "eval_time_mean": ev["time_mean"],
-                            "updates": agent.updates, "wall_s": time.time() - t_start})
-                bar.write(f"step {state['step']}: eval success {ev['success_rate']:.2f} return {ev['return_mean']:.1f}")
-                if ev["success_rate"] >= state.get("best_eval", -1.0):  # keep the best periodic-eval policy too
-                    state["best_eval"] = ev["success_rate"]
-                    agents.atomic_torch_save(agents.policy_payload(cfg.agent, agent, cfg.symmetry, {"step": state["step"]}),
-                                             os.path.join(run_dir, "policy_best.pt"))
+                periodic_eval(cfg, run_dir, agent, state, logger, t_start, bar)
             if state["step"] % cfg.checkpoint_every == 0:
                 state["wall_s"] = time.time() - t_start
                 save_checkpoint(run_dir, cfg, agent, online, demo, state)
@@ -462,7 +467,23 @@ def train(cfg: TrainConfig) -> dict:
     return save_and_finish(cfg, run_dir, agent, online, demo, state, logger, t_start, interrupted)
 
 
+def periodic_eval(cfg, run_dir, agent, state, logger, t_start, bar):
+    """Evaluation during training (cfg.eval_episodes, seeds 10000+, not the test seeds): logged as an 'eval' row;
+    the best one so far (ties: the later) is kept as policy_best.pt."""
+    ev = evaluate_agent(cfg, agent, cfg.eval_episodes, False)
+    logger.log({"step": state["step"], "kind": "eval", "eval_success_rate": ev["success_rate"],
+                "eval_return_mean": ev["return_mean"], "eval_time_mean": ev["time_mean"],
+                "updates": agent.updates, "wall_s": time.time() - t_start})
+    bar.write(f"step {state['step']}: eval success {ev['success_rate']:.2f} return {ev['return_mean']:.1f}")
+    if ev["success_rate"] >= state.get("best_eval", -1.0):
+        state["best_eval"] = ev["success_rate"]
+        agents.atomic_torch_save(agents.policy_payload(cfg.agent, agent, cfg.symmetry, {"step": state["step"]}),
+                                 os.path.join(run_dir, "policy_best.pt"))
+
+
 def train_bc(cfg, run_dir, agent, online, demo, sampler, state, logger):
+    """BC: cfg.steps gradient steps of BCAgent on batches of the demos (no env steps; 'step' counts gradient
+    steps), evaluated every cfg.eval_every steps like the RL runs, then the final evaluation."""
     from tqdm import tqdm
     t_start = time.time() - state["wall_s"]
     bar = tqdm(total=cfg.steps, initial=state["step"], desc=os.path.basename(run_dir), disable=not cfg.progress)
@@ -472,9 +493,11 @@ def train_bc(cfg, run_dir, agent, online, demo, sampler, state, logger):
             state["step"] += 1
             bar.update(1)
             if state["step"] % 100 == 0:
-                bar.set_postfix(loss=f"{m['bc_loss']:.2f}")
+                bar.set_postfix(loss=f"{m['bc_loss']:.2f}", suction=f"{m['suction_on_mean']:.2f}")
                 logger.log({"step": state["step"], "kind": "train", "actor_loss": m["bc_loss"], "updates": agent.updates,
                             "wall_s": time.time() - t_start})
+            if cfg.eval_every and state["step"] % cfg.eval_every == 0 and state["step"] < cfg.steps:
+                periodic_eval(cfg, run_dir, agent, state, logger, t_start, bar)
             if state["step"] % cfg.checkpoint_every == 0:
                 state["wall_s"] = time.time() - t_start
                 save_checkpoint(run_dir, cfg, agent, online, demo, state)
