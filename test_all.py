@@ -1678,15 +1678,18 @@ def test_real_advance_fills_the_step_period():
     try:
         b._set_mode("force")
         b.advance(10)
-        t1 = b._ticks
+        g1 = b._last_goal                                            # the tick this step ended on
         _real_time.sleep(0.05)                                       # the env's own work (frames, obs) in between
         b.advance(10)
-        assert t1 + 10 <= b._ticks <= t1 + 14                        # not t1 + 15: the period is filled, not added
+        # the period is filled, not added: the next beat is g1 + 10 (not now + 10 = g1 + 15), whatever the load
+        assert b._last_goal == g1 + 10 and b._ticks >= g1 + 10 and b.step_overruns == 0
         before = b.step_overruns
-        _real_time.sleep(0.25)                                       # overrun: logged, one tick, no sleep-off
+        _real_time.sleep(0.25)                                       # overrun: logged, the beat restarts from now
         n0 = b._ticks
         b.advance(10)
-        assert b._ticks - n0 <= 5 and b.step_overruns == before + 1 and any("overran" in m for m in logs)
+        assert b.step_overruns == before + 1 and any("overran" in m for m in logs)
+        assert b._last_goal > g1 + 20 and b._last_goal > n0          # the beat restarts from now (one tick), not
+        #                                                              from the stale g1 + 20 long passed
     finally:
         b.close()
 
