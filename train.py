@@ -113,7 +113,7 @@ PAPER_PRESET = dict(utd=8, batch_size=128, steps=20_000, eval_every=2000, eval_e
 # 1e-5, the checkpoint of step 5000 evaluated = PAPER_BC. That recipe gives 0-20 % on the 20 scripted-expert demos here
 # (README agents: BC); BC_DEFAULTS is what works on them: std floor 0.1 (else the std absorbs the rare suction decision),
 # state = gripper, force, pos (the 320 deterministic demo steps let the net key on the action history and velocities,
-# its own past outputs: "copycat"), 2000 steps (at 5000 the 3 seeds spread 60-100 %, at 2000 87-100 %).
+# its own past outputs: "copycat"), 2000 steps (5 seeds x 30 episodes: 60-100 % at step 5000, 77-100 % at 2000).
 BC_DEFAULTS = dict(steps=2000, batch_size=2048, state_mask="gripper_force_pos", bc_min_std=0.1, eval_every=500,
                    eval_episodes=10, checkpoint_every=500)
 PAPER_BC = dict(steps=5000, batch_size=2048, state_mask="all", bc_min_std=1e-5, eval_every=1000, eval_episodes=10,
