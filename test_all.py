@@ -970,7 +970,7 @@ def test_agents_bc_std_floor_fits_rare_suction_decision():
     assert got[1e-5][on].mean() < 0.4, got[1e-5][on].mean()
 
 
-def test_agents_bc_defaults_and_paper_recipe():
+def test_agents_bc_and_sac_state_defaults_and_paper_recipe():
     _ag_setup()
     import train
     cfg, _ = train.parse_config(["--agent", "bc", "--obs", "state"])
@@ -981,8 +981,10 @@ def test_agents_bc_defaults_and_paper_recipe():
     assert (cfg.steps, cfg.batch_size, cfg.state_mask, cfg.bc_min_std) == (5000, 2048, "all", 1e-5)
     cfg, _ = train.parse_config(["--agent", "bc", "--obs", "state", "--steps", "300", "--state-mask", "all"])
     assert (cfg.steps, cfg.state_mask) == (300, "all")                      # explicit flags win
+    cfg, _ = train.parse_config(["--agent", "sac", "--obs", "state"])     # SAC on state: its CPU protocol
+    assert (cfg.steps, cfg.batch_size, cfg.utd, cfg.updates_per_step, cfg.bc_weight) == (5000, 128, 4, 1.0, 4.0)
     cfg, _ = train.parse_config([])                                          # the DrQ-voxel default is untouched
-    assert (cfg.agent, cfg.steps, cfg.batch_size, cfg.state_mask) == ("drq", 1000, 32, "all")
+    assert (cfg.agent, cfg.steps, cfg.batch_size, cfg.utd, cfg.state_mask) == ("drq", 1000, 32, 2, "all")
 
 
 def test_agents_load_policy_roundtrip_and_errors(tmp_path):

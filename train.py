@@ -118,6 +118,11 @@ BC_DEFAULTS = dict(steps=2000, batch_size=2048, state_mask="gripper_force_pos", 
                    eval_episodes=10, checkpoint_every=500)
 PAPER_BC = dict(steps=5000, batch_size=2048, state_mask="all", bc_min_std=1e-5, eval_every=1000, eval_episodes=10,
                 checkpoint_every=1000)
+# --agent sac --obs state, CPU protocol (env steps cost ~2 ms here, so the learner sets the pace): the shared CPU defaults
+# (batch 32, UTD 2, 0.5 learner steps per env step, 1000 steps) plus batch 128, UTD 4, one learner step per env step,
+# 5000 env steps (~10 min on one core): 93-97 % seen in 2 seeds, training episodes succeeding from ~2k steps on, no
+# collapse to 9k steps (README agents: Baselines). --preset paper keeps the reference's UTD 8 / batch 2048 / 20k.
+SAC_STATE_DEFAULTS = dict(steps=5000, batch_size=128, utd=4, updates_per_step=1.0, eval_every=500)
 
 
 # --------------------------------------------------------------------------------------------- dataclass -> argparse
@@ -158,8 +163,11 @@ def parse_config(argv=None) -> tuple[TrainConfig, set]:
         cfg = dataclasses.replace(cfg, **PAPER_PRESET)
         if ns.get("agent", cfg.agent) == "sac":
             cfg = dataclasses.replace(cfg, batch_size=2048)  # reference SAC-on-state batch
-    if ns.get("agent", cfg.agent) == "bc":  # BC's own defaults (flags given explicitly still win below)
+    agent, obs = ns.get("agent", cfg.agent), ns.get("obs", cfg.obs)
+    if agent == "bc":  # BC's own defaults (flags given explicitly still win below)
         cfg = dataclasses.replace(cfg, **(PAPER_BC if preset == "paper" else BC_DEFAULTS))
+    elif agent == "sac" and obs == "state" and preset == "cpu":
+        cfg = dataclasses.replace(cfg, **SAC_STATE_DEFAULTS)
     for k, v in ns.items():
         if isinstance(v, list):
             v = tuple(v)
