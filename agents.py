@@ -260,7 +260,7 @@ class Actor(nn.Module):
         """-> action (B, 7) in [-1, 1] (squashed) and log-prob (B,)."""
         mean, std = self.dist_params(feat)
         u = mean if deterministic else mean + std * torch.randn_like(mean)
-        logp = (-0.5 * ((u - mean) / std) ** 2 - std.log() - 0.5 * math.log(2 * math.pi)).sum(-1)
+        logp = _normal_logp(u, mean, std)
         if not self.squash:
             return u, logp
         # tanh change of variables, stable form: log(1 - tanh(u)^2) = 2 (log 2 - u - softplus(-2u))
@@ -269,14 +269,22 @@ class Actor(nn.Module):
 
     def log_prob(self, feat, action):
         """log pi(action | feat) of a given action (BC); squashed actions are clipped to +-0.999 before atanh."""
-        mean, std = self.dist_params(feat)
+        return self.log_prob_given(*self.dist_params(feat), action)
+
+    def log_prob_given(self, mean, std, action):
+        """log pi(action) under this policy's distribution with pre-tanh mean / std (B, 7) -> (B,)."""
         if self.squash:
             a = action.clamp(-0.999, 0.999)
             u = torch.atanh(a)
             corr = torch.log1p(-a.pow(2)).sum(-1)
         else:
             u, corr = action, 0.0
-        return (-0.5 * ((u - mean) / std) ** 2 - std.log() - 0.5 * math.log(2 * math.pi)).sum(-1) - corr
+        return _normal_logp(u, mean, std) - corr
+
+
+def _normal_logp(u, mean, std):
+    """log N(u; mean, diag std^2), summed over the action dims: (B, 7) -> (B,)."""
+    return (-0.5 * ((u - mean) / std) ** 2 - std.log() - 0.5 * math.log(2 * math.pi)).sum(-1)
 
 
 class ObsEncoder(nn.Module):
@@ -523,8 +531,8 @@ class SACAgent:
             feat = torch.cat([feat[:, :d] * keep, feat[:, d:]], -1)
         # NLL alone lets the std head absorb rare, sharp decisions (suction on at contact: ~12 % of demo steps);
         # the MSE of the deterministic action tanh(mean) makes the mean itself fit them
-        mean, _ = self.actor.dist_params(feat)
-        loss = -self.actor.log_prob(feat, batch["action"]).mean() * self.cfg.bc_nll_weight + \
+        mean, std = self.actor.dist_params(feat)
+        loss = -self.actor.log_prob_given(mean, std, batch["action"]).mean() * self.cfg.bc_nll_weight + \
             (torch.tanh(mean) - batch["action"]).pow(2).sum(-1).mean()
         self._bc_opt.zero_grad(set_to_none=True)
         loss.backward()
@@ -578,13 +586,12 @@ class BCAgent:
         with the reference's 1e-5 the mean of a[6] stays ~0.25 at the demos' suction steps (README agents: BC)."""
         feat = self.encoder(augment_obs(batch["obs"], self.cfg.augment))          # (B, D)
         a = batch["action"]                                                       # (B, 7)
-        if self.actor.squash:
-            nll = -self.actor.log_prob(feat, a).mean()
-            mean = torch.tanh(self.actor.dist_params(feat)[0])
-        else:
-            mean, std = self.actor.dist_params(feat)                              # (B, 7) each
+        mean, std = self.actor.dist_params(feat)                                  # (B, 7) each
+        if not self.actor.squash:
             std = std.clamp_min(self.cfg.bc_min_std)
-            nll = (0.5 * ((a - mean) / std).pow(2) + std.log()).sum(-1).mean() + 0.5 * ACTION_DIM * math.log(2 * math.pi)
+        nll = -self.actor.log_prob_given(mean, std, a).mean()
+        if self.actor.squash:
+            mean = torch.tanh(mean)                                               # the action it acts with
         with torch.no_grad():
             on = a[:, 6] > 0.5
             m = {"bc_loss": nll.detach(), "bc_mse": (mean - a).pow(2).sum(-1).mean(),
