@@ -495,6 +495,7 @@ def train_bc(cfg, run_dir, agent, online, demo, sampler, state, logger):
     from tqdm import tqdm
     t_start = time.time() - state["wall_s"]
     bar = tqdm(total=cfg.steps, initial=state["step"], desc=os.path.basename(run_dir), disable=not cfg.progress)
+    interrupted = False
     try:
         while state["step"] < cfg.steps:
             m = agent.update([sampler.sample()])
@@ -510,15 +511,10 @@ def train_bc(cfg, run_dir, agent, online, demo, sampler, state, logger):
                 state["wall_s"] = time.time() - t_start
                 save_checkpoint(run_dir, cfg, agent, online, demo, state)
     except KeyboardInterrupt:
-        state["wall_s"] = time.time() - t_start
-        save_checkpoint(run_dir, cfg, agent, online, demo, state)
-        print(f"train.py: interrupted at step {state['step']}; saved {run_dir}/checkpoint.pt", flush=True)
-        raise SystemExit(130)
+        interrupted = True
     finally:
         bar.close()
-    state["wall_s"] = time.time() - t_start
-    save_checkpoint(run_dir, cfg, agent, online, demo, state)
-    return finish(cfg, run_dir, agent, state, logger, t_start)
+    return save_and_finish(cfg, run_dir, agent, online, demo, state, logger, t_start, interrupted)
 
 
 def save_and_finish(cfg, run_dir, agent, online, demo, state, logger, t_start, interrupted: bool) -> dict:
