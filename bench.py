@@ -17,16 +17,6 @@ def section(name):
     return deco
 
 
-def timeit(fn, n=50, warmup=5):
-    """Mean seconds per call of fn() over n calls after warmup calls."""
-    for _ in range(warmup):
-        fn()
-    t0 = time.perf_counter()
-    for _ in range(n):
-        fn()
-    return (time.perf_counter() - t0) / n
-
-
 def best_time(fn, n, warmup=1):
     """Fastest of n timed calls after warmup (s): the least disturbed by other processes on 2 shared cores."""
     for _ in range(warmup):
