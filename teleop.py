@@ -80,7 +80,8 @@ def die(msg: str, code: int = 2):
 
 # ------------------------------------------------------------------------------------------- keyboard
 class KeyboardTeleop:
-    """Reads pybullet GUI key events (env render_mode="human") and maps them to a start-frame action."""
+    """Reads pybullet GUI key events (env render_mode="human") and maps them to a start-frame action. It does not
+    pace itself: build the env with realtime=True (main() does) for 10 Hz at the wall clock."""
     obs_keys = ()
 
     def __init__(self, env):
@@ -111,8 +112,7 @@ class KeyboardTeleop:
             a[6] = -1.0
         if p.B3G_DELETE in down:
             self.abort = True
-        time.sleep(1.0 / episodes.HZ)                # the GUI sim runs as fast as it can: pace a human at 10 Hz
-        return a
+        return a                                     # 10 Hz for the human: main() builds the sim with realtime=True
 
 
 # ----------------------------------------------------------------------------------------- spacemouse
@@ -132,7 +132,8 @@ def spacemouse_to_base(raw6: np.ndarray, tcp_xy: np.ndarray) -> np.ndarray:
 
 
 class SpaceMouseTeleop:
-    """pyspacemouse (imported lazily) read in a thread; act() returns the start-frame action."""
+    """pyspacemouse (imported lazily) read in a thread; act() returns the start-frame action. Paced by the env: the
+    robot's control clock, or in the sim realtime=True (main() sets it)."""
     obs_keys = ()
 
     def __init__(self, env):
@@ -192,9 +193,7 @@ class SpaceMouseTeleop:
             self.button_steps -= 1
         if not self.intervening:
             a[:] = 0.0
-        if type(self.env.unwrapped.backend).__name__ == "SimBackend":
-            time.sleep(1.0 / episodes.HZ)            # the sim does not pace itself; the real backend does
-        return np.clip(a, -1, 1)
+        return np.clip(a, -1, 1)                     # paced by the env: the robot's clock, or the sim's realtime=True
 
     def close(self):
         self.running = False
@@ -222,6 +221,8 @@ def main(argv=None):
         env_mod.load_boxes(args.boxes)
     except (ValueError, FileNotFoundError, KeyError) as e:
         die(f"--boxes '{args.boxes}': {e}")
+    if args.device != "scripted" and args.backend == "pybullet":
+        env_kw.setdefault("realtime", True)  # a human needs the sim at 10 Hz wall clock, as on the robot (a metronome)
     e = env_mod.BoxPickEnv(backend=args.backend, obs=tuple(keys), boxes=args.boxes,
                            render_mode="human" if args.device == "keyboard" else None, seed=args.seed, **env_kw)
     if args.device == "scripted":
