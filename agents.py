@@ -287,12 +287,15 @@ def _normal_logp(u, mean, std):
     return (-0.5 * ((u - mean) / std) ** 2 - std.log() - 0.5 * math.log(2 * math.pi)).sum(-1)
 
 
+TRUNK_SUFFIX = "_trunk"  # obs key of a cached frozen-trunk output, e.g. "voxel_trunk" (ReplayBuffer.attach_trunk_cache)
+
+
 class ObsEncoder(nn.Module):
     """Observation dict -> feature vector: [encoder(image-like key) (out_dim), masked state (n_state)].
     ONE instance per agent, shared by actor and critic (the agent detaches it for the actor)."""
 
     def __init__(self, obs_keys: tuple, encoder: str, state_mask: str, pretrained: str | None = None,
-                 allow_random: bool = False, amp: bool | None = None):
+                 allow_random: bool = False, amp: bool | None = None, freeze_encoder: bool = False):
         super().__init__()
         self.obs_keys = tuple(obs_keys)
         idx = state_mask_indices(state_mask) if "state" in obs_keys else []
@@ -303,7 +306,11 @@ class ObsEncoder(nn.Module):
         d = len(idx)
         if encoder != "none":
             import encoders  # library module (ENCODERS helper); bf16 autocast / channels_last live there (amp=None: auto)
-            self.net = encoders.make_encoder(encoder, pretrained=pretrained, allow_random=allow_random, amp=amp)
+            if freeze_encoder and encoder != "voxnet-pretrained":
+                raise ValueError(f"freeze_encoder freezes voxnet-pretrained's convs; encoder {encoder!r} "
+                                 f"{'is always frozen' if encoder.startswith('resnet') else 'trains from scratch'}")
+            kw = {"freeze_trunk": True} if freeze_encoder else {}
+            self.net = encoders.make_encoder(encoder, pretrained=pretrained, allow_random=allow_random, amp=amp, **kw)
             self.image_key = self.net.obs_key
             if self.image_key not in obs_keys:
                 raise ValueError(f"encoder {encoder!r} reads obs key {self.image_key!r}, not among obs {obs_keys}")
@@ -312,7 +319,9 @@ class ObsEncoder(nn.Module):
 
     def forward(self, obs: dict):  # obs tensors (B, ...) -> (B, out_dim)
         parts = []
-        if self.net is not None:
+        if self.net is not None and self.image_key + TRUNK_SUFFIX in obs:  # cached frozen-trunk output (ReplayBuffer)
+            parts.append(self.net.forward_from_trunk(obs[self.image_key + TRUNK_SUFFIX]))
+        elif self.net is not None:
             parts.append(self.net(obs[self.image_key]))  # uint8 (B, ...) -> (B, out_dim) float32
         if len(self.state_idx):
             parts.append(obs["state"].index_select(-1, self.state_idx))
@@ -360,6 +369,8 @@ class AgentConfig:
     batch_size: int = 128            # reference: 128 for images/voxels, 2048 for SAC on state
     augment: bool = True             # DrQ random shifts on image-like keys (no effect on state-only)
     bf16: bool | None = None         # bf16 autocast in the conv encoders; None = encoders.py's auto table (CPU AMX / CUDA)
+    freeze_encoder: bool = False     # NOT in the paper: voxnet-pretrained with ALL its convs frozen (the paper trains conv3
+                                     # on); with augment off, frozen trunks (this, the ResNets) are cached per replay slot
     squash: bool = True              # tanh-squashed policy (SAC); BC uses False (reference bc_noimg)
     bc_feature_dropout: float = 0.0  # NOT in the paper: warm start only, zero the encoder features of this share of samples
     bc_nll_weight: float = 0.01      # NOT in the paper: warm start loss = MSE(tanh(mean), a_demo) + this * NLL
@@ -407,7 +418,8 @@ class SACAgent:
         self.cfg = cfg
         self.device = pick_device(device)
         torch.manual_seed(seed)
-        self.encoder = ObsEncoder(cfg.obs_keys, cfg.encoder, cfg.state_mask, cfg.pretrained, cfg.allow_random, cfg.bf16).to(self.device)
+        self.encoder = ObsEncoder(cfg.obs_keys, cfg.encoder, cfg.state_mask, cfg.pretrained, cfg.allow_random, cfg.bf16,
+                                  cfg.freeze_encoder).to(self.device)
         d = self.encoder.out_dim
         self.actor = Actor(d, cfg.hidden, cfg.layer_norm, cfg.dropout, cfg.squash).to(self.device)
         self.critic = Critic(d, cfg.hidden, cfg.ensemble, cfg.layer_norm, cfg.dropout).to(self.device)
@@ -572,7 +584,8 @@ class BCAgent:
         self.cfg = cfg
         self.device = pick_device(device)
         torch.manual_seed(seed)
-        self.encoder = ObsEncoder(cfg.obs_keys, cfg.encoder, cfg.state_mask, cfg.pretrained, cfg.allow_random, cfg.bf16).to(self.device)
+        self.encoder = ObsEncoder(cfg.obs_keys, cfg.encoder, cfg.state_mask, cfg.pretrained, cfg.allow_random, cfg.bf16,
+                                  cfg.freeze_encoder).to(self.device)
         self.actor = Actor(self.encoder.out_dim, cfg.hidden, cfg.layer_norm, cfg.dropout, cfg.squash).to(self.device)
         params = list(self.actor.parameters()) + [p for p in self.encoder.parameters() if p.requires_grad]
         self.opt = torch.optim.Adam(params, lr=cfg.lr)
@@ -656,6 +669,7 @@ class ReplayBuffer:
         self.valid = np.zeros(self.capacity, bool)
         self.head, self.size, self._open = 0, 0, None
         self.rng = np.random.default_rng(seed)
+        self._trunk_key, self._trunk_fn, self._trunk, self._trunk_ok = None, None, None, None
 
     def __len__(self):  # number of sampleable transitions
         return int(self.valid.sum())
@@ -663,7 +677,33 @@ class ReplayBuffer:
     def bytes_per_transition(self) -> float:
         per_slot = sum(a.itemsize * int(np.prod(a.shape[1:])) for a in self.obs.values())
         per_slot += self.action.itemsize * ACTION_DIM + 4 + 1 + 1
+        if self._trunk is not None:  # the in-memory trunk cache (not saved: it is recomputed after a resume)
+            per_slot += self._trunk.itemsize * int(np.prod(self._trunk.shape[1:])) + 1
         return float(per_slot)
+
+    # -- frozen-trunk cache -------------------------------------------------------------------------------------------
+    def attach_trunk_cache(self, key: str, fn):
+        """Cache fn(obs[key] batch) -> torch tensor (n, ...) per slot: computed the first time a slot is sampled,
+        dropped when the slot is overwritten. Batches then carry key + TRUNK_SUFFIX (float32) instead of key. Only
+        valid while fn never changes (a frozen trunk, no augmentation): attach_trunk_cache() checks that. bf16
+        outputs are stored as their 16 bits, so the cached values are exactly what the trunk gave."""
+        if key not in self.shapes:
+            raise ValueError(f"attach_trunk_cache: the buffer holds no obs key {key!r} (has {sorted(self.shapes)})")
+        self._trunk_key, self._trunk_fn, self._trunk = key, fn, None
+        self._trunk_ok = np.zeros(self.capacity, bool)
+
+    def _trunk_values(self, idx: np.ndarray) -> np.ndarray:
+        miss = np.unique(idx[~self._trunk_ok[idx]])
+        for c in range(0, len(miss), 256):  # encode the slots seen for the first time, 256 at a time
+            j = miss[c:c + 256]
+            t = self._trunk_fn(self._gather_raw(self._trunk_key, j)).detach().cpu().contiguous()
+            bf16 = t.dtype == torch.bfloat16
+            if self._trunk is None:
+                self._trunk = np.zeros((self.capacity,) + tuple(t.shape[1:]), np.uint16 if bf16 else np.float32)
+            self._trunk[j] = t.view(torch.int16).numpy().view(np.uint16) if bf16 else t.float().numpy()
+            self._trunk_ok[j] = True
+        v = self._trunk[idx]
+        return (v.astype(np.uint32) << 16).view(np.float32) if v.dtype == np.uint16 else v
 
     def _write_obs(self, obs: dict) -> int:
         i = self.head
@@ -674,6 +714,8 @@ class ReplayBuffer:
             else:
                 self.obs[k][i] = v
         self.valid[i] = False
+        if self._trunk_ok is not None:
+            self._trunk_ok[i] = False  # the slot's cached trunk output belonged to the old observation
         self.head = (i + 1) % self.capacity
         self.size = min(self.size + 1, self.capacity)
         return i
@@ -692,14 +734,16 @@ class ReplayBuffer:
         """Close an episode that stopped without a terminal flag (e.g. a run killed mid-episode)."""
         self._open = None
 
+    def _gather_raw(self, k: str, idx) -> np.ndarray:
+        a = self.obs[k][idx]
+        if k == "voxel":
+            s = self.shapes[k]
+            a = np.unpackbits(a, axis=-1, count=int(np.prod(s))).reshape((len(idx),) + s)
+        return a
+
     def _gather(self, idx) -> dict:
-        out = {}
-        for k, s in self.shapes.items():
-            a = self.obs[k][idx]
-            if k == "voxel":
-                a = np.unpackbits(a, axis=-1, count=int(np.prod(s))).reshape((len(idx),) + s)
-            out[k] = a
-        return out
+        return {(k + TRUNK_SUFFIX if k == self._trunk_key else k):
+                (self._trunk_values(idx) if k == self._trunk_key else self._gather_raw(k, idx)) for k in self.shapes}
 
     def sample_idx(self, n: int) -> np.ndarray:
         valid = np.flatnonzero(self.valid)
@@ -787,6 +831,29 @@ def buffer_from_demos(demos: dict, obs_keys: tuple, capacity: int | None = None,
     return buf
 
 
+def attach_trunk_cache(agent, *buffers) -> bool:
+    """Let the buffers cache the agent encoder's frozen-trunk output per slot when that is exact: a trunk with no
+    trainable layer (ResNets; voxnet-pretrained with freeze_encoder) and no augmentation (the trunk sees each stored
+    observation unchanged). Then a learner update runs only the trainable head on the cached features (voxnet-
+    pretrained, B=128: ~12 ms instead of ~1 s per critic update here). -> whether it attached."""
+    net = agent.encoder.net
+    if net is None or agent.cfg.augment or not net.trunk_frozen:
+        return False
+    dev = agent.device
+
+    def fn(raw: np.ndarray) -> torch.Tensor:
+        was = net.training
+        net.eval()
+        try:
+            return net.encode_trunk(torch.as_tensor(raw, device=dev))
+        finally:
+            net.train(was)
+    for b in buffers:
+        if b is not None:
+            b.attach_trunk_cache(net.obs_key, fn)
+    return True
+
+
 class Sampler:
     """Batches for the learner. 'symmetric' (RLPD, the paper): half of each batch from the demo buffer, half from
     online data (all online when there are no demos, all demo until online data exists). 'shared' (the public
@@ -861,7 +928,8 @@ class LoadedPolicy:
         self.kind, self.cfg = kind, cfg
         cfg = dataclasses.replace(cfg, allow_random=True, pretrained=None)  # weights come from the checkpoint
         self.device = pick_device(device)
-        self.encoder = ObsEncoder(cfg.obs_keys, cfg.encoder, cfg.state_mask, None, True, cfg.bf16).to(self.device).eval()
+        self.encoder = ObsEncoder(cfg.obs_keys, cfg.encoder, cfg.state_mask, None, True, cfg.bf16,
+                                  cfg.freeze_encoder).to(self.device).eval()
         self.actor = Actor(self.encoder.out_dim, cfg.hidden, cfg.layer_norm, cfg.dropout, cfg.squash).to(self.device).eval()
         self.encoder.load_state_dict(encoder_sd)
         self.actor.load_state_dict(actor_sd)

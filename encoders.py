@@ -172,6 +172,24 @@ class _Encoder(nn.Module):
     def _forward(self, x: torch.Tensor) -> torch.Tensor:  # pragma: no cover - abstract
         raise NotImplementedError
 
+    # --- frozen trunk + trainable head: forward(x) == forward_from_trunk(encode_trunk(x)), exactly
+    trunk_frozen = False  # True: every layer before the head is frozen, so a stored observation's trunk output never
+    #                       changes and a learner without augmentation can compute it once (agents.ReplayBuffer cache)
+
+    @torch.no_grad()
+    def encode_trunk(self, x: torch.Tensor) -> torch.Tensor:
+        """Observation batch -> frozen trunk output (B, ...) in the dtype the head receives (bf16 under autocast)."""
+        if not self.trunk_frozen:
+            raise ValueError(f"{self.kind}: encode_trunk needs a fully frozen trunk (voxnet-pretrained: freeze_trunk=True)")
+        with autocast_context(x.device, self.amp_enabled(x.device)):
+            return self._trunk(x)
+
+    def forward_from_trunk(self, t: torch.Tensor) -> torch.Tensor:
+        """encode_trunk's output (any float dtype holding the same values) -> (B, out_dim) float32, with grad."""
+        with autocast_context(t.device, self.amp_enabled(t.device)):
+            out = self._head(t)
+        return out.float()
+
 
 def _check_shape(kind: str, x: torch.Tensor, tail: tuple, what: str) -> None:
     if x.dim() != len(tail) + 1 or tuple(x.shape[1:]) != tuple(tail):
@@ -350,7 +368,12 @@ class ResNetEncoder(_Encoder):
             raise ValueError(f"{path}: expected a state_dict (dict of tensors), got {type(obj).__name__}")
         load_torchvision_resnet(self.trunk, obj, source=path)
 
+    trunk_frozen = True  # the ResNet is always frozen: its features can be cached (see _Encoder.encode_trunk)
+
     def _forward(self, x):
+        return self._head(self._trunk(x))
+
+    def _trunk(self, x):
         if x.dim() == 4 and x.shape[-1] == 1:
             x = x.expand(*x.shape[:-1], 3)                    # grey -> 3 channels (reference §6)
         s = self.image_size
@@ -358,7 +381,10 @@ class ResNetEncoder(_Encoder):
         x = x.permute(0, 3, 1, 2).float().div(255.0)          # (B, 128, 128, 3) -> (B, 3, 128, 128)
         x = ((x - self.mean) / self.std).contiguous(memory_format=self.memory_format)
         with torch.no_grad():                                 # frozen trunk: stop-gradient
-            f = self.trunk(x)                                 # (B, 512, 4, 4)
+            return self.trunk(x)                              # (B, 512, 4, 4)
+
+    def _head(self, f):
+        f = f.contiguous(memory_format=self.memory_format)
         return self.head(self.pool(self.keypoints(f)))        # (B, 256 | 4096) -> (B, 128)
 
 
@@ -452,10 +478,13 @@ class VoxNet(_Encoder):
     Widths F1/F2/F3: (32, 16, 8) from scratch, (64, 64, 32) pretrained."""
 
     def __init__(self, widths=(32, 16, 8), frozen: bool = False, grid=VOXEL_GRID, amp: bool | None = None,
-                 channels_last: bool = True, kind: str | None = None):
+                 channels_last: bool = True, kind: str | None = None, freeze_trunk: bool = False):
         super().__init__(kind or ("voxnet-pretrained" if frozen else "voxnet"), amp)
+        if freeze_trunk and not frozen:
+            raise ValueError("voxnet: freeze_trunk freezes a pretrained trunk; a scratch VoxNet must train its convs")
         f1, f2, f3 = widths
         self.widths, self.grid, self.frozen = tuple(widths), tuple(grid), frozen
+        self.trunk_frozen = freeze_trunk  # all of conv1..ln2 frozen (not in the paper, which trains conv3 on)
         self.conv1 = nn.Conv3d(1, f1, 5, 2)
         self.ln0 = ChannelLayerNorm(f1)
         self.conv2 = nn.Conv3d(f1, f2, 3, 1)
@@ -470,7 +499,7 @@ class VoxNet(_Encoder):
             nn.init.zeros_(m.bias)
         self.use_channels_last(channels_last, 3)
         if frozen:
-            self.freeze("conv1", "ln0", "conv2")
+            self.freeze("conv1", "ln0", "conv2", *(("ln1", "conv3", "ln2") if freeze_trunk else ()))
         self.out_dim = BOTTLENECK
 
     def trunk(self, x: torch.Tensor) -> torch.Tensor:
@@ -489,6 +518,12 @@ class VoxNet(_Encoder):
 
     def _forward(self, x):
         return self.head(self.trunk(x))                               # (B, 128)
+
+    def _trunk(self, x):
+        return self.trunk(x)
+
+    def _head(self, t):
+        return self.head(t)
 
     # --- weights
     def load_npz(self, path: str) -> None:

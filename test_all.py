@@ -764,6 +764,63 @@ def test_agents_encoder_trained_by_critic_only():
     assert all(p.grad is not None for p in enc)                             # the critic loss trains it
 
 
+def test_agents_trunk_cache_is_exact_trains_only_the_head_and_follows_overwrites():
+    torch, agents = _ag_setup()
+    rng = np.random.default_rng(0)
+    cfg = agents.AgentConfig(obs_keys=("state", "voxel"), encoder="voxnet-pretrained", freeze_encoder=True,
+                             augment=False, ensemble=2, hidden=(16,), batch_size=4, lr=1e-2)
+    ag = agents.SACAgent(cfg, "cpu")
+    buf = agents.ReplayBuffer({"state": (27,), "voxel": (50, 50, 40)}, capacity=6, seed=0)
+    grids = {}
+
+    def obs(uid):
+        g = (rng.random((50, 50, 40)) < 0.05).astype(np.uint8)
+        s = np.zeros(27, np.float32)
+        s[0] = uid
+        grids[uid] = g
+        return {"state": s, "voxel": g}
+    prev = obs(0)
+    for t in range(1, 5):
+        nxt = obs(t)
+        buf.add(prev, np.zeros(7, np.float32), 0.0, nxt, False, t == 4)
+        prev = nxt
+    assert agents.attach_trunk_cache(ag, buf)
+
+    def check(batch_obs):  # cached features == the full encoder on the voxel grid each state id was stored with
+        ag.encoder.eval()
+        ids = batch_obs["state"][:, 0].astype(int)
+        full = ag.encoder({"state": torch.as_tensor(batch_obs["state"]),
+                           "voxel": torch.as_tensor(np.stack([grids[i] for i in ids]))})
+        cached = ag.encoder({k: torch.as_tensor(v) for k, v in batch_obs.items()})
+        assert "voxel" not in batch_obs and torch.equal(full, cached)       # exact: bf16 bits kept
+        return set(ids)
+    b = buf.sample(64)
+    assert check(b["obs"]) | check(b["next_obs"]) == {0, 1, 2, 3, 4}
+    prev = obs(10)                                                          # a new episode wraps the 6-slot ring:
+    for t in range(11, 14):                                                 # slots of obs 0-4 are overwritten
+        nxt = obs(t)
+        buf.add(prev, np.zeros(7, np.float32), 0.0, nxt, False, t == 13)
+        prev = nxt
+    b = buf.sample(64)
+    assert {10, 11, 12} <= check(b["obs"]) and check(b["next_obs"]) <= {1, 2, 3, 4, 11, 12, 13}
+    # an update trains the head (and actor/critic) while every conv / channel-norm stays as loaded
+    net = ag.encoder.net
+    trunk = {n: p.detach().clone() for n, p in net.named_parameters() if not n.startswith("head")}
+    head = {n: p.detach().clone() for n, p in net.named_parameters() if n.startswith("head")}
+    ag.encoder.train()
+    ag.update([agents.Sampler(buf, None, 4).sample() for _ in range(2)])
+    now = dict(net.named_parameters())
+    assert trunk and all(torch.equal(now[n], v) for n, v in trunk.items())
+    assert any(not torch.equal(now[n], v) for n, v in head.items())
+    # caching is refused where it would be wrong: augmentation on, or a trunk that trains
+    for kw in (dict(encoder="voxnet-pretrained", freeze_encoder=True, augment=True), dict(encoder="voxnet", augment=False),
+               dict(encoder="voxnet-pretrained", augment=False)):
+        other = agents.SACAgent(agents.AgentConfig(obs_keys=("state", "voxel"), ensemble=2, hidden=(16,), **kw), "cpu")
+        assert not agents.attach_trunk_cache(other, agents.ReplayBuffer({"state": (27,), "voxel": (50, 50, 40)}, 4))
+    with pytest.raises(ValueError, match="freeze_encoder"):
+        agents.SACAgent(agents.AgentConfig(obs_keys=("state", "voxel"), encoder="voxnet", freeze_encoder=True), "cpu")
+
+
 def test_agents_next_obs_across_episode_ends_and_wrap():
     torch, agents = _ag_setup()
     buf = agents.ReplayBuffer({"state": (27,)}, capacity=7, seed=0)

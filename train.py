@@ -77,6 +77,9 @@ class TrainConfig:
     batch_size: int = F(32, "batch size (half from demos with symmetric sampling)")
     augment: bool = F(True, "DrQ random shifts (2-D pad 4, 3-D pad 3)")
     bf16: bool | None = F(None, "bf16 autocast in conv encoders (default: encoders.py's auto choice)")
+    freeze_encoder: bool = F(False, "voxnet-pretrained: freeze ALL its convs (the paper trains conv3 on; not in the paper). "
+                             "With --no-augment (or a ResNet, always frozen) each stored observation's trunk output is "
+                             "then computed once and cached: ~80x cheaper learner updates on this CPU")
     # --- data ---
     demo_sampling: Literal["symmetric", "shared"] = F("symmetric", "symmetric: 50/50 demo/online batches (paper, RLPD); shared: demos in the online FIFO (public code)")
     buffer_capacity: int = F(100_000, "online replay capacity in observations (shared mode: the reference used 10000)")
@@ -202,7 +205,7 @@ def agent_config(cfg: TrainConfig) -> agents.AgentConfig:
         layer_norm=cfg.layer_norm if cfg.agent != "bc" else False, dropout=cfg.dropout if cfg.agent != "bc" else 0.0,
         discount=cfg.discount, tau=cfg.tau, init_temperature=cfg.init_temperature, target_entropy=cfg.target_entropy,
         backup_entropy=cfg.backup_entropy, lr=cfg.lr, utd=cfg.utd, batch_size=cfg.batch_size,
-        augment=cfg.augment and cfg.agent == "drq", bf16=cfg.bf16, squash=cfg.agent != "bc", bc_weight=cfg.bc_weight,
+        augment=cfg.augment and cfg.agent == "drq", bf16=cfg.bf16, freeze_encoder=cfg.freeze_encoder, squash=cfg.agent != "bc", bc_weight=cfg.bc_weight,
         bc_feature_dropout=cfg.bc_feature_dropout, bc_nll_weight=cfg.bc_nll_weight, bc_min_std=cfg.bc_min_std)
 
 
@@ -213,7 +216,7 @@ def make_env(cfg: TrainConfig, boxes: str, seed: int):
 
 
 def default_run_name(cfg: TrainConfig) -> str:
-    return f"{cfg.agent}-{cfg.obs}-{encoder_kind(cfg)}{'-sym' if cfg.symmetry else ''}-s{cfg.seed}"
+    return f"{cfg.agent}-{cfg.obs}-{encoder_kind(cfg)}{'-frozen' if cfg.freeze_encoder else ''}{'-sym' if cfg.symmetry else ''}-s{cfg.seed}"
 
 
 def record_demos(cfg: TrainConfig, path: str) -> str:
@@ -366,6 +369,9 @@ def setup(cfg: TrainConfig):
             online = agents.ReplayBuffer(shapes, cfg.buffer_capacity if cfg.agent != "bc" else 2, cfg.seed)
     mode = "symmetric" if demo is not None else "shared"
     sampler = agents.Sampler(online, demo, cfg.batch_size, mode, agent.device)
+    if agents.attach_trunk_cache(agent, online, demo):
+        print(f"train.py: frozen {acfg.encoder} trunk and no augmentation: each stored observation's trunk output is "
+              f"computed once and cached", flush=True)
     return run_dir, agent, online, demo, sampler, state
 
 
