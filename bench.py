@@ -224,14 +224,20 @@ def learner_rows():
              ("DrQ depth (B=128, UTD 8)", "depth", "depth", 128, 1),
              ("DrQ voxel scratch (B=128, UTD 8)", "voxel", "voxnet", 128, 1),
              ("DrQ voxel pretrained (B=128, UTD 8)", "voxel", "voxnet-pretrained", 128, 1),
-             ("DrQ voxel scratch (B=32, UTD 2; CPU protocol)", "voxel", "voxnet", 32, 2)]
+             ("DrQ voxel scratch (B=32, UTD 2; CPU protocol)", "voxel", "voxnet", 32, 2),
+             ("RLPD voxel, all convs frozen, cached trunk, no aug. (B=128, UTD 8)", "voxel", "voxnet-pretrained", 128, 5)]
     for name, obs, enc, batch, n in cases:
         keys = ("state",) if obs == "state" else ("state", obs)
+        frozen = "cached" in name
         with warnings.catch_warnings():
             warnings.simplefilter("ignore")
-            ag = agents.SACAgent(agents.AgentConfig(obs_keys=keys, encoder=enc, batch_size=batch, allow_random=True),
-                                 "cpu")
-        sam = agents.Sampler(_ln_filled(agents, LN_SHAPES[obs], 300 if obs != "state" else 2100), None, batch)
+            ag = agents.SACAgent(agents.AgentConfig(obs_keys=keys, encoder=enc, batch_size=batch, allow_random=True,
+                                                    freeze_encoder=frozen, augment=not frozen), "cpu")
+        buf = _ln_filled(agents, LN_SHAPES[obs], 300 if obs != "state" else 2100)
+        if frozen:  # the cache fills the first time each slot is sampled: fill it before timing (the steady state)
+            agents.attach_trunk_cache(ag, buf)
+            buf.sample(len(buf) * 20)
+        sam = agents.Sampler(buf, None, batch)
         t_c = best_time(lambda: ag._critic_step(sam.sample()), n)             # critic-only update
         t_f = best_time(lambda: ag.update([sam.sample()]), n)                 # critic + actor + temperature
         utd = 2 if "UTD 2" in name else 8
