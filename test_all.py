@@ -1042,6 +1042,10 @@ def test_agents_bc_and_sac_state_defaults_and_paper_recipe():
     assert (cfg.steps, cfg.batch_size, cfg.utd, cfg.updates_per_step, cfg.bc_weight) == (5000, 128, 4, 1.0, 4.0)
     cfg, _ = train.parse_config([])                                          # the DrQ-voxel default is untouched
     assert (cfg.agent, cfg.steps, cfg.batch_size, cfg.utd, cfg.state_mask) == ("drq", 1000, 32, 2, "all")
+    cfg, _ = train.parse_config(["--freeze-encoder"])                        # frozen VoxNet: the SAC-state recipe
+    acfg = train.agent_config(cfg)
+    assert (acfg.encoder, acfg.freeze_encoder, acfg.augment, cfg.batch_size, cfg.utd, cfg.steps) == \
+        ("voxnet-pretrained", True, False, 128, 4, 5000)
 
 
 def test_agents_load_policy_roundtrip_and_errors(tmp_path):

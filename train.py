@@ -77,9 +77,10 @@ class TrainConfig:
     batch_size: int = F(32, "batch size (half from demos with symmetric sampling)")
     augment: bool = F(True, "DrQ random shifts (2-D pad 4, 3-D pad 3)")
     bf16: bool | None = F(None, "bf16 autocast in conv encoders (default: encoders.py's auto choice)")
-    freeze_encoder: bool = F(False, "voxnet-pretrained: freeze ALL its convs (the paper trains conv3 on; not in the paper). "
-                             "With --no-augment (or a ResNet, always frozen) each stored observation's trunk output is "
-                             "then computed once and cached: ~80x cheaper learner updates on this CPU")
+    freeze_encoder: bool = F(False, "voxnet-pretrained with ALL its convs frozen (the paper trains conv3 on; not in the "
+                             "paper); without augmentation (ResNets: always frozen) each stored observation's trunk output "
+                             "is computed once and cached, ~25x cheaper learner steps. --obs voxel: also sets "
+                             "FROZEN_DEFAULTS (voxnet-pretrained, no augmentation, batch 128, UTD 4, 5000 steps)")
     # --- data ---
     demo_sampling: Literal["symmetric", "shared"] = F("symmetric", "symmetric: 50/50 demo/online batches (paper, RLPD); shared: demos in the online FIFO (public code)")
     buffer_capacity: int = F(100_000, "online replay capacity in observations (shared mode: the reference used 10000)")
@@ -126,6 +127,11 @@ PAPER_BC = dict(steps=5000, batch_size=2048, state_mask="all", bc_min_std=1e-5, 
 # 5000 env steps (~10 min on one core): 93-97 % seen in 2 seeds, training episodes succeeding from ~2k steps on, no
 # collapse to 9k steps (README agents: Baselines). --preset paper keeps the reference's UTD 8 / batch 2048 / 20k.
 SAC_STATE_DEFAULTS = dict(steps=5000, batch_size=128, utd=4, updates_per_step=1.0, eval_every=500)
+# --freeze-encoder (voxel, CPU protocol; not in the paper): pretrained VoxNet with every conv frozen, no augmentation, so
+# the replay buffers cache the trunk output and a learner step costs ~0.15 s instead of ~4 s: the SAC-on-state recipe
+# fits (batch 128, UTD 4, one learner step per env step, 5000 env steps, ~17 min on one core). README agents:
+# "RL that improves on the demos".
+FROZEN_DEFAULTS = dict(encoder="voxnet-pretrained", augment=False, **SAC_STATE_DEFAULTS)
 
 
 # --------------------------------------------------------------------------------------------- dataclass -> argparse
@@ -171,6 +177,8 @@ def parse_config(argv=None) -> tuple[TrainConfig, set]:
         cfg = dataclasses.replace(cfg, **(PAPER_BC if preset == "paper" else BC_DEFAULTS))
     elif agent == "sac" and obs == "state" and preset == "cpu":
         cfg = dataclasses.replace(cfg, **SAC_STATE_DEFAULTS)
+    elif ns.get("freeze_encoder") and obs == "voxel" and preset == "cpu":
+        cfg = dataclasses.replace(cfg, **FROZEN_DEFAULTS)
     for k, v in ns.items():
         if isinstance(v, list):
             v = tuple(v)
