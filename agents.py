@@ -835,7 +835,7 @@ def attach_trunk_cache(agent, *buffers) -> bool:
     """Let the buffers cache the agent encoder's frozen-trunk output per slot when that is exact: a trunk with no
     trainable layer (ResNets; voxnet-pretrained with freeze_encoder) and no augmentation (the trunk sees each stored
     observation unchanged). Then a learner update runs only the trainable head on the cached features (voxnet-
-    pretrained, B=128: ~12 ms instead of ~1 s per critic update here). -> whether it attached."""
+    pretrained, B=128: ~35-40 ms instead of ~1.2-1.6 s per critic update here). -> whether it attached."""
     net = agent.encoder.net
     if net is None or agent.cfg.augment or not net.trunk_frozen:
         return False

@@ -1045,7 +1045,22 @@ def test_agents_bc_and_sac_state_defaults_and_paper_recipe():
     cfg, _ = train.parse_config(["--freeze-encoder"])                        # frozen VoxNet: the SAC-state recipe
     acfg = train.agent_config(cfg)
     assert (acfg.encoder, acfg.freeze_encoder, acfg.augment, cfg.batch_size, cfg.utd, cfg.steps) == \
-        ("voxnet-pretrained", True, False, 128, 4, 5000)
+        ("voxnet-pretrained", True, False, 128, 4, 10_000)
+
+
+def test_agents_shipped_policies_load_and_pick_a_box():
+    _ag_setup()
+    import agents
+    import episodes
+    env = _env_mod().BoxPickEnv(obs=("state", "voxel"), boxes="seen", seed=0)
+    try:
+        for path, frozen in (("policies/drq-voxel.pt", False), ("policies/rlpd-voxel-frozen.pt", True)):
+            pol = agents.load_policy(path)
+            assert pol.cfg.freeze_encoder is frozen and pol.cfg.encoder == ("voxnet-pretrained" if frozen else "voxnet")
+            ep = episodes.rollout(pol, env, seed=0, options={"box_index": 0})  # = evaluate.py's first episode
+            assert ep["success"], f"{path}: did not pick box 0 from seed 0 ({ep.get('reason')})"
+    finally:
+        env.close()
 
 
 def test_agents_load_policy_roundtrip_and_errors(tmp_path):

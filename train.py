@@ -79,8 +79,8 @@ class TrainConfig:
     bf16: bool | None = F(None, "bf16 autocast in conv encoders (default: encoders.py's auto choice)")
     freeze_encoder: bool = F(False, "voxnet-pretrained with ALL its convs frozen (the paper trains conv3 on; not in the "
                              "paper); without augmentation (ResNets: always frozen) each stored observation's trunk output "
-                             "is computed once and cached, ~25x cheaper learner steps. --obs voxel: also sets "
-                             "FROZEN_DEFAULTS (voxnet-pretrained, no augmentation, batch 128, UTD 4, 5000 steps)")
+                             "is computed once and cached, ~30x cheaper learner steps. --obs voxel: also sets "
+                             "FROZEN_DEFAULTS (voxnet-pretrained, no augmentation, batch 128, UTD 4, 10k steps)")
     # --- data ---
     demo_sampling: Literal["symmetric", "shared"] = F("symmetric", "symmetric: 50/50 demo/online batches (paper, RLPD); shared: demos in the online FIFO (public code)")
     buffer_capacity: int = F(100_000, "online replay capacity in observations (shared mode: the reference used 10000)")
@@ -128,10 +128,10 @@ PAPER_BC = dict(steps=5000, batch_size=2048, state_mask="all", bc_min_std=1e-5, 
 # collapse to 9k steps (README agents: Baselines). --preset paper keeps the reference's UTD 8 / batch 2048 / 20k.
 SAC_STATE_DEFAULTS = dict(steps=5000, batch_size=128, utd=4, updates_per_step=1.0, eval_every=500)
 # --freeze-encoder (voxel, CPU protocol; not in the paper): pretrained VoxNet with every conv frozen, no augmentation, so
-# the replay buffers cache the trunk output and a learner step costs ~0.15 s instead of ~4 s: the SAC-on-state recipe
-# fits (batch 128, UTD 4, one learner step per env step, 5000 env steps, ~17 min on one core). README agents:
-# "RL that improves on the demos".
-FROZEN_DEFAULTS = dict(encoder="voxnet-pretrained", augment=False, **SAC_STATE_DEFAULTS)
+# the replay buffers cache the trunk output and a learner step costs ~0.15 s instead of ~4.7 s: the SAC-on-state recipe
+# fits (batch 128, UTD 4, one learner step per env step), for 10k env steps (~35 min on one core; at 5k, 73-97 % over
+# 3 seeds, at 10k 87-93 % on the test seeds). README agents: "RL that improves on the demos".
+FROZEN_DEFAULTS = dict(encoder="voxnet-pretrained", augment=False, **{**SAC_STATE_DEFAULTS, "steps": 10_000})
 
 
 # --------------------------------------------------------------------------------------------- dataclass -> argparse
