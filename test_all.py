@@ -819,6 +819,22 @@ def test_agents_trunk_cache_is_exact_trains_only_the_head_and_follows_overwrites
         assert not agents.attach_trunk_cache(other, agents.ReplayBuffer({"state": (27,), "voxel": (50, 50, 40)}, 4))
     with pytest.raises(ValueError, match="freeze_encoder"):
         agents.SACAgent(agents.AgentConfig(obs_keys=("state", "voxel"), encoder="voxnet", freeze_encoder=True), "cpu")
+    # the ResNets are always frozen: without augmentation (agent sac on rgb) their 512x4x4 trunk output is cached too
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")                                     # random weights
+        rn = agents.SACAgent(agents.AgentConfig(obs_keys=("state", "rgb"), encoder="resnet18", allow_random=True,
+                                                augment=False, ensemble=2, hidden=(16,)), "cpu")
+    rbuf = agents.ReplayBuffer({"state": (27,), "rgb": (128, 128, 3)}, 8)
+    imgs = rng.integers(0, 256, (4, 128, 128, 3), dtype=np.uint8)
+    for t in range(3):
+        rbuf.add({"state": np.zeros(27, np.float32), "rgb": imgs[t]}, np.zeros(7, np.float32), 0.0,
+                 {"state": np.zeros(27, np.float32), "rgb": imgs[t + 1]}, False, t == 2)
+    assert agents.attach_trunk_cache(rn, rbuf)
+    rn.encoder.eval()
+    got = rbuf._gather(np.arange(4))
+    assert got["rgb_trunk"].shape == (4, 512, 4, 4)
+    assert torch.equal(rn.encoder({k: torch.as_tensor(v) for k, v in got.items()}),
+                       rn.encoder({"state": torch.zeros(4, 27), "rgb": torch.as_tensor(imgs)}))
 
 
 def test_agents_next_obs_across_episode_ends_and_wrap():
