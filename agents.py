@@ -685,7 +685,7 @@ class ReplayBuffer:
     def attach_trunk_cache(self, key: str, fn):
         """Cache fn(obs[key] batch) -> torch tensor (n, ...) per slot: computed the first time a slot is sampled,
         dropped when the slot is overwritten. Batches then carry key + TRUNK_SUFFIX (float32) instead of key. Only
-        valid while fn never changes (a frozen trunk, no augmentation): attach_trunk_cache() checks that. bf16
+        valid while fn never changes (a frozen trunk, no augmentation): agents.attach_trunk_cache checks that. bf16
         outputs are stored as their 16 bits, so the cached values are exactly what the trunk gave."""
         if key not in self.shapes:
             raise ValueError(f"attach_trunk_cache: the buffer holds no obs key {key!r} (has {sorted(self.shapes)})")
