@@ -1070,7 +1070,8 @@ def test_agents_shipped_policies_load_and_pick_a_box():
     import episodes
     env = _env_mod().BoxPickEnv(obs=("state", "voxel"), boxes="seen", seed=0)
     try:
-        for path, frozen in (("policies/drq-voxel.pt", False), ("policies/rlpd-voxel-frozen.pt", True)):
+        for path, frozen in (("policies/drq-voxel.pt", False), ("policies/rlpd-voxel-frozen.pt", True),
+                             ("policies/rlpd-voxel-frozen-sym.pt", True)):
             pol = agents.load_policy(path)
             assert pol.cfg.freeze_encoder is frozen and pol.cfg.encoder == ("voxnet-pretrained" if frozen else "voxnet")
             ep = episodes.rollout(pol, env, seed=0, options={"box_index": 0})  # = evaluate.py's first episode
