@@ -1475,7 +1475,17 @@ def test_bl_teleop_ctrl_c_keeps_finished_episodes(tmp_path):
         if line.startswith("episode 1 "):
             p.send_signal(signal.SIGINT)
             break
-    rest = p.communicate(timeout=60)[0]
+    # a SIGINT that lands while CPython runs a finalizer (__del__) is printed as "Exception ignored" and lost: once
+    # under a loaded CI, the first Ctrl-C never arrived. A user presses again; so does the test, at most twice more
+    for _ in range(3):
+        try:
+            rest = p.communicate(timeout=20)[0]
+            break
+        except _bl_sp.TimeoutExpired:
+            p.send_signal(signal.SIGINT)
+    else:
+        p.kill()
+        raise AssertionError("teleop.py did not stop after 3 SIGINTs")
     assert p.returncode == 0 and "interrupted" in rest, rest
     d = episodes.load_demos(str(out))
     assert 2 <= len(d["episode_lengths"]) < 100000 and d["meta"]["episodes_run"] == len(d["episode_lengths"])
