@@ -742,8 +742,13 @@ class ReplayBuffer:
         return a
 
     def _gather(self, idx) -> dict:
-        return {(k + TRUNK_SUFFIX if k == self._trunk_key else k):
-                (self._trunk_values(idx) if k == self._trunk_key else self._gather_raw(k, idx)) for k in self.shapes}
+        out = {}
+        for k in self.shapes:
+            if k == self._trunk_key:
+                out[k + TRUNK_SUFFIX] = self._trunk_values(idx)  # cached trunk output instead of the raw observation
+            else:
+                out[k] = self._gather_raw(k, idx)
+        return out
 
     def sample_idx(self, n: int) -> np.ndarray:
         valid = np.flatnonzero(self.valid)
