@@ -846,13 +846,8 @@ def attach_trunk_cache(agent, *buffers) -> bool:
         return False
     dev = agent.device
 
-    def fn(raw: np.ndarray) -> torch.Tensor:
-        was = net.training
-        net.eval()
-        try:
-            return net.encode_trunk(torch.as_tensor(raw, device=dev))
-        finally:
-            net.train(was)
+    def fn(raw: np.ndarray) -> torch.Tensor:  # trunk layers are frozen, so always in eval mode (_Encoder.freeze)
+        return net.encode_trunk(torch.as_tensor(raw, device=dev))
     for b in buffers:
         if b is not None:
             b.attach_trunk_cache(net.obs_key, fn)
