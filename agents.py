@@ -370,7 +370,8 @@ class AgentConfig:
     augment: bool = True             # DrQ random shifts on image-like keys (no effect on state-only)
     bf16: bool | None = None         # bf16 autocast in the conv encoders; None = encoders.py's auto table (CPU AMX / CUDA)
     freeze_encoder: bool = False     # NOT in the paper: voxnet-pretrained with ALL its convs frozen (the paper trains conv3
-                                     # on); with augment off, frozen trunks (this, the ResNets) are cached per replay slot
+                                     # on); with augment off, frozen trunks are cached per replay slot (the ResNets;
+                                     # voxnet-pretrained up to its max-pool, or all its convs with this flag)
     squash: bool = True              # tanh-squashed policy (SAC); BC uses False (reference bc_noimg)
     bc_feature_dropout: float = 0.0  # NOT in the paper: warm start only, zero the encoder features of this share of samples
     bc_nll_weight: float = 0.01      # NOT in the paper: warm start loss = MSE(tanh(mean), a_demo) + this * NLL
@@ -837,10 +838,11 @@ def buffer_from_demos(demos: dict, obs_keys: tuple, capacity: int | None = None,
 
 
 def attach_trunk_cache(agent, *buffers) -> bool:
-    """Let the buffers cache the agent encoder's frozen-trunk output per slot when that is exact: a trunk with no
-    trainable layer (ResNets; voxnet-pretrained with freeze_encoder) and no augmentation (the trunk sees each stored
-    observation unchanged). Then a learner update runs only the trainable head on the cached features (voxnet-
-    pretrained, B=128: ~35-40 ms instead of ~1.2-1.6 s per critic update here). -> whether it attached."""
+    """Let the buffers cache the output of the agent encoder's frozen prefix per slot when that is exact: a frozen
+    trunk (the ResNets; voxnet-pretrained's conv1..max-pool, the paper's stop-gradient point, or all its convs with
+    freeze_encoder) and no augmentation (the trunk sees each stored observation unchanged). A learner update then
+    runs only the trainable rest on the cached features (voxnet-pretrained, B=128, per critic update here: ~40 ms
+    with all convs frozen, ~1.2-1.6 s without the cache). -> whether it attached."""
     net = agent.encoder.net
     if net is None or agent.cfg.augment or not net.trunk_frozen:
         return False

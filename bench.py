@@ -225,24 +225,28 @@ def learner_rows():
              ("DrQ voxel scratch (B=128, UTD 8)", "voxel", "voxnet", 128, 1),
              ("DrQ voxel pretrained (B=128, UTD 8)", "voxel", "voxnet-pretrained", 128, 1),
              ("DrQ voxel scratch (B=32, UTD 2; CPU protocol)", "voxel", "voxnet", 32, 2),
+             ("RLPD voxel pretrained, conv3 trains on the cached max-pool, no aug. (B=128, UTD 8)", "voxel",
+              "voxnet-pretrained", 128, 2),
              ("RLPD voxel, all convs frozen, cached trunk, no aug. (B=128, UTD 8)", "voxel", "voxnet-pretrained", 128, 5)]
     for name, obs, enc, batch, n in cases:
         keys = ("state",) if obs == "state" else ("state", obs)
-        frozen = "cached" in name
+        cached = "cached" in name
         with warnings.catch_warnings():
             warnings.simplefilter("ignore")
             ag = agents.SACAgent(agents.AgentConfig(obs_keys=keys, encoder=enc, batch_size=batch, allow_random=True,
-                                                    freeze_encoder=frozen, augment=not frozen), "cpu")
+                                                    freeze_encoder="all convs frozen" in name, augment=not cached), "cpu")
         buf = _ln_filled(agents, LN_SHAPES[obs], 300 if obs != "state" else 2100)
-        if frozen:  # the cache fills the first time each slot is sampled: fill it before timing (the steady state)
-            agents.attach_trunk_cache(ag, buf)
+        if cached:  # the cache fills the first time each slot is sampled: fill it before timing (the steady state)
+            assert agents.attach_trunk_cache(ag, buf)
             buf.sample(len(buf) * 20)
         sam = agents.Sampler(buf, None, batch)
         t_c = best_time(lambda: ag._critic_step(sam.sample()), n)             # critic-only update
         t_f = best_time(lambda: ag.update([sam.sample()]), n)                 # critic + actor + temperature
         utd = 2 if "UTD 2" in name else 8
         t_step = (utd - 1) * t_c + t_f
-        rows.append((f"{name}: critic updates/s", 1.0 / t_c, "1/s", f"{threads} thread, incl. sampling + augmentation"))
+        note = (f"{threads} thread, incl. sampling" + (f"; {buf.bytes_per_transition():,.0f} B/slot with the cache"
+                                                       if cached else " + augmentation"))
+        rows.append((f"{name}: critic updates/s", 1.0 / t_c, "1/s", note))
         rows.append((f"{name}: learner steps/s", 1.0 / t_step, "1/s", f"= 1 / ({utd - 1}*{1e3 * t_c:.0f} + {1e3 * t_f:.0f} ms)"))
     rows += _ln_sb3_rows()
     for obs, shapes in LN_SHAPES.items():
@@ -295,6 +299,13 @@ def _ln_sb3_rows(batch=256, n=30):
                  __import__("stable_baselines3").__version__ + ", 1 thread (both)"))
     for name, t in t_ours.items():
         rows.append((f"this project's SAC update, {name}", 1.0 / t, "1/s", f"{t_sb3 / t:.2f}x SB3 (goal 2x)"))
+    # the floor under both: an update's hidden-layer matmuls (B x 256 x 256, forward and backward) cannot go away
+    import torch
+    x, w = torch.randn(batch, 256), torch.randn(256, 256)
+    g = best_time(lambda: [x @ w for _ in range(100)], 3) / 100
+    rows.append((f"one {batch}x256x256 fp32 matmul", 1e3 * g, "ms",
+                 f"an update needs 16 (SB3: 18): >= {16e3 * g:.1f} ms even with zero overhead, at most "
+                 f"{t_sb3 / (16 * g):.1f}x SB3"))
     return rows
 # ==== end learner ====
 

@@ -173,14 +173,15 @@ class _Encoder(nn.Module):
         raise NotImplementedError
 
     # --- frozen trunk + trainable head: forward(x) == forward_from_trunk(encode_trunk(x)), exactly
-    trunk_frozen = False  # True: every layer before the head is frozen, so a stored observation's trunk output never
-    #                       changes and a learner without augmentation can compute it once (agents.ReplayBuffer cache)
+    trunk_frozen = False  # True: _trunk is a frozen prefix (no layer in it trains), so a stored observation's trunk
+    #                       output never changes and a learner without augmentation can compute it once
+    #                       (agents.ReplayBuffer cache); _head is everything after it, trainable
 
     @torch.no_grad()
     def encode_trunk(self, x: torch.Tensor) -> torch.Tensor:
         """Observation batch -> frozen trunk output (B, ...) in the dtype the head receives (bf16 under autocast)."""
         if not self.trunk_frozen:
-            raise ValueError(f"{self.kind}: encode_trunk needs a fully frozen trunk (voxnet-pretrained: freeze_trunk=True)")
+            raise ValueError(f"{self.kind}: encode_trunk needs a frozen trunk (a ResNet, or voxnet-pretrained)")
         with autocast_context(x.device, self.amp_enabled(x.device)):
             return self._trunk(x)
 
@@ -484,7 +485,9 @@ class VoxNet(_Encoder):
             raise ValueError("voxnet: freeze_trunk freezes a pretrained trunk; a scratch VoxNet must train its convs")
         f1, f2, f3 = widths
         self.widths, self.grid, self.frozen = tuple(widths), tuple(grid), frozen
-        self.trunk_frozen = freeze_trunk  # all of conv1..ln2 frozen (not in the paper, which trains conv3 on)
+        # the frozen prefix whose output a learner without augmentation may cache (_Encoder.encode_trunk): pretrained,
+        # conv1..max-pool (the paper's stop-gradient point); with freeze_trunk all of conv1..ln2 (not in the paper)
+        self.trunk_frozen, self.all_convs_frozen = frozen, freeze_trunk
         self.conv1 = nn.Conv3d(1, f1, 5, 2)
         self.ln0 = ChannelLayerNorm(f1)
         self.conv2 = nn.Conv3d(f1, f2, 3, 1)
@@ -504,6 +507,10 @@ class VoxNet(_Encoder):
 
     def trunk(self, x: torch.Tensor) -> torch.Tensor:
         """(B, 50, 50, 40) uint8 -> (B, 100*F3) flattened conv features (before the Dense head)."""
+        return self._trainable_convs(self._frozen_convs(x))
+
+    def _frozen_convs(self, x: torch.Tensor) -> torch.Tensor:
+        """(B, 50, 50, 40) uint8 -> conv1, ln0, conv2, max-pool (B, F2, 10, 10, 8); no grad when pretrained."""
         _check_shape(self.kind, x, self.grid, "voxel")
         with torch.no_grad() if self.frozen else contextlib.nullcontext():
             if _bf16_autocast_on(x.device):  # conv1 over 2x2x2 blocks (faster in bf16; same sums)
@@ -511,7 +518,10 @@ class VoxNet(_Encoder):
             else:
                 x = self.conv1(x.unsqueeze(1).float().contiguous(memory_format=self.memory_format))
             x = F.leaky_relu(self.ln0(x), LEAKY_SLOPE)               # (B, F1, 23, 23, 18)
-            x = F.max_pool3d(self.conv2(x), 2)                        # (B, F2, 21, 21, 16) -> (B, F2, 10, 10, 8)
+            return F.max_pool3d(self.conv2(x), 2)                     # (B, F2, 21, 21, 16) -> (B, F2, 10, 10, 8)
+
+    def _trainable_convs(self, x: torch.Tensor) -> torch.Tensor:
+        """max-pool output -> ln1, conv3, ln2 -> (B, 100*F3) (frozen too with freeze_trunk)."""
         x = F.leaky_relu(self.ln1(x), LEAKY_SLOPE)
         x = F.leaky_relu(self.ln2(self.conv3(x)), LEAKY_SLOPE)        # (B, F3, 5, 5, 4)
         return x.movedim(1, -1).flatten(1)                            # (B, 5*5*4*F3), channels-last order
@@ -519,11 +529,19 @@ class VoxNet(_Encoder):
     def _forward(self, x):
         return self.head(self.trunk(x))                               # (B, 128)
 
+    # the cacheable split (pretrained only): all convs frozen -> trunk | Dense head; else the paper's stop-gradient
+    # point -> conv1..max-pool (B, F2, 10, 10, 8) | ln1, conv3, ln2, Dense head (what trains)
     def _trunk(self, x):
-        return self.trunk(x)
+        if self.all_convs_frozen:
+            return self.trunk(x)
+        t = self._frozen_convs(x)  # float32 (autocast pools in fp32) but, under bf16 autocast, max-pooled bf16 conv
+        return t.to(torch.bfloat16) if _bf16_autocast_on(x.device) else t  # outputs: bf16 holds them exactly (½ cache)
 
     def _head(self, t):
-        return self.head(t)
+        if self.all_convs_frozen:
+            return self.head(t)
+        # ln1 gets the float32 pool output in the full path: the same values, layout and dtype here give the same bits
+        return self.head(self._trainable_convs(t.float().contiguous(memory_format=self.memory_format)))
 
     # --- weights
     def load_npz(self, path: str) -> None:

@@ -764,10 +764,13 @@ def test_agents_encoder_trained_by_critic_only():
     assert all(p.grad is not None for p in enc)                             # the critic loss trains it
 
 
-def test_agents_trunk_cache_is_exact_trains_only_the_head_and_follows_overwrites():
+@pytest.mark.parametrize("all_frozen", [True, False])
+def test_agents_trunk_cache_is_exact_trains_only_the_head_and_follows_overwrites(all_frozen):
+    """all_frozen: --freeze-encoder, the cache holds the flattened conv3 output and only the Dense head trains; else
+    the paper's split, the cache holds the max-pool output (the stop-gradient point) and ln1/conv3/ln2 train too."""
     torch, agents = _ag_setup()
     rng = np.random.default_rng(0)
-    cfg = agents.AgentConfig(obs_keys=("state", "voxel"), encoder="voxnet-pretrained", freeze_encoder=True,
+    cfg = agents.AgentConfig(obs_keys=("state", "voxel"), encoder="voxnet-pretrained", freeze_encoder=all_frozen,
                              augment=False, ensemble=2, hidden=(16,), batch_size=4, lr=1e-2)
     ag = agents.SACAgent(cfg, "cpu")
     buf = agents.ReplayBuffer({"state": (27,), "voxel": (50, 50, 40)}, capacity=6, seed=0)
@@ -803,18 +806,21 @@ def test_agents_trunk_cache_is_exact_trains_only_the_head_and_follows_overwrites
         prev = nxt
     b = buf.sample(64)
     assert {10, 11, 12} <= check(b["obs"]) and check(b["next_obs"]) <= {1, 2, 3, 4, 11, 12, 13}
-    # an update trains the head (and actor/critic) while every conv / channel-norm stays as loaded
+    # an update trains what lies after the cached prefix (and actor/critic) while the prefix stays as loaded
     net = ag.encoder.net
-    trunk = {n: p.detach().clone() for n, p in net.named_parameters() if not n.startswith("head")}
-    head = {n: p.detach().clone() for n, p in net.named_parameters() if n.startswith("head")}
+    trains = ("head",) if all_frozen else ("head", "ln1", "conv3", "ln2")
+    before = {n: p.detach().clone() for n, p in net.named_parameters()}
+    assert {n for n, p in net.named_parameters() if p.requires_grad} == {n for n in before if n.startswith(trains)}
     ag.encoder.train()
     ag.update([agents.Sampler(buf, None, 4).sample() for _ in range(2)])
     now = dict(net.named_parameters())
-    assert trunk and all(torch.equal(now[n], v) for n, v in trunk.items())
-    assert any(not torch.equal(now[n], v) for n, v in head.items())
+    assert all(torch.equal(now[n], v) for n, v in before.items() if not n.startswith(trains))
+    assert all(not torch.equal(now[n], before[n]) for n in before if n.startswith(trains) and n.endswith("weight"))
+    if all_frozen:
+        return
     # caching is refused where it would be wrong: augmentation on, or a trunk that trains
     for kw in (dict(encoder="voxnet-pretrained", freeze_encoder=True, augment=True), dict(encoder="voxnet", augment=False),
-               dict(encoder="voxnet-pretrained", augment=False)):
+               dict(encoder="voxnet-pretrained", augment=True)):
         other = agents.SACAgent(agents.AgentConfig(obs_keys=("state", "voxel"), ensemble=2, hidden=(16,), **kw), "cpu")
         assert not agents.attach_trunk_cache(other, agents.ReplayBuffer({"state": (27,), "voxel": (50, 50, 40)}, 4))
     with pytest.raises(ValueError, match="freeze_encoder"):

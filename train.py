@@ -78,8 +78,9 @@ class TrainConfig:
     augment: bool = F(True, "DrQ random shifts (2-D pad 4, 3-D pad 3)")
     bf16: bool | None = F(None, "bf16 autocast in conv encoders (default: encoders.py's auto choice)")
     freeze_encoder: bool = F(False, "voxnet-pretrained with ALL its convs frozen (the paper trains conv3 on; not in the "
-                             "paper); without augmentation (ResNets: always frozen) each stored observation's trunk output "
-                             "is computed once and cached, ~30x cheaper learner steps. --obs voxel: also sets "
+                             "paper); without augmentation each stored observation's frozen-prefix output is computed once "
+                             "and cached (also the ResNets, and voxnet-pretrained up to its max-pool without this flag), "
+                             "here ~30x cheaper learner steps. --obs voxel: also sets "
                              "FROZEN_DEFAULTS (voxnet-pretrained, no augmentation, batch 128, UTD 4, 10k steps)")
     # --- data ---
     demo_sampling: Literal["symmetric", "shared"] = F("symmetric", "symmetric: 50/50 demo/online batches (paper, RLPD); shared: demos in the online FIFO (public code)")
@@ -378,7 +379,8 @@ def setup(cfg: TrainConfig):
     mode = "symmetric" if demo is not None else "shared"
     sampler = agents.Sampler(online, demo, cfg.batch_size, mode, agent.device)
     if agents.attach_trunk_cache(agent, online, demo):
-        print(f"train.py: frozen {acfg.encoder} trunk and no augmentation: each stored observation's trunk output is "
+        cut = "max-pool" if acfg.encoder == "voxnet-pretrained" and not acfg.freeze_encoder else "trunk"
+        print(f"train.py: frozen {acfg.encoder} {cut} and no augmentation: each stored observation's {cut} output is "
               f"computed once and cached", flush=True)
     return run_dir, agent, online, demo, sampler, state
 
