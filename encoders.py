@@ -485,9 +485,7 @@ class VoxNet(_Encoder):
             raise ValueError("voxnet: freeze_trunk freezes a pretrained trunk; a scratch VoxNet must train its convs")
         f1, f2, f3 = widths
         self.widths, self.grid, self.frozen = tuple(widths), tuple(grid), frozen
-        # the frozen prefix whose output a learner without augmentation may cache (_Encoder.encode_trunk): pretrained,
-        # conv1..max-pool (the paper's stop-gradient point); with freeze_trunk all of conv1..ln2 (not in the paper)
-        self.trunk_frozen, self.all_convs_frozen = frozen, freeze_trunk
+        self.all_convs_frozen = freeze_trunk  # all of conv1..ln2 frozen (not in the paper, which trains conv3 on)
         self.conv1 = nn.Conv3d(1, f1, 5, 2)
         self.ln0 = ChannelLayerNorm(f1)
         self.conv2 = nn.Conv3d(f1, f2, 3, 1)
@@ -531,6 +529,10 @@ class VoxNet(_Encoder):
 
     # the cacheable split (pretrained only): all convs frozen -> trunk | Dense head; else the paper's stop-gradient
     # point -> conv1..max-pool (B, F2, 10, 10, 8) | ln1, conv3, ln2, Dense head (what trains)
+    @property
+    def trunk_frozen(self) -> bool:
+        return self.frozen
+
     def _trunk(self, x):
         if self.all_convs_frozen:
             return self.trunk(x)

@@ -816,8 +816,11 @@ def test_agents_trunk_cache_is_exact_trains_only_the_head_and_follows_overwrites
     now = dict(net.named_parameters())
     assert all(torch.equal(now[n], v) for n, v in before.items() if not n.startswith(trains))
     assert all(not torch.equal(now[n], before[n]) for n in before if n.startswith(trains) and n.endswith("weight"))
-    if all_frozen:
-        return
+
+
+def test_agents_trunk_cache_refused_where_wrong_and_used_for_resnets():
+    torch, agents = _ag_setup()
+    rng = np.random.default_rng(0)
     # caching is refused where it would be wrong: augmentation on, or a trunk that trains
     for kw in (dict(encoder="voxnet-pretrained", freeze_encoder=True, augment=True), dict(encoder="voxnet", augment=False),
                dict(encoder="voxnet-pretrained", augment=True)):

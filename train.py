@@ -379,9 +379,8 @@ def setup(cfg: TrainConfig):
     mode = "symmetric" if demo is not None else "shared"
     sampler = agents.Sampler(online, demo, cfg.batch_size, mode, agent.device)
     if agents.attach_trunk_cache(agent, online, demo):
-        cut = "max-pool" if acfg.encoder == "voxnet-pretrained" and not acfg.freeze_encoder else "trunk"
-        print(f"train.py: frozen {acfg.encoder} {cut} and no augmentation: each stored observation's {cut} output is "
-              f"computed once and cached", flush=True)
+        print(f"train.py: {acfg.encoder} starts with frozen layers and nothing augments: each stored observation's "
+              f"output of them is computed once and cached", flush=True)
     return run_dir, agent, online, demo, sampler, state
 
 
