@@ -328,9 +328,19 @@ class ObsEncoder(nn.Module):
         return torch.cat(parts, -1) if len(parts) > 1 else parts[0]
 
 
-def augment_obs(obs: dict, enabled: bool) -> dict:
+def augment_obs(obs: dict, enabled: bool, trunk_shift: int = 0) -> dict:
     """DrQ random shifts (paper Sec. IV-D): 2-D pad 4 (replicate) for rgb/depth, 3-D pad 3 (zeros) for the voxel
-    grid; a separate shift per sample. obs and next_obs call this separately, so their shifts are independent."""
+    grid; a separate shift per sample. obs and next_obs call this separately, so their shifts are independent.
+    trunk_shift (NOT in the paper): shift the cached VoxNet max-pool features (obs key voxel_trunk) by up to this many
+    cells instead (encoders.random_shift_cells), the augmentation that keeps the trunk cache exact."""
+    if trunk_shift:
+        if "voxel" in obs:
+            raise ValueError("trunk_shift shifts the cached VoxNet max-pool features, but this batch holds raw voxels "
+                             "(no trunk cache attached: it needs voxnet-pretrained, augment off, freeze_encoder off)")
+        if "voxel" + TRUNK_SUFFIX in obs:
+            import encoders
+            obs = dict(obs)
+            obs["voxel" + TRUNK_SUFFIX] = encoders.random_shift_cells(obs["voxel" + TRUNK_SUFFIX], pad=trunk_shift)
     if not enabled or not any(k in obs for k in IMAGE_KEYS):
         return obs
     import encoders
@@ -369,6 +379,8 @@ class AgentConfig:
     batch_size: int = 128            # reference: 128 for images/voxels, 2048 for SAC on state
     augment: bool = True             # DrQ random shifts on image-like keys (no effect on state-only)
     bf16: bool | None = None         # bf16 autocast in the conv encoders; None = encoders.py's auto table (CPU AMX / CUDA)
+    trunk_shift: int = 0             # NOT in the paper: voxnet-pretrained, augment off: random-shift the cached max-pool
+                                     # features by up to this many cells (1 cell = 4 voxels), augmentation at cache speed
     freeze_encoder: bool = False     # NOT in the paper: voxnet-pretrained with ALL its convs frozen (the paper trains conv3
                                      # on); with augment off, frozen trunks are cached per replay slot (the ResNets;
                                      # voxnet-pretrained up to its max-pool, or all its convs with this flag)
@@ -379,6 +391,16 @@ class AgentConfig:
                                      # actor loss += bc_weight * max(mean|Q|, 10) * ||tanh(mean) - a_demo||^2
     bc_min_std: float = 1e-5         # BCAgent: the Gaussian's std clipped below at this inside -log pi(a_demo); the reference
                                      # (bc_noimg) clips at 1e-5, train.py's BC default is 0.1 (README agents: BC)
+
+
+def check_trunk_shift(cfg) -> None:
+    """trunk_shift needs the cached max-pool grid: voxnet-pretrained with conv3 training and no input augmentation."""
+    if cfg.trunk_shift < 0:
+        raise ValueError(f"trunk_shift must be >= 0 cells, got {cfg.trunk_shift}")
+    if cfg.trunk_shift and (cfg.encoder != "voxnet-pretrained" or cfg.freeze_encoder or cfg.augment):
+        raise ValueError(f"trunk_shift shifts voxnet-pretrained's cached max-pool features: it needs encoder "
+                         f"voxnet-pretrained, augment off and freeze_encoder off (got encoder {cfg.encoder!r}, "
+                         f"augment={cfg.augment}, freeze_encoder={cfg.freeze_encoder})")
 
 
 def _adam(params, lr: float) -> torch.optim.Optimizer:
@@ -417,6 +439,7 @@ class SACAgent:
 
     def __init__(self, cfg: AgentConfig, device=None, seed: int = 0):
         self.cfg = cfg
+        check_trunk_shift(cfg)
         self.device = pick_device(device)
         torch.manual_seed(seed)
         self.encoder = ObsEncoder(cfg.obs_keys, cfg.encoder, cfg.state_mask, cfg.pretrained, cfg.allow_random, cfg.bf16,
@@ -456,10 +479,10 @@ class SACAgent:
         precomputed values (update() shares one actor pass between the TD target and the actor loss)."""
         cfg = self.cfg
         if feat is None:
-            feat = self.encoder(augment_obs(batch["obs"], cfg.augment))              # (B, D), grad -> encoder
+            feat = self.encoder(augment_obs(batch["obs"], cfg.augment, cfg.trunk_shift))  # (B, D), grad -> encoder
         with torch.no_grad():
             if next_feat is None:
-                next_feat = self.encoder(augment_obs(batch["next_obs"], cfg.augment))  # (B, D), online encoder
+                next_feat = self.encoder(augment_obs(batch["next_obs"], cfg.augment, cfg.trunk_shift))  # online encoder
             next_a, next_logp = self.actor(next_feat) if next_pi is None else next_pi  # (B, 7), (B,)
             q_next = self.critic_target(next_feat, next_a)                          # (E, B)
             idx = torch.randperm(cfg.ensemble, generator=self.gen)[:cfg.subsample].to(self.device)  # no replacement
@@ -501,9 +524,9 @@ class SACAgent:
         for b in batches[:-1]:
             self._critic_step(b)
         b = batches[-1]
-        feat = self.encoder(augment_obs(b["obs"], cfg.augment))                      # (B, D), grad -> encoder
+        feat = self.encoder(augment_obs(b["obs"], cfg.augment, cfg.trunk_shift))         # (B, D), grad -> encoder
         with torch.no_grad():
-            next_feat = self.encoder(augment_obs(b["next_obs"], cfg.augment))
+            next_feat = self.encoder(augment_obs(b["next_obs"], cfg.augment, cfg.trunk_shift))
             next_pi = self.actor(next_feat)                                          # (B, 7), (B,) for the TD target
         _, m = self._critic_step(b, feat, next_feat, next_pi)
         for p in self._critic_params:  # the actor loss needs dQ/da only, not critic weight grads
@@ -535,7 +558,7 @@ class SACAgent:
         if not hasattr(self, "_bc_opt"):
             self._bc_opt = _adam(list(self.actor.parameters()) + [p for p in self.encoder.parameters() if p.requires_grad],
                                  self.cfg.lr)
-        feat = self.encoder(augment_obs(batch["obs"], self.cfg.augment))
+        feat = self.encoder(augment_obs(batch["obs"], self.cfg.augment, self.cfg.trunk_shift))
         if self.encoder.net is not None and self.cfg.bc_feature_dropout > 0:
             # modality dropout: drop the image/voxel features of some samples so that 20 demos cannot be memorised
             # through them alone (the state part of the features is always kept)
@@ -583,6 +606,7 @@ class BCAgent:
 
     def __init__(self, cfg: AgentConfig, device=None, seed: int = 0):
         self.cfg = cfg
+        check_trunk_shift(cfg)
         self.device = pick_device(device)
         torch.manual_seed(seed)
         self.encoder = ObsEncoder(cfg.obs_keys, cfg.encoder, cfg.state_mask, cfg.pretrained, cfg.allow_random, cfg.bf16,
@@ -598,7 +622,7 @@ class BCAgent:
         are fitted almost exactly (std -> 1e-5, weight 1/std^2 ~ 1e10 on the shared layers), while the rare, sharp
         suction decision (a[6] = 1 in ~12 % of steps) is cheaper to absorb in a large std than to fit with the mean:
         with the reference's 1e-5 the mean of a[6] stays ~0.25 at the demos' suction steps (README agents: BC)."""
-        feat = self.encoder(augment_obs(batch["obs"], self.cfg.augment))          # (B, D)
+        feat = self.encoder(augment_obs(batch["obs"], self.cfg.augment, self.cfg.trunk_shift))  # (B, D)
         a = batch["action"]                                                       # (B, 7)
         mean, std = self.actor.dist_params(feat)                                  # (B, 7) each
         if not self.actor.squash:

@@ -710,6 +710,23 @@ def random_shift_3d(x: torch.Tensor, pad: int = 3, generator: torch.Generator | 
     return (out, d) if return_shift else out
 
 
+def random_shift_cells(x: torch.Tensor, pad: int = 1, generator: torch.Generator | None = None,
+                       return_shift: bool = False):
+    """Random shift of a 3-D feature grid (B, C, X, Y, Z), edge-replicated, per sample: the stand-in for
+    random_shift_3d where the input shift cannot be used because the features are cached (VoxNet's max-pool output:
+    one cell = 4 voxels = 8 mm, so pad 1 ~ the input's pad 3). Replicate, not zeros: no input gives an all-zero
+    feature vector (empty space gives a constant non-zero one), while an edge cell's neighbour is a plausible
+    continuation of the scene (box surface or air). With return_shift also the displacement
+    (B, 3) in cells: out[b, :, i, j, k] = x[b, :, clamp(i - dx), clamp(j - dy), clamp(k - dz)]. Three gathers."""
+    if x.dim() != 5:
+        raise ValueError(f"random_shift_cells: expected (B, C, X, Y, Z), got {tuple(x.shape)}")
+    d = _draw_shift(x.shape[0], 3, pad, generator).to(x.device)
+    out = x
+    for a in range(3):
+        out = _shift_axis_replicate(out, d[:, a], 2 + a)
+    return (out, d) if return_shift else out
+
+
 # ---------------------------------------------------------------------------------------------- factory
 def make_encoder(kind: str, *, pretrained: str | None = None, allow_random: bool = False, **kw) -> nn.Module:
     """Build an encoder by name: one of ENCODER_KINDS.

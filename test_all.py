@@ -413,6 +413,29 @@ def test_enc_random_shift_2d_moves_pixel_and_replicates_edges():
         assert torch.equal(yi[:, 0, 0], (torch.arange(32) - dy).clamp(0, 31).float())
 
 
+def test_enc_random_shift_cells_moves_feature_cell_and_replicates_edges():
+    torch = _enc_setup()
+    import encoders
+    b = 32
+    x = torch.zeros(b, 3, 10, 10, 8)
+    x[:, :, 5, 4, 3] = torch.arange(1.0, 4.0).view(1, 3)                   # one hot cell, all channels
+    y, d = encoders.random_shift_cells(x, pad=1, generator=torch.Generator().manual_seed(0), return_shift=True)
+    assert d.shape == (b, 3) and d.abs().max() <= 1 and len(set(map(tuple, d.tolist()))) > 1 and y.shape == x.shape
+    for yi, di in zip(y, d.tolist()):
+        assert yi[:, 5 + di[0], 4 + di[1], 3 + di[2]].tolist() == [1.0, 2.0, 3.0] and float(yi.sum()) == 6.0
+    # replicate padding along each axis: a ramp shifted by +1 repeats its first value, by -1 its last
+    for axis, n in ((2, 10), (3, 10), (4, 8)):
+        shape = [1, 1, 1, 1, 1]
+        shape[axis] = n
+        ramp = torch.arange(float(n)).view(shape).expand(b, 2, 10, 10, 8)
+        y, d = encoders.random_shift_cells(ramp, pad=1, generator=torch.Generator().manual_seed(axis), return_shift=True)
+        for yi, di in zip(y, d[:, axis - 2].tolist()):
+            want = (torch.arange(n) - di).clamp(0, n - 1).float()
+            assert torch.equal(yi.movedim(axis - 1, -1)[0, 0, 0], want)
+    with pytest.raises(ValueError, match="expected"):
+        encoders.random_shift_cells(torch.zeros(2, 10, 10, 8))
+
+
 def test_enc_frozen_parts_get_no_grad_and_stay_fixed():
     torch = _enc_setup()
     for kind, frozen_names in (("resnet18", ["trunk"]), ("voxnet-pretrained", ["conv1", "ln0", "conv2"])):
@@ -828,6 +851,22 @@ def test_agents_trunk_cache_refused_where_wrong_and_used_for_resnets():
         assert not agents.attach_trunk_cache(other, agents.ReplayBuffer({"state": (27,), "voxel": (50, 50, 40)}, 4))
     with pytest.raises(ValueError, match="freeze_encoder"):
         agents.SACAgent(agents.AgentConfig(obs_keys=("state", "voxel"), encoder="voxnet", freeze_encoder=True), "cpu")
+    # trunk_shift (the cached max-pool features shifted): only where that cache exists, and never on raw voxels
+    for kw in (dict(encoder="voxnet-pretrained", augment=True), dict(encoder="voxnet", augment=False),
+               dict(encoder="voxnet-pretrained", augment=False, freeze_encoder=True)):
+        with pytest.raises(ValueError, match="trunk_shift"):
+            agents.SACAgent(agents.AgentConfig(obs_keys=("state", "voxel"), trunk_shift=1, **kw), "cpu")
+    with pytest.raises(ValueError, match="raw voxels"):
+        agents.augment_obs({"voxel": torch.zeros(2, 50, 50, 40, dtype=torch.uint8)}, False, trunk_shift=1)
+    t = torch.randn(6, 4, 10, 10, 8)
+    s = torch.randn(6, 27)
+    out = agents.augment_obs({"state": s, "voxel_trunk": t}, False, trunk_shift=1)
+    assert out["state"] is s and not torch.equal(out["voxel_trunk"], t)
+    import encoders
+    cands = [encoders._shift_axis_replicate(encoders._shift_axis_replicate(encoders._shift_axis_replicate(
+        t, torch.full((6,), i), 2), torch.full((6,), j), 3), torch.full((6,), k), 4)
+        for i in (-1, 0, 1) for j in (-1, 0, 1) for k in (-1, 0, 1)]
+    assert all(any(torch.equal(out["voxel_trunk"][n], c[n]) for c in cands) for n in range(6))  # each: a 1-cell shift
     # the ResNets are always frozen: without augmentation (agent sac on rgb) their 512x4x4 trunk output is cached too
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")                                     # random weights

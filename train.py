@@ -77,6 +77,8 @@ class TrainConfig:
     batch_size: int = F(32, "batch size (half from demos with symmetric sampling)")
     augment: bool = F(True, "DrQ random shifts (2-D pad 4, 3-D pad 3)")
     bf16: bool | None = F(None, "bf16 autocast in conv encoders (default: encoders.py's auto choice)")
+    trunk_shift: int = F(0, "voxnet-pretrained with --no-augment: random-shift the cached max-pool features by up to N "
+                            "cells (1 cell = 4 voxels), augmentation that keeps the trunk cache (not in the paper)")
     freeze_encoder: bool = F(False, "voxnet-pretrained with ALL its convs frozen (the paper trains conv3 on; not in the "
                              "paper); without augmentation each stored observation's frozen-prefix output is computed once "
                              "and cached (also the ResNets, and voxnet-pretrained up to its max-pool without this flag), "
@@ -214,7 +216,7 @@ def agent_config(cfg: TrainConfig) -> agents.AgentConfig:
         layer_norm=cfg.layer_norm if cfg.agent != "bc" else False, dropout=cfg.dropout if cfg.agent != "bc" else 0.0,
         discount=cfg.discount, tau=cfg.tau, init_temperature=cfg.init_temperature, target_entropy=cfg.target_entropy,
         backup_entropy=cfg.backup_entropy, lr=cfg.lr, utd=cfg.utd, batch_size=cfg.batch_size,
-        augment=cfg.augment and cfg.agent == "drq", bf16=cfg.bf16, freeze_encoder=cfg.freeze_encoder, squash=cfg.agent != "bc", bc_weight=cfg.bc_weight,
+        augment=cfg.augment and cfg.agent == "drq", bf16=cfg.bf16, trunk_shift=cfg.trunk_shift, freeze_encoder=cfg.freeze_encoder, squash=cfg.agent != "bc", bc_weight=cfg.bc_weight,
         bc_feature_dropout=cfg.bc_feature_dropout, bc_nll_weight=cfg.bc_nll_weight, bc_min_std=cfg.bc_min_std)
 
 
@@ -225,7 +227,7 @@ def make_env(cfg: TrainConfig, boxes: str, seed: int):
 
 
 def default_run_name(cfg: TrainConfig) -> str:
-    return f"{cfg.agent}-{cfg.obs}-{encoder_kind(cfg)}{'-frozen' if cfg.freeze_encoder else ''}{'-sym' if cfg.symmetry else ''}-s{cfg.seed}"
+    return f"{cfg.agent}-{cfg.obs}-{encoder_kind(cfg)}{'-frozen' if cfg.freeze_encoder else ''}{f'-shift{cfg.trunk_shift}' if cfg.trunk_shift else ''}{'-sym' if cfg.symmetry else ''}-s{cfg.seed}"
 
 
 def record_demos(cfg: TrainConfig, path: str) -> str:
@@ -379,8 +381,9 @@ def setup(cfg: TrainConfig):
     mode = "symmetric" if demo is not None else "shared"
     sampler = agents.Sampler(online, demo, cfg.batch_size, mode, agent.device)
     if agents.attach_trunk_cache(agent, online, demo):
-        print(f"train.py: {acfg.encoder} starts with frozen layers and nothing augments: each stored observation's "
-              f"output of them is computed once and cached", flush=True)
+        print(f"train.py: {acfg.encoder} starts with frozen layers and its input is not augmented: each stored "
+              f"observation's output of them is computed once and cached"
+              + (f" (--trunk-shift {acfg.trunk_shift} shifts the cached features)" if acfg.trunk_shift else ""), flush=True)
     return run_dir, agent, online, demo, sampler, state
 
 
