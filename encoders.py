@@ -717,13 +717,16 @@ def random_shift_cells(x: torch.Tensor, pad: int = 1, generator: torch.Generator
     one cell = 4 voxels = 8 mm, so pad 1 ~ the input's pad 3). Replicate, not zeros: no input gives an all-zero
     feature vector (empty space gives a constant non-zero one), while an edge cell's neighbour is a plausible
     continuation of the scene (box surface or air). With return_shift also the displacement
-    (B, 3) in cells: out[b, :, i, j, k] = x[b, :, clamp(i - dx), clamp(j - dy), clamp(k - dz)]. Three gathers."""
+    (B, 3) in cells: out[b, :, i, j, k] = x[b, :, clamp(i - dx), clamp(j - dy), clamp(k - dz)]. One gather over the
+    flattened cells (4x faster here than one gather per axis: 24 vs 100 ms for 128x64x10x10x8)."""
     if x.dim() != 5:
         raise ValueError(f"random_shift_cells: expected (B, C, X, Y, Z), got {tuple(x.shape)}")
-    d = _draw_shift(x.shape[0], 3, pad, generator).to(x.device)
-    out = x
-    for a in range(3):
-        out = _shift_axis_replicate(out, d[:, a], 2 + a)
+    b, c, nx, ny, nz = x.shape
+    d = _draw_shift(b, 3, pad, generator).to(x.device)
+    src = [(torch.arange(n, device=x.device).unsqueeze(0) - d[:, a:a + 1]).clamp(0, n - 1)  # (B, n) source index
+           for a, n in enumerate((nx, ny, nz))]
+    flat = (src[0][:, :, None, None] * ny + src[1][:, None, :, None]) * nz + src[2][:, None, None, :]  # (B, X, Y, Z)
+    out = torch.gather(x.reshape(b, c, -1), 2, flat.reshape(b, 1, -1).expand(b, c, -1)).view(x.shape)
     return (out, d) if return_shift else out
 
 
