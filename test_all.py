@@ -1149,7 +1149,7 @@ def test_agents_load_policy_roundtrip_and_errors(tmp_path):
         agents.load_policy(str(tmp_path / "missing.pt"))
 
 
-def test_agents_train_cli_help_and_bad_values(capsys):
+def test_agents_train_cli_help_and_bad_values(capsys, tmp_path, monkeypatch):
     _ag_setup()
     import train
     with pytest.raises(SystemExit):
@@ -1160,6 +1160,18 @@ def test_agents_train_cli_help_and_bad_values(capsys):
     assert "critic ensemble size" in train.build_parser().format_help()
     with pytest.raises(SystemExit, match="train.py: .*no config.json"):
         train.main(["--resume", "/nonexistent/run"])
+    # --resume takes the run's config: runtime flags may change, anything else is one clear line
+    import dataclasses
+    import json
+    (tmp_path / "config.json").write_text(json.dumps(dataclasses.asdict(train.TrainConfig(lr=1e-3, threads=1))))
+    monkeypatch.setattr(train, "train", lambda c: c)
+    got = train.main(["--resume", str(tmp_path), "--threads", "2", "--steps", "7"])
+    assert (got.threads, got.steps, got.lr, got.resume) == (2, 7, 1e-3, str(tmp_path))
+    with pytest.raises(SystemExit, match="only --steps, --threads, --device, --progress may be given with it, "
+                                         "not --lr, --trunk-shift"):
+        train.main(["--resume", str(tmp_path), "--lr", "0.1", "--trunk-shift", "1"])
+
+
 def test_agents_drq_voxel_smoke_checkpoint_resume_evaluate(tmp_path, monkeypatch):
     """A few hundred DrQ-voxel env steps at tiny settings: trains, is interrupted (Ctrl-C -> checkpoint), resumes
     with its step counter and replay buffer restored, finishes, evaluates; load_policy reads the run."""

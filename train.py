@@ -103,7 +103,8 @@ class TrainConfig:
     checkpoint_every: int = F(250, "checkpoint every N env steps")
     run_name: str | None = F(None, "run dir name under runs_dir (default: <agent>-<obs>-<encoder>[-sym]-s<seed>)")
     runs_dir: str = F("runs", "where run dirs go")
-    resume: str | None = F(None, "continue the run in this dir (its config; --steps may raise the budget)")
+    resume: str | None = F(None, "continue the run in this dir (its config; --steps may raise the budget; --threads, "
+                                 "--device and --progress may change too)")
     device: str = F("auto", "auto (CUDA if available) | cpu | cuda")
     threads: int = F(0, "torch CPU threads (0 = half the cores, at least 1: on 2 shared cores 2 threads oversubscribe)")
     progress: bool = F(True, "tqdm progress bar")
@@ -705,6 +706,9 @@ def plot_curve(run_dir: str, out: str | None = None, baseline: float | None = No
     return out
 
 
+RESUME_OVERRIDES = ("steps", "threads", "device", "progress")  # --resume RUN_DIR takes these flags; the rest is the run's
+
+
 def main(argv=None):
     cfg, given = parse_config(argv)
     encoders.reuse_freed_memory()  # measured: the conv encoders' updates are ~1.4x faster on CPU (encoders.py)
@@ -712,13 +716,18 @@ def main(argv=None):
         if cfg.plot:
             print(plot_curve(cfg.plot, cfg.plot_out, cfg.baseline))
             return None
-        if cfg.resume:
-            steps = cfg.steps if "steps" in given else None
+        if cfg.resume:  # the run's own config; what does not change the experiment may be given anew
+            other = sorted(given - set(RESUME_OVERRIDES) - {"resume"})
+            if other:
+                raise ValueError(f"--resume continues the run with its own config; only "
+                                 f"{', '.join('--' + k for k in RESUME_OVERRIDES)} may be given with it, not "
+                                 f"{', '.join('--' + k.rstrip('_').replace('_', '-') for k in other)}")
+            keep = {k: getattr(cfg, k) for k in RESUME_OVERRIDES if k in given}
             resume = cfg.resume
             cfg = load_config(resume)
             cfg.resume = resume
-            if steps is not None:
-                cfg.steps = steps
+            for k, v in keep.items():
+                setattr(cfg, k, v)
         if cfg.async_:
             return train_async(cfg)
         return train(cfg)
