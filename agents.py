@@ -337,10 +337,10 @@ def augment_obs(obs: dict, enabled: bool, trunk_shift: int = 0) -> dict:
         if "voxel" in obs:
             raise ValueError("trunk_shift shifts the cached VoxNet max-pool features, but this batch holds raw voxels "
                              "(no trunk cache attached: it needs voxnet-pretrained, augment off, freeze_encoder off)")
-        if "voxel" + TRUNK_SUFFIX in obs:
+        key = "voxel" + TRUNK_SUFFIX
+        if key in obs:
             import encoders
-            obs = dict(obs)
-            obs["voxel" + TRUNK_SUFFIX] = encoders.random_shift_cells(obs["voxel" + TRUNK_SUFFIX], pad=trunk_shift)
+            obs = {**obs, key: encoders.random_shift_cells(obs[key], pad=trunk_shift)}
     if not enabled or not any(k in obs for k in IMAGE_KEYS):
         return obs
     import encoders
@@ -392,15 +392,14 @@ class AgentConfig:
     bc_min_std: float = 1e-5         # BCAgent: the Gaussian's std clipped below at this inside -log pi(a_demo); the reference
                                      # (bc_noimg) clips at 1e-5, train.py's BC default is 0.1 (README agents: BC)
 
-
-def check_trunk_shift(cfg) -> None:
-    """trunk_shift needs the cached max-pool grid: voxnet-pretrained with conv3 training and no input augmentation."""
-    if cfg.trunk_shift < 0:
-        raise ValueError(f"trunk_shift must be >= 0 cells, got {cfg.trunk_shift}")
-    if cfg.trunk_shift and (cfg.encoder != "voxnet-pretrained" or cfg.freeze_encoder or cfg.augment):
-        raise ValueError(f"trunk_shift shifts voxnet-pretrained's cached max-pool features: it needs encoder "
-                         f"voxnet-pretrained, augment off and freeze_encoder off (got encoder {cfg.encoder!r}, "
-                         f"augment={cfg.augment}, freeze_encoder={cfg.freeze_encoder})")
+    def __post_init__(self):
+        # trunk_shift needs the cached max-pool grid: voxnet-pretrained with conv3 training and no input augmentation
+        if self.trunk_shift < 0:
+            raise ValueError(f"trunk_shift must be >= 0 cells, got {self.trunk_shift}")
+        if self.trunk_shift and (self.encoder != "voxnet-pretrained" or self.freeze_encoder or self.augment):
+            raise ValueError(f"trunk_shift shifts voxnet-pretrained's cached max-pool features: it needs encoder "
+                             f"voxnet-pretrained, augment off and freeze_encoder off (got encoder {self.encoder!r}, "
+                             f"augment={self.augment}, freeze_encoder={self.freeze_encoder})")
 
 
 def _adam(params, lr: float) -> torch.optim.Optimizer:
@@ -439,7 +438,6 @@ class SACAgent:
 
     def __init__(self, cfg: AgentConfig, device=None, seed: int = 0):
         self.cfg = cfg
-        check_trunk_shift(cfg)
         self.device = pick_device(device)
         torch.manual_seed(seed)
         self.encoder = ObsEncoder(cfg.obs_keys, cfg.encoder, cfg.state_mask, cfg.pretrained, cfg.allow_random, cfg.bf16,
@@ -606,7 +604,6 @@ class BCAgent:
 
     def __init__(self, cfg: AgentConfig, device=None, seed: int = 0):
         self.cfg = cfg
-        check_trunk_shift(cfg)
         self.device = pick_device(device)
         torch.manual_seed(seed)
         self.encoder = ObsEncoder(cfg.obs_keys, cfg.encoder, cfg.state_mask, cfg.pretrained, cfg.allow_random, cfg.bf16,

@@ -719,9 +719,10 @@ def main(argv=None):
         if cfg.resume:  # the run's own config; what does not change the experiment may be given anew
             other = sorted(given - set(RESUME_OVERRIDES) - {"resume"})
             if other:
+                flag = {f.name: _flag(f) for f in dataclasses.fields(TrainConfig)}
                 raise ValueError(f"--resume continues the run with its own config; only "
-                                 f"{', '.join('--' + k for k in RESUME_OVERRIDES)} may be given with it, not "
-                                 f"{', '.join('--' + k.rstrip('_').replace('_', '-') for k in other)}")
+                                 f"{', '.join(flag[k] for k in RESUME_OVERRIDES)} may be given with it, not "
+                                 f"{', '.join(flag[k] for k in other)}")
             keep = {k: getattr(cfg, k) for k in RESUME_OVERRIDES if k in given}
             resume = cfg.resume
             cfg = load_config(resume)
