@@ -818,10 +818,22 @@ def test_agents_trunk_cache_is_exact_trains_only_the_head_and_follows_overwrites
         full = ag.encoder({"state": torch.as_tensor(batch_obs["state"]),
                            "voxel": torch.as_tensor(np.stack([grids[i] for i in ids]))})
         cached = ag.encoder({k: torch.as_tensor(v) for k, v in batch_obs.items()})
-        assert "voxel" not in batch_obs and torch.equal(full, cached)       # exact: bf16 bits kept
+        # equal up to the conv kernels: fp32 oneDNN convs may round differently by batch size (a slot first seen
+        # alone, batch 1, vs batch 64 here: 3e-6 on an AVX-512 CPU without AMX); a wrong slot would differ by ~1
+        assert "voxel" not in batch_obs and torch.allclose(full, cached, rtol=1e-5, atol=1e-5)
         return set(ids)
     b = buf.sample(64)
     assert check(b["obs"]) | check(b["next_obs"]) == {0, 1, 2, 3, 4}
+    # the storage itself is exact: a bf16 trunk output comes back as its 16 bits, on any CPU
+    raw = agents.ReplayBuffer({"state": (27,), "img": (3,)}, capacity=6, seed=0)
+    for t in range(4):
+        raw.add({"state": np.full(27, t, np.float32), "img": np.uint8([t, 2 * t, 3 * t + 1])}, np.zeros(7, np.float32),
+                0.0, {"state": np.full(27, t + 1, np.float32), "img": np.uint8([t + 1, 2 * t + 2, 3 * t + 4])}, False, True)
+    raw.attach_trunk_cache("img", lambda a: torch.as_tensor(a).mul(1.37).to(torch.bfloat16))
+    rb = raw.sample(16)["obs"]
+    u = rb["state"][:, 0]
+    want = torch.as_tensor(np.stack([u, 2 * u, 3 * u + 1], 1)).mul(1.37).to(torch.bfloat16).float()
+    assert "img" not in rb and torch.equal(torch.as_tensor(rb["img" + agents.TRUNK_SUFFIX]), want)
     prev = obs(10)                                                          # a new episode wraps the 6-slot ring:
     for t in range(11, 14):                                                 # slots of obs 0-4 are overwritten
         nxt = obs(t)
