@@ -306,10 +306,11 @@ class ObsEncoder(nn.Module):
         d = len(idx)
         if encoder != "none":
             import encoders  # library module (ENCODERS helper); bf16 autocast / channels_last live there (amp=None: auto)
-            if freeze_encoder and encoder != "voxnet-pretrained":
-                raise ValueError(f"freeze_encoder freezes voxnet-pretrained's convs; encoder {encoder!r} "
+            if freeze_encoder and encoder not in ("voxnet-pretrained", "depth-pretrained"):
+                raise ValueError(f"freeze_encoder freezes voxnet-pretrained's convs (depth-pretrained's are always "
+                                 f"frozen); encoder {encoder!r} "
                                  f"{'is always frozen' if encoder.startswith('resnet') else 'trains from scratch'}")
-            kw = {"freeze_trunk": True} if freeze_encoder else {}
+            kw = {"freeze_trunk": True} if freeze_encoder and encoder == "voxnet-pretrained" else {}
             self.net = encoders.make_encoder(encoder, pretrained=pretrained, allow_random=allow_random, amp=amp, **kw)
             self.image_key = self.net.obs_key
             if self.image_key not in obs_keys:
@@ -382,8 +383,9 @@ class AgentConfig:
     trunk_shift: int = 0             # NOT in the paper: voxnet-pretrained, augment off: random-shift the cached max-pool
                                      # features by up to this many cells (1 cell = 4 voxels), augmentation at cache speed
     freeze_encoder: bool = False     # NOT in the paper: voxnet-pretrained with ALL its convs frozen (the paper trains conv3
-                                     # on); with augment off, frozen trunks are cached per replay slot (the ResNets;
-                                     # voxnet-pretrained up to its max-pool, or all its convs with this flag)
+                                     # on; depth-pretrained: always so); with augment off, frozen trunks are cached per
+                                     # replay slot (the ResNets; voxnet-pretrained up to its max-pool, or all its convs
+                                     # with this flag; depth-pretrained's convs + SLE)
     squash: bool = True              # tanh-squashed policy (SAC); BC uses False (reference bc_noimg)
     bc_feature_dropout: float = 0.0  # NOT in the paper: warm start only, zero the encoder features of this share of samples
     bc_nll_weight: float = 0.01      # NOT in the paper: warm start loss = MSE(tanh(mean), a_demo) + this * NLL
@@ -861,7 +863,7 @@ def buffer_from_demos(demos: dict, obs_keys: tuple, capacity: int | None = None,
 def attach_trunk_cache(agent, *buffers) -> bool:
     """Let the buffers cache the output of the agent encoder's frozen prefix per slot when that is exact: a frozen
     trunk (the ResNets; voxnet-pretrained's conv1..max-pool, the paper's stop-gradient point, or all its convs with
-    freeze_encoder) and no augmentation (the trunk sees each stored observation unchanged). A learner update then
+    freeze_encoder; depth-pretrained's convs + SLE readout) and no augmentation (the trunk sees each stored observation unchanged). A learner update then
     runs only the trainable rest on the cached features (voxnet-pretrained, B=128, per critic update here: ~40 ms
     with all convs frozen, ~1.2-1.6 s without the cache). -> whether it attached."""
     net = agent.encoder.net

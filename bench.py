@@ -114,6 +114,7 @@ def env_rows():
 # ==== encoders ====
 ENC_BATCH = 128   # learner batch (reference §9)
 ENC_INPUTS = {"resnet18": (128, 128, 3), "resnet10": (128, 128, 3), "depth": (2, 128, 128, 1),
+              "depth-pretrained": (2, 128, 128, 1),
               "voxnet": (50, 50, 40), "voxnet-pretrained": (50, 50, 40), "pointnet": (50, 50, 40)}
 
 
@@ -227,7 +228,9 @@ def learner_rows():
              ("DrQ voxel scratch (B=32, UTD 2; CPU protocol)", "voxel", "voxnet", 32, 2),
              ("RLPD voxel pretrained, conv3 trains on the cached max-pool, no aug. (B=128, UTD 8)", "voxel",
               "voxnet-pretrained", 128, 2),
-             ("RLPD voxel, all convs frozen, cached trunk, no aug. (B=128, UTD 8)", "voxel", "voxnet-pretrained", 128, 5)]
+             ("RLPD voxel, all convs frozen, cached trunk, no aug. (B=128, UTD 8)", "voxel", "voxnet-pretrained", 128, 5),
+             ("RLPD depth, sim-pretrained CNN, all convs frozen, cached trunk, no aug. (B=128, UTD 8)", "depth",
+              "depth-pretrained", 128, 5)]
     for name, obs, enc, batch, n in cases:
         keys = ("state",) if obs == "state" else ("state", obs)
         cached = "cached" in name

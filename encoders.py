@@ -1,9 +1,10 @@
 """encoders.py — the observation encoders of suction-serl, their augmentations, weight loaders and VoxNet pretraining.
 
 Owns: frozen ImageNet ResNet18 / SERL ResNet10 + trainable spatial-softmax head (RGB), the small Conv2D depth
-encoder (one instance shared by both cameras), VoxNet Conv3D (scratch 32/16/8 and pretrained 64/64/32 with the
-first two convs frozen), a PointNet over occupied voxels (the paper's future work), DrQ random shifts (2-D and 3-D),
-the bf16/channels_last speed switches, and VoxNet pretraining (ModelNet .off folders or voxel grids from the sim).
+encoder (one instance shared by both cameras; scratch, or sim-pretrained with its convs frozen), VoxNet Conv3D
+(scratch 32/16/8 and pretrained 64/64/32 with the first two convs frozen), a PointNet over occupied voxels (the
+paper's future work), DrQ random shifts (2-D and 3-D), the bf16/channels_last speed switches, and pretraining as a
+classifier: VoxNet on ModelNet .off folders or sim voxel grids, the depth CNN on sim depth images.
 Does NOT own: the RL agents (agents.py), who trains what (the critic trains the trainable encoder parts, see agents.py).
 Layers and numbers: the paper Sec. IV-C/IV-D and reference/voxel-serl.md §6-§7.
 
@@ -16,6 +17,8 @@ Weight file formats:
   ..., layer2.0.downsample.{0,1}.*, fc.* ignored).
 - ResNet10: our own .pt, `{"format": "suction-serl-resnet10-v1", "state_dict": {...}}` (or the bare state_dict) with the
   same torchvision key layout, GroupNorm affine params under the bn* / downsample.1 names.
+- Depth CNN ("depth-pretrained"): our own .pt, `{"format": "suction-serl-depth-v1", "num_cameras": 2, "image_size": 128,
+  "state_dict": {...}, "meta": {...}}` written by `python encoders.py pretrain-depth ...`.
 - VoxNet: (i) the reference's `c-11.npz` (keys `voxnet/conv{1,2,3}/conv3d/{kernel,bias}:0`, TF layout DHWIO, plus the
   BN `beta:0`/`gamma:0` of conv1/conv2 that become LayerNorm 0/1 bias/scale); (ii) our own .pt,
   `{"format": "suction-serl-voxnet-v1", "widths": [64, 64, 32], "grid": [50, 50, 40], "state_dict": {...}, "meta": {...}}`
@@ -45,8 +48,8 @@ import torch
 import torch.nn as nn
 import torch.nn.functional as F
 
-ENCODER_KINDS = ("resnet18", "resnet10", "depth", "voxnet", "voxnet-pretrained", "pointnet")
-OBS_KEY = {"resnet18": "rgb", "resnet10": "rgb", "depth": "depth", "voxnet": "voxel", "voxnet-pretrained": "voxel",
+ENCODER_KINDS = ("resnet18", "resnet10", "depth", "depth-pretrained", "voxnet", "voxnet-pretrained", "pointnet")
+OBS_KEY = {"resnet18": "rgb", "resnet10": "rgb", "depth": "depth", "depth-pretrained": "depth", "voxnet": "voxel", "voxnet-pretrained": "voxel",
            "pointnet": "voxel"}
 IMAGENET_MEAN = (0.485, 0.456, 0.406)   # torchvision ImageNet normalisation (reference §6, SERL resnet_v1)
 IMAGENET_STD = (0.229, 0.224, 0.225)
@@ -59,11 +62,12 @@ RESNET18_URL = "https://download.pytorch.org/models/" + RESNET18_FILE
 RESNET10_FILE = "resnet10.pt"
 WEIGHTS_DIR = os.path.join(os.path.dirname(os.path.abspath(__file__)), "weights")
 VOXNET_SIM_WEIGHTS = os.path.join(WEIGHTS_DIR, "voxnet_sim.pt")  # shipped, made by `encoders.py pretrain-voxnet sim`
+DEPTH_SIM_WEIGHTS = os.path.join(WEIGHTS_DIR, "depth_sim.pt")    # shipped, made by `encoders.py pretrain-depth`
 
 # Where bf16 autocast (+ channels_last) is used when amp=None ("auto"). Filled from bench.py measurements on the
 # 2-core AVX-512/AMX CPU (README encoders section); on CUDA bf16 is used for the conv encoders when supported.
-AUTO_AMP_CPU = {"resnet18": True, "resnet10": True, "depth": True, "voxnet": True, "voxnet-pretrained": True,
-                "pointnet": True}
+AUTO_AMP_CPU = {"resnet18": True, "resnet10": True, "depth": True, "depth-pretrained": True, "voxnet": True,
+                "voxnet-pretrained": True, "pointnet": True}
 
 
 # ---------------------------------------------------------------------------------------------- device / speed
@@ -181,7 +185,7 @@ class _Encoder(nn.Module):
     def encode_trunk(self, x: torch.Tensor) -> torch.Tensor:
         """Observation batch -> frozen trunk output (B, ...) in the dtype the head receives (bf16 under autocast)."""
         if not self.trunk_frozen:
-            raise ValueError(f"{self.kind}: encode_trunk needs a frozen trunk (a ResNet, or voxnet-pretrained)")
+            raise ValueError(f"{self.kind}: encode_trunk needs a frozen trunk (a ResNet, voxnet-pretrained or depth-pretrained)")
         with autocast_context(x.device, self.amp_enabled(x.device)):
             return self._trunk(x)
 
@@ -424,12 +428,16 @@ class DepthEncoder(_Encoder):
 
     depth (B, N=2, 128, 128, 1) uint8 -> (B*N, 1, 128, 128) /255 -> 4x Conv k3 (64, 64, 32, 32), strides (2, 2, 1, 1),
     VALID, ReLU: 128 -> 63 -> 31 -> 29 -> 27 -> 1x1 conv to 32 (no bias) -> SLE 8 features (B*N, 256) -> Dropout 0.1
-    -> Dense 128 -> LayerNorm -> tanh -> (B, N*128)."""
+    -> Dense 128 -> LayerNorm -> tanh -> (B, N*128).
+
+    frozen=True ("depth-pretrained", NOT in the paper: the depth counterpart of voxnet-pretrained with all convs frozen):
+    the five convs and the SLE readout come from a sim-pretrained file (`pretrain-depth`) and stay frozen, only the
+    Dropout + Dense bottleneck trains; the frozen part is the cacheable trunk, (B, N, 256) per observation."""
 
     def __init__(self, num_cameras: int = 2, image_size: int = 128, dropout: float = 0.1, amp: bool | None = None,
-                 channels_last: bool = True):
-        super().__init__("depth", amp)
-        self.num_cameras, self.image_size = num_cameras, image_size
+                 channels_last: bool = True, frozen: bool = False):
+        super().__init__("depth-pretrained" if frozen else "depth", amp)
+        self.num_cameras, self.image_size, self.frozen = num_cameras, image_size, frozen
         layers, cin, s = [], 1, image_size
         for cout, stride in zip((64, 64, 32, 32), (2, 2, 1, 1)):
             layers += [nn.Conv2d(cin, cout, 3, stride), nn.ReLU(inplace=True)]  # in place: one big tensor less
@@ -440,19 +448,65 @@ class DepthEncoder(_Encoder):
         self.head = Bottleneck(32 * 8)
         self.out_dim = num_cameras * BOTTLENECK
         self.use_channels_last(channels_last, 2)
+        if frozen:
+            self.freeze("convs")
+            self.pool[0].requires_grad_(False)    # the SLE readout (no mode-dependent layers); pool[1], Dropout, trains
+
+    @property
+    def trunk_frozen(self) -> bool:
+        return self.frozen
+
+    def _trunk(self, x):
+        """(B, N, 128, 128, 1) uint8 -> convs + SLE readout (B, N, 256); under no_grad when frozen."""
+        n, s = self.num_cameras, self.image_size
+        _check_shape(self.kind, x, (n, s, s, 1), "depth")
+        b = x.shape[0]
+        with torch.no_grad() if self.frozen else contextlib.nullcontext():
+            if _bf16_autocast_on(x.device):  # the first conv over 2x2 blocks (faster in bf16; same sums)
+                x = self.convs[1](conv_s2_space_to_depth(x.reshape(b * n, s, s), self.convs[0], 1.0 / 255.0))
+                x = self.convs[2:](x)                             # (B*N, 64, 63, 63) -> (B*N, 32, 27, 27)
+            else:
+                x = x.reshape(b * n, s, s, 1).permute(0, 3, 1, 2).float().div(255.0)  # (B*N, 1, 128, 128)
+                x = self.convs(x.contiguous(memory_format=self.memory_format))          # -> (B*N, 32, 27, 27)
+            return self.pool[0](x).reshape(b, n, -1)                # (B, N, 256)
+
+    def _head(self, t):
+        b = t.shape[0]
+        f = self.head(self.pool[1](t.reshape(b * self.num_cameras, -1)))  # Dropout, Dense -> (B*N, 128)
+        return f.reshape(b, self.num_cameras * BOTTLENECK)       # (B, N*128), camera 0 first
 
     def _forward(self, x):
-        n, s = self.num_cameras, self.image_size
-        _check_shape("depth", x, (n, s, s, 1), "depth")
-        b = x.shape[0]
-        if _bf16_autocast_on(x.device):  # the first conv over 2x2 blocks (faster in bf16; same sums)
-            x = self.convs[1](conv_s2_space_to_depth(x.reshape(b * n, s, s), self.convs[0], 1.0 / 255.0))
-            x = self.convs[2:](x)                             # (B*N, 64, 63, 63) -> (B*N, 32, 27, 27)
-        else:
-            x = x.reshape(b * n, s, s, 1).permute(0, 3, 1, 2).float().div(255.0)  # (B*N, 1, 128, 128)
-            x = self.convs(x.contiguous(memory_format=self.memory_format))          # -> (B*N, 32, 27, 27)
-        f = self.head(self.pool(x))                           # (B*N, 32, 27, 27) -> (B*N, 128)
-        return f.reshape(b, n * BOTTLENECK)                   # (B, N*128), camera 0 first
+        return self._head(self._trunk(x))
+
+    # --- weights (depth-pretrained): our own .pt, format suction-serl-depth-v1, written by `pretrain-depth`
+    def trunk_state_dict(self) -> dict:
+        return {k: v for k, v in self.state_dict().items() if not k.startswith("head.")}
+
+    def load_pt(self, path: str, load_head: bool = False) -> dict:
+        """Load a suction-serl-depth-v1 .pt: the convs and the SLE readout always, the Dense head only with load_head
+        (default off: the policy's bottleneck starts fresh, as for VoxNet). Returns the file's meta."""
+        if not os.path.isfile(path):
+            raise FileNotFoundError(f"{self.kind}: pretrained weights file not found: {path}")
+        obj = torch.load(path, map_location="cpu", weights_only=True)
+        if not isinstance(obj, dict) or obj.get("format") != "suction-serl-depth-v1":
+            raise ValueError(f"{path}: not a suction-serl-depth-v1 file (format={obj.get('format') if isinstance(obj, dict) else None!r})")
+        if (obj.get("num_cameras"), obj.get("image_size")) != (self.num_cameras, self.image_size):
+            raise ValueError(f"{path}: made for {obj.get('num_cameras')} cameras at {obj.get('image_size')} px, the "
+                             f"encoder has {self.num_cameras} at {self.image_size} px")
+        sd = obj["state_dict"]
+        want = self.state_dict() if load_head else self.trunk_state_dict()
+        missing = [k for k in want if k not in sd]
+        if missing:
+            raise ValueError(f"{path}: missing keys {missing}")
+        self.load_state_dict({k: sd[k] for k in want}, strict=False)
+        return obj.get("meta", {})
+
+    def save_pt(self, path: str, meta: dict | None = None) -> None:
+        """Write the encoder's state_dict in the suction-serl-depth-v1 .pt format, atomically."""
+        obj = {"format": "suction-serl-depth-v1", "num_cameras": self.num_cameras, "image_size": self.image_size,
+               "state_dict": {k: v.detach().cpu().contiguous() for k, v in self.state_dict().items()},
+               "meta": json.loads(json.dumps(meta or {}))}
+        _atomic_torch_save(obj, path)
 
 
 # ---------------------------------------------------------------------------------------------- VoxNet (Conv3D)
@@ -735,8 +789,9 @@ def make_encoder(kind: str, *, pretrained: str | None = None, allow_random: bool
     """Build an encoder by name: one of ENCODER_KINDS.
 
     pretrained: weights path (ResNet18: torchvision .pth; ResNet10: our .pt; voxnet-pretrained: c-11-layout .npz or
-    our .pt). Without it: ResNet18 looks in torch hub's cache, ResNet10 in weights/resnet10.pt and ~/.serl/,
-    voxnet-pretrained uses the shipped weights/voxnet_sim.pt. If nothing is found: FileNotFoundError, unless
+    our .pt; depth-pretrained: our .pt). Without it: ResNet18 looks in torch hub's cache, ResNet10 in
+    weights/resnet10.pt and ~/.serl/, voxnet-pretrained uses the shipped weights/voxnet_sim.pt, depth-pretrained
+    weights/depth_sim.pt. If nothing is found: FileNotFoundError, unless
     allow_random=True (a warning, then random weights). kw go to the encoder class (pooling=, amp=, ...)."""
     if kind not in ENCODER_KINDS:
         raise ValueError(f"unknown encoder kind {kind!r}; choose from {', '.join(ENCODER_KINDS)}")
@@ -760,6 +815,17 @@ def make_encoder(kind: str, *, pretrained: str | None = None, allow_random: bool
         return enc
     if kind == "depth":
         return DepthEncoder(**kw)
+    if kind == "depth-pretrained":
+        enc = DepthEncoder(frozen=True, **kw)
+        path = pretrained if pretrained is not None else DEPTH_SIM_WEIGHTS
+        if os.path.isfile(path):
+            enc.load_pt(path)
+        elif pretrained is not None or not allow_random:
+            raise FileNotFoundError(f"depth-pretrained: weights file not found: {path} (make it with `python encoders.py "
+                                    f"pretrain-depth --out {DEPTH_SIM_WEIGHTS}`, pass pretrained=PATH, or allow_random=True)")
+        else:
+            _warn_once(kind, f"{kind}: {path} not found, using RANDOM frozen convs (allow_random=True)")
+        return enc
     if kind == "pointnet":
         return PointNetEncoder(**kw)
     if kind == "voxnet":
@@ -786,51 +852,65 @@ def param_counts(m: nn.Module) -> tuple[int, int]:
 
 
 # ---------------------------------------------------------------------------------------------- VoxNet pretraining
-class VoxNetClassifier(nn.Module):
-    """Pretraining model: a VoxNet encoder (all layers trainable) + a linear class head on its 128-D output."""
+class Classifier(nn.Module):
+    """Pretraining model: an encoder (all layers trainable) + a linear class head on its output. encoder "voxnet":
+    the 64/64/32 VoxNet (or `widths`) on voxel grids; "depth": the depth CNN on the two wrist depth images."""
 
-    def __init__(self, n_classes: int, widths=VOXNET_WIDTHS["voxnet-pretrained"], grid=VOXEL_GRID, amp: bool | None = None):
-        super().__init__()
-        self.encoder = VoxNet(widths, frozen=False, grid=grid, amp=amp, kind="voxnet-pretrained")
-        self.classifier = nn.Linear(BOTTLENECK, n_classes)
+    def __init__(self, n_classes: int, encoder: str = "voxnet", widths=VOXNET_WIDTHS["voxnet-pretrained"],
+                 shape=VOXEL_GRID, amp: bool | None = None):
+        super().__init__()  # shape: one observation's, (X, Y, Z) voxels or (cameras, H, W, 1) depth
+        if encoder == "voxnet":
+            self.encoder = VoxNet(widths, frozen=False, grid=shape, amp=amp, kind="voxnet-pretrained")
+        elif encoder == "depth":
+            self.encoder = DepthEncoder(num_cameras=shape[0], image_size=shape[1], amp=amp)
+        else:
+            raise ValueError(f"Classifier: encoder must be voxnet or depth, got {encoder!r}")
+        self.classifier = nn.Linear(self.encoder.out_dim, n_classes)
 
-    def forward(self, x):                         # (B, X, Y, Z) uint8 -> (B, n_classes) logits
+    def forward(self, x):                         # (B, ...) uint8 -> (B, n_classes) logits
         return self.classifier(self.encoder(x))
 
 
-def train_voxnet_classifier(grids: np.ndarray, labels: np.ndarray, classes: list[str], *,
-                            widths=VOXNET_WIDTHS["voxnet-pretrained"], epochs: int = 10, batch: int = 32,
-                            lr: float = 1e-3, val_frac: float = 0.2, seed: int = 0, shift_pad: int = 3,
-                            rot90: bool = False, balanced: bool = True, device: str | None = None,
-                            amp: bool | None = None, progress: bool = True) -> tuple[VoxNet, dict]:
-    """Train VoxNetClassifier on uint8 grids (N, X, Y, Z) with integer labels (N,); returns (encoder, history).
+def train_classifier(x: np.ndarray, labels: np.ndarray, classes: list[str], *, encoder: str = "voxnet",
+                     widths=VOXNET_WIDTHS["voxnet-pretrained"], epochs: int = 10, batch: int = 32,
+                     lr: float = 1e-3, val_frac: float = 0.2, seed: int = 0, shift_pad: int | None = None,
+                     rot90: bool = False, balanced: bool = True, device: str | None = None,
+                     amp: bool | None = None, progress: bool = True) -> tuple[nn.Module, dict]:
+    """Train a Classifier on uint8 observations with integer labels (N,); returns (encoder, history).
+    encoder "voxnet": grids (N, X, Y, Z); "depth": depth images (N, cameras, H, W, 1).
 
-    Augmentation: random_shift_3d (pad shift_pad) and, with rot90 (square X/Y grids only), a random k*90 deg turn
-    about the grid's z axis per sample (used for the sim: what lies under the cup does not change with the turn).
+    Augmentation: the DrQ shift of the policy's own training, random_shift_3d (pad shift_pad, default 3) for grids,
+    random_shift_2d (default pad 4, a shift per image) for depth; and, with rot90 (voxel grids with square X/Y only),
+    a random k*90 deg turn about the grid's z axis per sample (used for the sim: what lies under the cup does not
+    change with the turn; a turned depth image is no view the wrist cameras can have, so depth gets none).
     balanced: cross-entropy weighted by inverse class frequency (the sim's classes are far from balanced).
     A fixed, seeded split keeps val_frac of the samples out for history["val_acc"] (and, at the end, the confusion
     matrix history["val_confusion"] and the mean per-class recall history["val_balanced_acc"])."""
     from tqdm import tqdm
-    if len(grids) != len(labels) or len(grids) == 0:
-        raise ValueError(f"train_voxnet_classifier: {len(grids)} grids but {len(labels)} labels")
+    if len(x) != len(labels) or len(x) == 0:
+        raise ValueError(f"train_classifier: {len(x)} observations but {len(labels)} labels")
     dev = pick_device(device)
     g = torch.Generator().manual_seed(seed)
     torch.manual_seed(seed)
-    n = len(grids)
+    n = len(x)
     perm = torch.randperm(n, generator=g)
     n_val = int(round(n * val_frac)) if n > 1 else 0
     val_idx, tr_idx = perm[:n_val], perm[n_val:]
-    x_all = torch.as_tensor(np.asarray(grids, dtype=np.uint8))
+    x_all = torch.as_tensor(np.asarray(x, dtype=np.uint8))
     y_all = torch.as_tensor(np.asarray(labels, dtype=np.int64))
-    if rot90 and x_all.shape[1] != x_all.shape[2]:
-        raise ValueError(f"train_voxnet_classifier: rot90 needs a square X/Y grid, got {tuple(x_all.shape[1:])}")
-    model = VoxNetClassifier(len(classes), widths, tuple(x_all.shape[1:]), amp=amp).to(dev)
+    if encoder == "voxnet" and x_all.dim() != 4 or encoder == "depth" and (x_all.dim() != 5 or x_all.shape[-1] != 1):
+        raise ValueError(f"train_classifier: {encoder} takes {'(N, X, Y, Z) grids' if encoder == 'voxnet' else '(N, cameras, H, W, 1) depth images'}, got {tuple(x_all.shape)}")
+    if rot90 and (encoder != "voxnet" or x_all.shape[1] != x_all.shape[2]):
+        raise ValueError(f"train_classifier: rot90 needs voxel grids with a square X/Y, got {encoder} {tuple(x_all.shape[1:])}")
+    shift_pad = (3 if encoder == "voxnet" else 4) if shift_pad is None else shift_pad
+    model = Classifier(len(classes), encoder, widths, tuple(x_all.shape[1:]), amp=amp).to(dev)
     opt = torch.optim.Adam(model.parameters(), lr=lr)
     counts = torch.bincount(y_all[tr_idx], minlength=len(classes)).float()
     weight = (counts.sum() / (len(classes) * counts.clamp(min=1))).clamp(max=10.0).to(dev) if balanced else None
     sched = torch.optim.lr_scheduler.CosineAnnealingLR(opt, T_max=max(1, epochs * math.ceil(len(tr_idx) / batch)))
     hist = {"loss": [], "train_acc": [], "val_acc": [], "classes": list(classes), "n_train": len(tr_idx), "n_val": n_val}
-    bar = tqdm(range(epochs), desc="pretrain-voxnet", disable=not progress)
+    shift = random_shift_3d if encoder == "voxnet" else random_shift_2d
+    bar = tqdm(range(epochs), desc=f"pretrain-{encoder}", disable=not progress)
     for _ in bar:
         model.train()
         order = tr_idx[torch.randperm(len(tr_idx), generator=g)]
@@ -843,7 +923,7 @@ def train_voxnet_classifier(grids: np.ndarray, labels: np.ndarray, classes: list
                 xb = xb.clone()
                 for k in (1, 2, 3):
                     xb[ks == k] = torch.rot90(xb[ks == k], k, dims=(1, 2))
-            xb = random_shift_3d(xb, shift_pad, generator=g) if shift_pad > 0 else xb
+            xb = shift(xb, shift_pad, generator=g) if shift_pad > 0 else xb
             xb, yb = xb.to(dev), yb.to(dev)
             logits = model(xb)
             loss = F.cross_entropy(logits.float(), yb, weight=weight)
@@ -975,29 +1055,33 @@ def under_cup_label(priv: dict, tie_w: float = TIE_W_FALLBACK, seal_angle_deg: f
     return "flat"
 
 
-def generate_sim_voxels(samples: int, seed: int = 0, boxes: str = "seen", margin: float = 0.02,
-                        focus_frac: float = 0.5, focus_xy: float = 0.035, offset_z: tuple = (-0.015, 0.02),
-                        offset_rot: float = 0.2, progress: bool = True) -> tuple[np.ndarray, np.ndarray, dict]:
-    """Voxel grids from the sim, labelled with what lies under the cup (under_cup_label).
+def generate_sim_views(samples: int, seed: int = 0, boxes: str = "seen", margin: float = 0.02,
+                       focus_frac: float = 0.5, focus_xy: float = 0.035, offset_z: tuple = (-0.015, 0.02),
+                       offset_rot: float = 0.2, key: str = "voxel",
+                       progress: bool = True) -> tuple[np.ndarray, np.ndarray, dict]:
+    """Observations `key` from the sim (voxel grids, or the two wrist depth images with key="depth"), labelled with
+    what lies under the cup (under_cup_label).
 
     Sample i resets box i % n_boxes with a start_offset [dx, dy, dz, rx, ry, rz] (start frame, m / rotation vector rad):
     dx, dy uniform over the box top plus `margin` (so edges and off-box views are common) or, for a `focus_frac`
     share, within +-focus_xy of the top's centre (where holes, straps and dents sit); dz uniform in offset_z;
     rx, ry uniform in +-offset_rot (some views exceed the 12 deg seal angle: "tilt"), rz uniform in +-pi.
-    One env.reset per sample (no physics stepping). Returns grids (N, 50, 50, 40) uint8, labels (N,) int64 into
-    UNDER_CUP_CLASSES and {"box": names, "offsets": (N, 6)}."""
+    One env.reset per sample (no physics stepping). Returns observations (N, 50, 50, 40) (voxel) or (N, 2, 128, 128, 1)
+    (depth) uint8, labels (N,) int64 into UNDER_CUP_CLASSES and {"box": names, "offsets": (N, 6), "env_sha1"}."""
     import env as env_mod  # the sim (ENV helper); imported only here
     from tqdm import tqdm
-    e = env_mod.BoxPickEnv(obs=("voxel",), boxes=boxes, seed=seed)
+    if key not in ("voxel", "depth"):
+        raise ValueError(f"generate_sim_views: key must be voxel or depth, got {key!r}")
+    e = env_mod.BoxPickEnv(obs=(key,), boxes=boxes, seed=seed)
     rng = np.random.default_rng(seed)
     specs = env_mod.load_boxes(boxes)
     tie_w = float(getattr(env_mod, "TIE_W", TIE_W_FALLBACK))
     seal_angle = float(getattr(env_mod, "SEAL_ANGLE_DEG", SEAL_ANGLE_FALLBACK))
-    grids = np.zeros((samples, *VOXEL_GRID), dtype=np.uint8)
+    grids = np.zeros((samples, *e.observation_space[key].shape), dtype=np.uint8)
     labels = np.zeros(samples, dtype=np.int64)
     names, offsets = [], np.zeros((samples, 6), dtype=np.float32)
     try:
-        for i in tqdm(range(samples), desc="sim voxels", disable=not progress):
+        for i in tqdm(range(samples), desc=f"sim {key}", disable=not progress):
             bi = i % len(specs)
             sx, sy, _ = specs[bi].size
             half = np.array([sx / 2 + margin, sy / 2 + margin]) if rng.random() >= focus_frac else np.full(2, focus_xy)
@@ -1005,7 +1089,7 @@ def generate_sim_voxels(samples: int, seed: int = 0, boxes: str = "seen", margin
                                   rng.uniform(-offset_rot, offset_rot, 2), rng.uniform(-np.pi, np.pi, 1)])
             obs, _ = e.reset(seed=seed + i, options={"box_index": bi, "start_offset": off.tolist()})
             priv = e.unwrapped.privileged()
-            grids[i] = obs["voxel"]
+            grids[i] = obs[key]
             labels[i] = UNDER_CUP_CLASSES.index(under_cup_label(priv, tie_w, seal_angle))
             names.append(priv["box"].name)
             offsets[i] = off
@@ -1020,14 +1104,17 @@ def generate_sim_voxels(samples: int, seed: int = 0, boxes: str = "seen", margin
 # ---------------------------------------------------------------------------------------------- CLI
 @dataclass
 class PretrainConfig:
-    """python encoders.py pretrain-voxnet: pretrain the 64/64/32 VoxNet as a classifier and write its weights."""
-    source: str = field(default="sim", metadata={"help": "sim (voxel grids from env.py, labels: what lies under the "
-                                                         "cup) | modelnet (a ModelNet-layout folder of .off meshes)"})
-    out: str = field(default="weights/voxnet_sim.pt", metadata={"help": "weights file to write (suction-serl-voxnet-v1 .pt)"})
+    """python encoders.py pretrain-voxnet | pretrain-depth: pretrain the 64/64/32 VoxNet (voxel grids) or the depth CNN
+    (the two wrist depth images) as a classifier and write its weights."""
+    source: str = field(default="sim", metadata={"help": "sim (observations from env.py, labels: what lies under the "
+                                                         "cup) | modelnet (pretrain-voxnet only: a ModelNet-layout "
+                                                         "folder of .off meshes)"})
+    out: str = field(default="", metadata={"help": "weights file to write (default: weights/voxnet_sim.pt, "
+                                                   "suction-serl-voxnet-v1, or weights/depth_sim.pt, suction-serl-depth-v1)"})
     root: str = field(default="", metadata={"help": "modelnet: the folder <root>/<class>/train/*.off"})
     max_per_class: int = field(default=0, metadata={"help": "modelnet: at most this many meshes per class (0 = all)"})
-    samples: int = field(default=3000, metadata={"help": "sim: number of voxel grids to generate"})
-    data: str = field(default="", metadata={"help": "sim: .npz cache of generated grids (read if it exists, else written)"})
+    samples: int = field(default=3000, metadata={"help": "sim: number of observations to generate"})
+    data: str = field(default="", metadata={"help": "sim: .npz cache of generated observations (read if it exists, else written)"})
     boxes: str = field(default="seen", metadata={"help": "sim: box set (env.load_boxes argument)"})
     epochs: int = field(default=15, metadata={"help": "training epochs"})
     batch: int = field(default=32, metadata={"help": "batch size"})
@@ -1045,52 +1132,64 @@ def _parser_from_dataclass(cls, **kw) -> argparse.ArgumentParser:
     return ap
 
 
-def pretrain_voxnet(cfg: PretrainConfig) -> dict:
-    """Run one pretraining as configured; writes cfg.out and returns the training history."""
+def pretrain(cfg: PretrainConfig, encoder: str = "voxnet") -> dict:
+    """Run one pretraining as configured (encoder voxnet or depth); writes cfg.out and returns the training history."""
+    if encoder not in ("voxnet", "depth"):
+        raise ValueError(f"pretrain: encoder must be voxnet or depth, got {encoder!r}")
+    name = f"pretrain-{encoder}"
+    key = "voxel" if encoder == "voxnet" else "depth"
+    out = cfg.out or (VOXNET_SIM_WEIGHTS if encoder == "voxnet" else DEPTH_SIM_WEIGHTS)
     if cfg.threads:
         torch.set_num_threads(cfg.threads)
     t0 = time.time()
-    if cfg.source == "modelnet":
+    if cfg.source == "modelnet" and encoder == "voxnet":
         if not cfg.root:
-            raise ValueError("pretrain-voxnet: --source modelnet needs --root <ModelNet folder>")
-        grids, labels, classes = load_modelnet_folder(cfg.root, "train", max_per_class=cfg.max_per_class or None)
+            raise ValueError(f"{name}: --source modelnet needs --root <ModelNet folder>")
+        x, labels, classes = load_modelnet_folder(cfg.root, "train", max_per_class=cfg.max_per_class or None)
         extra = {}
     elif cfg.source == "sim":
         extra = {}
         classes = list(UNDER_CUP_CLASSES)
         if cfg.data and os.path.isfile(cfg.data):
-            z = np.load(cfg.data)
-            grids, labels = z["grids"], z["labels"]
+            try:
+                z = np.load(cfg.data)
+                x, labels, cached_classes = z["grids"], z["labels"], list(z["classes"])
+            except Exception as err:  # a damaged or foreign cache: one line, naming it
+                raise ValueError(f"{name}: {cfg.data} is not a readable observation cache ({type(err).__name__}: {err}); "
+                                 f"delete it to regenerate") from None
             extra = {"env_sha1": str(z["env_sha1"])} if "env_sha1" in z.files else {}
-            if list(z["classes"]) != classes:
-                raise ValueError(f"{cfg.data}: classes {list(z['classes'])} differ from {classes}")
+            if cached_classes != classes:
+                raise ValueError(f"{cfg.data}: classes {cached_classes} differ from {classes}")
+            want = (4,) if encoder == "voxnet" else (5,)
+            if (x.ndim,) != want:
+                raise ValueError(f"{cfg.data}: holds observations of shape {x.shape[1:]}, not {key} for {name}")
         else:
-            grids, labels, extra = generate_sim_voxels(cfg.samples, cfg.seed, cfg.boxes)
+            x, labels, extra = generate_sim_views(cfg.samples, cfg.seed, cfg.boxes, key=key)
             if cfg.data:
                 tmp = cfg.data + f".{os.getpid()}.tmp.npz"
-                np.savez_compressed(tmp, grids=grids, labels=labels, classes=np.array(classes), box=np.array(extra["box"]),
+                np.savez_compressed(tmp, grids=x, labels=labels, classes=np.array(classes), box=np.array(extra["box"]),
                                     offsets=extra["offsets"], env_sha1=np.array(extra["env_sha1"]))
                 os.replace(tmp, cfg.data)
     else:
-        raise ValueError(f"pretrain-voxnet: --source must be sim or modelnet, got {cfg.source!r}")
+        raise ValueError(f"{name}: --source must be sim{' or modelnet' if encoder == 'voxnet' else ''}, got {cfg.source!r}")
     t_data = time.time() - t0
     counts = {c: int((labels == i).sum()) for i, c in enumerate(classes)}
-    print(f"pretrain-voxnet: {len(grids)} grids in {t_data:.0f} s, classes {counts}", flush=True)
-    enc, hist = train_voxnet_classifier(grids, labels, classes, epochs=cfg.epochs, batch=cfg.batch, lr=cfg.lr,
-                                        val_frac=cfg.val_frac, seed=cfg.seed, rot90=cfg.source == "sim")
+    print(f"{name}: {len(x)} observations ({key}) in {t_data:.0f} s, classes {counts}", flush=True)
+    enc, hist = train_classifier(x, labels, classes, encoder=encoder, epochs=cfg.epochs, batch=cfg.batch, lr=cfg.lr,
+                                 val_frac=cfg.val_frac, seed=cfg.seed, rot90=cfg.source == "sim" and encoder == "voxnet")
     majority = max(counts.values()) / max(len(labels), 1)
     cm = np.array(hist.get("val_confusion", np.zeros((len(classes),) * 2)))
     per_class = {c: (float(cm[i, i] / cm[i].sum()) if cm[i].sum() else None) for i, c in enumerate(classes)}
-    print(f"pretrain-voxnet: held-out accuracy per class {per_class}", flush=True)
-    meta = {"config": asdict(cfg), "command": "python encoders.py pretrain-voxnet " + " ".join(sys.argv[2:]),
+    print(f"{name}: held-out accuracy per class {per_class}", flush=True)
+    meta = {"config": asdict(cfg), "command": f"python encoders.py {name} " + " ".join(sys.argv[2:]),
             "classes": classes, "class_counts": counts, "val_acc": hist["val_acc"][-1], "majority_baseline": majority,
             "loss": hist["loss"], "val_acc_history": hist["val_acc"], "val_per_class": per_class,
             "val_balanced_acc": hist.get("val_balanced_acc"),
             "val_confusion": cm.tolist(), "data_seconds": round(t_data),
             "train_seconds": round(time.time() - t0 - t_data), "torch": torch.__version__,
             "env_sha1": extra.get("env_sha1")}
-    enc.save_pt(cfg.out, meta)
-    print(f"pretrain-voxnet: wrote {cfg.out} ({os.path.getsize(cfg.out) / 1e6:.1f} MB), held-out accuracy "
+    enc.save_pt(out, meta)
+    print(f"{name}: wrote {out} ({os.path.getsize(out) / 1e6:.1f} MB), held-out accuracy "
           f"{hist['val_acc'][-1]:.3f} (majority class {majority:.3f}), mean per-class recall "
           f"{hist.get('val_balanced_acc', float('nan')):.3f} (chance {1 / len(classes):.3f})", flush=True)
     return hist
@@ -1099,8 +1198,8 @@ def pretrain_voxnet(cfg: PretrainConfig) -> dict:
 def main(argv=None) -> None:
     argv = sys.argv[1:] if argv is None else argv
     top = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    top.add_argument("command", choices=["pretrain-voxnet", "info"], help="pretrain-voxnet: see its --help; "
-                     "info: print each encoder's parameter counts")
+    top.add_argument("command", choices=["pretrain-voxnet", "pretrain-depth", "info"], help="pretrain-voxnet, "
+                     "pretrain-depth: see their --help; info: print each encoder's parameter counts")
     args, rest = top.parse_known_args(argv[:1])
     if args.command == "info":
         for kind in ENCODER_KINDS:
@@ -1110,9 +1209,9 @@ def main(argv=None) -> None:
             tr, fr = param_counts(enc)
             print(f"{kind:18s} obs {enc.obs_key:6s} out {enc.out_dim:4d}  trainable {tr:>10,}  frozen {fr:>11,}")
         return
-    ap = _parser_from_dataclass(PretrainConfig, prog="encoders.py pretrain-voxnet", description=PretrainConfig.__doc__)
+    ap = _parser_from_dataclass(PretrainConfig, prog=f"encoders.py {args.command}", description=PretrainConfig.__doc__)
     cfg = PretrainConfig(**vars(ap.parse_args(argv[1:])))
-    pretrain_voxnet(cfg)
+    pretrain(cfg, args.command.split("-", 1)[1])
 
 
 if __name__ == "__main__":

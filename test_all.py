@@ -332,6 +332,7 @@ def _enc_setup():
 
 
 _ENC_SHAPES = {"resnet18": (128, 128, 3), "resnet10": (128, 128, 3), "depth": (2, 128, 128, 1),
+               "depth-pretrained": (2, 128, 128, 1),
                "voxnet": (50, 50, 40), "voxnet-pretrained": (50, 50, 40), "pointnet": (50, 50, 40)}
 
 
@@ -353,7 +354,7 @@ def test_enc_shapes_every_encoder():
             y = enc(x)
             assert enc.obs_key == encoders.OBS_KEY[kind]
             assert y.shape == (3, enc.out_dim) and y.dtype == torch.float32 and torch.isfinite(y).all(), kind
-            assert enc.out_dim == (256 if kind == "depth" else 128)
+            assert enc.out_dim == (256 if kind.startswith("depth") else 128)
             assert y.abs().max() <= 1.0  # tanh bottleneck
             with pytest.raises(ValueError, match=kind):
                 enc(torch.zeros(3, 7, 7, dtype=torch.uint8))
@@ -602,6 +603,71 @@ def test_enc_shipped_voxnet_weights_are_the_default():
     assert torch.equal(enc.ln1.bias, obj["state_dict"]["ln1.bias"])
 
 
+def test_enc_depth_pretraining_learns_and_the_frozen_depth_cnn_caches_exactly(tmp_path):
+    """pretrain-depth's classifier learns a toy split; its weights load into depth-pretrained (convs + SLE, the
+    Dense head fresh), where only the head trains and the replay buffers' trunk cache gives the full encoder's output."""
+    torch = _enc_setup()
+    import agents
+    import encoders
+    rng = np.random.default_rng(0)
+    x = rng.integers(90, 110, (16, 2, 128, 128, 1)).astype(np.uint8)     # class 1: a raised block in both images
+    y = np.arange(16) % 2
+    x[y == 1, :, 40:88, 40:88] = 30
+    enc, hist = encoders.train_classifier(x, y, ["flat", "block"], encoder="depth", epochs=10, batch=4, lr=1e-3,
+                                          val_frac=0.0, seed=0, progress=False)   # 40 steps: slow to start, then learns
+    assert hist["loss"][-1] < 0.5 * hist["loss"][0] and hist["train_acc"][-1] > 0.9, hist
+    enc.save_pt(str(tmp_path / "d.pt"), meta={"note": "test"})
+    dp = encoders.make_encoder("depth-pretrained", pretrained=str(tmp_path / "d.pt"))
+    sd, sd2 = enc.state_dict(), dp.state_dict()
+    assert all(torch.equal(sd[k], sd2[k]) for k in sd if not k.startswith("head."))
+    assert not torch.equal(sd["head.0.weight"], sd2["head.0.weight"])
+    assert {n for n, p in dp.named_parameters() if p.requires_grad} == {n for n in sd2 if n.startswith("head.")}
+    with pytest.raises(FileNotFoundError, match="nope.pt"):
+        encoders.make_encoder("depth-pretrained", pretrained=str(tmp_path / "nope.pt"))
+    torch.save({"format": "something-else"}, tmp_path / "bad.pt")
+    with pytest.raises(ValueError, match="suction-serl-depth-v1"):
+        encoders.make_encoder("depth-pretrained", pretrained=str(tmp_path / "bad.pt"))
+    with pytest.raises(ValueError, match="depth images"):
+        encoders.train_classifier(x[:, 0], y, ["a", "b"], encoder="depth", epochs=1, progress=False)
+    # in an agent: the trunk (convs + SLE) is cached per slot, equal to the full encoder; an update trains the head only
+    cfg = agents.AgentConfig(obs_keys=("state", "depth"), encoder="depth-pretrained", pretrained=str(tmp_path / "d.pt"),
+                             freeze_encoder=True, augment=False, ensemble=2, hidden=(16,), batch_size=4, lr=1e-2)
+    ag = agents.SACAgent(cfg, "cpu")
+    buf = agents.ReplayBuffer({"state": (27,), "depth": (2, 128, 128, 1)}, capacity=8, seed=0)
+    imgs = {}
+    for t in range(5):
+        o = {"state": np.full(27, t, np.float32), "depth": x[t]}
+        o2 = {"state": np.full(27, t + 0.5, np.float32), "depth": x[t + 8]}
+        imgs[float(t)], imgs[t + 0.5] = x[t], x[t + 8]
+        buf.add(o, np.zeros(7, np.float32), 0.0, o2, False, True)
+    assert agents.attach_trunk_cache(ag, buf)
+    b = buf.sample(16)["obs"]
+    assert "depth" not in b and b["depth_trunk"].shape == (16, 2, 256)
+    ag.encoder.eval()
+    full = ag.encoder({"state": torch.as_tensor(b["state"]),
+                       "depth": torch.as_tensor(np.stack([imgs[float(u)] for u in b["state"][:, 0]]))})
+    cached = ag.encoder({k: torch.as_tensor(v) for k, v in b.items()})
+    assert torch.allclose(full, cached, rtol=1e-5, atol=1e-5)
+    before = {n: p.detach().clone() for n, p in ag.encoder.net.named_parameters()}
+    ag.encoder.train()
+    ag.update([agents.Sampler(buf, None, 4).sample() for _ in range(2)])
+    now = dict(ag.encoder.net.named_parameters())
+    assert all(torch.equal(now[n], v) for n, v in before.items() if not n.startswith("head."))
+    assert not torch.equal(now["head.0.weight"], before["head.0.weight"])
+
+
+def test_enc_shipped_depth_weights_are_the_default():
+    torch = _enc_setup()
+    import encoders
+    obj = torch.load(encoders.DEPTH_SIM_WEIGHTS, weights_only=True)
+    assert obj["format"] == "suction-serl-depth-v1" and (obj["num_cameras"], obj["image_size"]) == (2, 128)
+    meta = obj["meta"]
+    assert meta["command"].startswith("python encoders.py pretrain-depth") and meta["val_acc"] > meta["majority_baseline"]
+    enc = encoders.make_encoder("depth-pretrained")                # no path: the shipped file
+    assert torch.equal(enc.convs[0].weight, obj["state_dict"]["convs.0.weight"])
+    assert torch.equal(enc.pool[0].kernel, obj["state_dict"]["pool.0.kernel"])
+
+
 def test_enc_pointnet_points_deterministic_and_empty_grid():
     torch = _enc_setup()
     enc = _enc_make("pointnet", max_points=64).eval()
@@ -640,8 +706,8 @@ def test_enc_modelnet_pretraining_runs_and_loss_falls(tmp_path):
     grids, labels, classes = encoders.load_modelnet_folder(str(tmp_path), progress=False)
     assert grids.shape == (12, 50, 50, 40) and classes == ["cube", "tetrahedron"] and labels.tolist() == [0] * 6 + [1] * 6
     assert (grids.reshape(12, -1).sum(1) > 100).all()
-    enc, hist = encoders.train_voxnet_classifier(grids, labels, classes, widths=(8, 8, 4), epochs=6, batch=6,
-                                                 lr=3e-3, val_frac=0.0, seed=0, progress=False)
+    enc, hist = encoders.train_classifier(grids, labels, classes, widths=(8, 8, 4), epochs=6, batch=6,
+                                          lr=3e-3, val_frac=0.0, seed=0, progress=False)
     assert hist["loss"][-1] < 0.7 * hist["loss"][0], hist["loss"]
     assert isinstance(enc, encoders.VoxNet) and enc.widths == (8, 8, 4)
 
@@ -1122,6 +1188,10 @@ def test_agents_bc_and_sac_state_defaults_and_paper_recipe():
     acfg = train.agent_config(cfg)
     assert (acfg.encoder, acfg.freeze_encoder, acfg.augment, cfg.batch_size, cfg.utd, cfg.steps) == \
         ("voxnet-pretrained", True, False, 128, 4, 10_000)
+    cfg, _ = train.parse_config(["--freeze-encoder", "--obs", "depth"])      # the same recipe on the depth CNN
+    acfg = train.agent_config(cfg)
+    assert (acfg.obs_keys, acfg.encoder, acfg.augment, cfg.batch_size, cfg.utd, cfg.steps) == \
+        (("state", "depth"), "depth-pretrained", False, 128, 4, 10_000)
 
 
 def test_agents_shipped_policies_load_and_pick_a_box():

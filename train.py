@@ -43,9 +43,10 @@ class TrainConfig:
     paper's values for the fields you do not give explicitly."""
     agent: Literal["sac", "drq", "bc"] = F("drq", "algorithm: sac (state), drq (RLPD + DrQ augmentation, any obs), bc")
     obs: Literal["state", "rgb", "depth", "voxel"] = F("voxel", "observation besides the 27-D state")
-    encoder: Literal["auto", "none", "resnet18", "resnet10", "depth", "voxnet", "voxnet-pretrained", "pointnet"] = F(
+    encoder: Literal["auto", "none", "resnet18", "resnet10", "depth", "depth-pretrained", "voxnet", "voxnet-pretrained",
+                     "pointnet"] = F(
         "auto", "encoder (auto: state->none, rgb->resnet18, depth->depth, voxel->voxnet)")
-    pretrained: str | None = F(None, "encoder weights file (ResNet ImageNet .pth / VoxNet .pt or .npz)")
+    pretrained: str | None = F(None, "encoder weights file (ResNet ImageNet .pth / VoxNet .pt or .npz / depth .pt)")
     allow_random_weights: bool = F(False, "go on with random encoder weights when no pretrained file is found")
     symmetry: bool = F(False, "4-fold z-rotation symmetry wrapper (paper Sec. IV-E, the 'sym.' policies)")
     state_mask: Literal["all", "none", "gripper", "no_force_torque", "gripper_force_pos"] = F(
@@ -83,7 +84,8 @@ class TrainConfig:
                              "paper); without augmentation each stored observation's frozen-prefix output is computed once "
                              "and cached (also the ResNets, and voxnet-pretrained up to its max-pool without this flag), "
                              "here ~30x cheaper learner steps. --obs voxel: also sets "
-                             "FROZEN_DEFAULTS (voxnet-pretrained, no augmentation, batch 128, UTD 4, 10k steps)")
+                             "FROZEN_DEFAULTS (voxnet-pretrained, no augmentation, batch 128, UTD 4, 10k steps); "
+                             "--obs depth: the same with depth-pretrained (sim-pretrained depth CNN, convs + SLE frozen)")
     # --- data ---
     demo_sampling: Literal["symmetric", "shared"] = F("symmetric", "symmetric: 50/50 demo/online batches (paper, RLPD); shared: demos in the online FIFO (public code)")
     buffer_capacity: int = F(100_000, "online replay capacity in observations (shared mode: the reference used 10000)")
@@ -136,6 +138,9 @@ SAC_STATE_DEFAULTS = dict(steps=5000, batch_size=128, utd=4, updates_per_step=1.
 # fits (batch 128, UTD 4, one learner step per env step), for 10k env steps (~35 min on one core; at 5k, 73-97 % over
 # 3 seeds, at 10k 87-93 % on the test seeds). README agents: "RL that improves on the demos".
 FROZEN_DEFAULTS = dict(encoder="voxnet-pretrained", augment=False, **{**SAC_STATE_DEFAULTS, "steps": 10_000})
+# --freeze-encoder --obs depth (not in the paper): the same recipe on the sim-pretrained depth CNN (weights/depth_sim.pt,
+# convs + SLE readout frozen and cached, the Dense bottleneck trains). README agents: "Depth against voxels, frozen".
+FROZEN_ENCODER = {"voxel": "voxnet-pretrained", "depth": "depth-pretrained"}
 
 
 # --------------------------------------------------------------------------------------------- dataclass -> argparse
@@ -181,8 +186,8 @@ def parse_config(argv=None) -> tuple[TrainConfig, set]:
         cfg = dataclasses.replace(cfg, **(PAPER_BC if preset == "paper" else BC_DEFAULTS))
     elif agent == "sac" and obs == "state" and preset == "cpu":
         cfg = dataclasses.replace(cfg, **SAC_STATE_DEFAULTS)
-    elif ns.get("freeze_encoder") and obs == "voxel" and preset == "cpu":
-        cfg = dataclasses.replace(cfg, **FROZEN_DEFAULTS)
+    elif ns.get("freeze_encoder") and obs in FROZEN_ENCODER and preset == "cpu":
+        cfg = dataclasses.replace(cfg, **{**FROZEN_DEFAULTS, "encoder": FROZEN_ENCODER[obs]})
     for k, v in ns.items():
         if isinstance(v, list):
             v = tuple(v)
