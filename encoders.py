@@ -1211,7 +1211,10 @@ def main(argv=None) -> None:
         return
     ap = _parser_from_dataclass(PretrainConfig, prog=f"encoders.py {args.command}", description=PretrainConfig.__doc__)
     cfg = PretrainConfig(**vars(ap.parse_args(argv[1:])))
-    pretrain(cfg, args.command.split("-", 1)[1])
+    try:
+        pretrain(cfg, args.command.split("-", 1)[1])
+    except (ValueError, FileNotFoundError) as e:  # bad input (flag value, cache file, ModelNet folder): one line
+        raise SystemExit(f"encoders.py: {e}") from None
 
 
 if __name__ == "__main__":
