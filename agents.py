@@ -863,9 +863,10 @@ def buffer_from_demos(demos: dict, obs_keys: tuple, capacity: int | None = None,
 def attach_trunk_cache(agent, *buffers) -> bool:
     """Let the buffers cache the output of the agent encoder's frozen prefix per slot when that is exact: a frozen
     trunk (the ResNets; voxnet-pretrained's conv1..max-pool, the paper's stop-gradient point, or all its convs with
-    freeze_encoder; depth-pretrained's convs + SLE readout) and no augmentation (the trunk sees each stored observation unchanged). A learner update then
-    runs only the trainable rest on the cached features (voxnet-pretrained, B=128, per critic update here: ~40 ms
-    with all convs frozen, ~1.2-1.6 s without the cache). -> whether it attached."""
+    freeze_encoder; depth-pretrained's convs + SLE readout) and no augmentation (the trunk sees each stored
+    observation unchanged). A learner update then runs only the trainable rest on the cached features
+    (voxnet-pretrained, B=128, per critic update here: ~40 ms with all convs frozen, ~1.2-1.6 s without the cache).
+    -> whether it attached."""
     net = agent.encoder.net
     if net is None or agent.cfg.augment or not net.trunk_frozen:
         return False
