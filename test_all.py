@@ -1198,16 +1198,20 @@ def test_agents_shipped_policies_load_and_pick_a_box():
     _ag_setup()
     import agents
     import episodes
-    env = _env_mod().BoxPickEnv(obs=("state", "voxel"), boxes="seen", seed=0)
+    envs = {k: _env_mod().BoxPickEnv(obs=("state", k), boxes="seen", seed=0) for k in ("voxel", "depth")}
     try:
-        for path, frozen in (("policies/drq-voxel.pt", False), ("policies/rlpd-voxel-frozen.pt", True),
-                             ("policies/rlpd-voxel-frozen-sym.pt", True)):
+        for path, frozen, enc in (("policies/drq-voxel.pt", False, "voxnet"),
+                                  ("policies/rlpd-voxel-frozen.pt", True, "voxnet-pretrained"),
+                                  ("policies/rlpd-voxel-frozen-sym.pt", True, "voxnet-pretrained"),
+                                  ("policies/rlpd-depth-frozen.pt", True, "depth-pretrained")):
             pol = agents.load_policy(path)
-            assert pol.cfg.freeze_encoder is frozen and pol.cfg.encoder == ("voxnet-pretrained" if frozen else "voxnet")
-            ep = episodes.rollout(pol, env, seed=0, options={"box_index": 0})  # = evaluate.py's first episode
+            assert pol.cfg.freeze_encoder is frozen and pol.cfg.encoder == enc
+            # = evaluate.py's first episode
+            ep = episodes.rollout(pol, envs[pol.cfg.obs_keys[1]], seed=0, options={"box_index": 0})
             assert ep["success"], f"{path}: did not pick box 0 from seed 0 ({ep.get('reason')})"
     finally:
-        env.close()
+        for e in envs.values():
+            e.close()
 
 
 def test_agents_load_policy_roundtrip_and_errors(tmp_path):
