@@ -196,6 +196,38 @@ class _Encoder(nn.Module):
         return out.float()
 
 
+    # --- our own weight files: {"format": ..., <header fields>, "state_dict": {...}, "meta": {...}}
+    def trunk_state_dict(self) -> dict:
+        """Everything but the Dense bottleneck `head.*` (which a policy starts fresh)."""
+        return {k: v for k, v in self.state_dict().items() if not k.startswith("head.")}
+
+    def _read_pt(self, path: str, fmt: str, header: dict, load_head: bool) -> dict:
+        """Load a `fmt` file whose header fields must equal `header`: the trunk always, `head.*` only with load_head.
+        Returns the file's meta."""
+        if not os.path.isfile(path):
+            raise FileNotFoundError(f"{self.kind}: pretrained weights file not found: {path}")
+        obj = torch.load(path, map_location="cpu", weights_only=True)
+        if not isinstance(obj, dict) or obj.get("format") != fmt:
+            raise ValueError(f"{path}: not a {fmt} file (format={obj.get('format') if isinstance(obj, dict) else None!r})")
+        wrong = [f"{k} {obj.get(k)} (the encoder's: {v})" for k, v in header.items() if obj.get(k) != v]
+        if wrong:
+            raise ValueError(f"{path}: made for another encoder: {', '.join(wrong)}")
+        sd = obj["state_dict"]
+        want = self.state_dict() if load_head else self.trunk_state_dict()
+        missing = [k for k in want if k not in sd]
+        if missing:
+            raise ValueError(f"{path}: missing keys {missing}")
+        self.load_state_dict({k: sd[k] for k in want}, strict=False)
+        return obj.get("meta", {})
+
+    def _write_pt(self, path: str, fmt: str, header: dict, meta: dict | None) -> None:
+        """Write the whole state_dict as a `fmt` file with `header` fields, atomically."""
+        obj = {"format": fmt, **header,
+               "state_dict": {k: v.detach().cpu().contiguous() for k, v in self.state_dict().items()},
+               "meta": json.loads(json.dumps(meta or {}))}
+        _atomic_torch_save(obj, path)
+
+
 def _check_shape(kind: str, x: torch.Tensor, tail: tuple, what: str) -> None:
     if x.dim() != len(tail) + 1 or tuple(x.shape[1:]) != tuple(tail):
         raise ValueError(f"{kind}: expected {what} of shape (B, {', '.join(map(str, tail))}), got {tuple(x.shape)}")
@@ -479,34 +511,17 @@ class DepthEncoder(_Encoder):
         return self._head(self._trunk(x))
 
     # --- weights (depth-pretrained): our own .pt, format suction-serl-depth-v1, written by `pretrain-depth`
-    def trunk_state_dict(self) -> dict:
-        return {k: v for k, v in self.state_dict().items() if not k.startswith("head.")}
+    def _header(self) -> dict:
+        return {"num_cameras": self.num_cameras, "image_size": self.image_size}
 
     def load_pt(self, path: str, load_head: bool = False) -> dict:
         """Load a suction-serl-depth-v1 .pt: the convs and the SLE readout always, the Dense head only with load_head
         (default off: the policy's bottleneck starts fresh, as for VoxNet). Returns the file's meta."""
-        if not os.path.isfile(path):
-            raise FileNotFoundError(f"{self.kind}: pretrained weights file not found: {path}")
-        obj = torch.load(path, map_location="cpu", weights_only=True)
-        if not isinstance(obj, dict) or obj.get("format") != "suction-serl-depth-v1":
-            raise ValueError(f"{path}: not a suction-serl-depth-v1 file (format={obj.get('format') if isinstance(obj, dict) else None!r})")
-        if (obj.get("num_cameras"), obj.get("image_size")) != (self.num_cameras, self.image_size):
-            raise ValueError(f"{path}: made for {obj.get('num_cameras')} cameras at {obj.get('image_size')} px, the "
-                             f"encoder has {self.num_cameras} at {self.image_size} px")
-        sd = obj["state_dict"]
-        want = self.state_dict() if load_head else self.trunk_state_dict()
-        missing = [k for k in want if k not in sd]
-        if missing:
-            raise ValueError(f"{path}: missing keys {missing}")
-        self.load_state_dict({k: sd[k] for k in want}, strict=False)
-        return obj.get("meta", {})
+        return self._read_pt(path, "suction-serl-depth-v1", self._header(), load_head)
 
     def save_pt(self, path: str, meta: dict | None = None) -> None:
         """Write the encoder's state_dict in the suction-serl-depth-v1 .pt format, atomically."""
-        obj = {"format": "suction-serl-depth-v1", "num_cameras": self.num_cameras, "image_size": self.image_size,
-               "state_dict": {k: v.detach().cpu().contiguous() for k, v in self.state_dict().items()},
-               "meta": json.loads(json.dumps(meta or {}))}
-        _atomic_torch_save(obj, path)
+        self._write_pt(path, "suction-serl-depth-v1", self._header(), meta)
 
 
 # ---------------------------------------------------------------------------------------------- VoxNet (Conv3D)
@@ -626,34 +641,15 @@ class VoxNet(_Encoder):
                         raise ValueError(f"{path}: expected one 'voxnet/conv{i}/...{suffix}' key, found {keys}")
                     dst.copy_(torch.from_numpy(np.asarray(z[keys[0]], dtype=np.float32))[: dst.shape[0]])
 
-    def trunk_state_dict(self) -> dict:
-        return {k: v for k, v in self.state_dict().items() if not k.startswith("head.")}
-
     def load_pt(self, path: str, load_head: bool = False) -> dict:
         """Load our own .pt (format suction-serl-voxnet-v1). Conv and LayerNorm layers always; the Dense head only when
         load_head (default off: like the reference, the policy's bottleneck starts fresh). Returns the file's meta."""
-        if not os.path.isfile(path):
-            raise FileNotFoundError(f"{self.kind}: pretrained weights file not found: {path}")
-        obj = torch.load(path, map_location="cpu", weights_only=True)
-        if not isinstance(obj, dict) or obj.get("format") != "suction-serl-voxnet-v1":
-            raise ValueError(f"{path}: not a suction-serl-voxnet-v1 file (format={obj.get('format') if isinstance(obj, dict) else None!r})")
-        if tuple(obj["widths"]) != self.widths or tuple(obj["grid"]) != self.grid:
-            raise ValueError(f"{path}: widths {obj['widths']} / grid {obj['grid']} do not match the encoder's "
-                             f"{list(self.widths)} / {list(self.grid)}")
-        sd = obj["state_dict"]
-        want = self.state_dict() if load_head else self.trunk_state_dict()
-        missing = [k for k in want if k not in sd]
-        if missing:
-            raise ValueError(f"{path}: missing keys {missing}")
-        self.load_state_dict({k: sd[k] for k in want}, strict=False)
-        return obj.get("meta", {})
+        return self._read_pt(path, "suction-serl-voxnet-v1", {"widths": list(self.widths), "grid": list(self.grid)},
+                             load_head)
 
     def save_pt(self, path: str, meta: dict | None = None) -> None:
         """Write the encoder's state_dict in our .pt format, atomically."""
-        obj = {"format": "suction-serl-voxnet-v1", "widths": list(self.widths), "grid": list(self.grid),
-               "state_dict": {k: v.detach().cpu().contiguous() for k, v in self.state_dict().items()},
-               "meta": json.loads(json.dumps(meta or {}))}
-        _atomic_torch_save(obj, path)
+        self._write_pt(path, "suction-serl-voxnet-v1", {"widths": list(self.widths), "grid": list(self.grid)}, meta)
 
 
 def _atomic_torch_save(obj, path: str) -> None:
@@ -816,32 +812,30 @@ def make_encoder(kind: str, *, pretrained: str | None = None, allow_random: bool
     if kind == "depth":
         return DepthEncoder(**kw)
     if kind == "depth-pretrained":
-        enc = DepthEncoder(frozen=True, **kw)
-        path = pretrained if pretrained is not None else DEPTH_SIM_WEIGHTS
-        if os.path.isfile(path):
-            enc.load_pt(path)
-        elif pretrained is not None or not allow_random:
-            raise FileNotFoundError(f"depth-pretrained: weights file not found: {path} (make it with `python encoders.py "
-                                    f"pretrain-depth --out {DEPTH_SIM_WEIGHTS}`, pass pretrained=PATH, or allow_random=True)")
-        else:
-            _warn_once(kind, f"{kind}: {path} not found, using RANDOM frozen convs (allow_random=True)")
-        return enc
+        return _load_pretrained(DepthEncoder(frozen=True, **kw), pretrained, DEPTH_SIM_WEIGHTS, allow_random,
+                                "pretrain-depth", "convs")
     if kind == "pointnet":
         return PointNetEncoder(**kw)
     if kind == "voxnet":
         return VoxNet(kw.pop("widths", VOXNET_WIDTHS["voxnet"]), frozen=False, **kw)
-    enc = VoxNet(kw.pop("widths", VOXNET_WIDTHS["voxnet-pretrained"]), frozen=True, **kw)
-    path = pretrained if pretrained is not None else VOXNET_SIM_WEIGHTS
+    return _load_pretrained(VoxNet(kw.pop("widths", VOXNET_WIDTHS["voxnet-pretrained"]), frozen=True, **kw), pretrained,
+                            VOXNET_SIM_WEIGHTS, allow_random, "pretrain-voxnet", "conv1/conv2")
+
+
+def _load_pretrained(enc, pretrained: str | None, default: str, allow_random: bool, command: str, frozen: str):
+    """Weights for voxnet-pretrained / depth-pretrained: the given file, else the shipped `default`; missing ->
+    FileNotFoundError naming the command that makes it, unless allow_random (a warning, random frozen layers)."""
+    path = pretrained if pretrained is not None else default
     if os.path.isfile(path):
-        if path.endswith(".npz"):
+        if path.endswith(".npz") and isinstance(enc, VoxNet):
             enc.load_npz(path)
         else:
             enc.load_pt(path)
     elif pretrained is not None or not allow_random:
-        raise FileNotFoundError(f"voxnet-pretrained: weights file not found: {path} (make it with `python encoders.py "
-                                f"pretrain-voxnet sim --out {VOXNET_SIM_WEIGHTS}`, pass pretrained=PATH, or allow_random=True)")
+        raise FileNotFoundError(f"{enc.kind}: weights file not found: {path} (make it with `python encoders.py "
+                                f"{command} --source sim --out {default}`, pass pretrained=PATH, or allow_random=True)")
     else:
-        _warn_once(kind, f"{kind}: {path} not found, using RANDOM frozen conv1/conv2 (allow_random=True)")
+        _warn_once(enc.kind, f"{enc.kind}: {path} not found, using RANDOM frozen {frozen} (allow_random=True)")
     return enc
 
 
