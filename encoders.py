@@ -29,6 +29,10 @@ Shipped: weights/voxnet_sim.pt (2.2 MB), the default of "voxnet-pretrained", mad
       --out weights/voxnet_sim.pt --data /tmp/enc/sim8000.npz
 (8000 sim grids of seen boxes labelled with what lies under the cup; held-out accuracy 0.721, majority 0.562,
 mean per-class recall 0.776 over 7 classes; the file's meta holds the full record). README: "Encoders".
+Shipped: weights/depth_sim.pt (1.2 MB), the default of "depth-pretrained", made by
+  python encoders.py pretrain-depth --source sim --samples 8000 --epochs 6 --seed 0 --threads 2 \
+      --out weights/depth_sim.pt --data /tmp/enc/depth8000.npz
+(the same 8000 starts and labels, the two wrist depth images; held-out accuracy 0.607, mean per-class recall 0.677).
 """
 from __future__ import annotations
 
