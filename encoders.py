@@ -53,8 +53,8 @@ import torch.nn as nn
 import torch.nn.functional as F
 
 ENCODER_KINDS = ("resnet18", "resnet10", "depth", "depth-pretrained", "voxnet", "voxnet-pretrained", "pointnet")
-OBS_KEY = {"resnet18": "rgb", "resnet10": "rgb", "depth": "depth", "depth-pretrained": "depth", "voxnet": "voxel", "voxnet-pretrained": "voxel",
-           "pointnet": "voxel"}
+OBS_KEY = {"resnet18": "rgb", "resnet10": "rgb", "depth": "depth", "depth-pretrained": "depth", "voxnet": "voxel",
+           "voxnet-pretrained": "voxel", "pointnet": "voxel"}
 IMAGENET_MEAN = (0.485, 0.456, 0.406)   # torchvision ImageNet normalisation (reference §6, SERL resnet_v1)
 IMAGENET_STD = (0.229, 0.224, 0.225)
 VOXEL_GRID = (50, 50, 40)               # voxels, 2 mm, 10x10x8 cm (reference §5)
@@ -198,7 +198,6 @@ class _Encoder(nn.Module):
         with autocast_context(t.device, self.amp_enabled(t.device)):
             out = self._head(t)
         return out.float()
-
 
     # --- our own weight files: {"format": ..., <header fields>, "state_dict": {...}, "meta": {...}}
     def trunk_state_dict(self) -> dict:
@@ -648,12 +647,14 @@ class VoxNet(_Encoder):
     def load_pt(self, path: str, load_head: bool = False) -> dict:
         """Load our own .pt (format suction-serl-voxnet-v1). Conv and LayerNorm layers always; the Dense head only when
         load_head (default off: like the reference, the policy's bottleneck starts fresh). Returns the file's meta."""
-        return self._read_pt(path, "suction-serl-voxnet-v1", {"widths": list(self.widths), "grid": list(self.grid)},
-                             load_head)
+        return self._read_pt(path, "suction-serl-voxnet-v1", self._header(), load_head)
 
     def save_pt(self, path: str, meta: dict | None = None) -> None:
         """Write the encoder's state_dict in our .pt format, atomically."""
-        self._write_pt(path, "suction-serl-voxnet-v1", {"widths": list(self.widths), "grid": list(self.grid)}, meta)
+        self._write_pt(path, "suction-serl-voxnet-v1", self._header(), meta)
+
+    def _header(self) -> dict:
+        return {"widths": list(self.widths), "grid": list(self.grid)}
 
 
 def _atomic_torch_save(obj, path: str) -> None:
@@ -850,6 +851,14 @@ def param_counts(m: nn.Module) -> tuple[int, int]:
 
 
 # ---------------------------------------------------------------------------------------------- VoxNet pretraining
+# What differs between the two pretrainable encoders: the obs key, the batch's rank (N + one observation), the DrQ
+# shift and its pad (the policy's own augmentation), and the shipped weights file.
+PRETRAIN = {"voxnet": dict(key="voxel", ndim=4, what="(N, X, Y, Z) grids", shift=random_shift_3d, pad=3,
+                           out=VOXNET_SIM_WEIGHTS),
+            "depth": dict(key="depth", ndim=5, what="(N, cameras, H, W, 1) depth images", shift=random_shift_2d, pad=4,
+                          out=DEPTH_SIM_WEIGHTS)}
+
+
 class Classifier(nn.Module):
     """Pretraining model: an encoder (all layers trainable) + a linear class head on its output. encoder "voxnet":
     the 64/64/32 VoxNet (or `widths`) on voxel grids; "depth": the depth CNN on the two wrist depth images."""
@@ -896,18 +905,21 @@ def train_classifier(x: np.ndarray, labels: np.ndarray, classes: list[str], *, e
     val_idx, tr_idx = perm[:n_val], perm[n_val:]
     x_all = torch.as_tensor(np.asarray(x, dtype=np.uint8))
     y_all = torch.as_tensor(np.asarray(labels, dtype=np.int64))
-    if encoder == "voxnet" and x_all.dim() != 4 or encoder == "depth" and (x_all.dim() != 5 or x_all.shape[-1] != 1):
-        raise ValueError(f"train_classifier: {encoder} takes {'(N, X, Y, Z) grids' if encoder == 'voxnet' else '(N, cameras, H, W, 1) depth images'}, got {tuple(x_all.shape)}")
+    if encoder not in PRETRAIN:
+        raise ValueError(f"train_classifier: encoder must be one of {', '.join(PRETRAIN)}, got {encoder!r}")
+    spec = PRETRAIN[encoder]
+    if x_all.dim() != spec["ndim"] or encoder == "depth" and x_all.shape[-1] != 1:
+        raise ValueError(f"train_classifier: {encoder} takes {spec['what']}, got {tuple(x_all.shape)}")
     if rot90 and (encoder != "voxnet" or x_all.shape[1] != x_all.shape[2]):
         raise ValueError(f"train_classifier: rot90 needs voxel grids with a square X/Y, got {encoder} {tuple(x_all.shape[1:])}")
-    shift_pad = (3 if encoder == "voxnet" else 4) if shift_pad is None else shift_pad
+    shift_pad = spec["pad"] if shift_pad is None else shift_pad
+    shift = spec["shift"]
     model = Classifier(len(classes), encoder, widths, tuple(x_all.shape[1:]), amp=amp).to(dev)
     opt = torch.optim.Adam(model.parameters(), lr=lr)
     counts = torch.bincount(y_all[tr_idx], minlength=len(classes)).float()
     weight = (counts.sum() / (len(classes) * counts.clamp(min=1))).clamp(max=10.0).to(dev) if balanced else None
     sched = torch.optim.lr_scheduler.CosineAnnealingLR(opt, T_max=max(1, epochs * math.ceil(len(tr_idx) / batch)))
     hist = {"loss": [], "train_acc": [], "val_acc": [], "classes": list(classes), "n_train": len(tr_idx), "n_val": n_val}
-    shift = random_shift_3d if encoder == "voxnet" else random_shift_2d
     bar = tqdm(range(epochs), desc=f"pretrain-{encoder}", disable=not progress)
     for _ in bar:
         model.train()
@@ -1132,11 +1144,10 @@ def _parser_from_dataclass(cls, **kw) -> argparse.ArgumentParser:
 
 def pretrain(cfg: PretrainConfig, encoder: str = "voxnet") -> dict:
     """Run one pretraining as configured (encoder voxnet or depth); writes cfg.out and returns the training history."""
-    if encoder not in ("voxnet", "depth"):
-        raise ValueError(f"pretrain: encoder must be voxnet or depth, got {encoder!r}")
-    name = f"pretrain-{encoder}"
-    key = "voxel" if encoder == "voxnet" else "depth"
-    out = cfg.out or (VOXNET_SIM_WEIGHTS if encoder == "voxnet" else DEPTH_SIM_WEIGHTS)
+    if encoder not in PRETRAIN:
+        raise ValueError(f"pretrain: encoder must be one of {', '.join(PRETRAIN)}, got {encoder!r}")
+    name, spec = f"pretrain-{encoder}", PRETRAIN[encoder]
+    key, out = spec["key"], cfg.out or spec["out"]
     if cfg.threads:
         torch.set_num_threads(cfg.threads)
     t0 = time.time()
@@ -1158,8 +1169,7 @@ def pretrain(cfg: PretrainConfig, encoder: str = "voxnet") -> dict:
             extra = {"env_sha1": str(z["env_sha1"])} if "env_sha1" in z.files else {}
             if cached_classes != classes:
                 raise ValueError(f"{cfg.data}: classes {cached_classes} differ from {classes}")
-            want = (4,) if encoder == "voxnet" else (5,)
-            if (x.ndim,) != want:
+            if x.ndim != spec["ndim"]:
                 raise ValueError(f"{cfg.data}: holds observations of shape {x.shape[1:]}, not {key} for {name}")
         else:
             x, labels, extra = generate_sim_views(cfg.samples, cfg.seed, cfg.boxes, key=key)

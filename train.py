@@ -137,9 +137,10 @@ SAC_STATE_DEFAULTS = dict(steps=5000, batch_size=128, utd=4, updates_per_step=1.
 # the replay buffers cache the trunk output and a learner step costs ~0.15 s instead of ~4.7 s: the SAC-on-state recipe
 # fits (batch 128, UTD 4, one learner step per env step), for 10k env steps (~35 min on one core; at 5k, 73-97 % over
 # 3 seeds, at 10k 87-93 % on the test seeds). README agents: "RL that improves on the demos".
-FROZEN_DEFAULTS = dict(encoder="voxnet-pretrained", augment=False, **{**SAC_STATE_DEFAULTS, "steps": 10_000})
-# --freeze-encoder --obs depth (not in the paper): the same recipe on the sim-pretrained depth CNN (weights/depth_sim.pt,
-# convs + SLE readout frozen and cached, the Dense bottleneck trains). README agents: "Depth against voxels, frozen".
+# The encoder per obs: voxnet-pretrained, or for --obs depth (not in the paper) the same recipe on the sim-pretrained
+# depth CNN (weights/depth_sim.pt, convs + SLE readout frozen and cached, the Dense bottleneck trains). README agents:
+# "Depth against voxels, both frozen".
+FROZEN_DEFAULTS = dict(augment=False, **{**SAC_STATE_DEFAULTS, "steps": 10_000})
 FROZEN_ENCODER = {"voxel": "voxnet-pretrained", "depth": "depth-pretrained"}
 
 
@@ -187,7 +188,7 @@ def parse_config(argv=None) -> tuple[TrainConfig, set]:
     elif agent == "sac" and obs == "state" and preset == "cpu":
         cfg = dataclasses.replace(cfg, **SAC_STATE_DEFAULTS)
     elif ns.get("freeze_encoder") and obs in FROZEN_ENCODER and preset == "cpu":
-        cfg = dataclasses.replace(cfg, **{**FROZEN_DEFAULTS, "encoder": FROZEN_ENCODER[obs]})
+        cfg = dataclasses.replace(cfg, encoder=FROZEN_ENCODER[obs], **FROZEN_DEFAULTS)
     for k, v in ns.items():
         if isinstance(v, list):
             v = tuple(v)
