@@ -336,15 +336,41 @@ def _slots(n: int):
     return out
 
 
+def d405_noise(z: np.ndarray, rng: np.random.Generator, scale: float = 1.0) -> np.ndarray:
+    """Passive-stereo depth noise on metric depth z (0 = invalid): RMS_z = z^2 s/(f B) Gaussian noise, random dropout,
+    dropped depth edges, 0.1 mm steps. scale multiplies the RMS and both drop rates (0 = exact render, 1 = the D405
+    model, k > 1 = a k times worse sensor, for robustness tests: `--env-kw '{"camera_noise": 3}'`)."""
+    if scale == 0:
+        return z
+    valid = z > 0
+    rms = z * z * (scale * D405_SUBPIXEL / (D405_F_NATIVE * D405_BASELINE))
+    z = z + rng.standard_normal(z.shape, dtype=np.float32) * rms
+    drop = rng.random(z.shape, dtype=np.float32) < min(1.0, scale * DEPTH_DROPOUT)
+    edge = np.zeros(z.shape, bool)
+    edge[:, 1:] |= np.abs(np.diff(z, axis=1)) > 0.01
+    edge[1:, :] |= np.abs(np.diff(z, axis=0)) > 0.01
+    drop |= edge & (rng.random(z.shape, dtype=np.float32) < min(1.0, scale * DEPTH_EDGE_DROP))
+    z = np.round(z * 1e4) * np.float32(1e-4)
+    return np.where(valid & ~drop & (z <= CAM_FAR), z, 0.0).astype(np.float32)
+
+
 class SimBackend(Backend):
     """pybullet backend: one BulletClient per env (DIRECT, or GUI for render_mode="human")."""
 
     def __init__(self, boxes: list, gui: bool = False, controller_cfg: ControllerConfig | None = None,
-                 camera_noise: bool = True, realtime: bool = False):
-        """realtime: pace advance() on the wall clock like the real backend (a metronome: each call returns n control
-        ticks after the previous one returned, so the caller's own work between steps counts; an overrun is counted
-        in step_overruns and resets the beat). For the GUI, keyboard teleop and timing the async actor as on the
-        robot. Off (default): the sim runs as fast as it can."""
+                 camera_noise: float = 1.0, realtime: bool = False):
+        """camera_noise: the depth noise scale of d405_noise (0 / False: exact renders, 1 / True: the D405 model,
+        k: k times worse). realtime: pace advance() on the wall clock like the real backend (a metronome: each call
+        returns n control ticks after the previous one returned, so the caller's own work between steps counts; an
+        overrun is counted in step_overruns and resets the beat). For the GUI, keyboard teleop and timing the async
+        actor as on the robot. Off (default): the sim runs as fast as it can."""
+        try:
+            self.camera_noise = float(camera_noise)
+        except (TypeError, ValueError):
+            self.camera_noise = float("nan")
+        if not (math.isfinite(self.camera_noise) and self.camera_noise >= 0):
+            raise ValueError(f"SimBackend: camera_noise must be a finite scale >= 0 (0 = off, 1 = the D405 model), "
+                             f"got {camera_noise!r}")
         import pybullet as pb
         self.realtime, self.step_overruns, self._beat = bool(realtime), 0, None
         from pybullet_utils.bullet_client import BulletClient
@@ -353,7 +379,6 @@ class SimBackend(Backend):
         p = self.p
         self.boxes = list(boxes)
         self.n_boxes = len(self.boxes)
-        self.camera_noise = camera_noise
         self.gui = gui
         p.setGravity(0, 0, -9.81)
         p.setTimeStep(1.0 / PHYSICS_HZ)
@@ -897,20 +922,7 @@ class SimBackend(Backend):
         return rgba[..., :3], z
 
     def _noisy(self, z):
-        """Passive-stereo depth: RMS_z = z^2 s/(f B) noise, random dropout, dropped depth edges, 0.1 mm steps."""
-        if not self.camera_noise:
-            return z
-        rng = self.rng
-        valid = z > 0
-        rms = z * z * (D405_SUBPIXEL / (D405_F_NATIVE * D405_BASELINE))
-        z = z + rng.standard_normal(z.shape, dtype=np.float32) * rms
-        drop = rng.random(z.shape, dtype=np.float32) < DEPTH_DROPOUT
-        edge = np.zeros(z.shape, bool)
-        edge[:, 1:] |= np.abs(np.diff(z, axis=1)) > 0.01
-        edge[1:, :] |= np.abs(np.diff(z, axis=0)) > 0.01
-        drop |= edge & (rng.random(z.shape, dtype=np.float32) < DEPTH_EDGE_DROP)
-        z = np.round(z * 1e4) * np.float32(1e-4)
-        return np.where(valid & ~drop & (z <= CAM_FAR), z, 0.0).astype(np.float32)
+        return d405_noise(z, self.rng, self.camera_noise)
 
     def frames(self, need_rgb: bool, need_depth: bool, need_points: bool) -> dict:
         """rgb: camera 1 at 128 px; depth_m: both cameras at 128 px; points: both cameras rendered at VOXEL_RENDER_PX
@@ -1013,7 +1025,7 @@ class BoxPickEnv(gym.Env):
     metadata = {"render_modes": ["human", "rgb_array"], "render_fps": HZ}
 
     def __init__(self, backend="pybullet", obs=("state", "voxel"), boxes="seen", render_mode=None, seed=None,
-                 rot_limit=None, start_xy_error=None, start_rot_error=None, camera_noise=True, **kw):
+                 rot_limit=None, start_xy_error=None, start_rot_error=None, camera_noise=1.0, **kw):
         super().__init__()
         obs = (obs,) if isinstance(obs, str) else tuple(obs)
         bad = [k for k in obs if k not in OBS_KEYS]

@@ -2,6 +2,8 @@
 
 Run: .venv/bin/python -m pytest -q -p no:dash test_all.py
 """
+import os
+
 import numpy as np
 import pytest
 
@@ -287,6 +289,26 @@ def test_env_obs_helpers():
     assert env.pressure_register(0.0) == 0.0 and abs(env.pressure_register(-60.0) - 40 / 98) < 1e-9
     assert env.grip_status(0, -0.2) == -1.0 and env.grip_status(3, 0.0) == 0.0 and env.grip_status(0, -30) == 1.0
     assert env.STATE_LAYOUT["force"] == slice(9, 12) and env.STATE_LAYOUT["ang_vel"] == slice(24, 27)
+
+
+def test_env_depth_noise_scales_with_camera_noise():
+    env = _env_mod()
+    z = np.full((256, 128), 0.15, np.float32)                         # one (H, W) image, as each camera's
+    z[:, 64:] = 0.12                                                   # a 3 cm step: a depth edge at column 64
+    rms = 0.15 ** 2 * env.D405_SUBPIXEL / (env.D405_F_NATIVE * env.D405_BASELINE)   # ~0.23 mm at 15 cm
+    assert np.array_equal(env.d405_noise(z, np.random.default_rng(0), 0.0), z)      # 0 = the exact render
+    stats = {}
+    for k in (1.0, 4.0):
+        n = env.d405_noise(z, np.random.default_rng(0), k)
+        flat = n[:, 8:56]                                              # away from the edge
+        valid = flat > 0
+        stats[k] = (float((flat[valid] - 0.15).std()), 1 - valid.mean(), (n[:, 64] == 0).mean())
+        assert abs(stats[k][0] / (k * rms) - 1) < 0.1                  # the RMS scales (0.1 mm steps add ~3 %)
+        assert abs(stats[k][1] - k * env.DEPTH_DROPOUT) < 0.01         # so does the random dropout
+    assert stats[4.0][2] == 1.0 and 0.45 < stats[1.0][2] < 0.6            # and the drops at the edge (0.5 -> 1)
+    for bad in (-1.0, float("nan"), float("inf"), "loud", None):
+        with pytest.raises(ValueError, match="camera_noise must be a finite scale"):
+            env.SimBackend([], camera_noise=bad)
 
 
 def test_env_controller_law_and_suction_logic():
@@ -1192,6 +1214,12 @@ def test_agents_bc_and_sac_state_defaults_and_paper_recipe():
     acfg = train.agent_config(cfg)
     assert (acfg.obs_keys, acfg.encoder, acfg.augment, cfg.batch_size, cfg.utd, cfg.steps) == \
         (("state", "depth"), "depth-pretrained", False, 128, 4, 10_000)
+    # demos recorded under other sim kwargs (a noisier camera) get their own default file, the same kwargs the same one
+    paths = [train.default_demo_path(train.parse_config(a)[0]) for a in
+             (["--obs", "depth"], ["--obs", "depth", "--env-kw", '{"camera_noise": 10}'],
+              ["--obs", "depth", "--env-kw", '{ "camera_noise":10 }'], ["--obs", "depth", "--env-kw", '{"camera_noise": 3}'])]
+    assert paths[0] == os.path.join("demos", "depth_20.npz") and paths[1] == paths[2]
+    assert len({paths[0], paths[1], paths[3]}) == 3 and paths[1].startswith(os.path.join("demos", "depth_20_"))
 
 
 def test_agents_shipped_policies_load_and_pick_a_box():

@@ -237,6 +237,17 @@ def default_run_name(cfg: TrainConfig) -> str:
     return f"{cfg.agent}-{cfg.obs}-{encoder_kind(cfg)}{'-frozen' if cfg.freeze_encoder else ''}{f'-shift{cfg.trunk_shift}' if cfg.trunk_shift else ''}{'-sym' if cfg.symmetry else ''}-s{cfg.seed}"
 
 
+def default_demo_path(cfg: TrainConfig) -> str:
+    """demos/<obs>_<n>.npz; a run with --env-kw (say a noisier camera) gets its own file, named by a hash of the
+    parsed kwargs, so that demos recorded in one sim setting are never reused in another."""
+    name = f"{cfg.obs}_{cfg.n_demos}"
+    kw = extra_env_kwargs(cfg)
+    if kw:
+        import hashlib
+        name += "_" + hashlib.sha1(json.dumps(kw, sort_keys=True).encode()).hexdigest()[:8]
+    return os.path.join("demos", name + ".npz")
+
+
 def record_demos(cfg: TrainConfig, path: str) -> str:
     """n_demos successful scripted-expert episodes (privileged, sim only) with state + this run's obs key."""
     import behavior_tree
@@ -257,7 +268,8 @@ def record_demos(cfg: TrainConfig, path: str) -> str:
             bar.update(1)
     bar.close()
     raw.close()
-    episodes.save_demos(path, eps, {"boxes": cfg.boxes, "seed": cfg.seed, "env": {"obs": list(obs_keys(cfg))},
+    episodes.save_demos(path, eps, {"boxes": cfg.boxes, "seed": cfg.seed,
+                                    "env": {"obs": list(obs_keys(cfg)), **extra_env_kwargs(cfg)},
                                     "source": "behavior_tree.ScriptedExpert", "tries": tries})
     return path
 
@@ -370,7 +382,7 @@ def setup(cfg: TrainConfig):
             json.dump(dataclasses.asdict(cfg), f, indent=1)
         os.replace(os.path.join(run_dir, "config.json") + ".tmp", os.path.join(run_dir, "config.json"))
         import episodes
-        path = cfg.demos or os.path.join("demos", f"{cfg.obs}_{cfg.n_demos}.npz")
+        path = cfg.demos or default_demo_path(cfg)
         if not os.path.exists(path):
             if cfg.demos:
                 raise FileNotFoundError(f"{path}: demo file not found")
