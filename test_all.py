@@ -303,7 +303,7 @@ def test_env_depth_noise_scales_with_camera_noise():
         flat = n[:, 8:56]                                              # away from the edge
         valid = flat > 0
         stats[k] = (float((flat[valid] - 0.15).std()), 1 - valid.mean(), (n[:, 64] == 0).mean())
-        assert abs(stats[k][0] / (k * rms) - 1) < 0.1                  # the RMS scales (0.1 mm steps add ~3 %)
+        assert abs(stats[k][0] / (k * rms) - 1) < 0.1                  # the RMS scales (0.1 mm steps add ~1 %)
         assert abs(stats[k][1] - k * env.DEPTH_DROPOUT) < 0.01         # so does the random dropout
     assert stats[4.0][2] == 1.0 and 0.45 < stats[1.0][2] < 0.6            # and the drops at the edge (0.5 -> 1)
     for bad in (-1.0, float("nan"), float("inf"), "loud", None):
