@@ -644,6 +644,9 @@ class VoxNet(_Encoder):
                         raise ValueError(f"{path}: expected one 'voxnet/conv{i}/...{suffix}' key, found {keys}")
                     dst.copy_(torch.from_numpy(np.asarray(z[keys[0]], dtype=np.float32))[: dst.shape[0]])
 
+    def _header(self) -> dict:
+        return {"widths": list(self.widths), "grid": list(self.grid)}
+
     def load_pt(self, path: str, load_head: bool = False) -> dict:
         """Load our own .pt (format suction-serl-voxnet-v1). Conv and LayerNorm layers always; the Dense head only when
         load_head (default off: like the reference, the policy's bottleneck starts fresh). Returns the file's meta."""
@@ -652,9 +655,6 @@ class VoxNet(_Encoder):
     def save_pt(self, path: str, meta: dict | None = None) -> None:
         """Write the encoder's state_dict in our .pt format, atomically."""
         self._write_pt(path, "suction-serl-voxnet-v1", self._header(), meta)
-
-    def _header(self) -> dict:
-        return {"widths": list(self.widths), "grid": list(self.grid)}
 
 
 def _atomic_torch_save(obj, path: str) -> None:
