@@ -76,6 +76,7 @@ def _env_stepper(e, seed=0):
 @section("env")
 def env_rows():
     import env
+    import sim
     rows = []
 
     def row(what, wc, note=""):
@@ -100,7 +101,7 @@ def env_rows():
     row("render camera 1, 128 px (rgb obs)", _env_best_mean(lambda: b.frames(True, False, False)), "TinyRenderer")
     row("render 2 cameras, 128 px + stereo noise (depth obs)", _env_best_mean(lambda: b.frames(False, True, False)))
     fr = b.frames(False, False, True)
-    row(f"render 2 cameras, {env.VOXEL_RENDER_PX} px + noise + deproject (voxel clouds)",
+    row(f"render 2 cameras, {sim.VOXEL_RENDER_PX} px + noise + deproject (voxel clouds)",
         _env_best_mean(lambda: b.frames(False, False, True)), f"{sum(len(p) for p in fr['points'])} points")
     row("voxelize (numpy) 50x50x40", _env_best_mean(lambda: env.voxelize(fr["points"])))
     row("seal check (48 rays)", _env_best_mean(lambda: b.seal_check()), "rayTestBatch + numpy")
@@ -183,9 +184,10 @@ def encoder_rows():
 
 def _ln_filled(agents, shapes, n=600, seed=0):
     """A replay buffer of n random transitions (voxels ~5 % occupied) with episodes of 50."""
+    import replay
     import numpy as np
     rng = np.random.default_rng(seed)
-    buf = agents.ReplayBuffer(shapes, n + n // 50 + 2, seed)
+    buf = replay.ReplayBuffer(shapes, n + n // 50 + 2, seed)
 
     def obs():
         o = {"state": rng.normal(size=27).astype(np.float32)}
@@ -217,6 +219,7 @@ def learner_rows():
     import numpy as np
     import torch
     import agents
+    import replay
     rows = []
     torch.set_num_threads(1)  # 1 thread: on 2 shared cores, 2 OpenMP threads per process oversubscribe and collapse
     threads = torch.get_num_threads()
@@ -240,9 +243,9 @@ def learner_rows():
                                                     freeze_encoder="all convs frozen" in name, augment=not cached), "cpu")
         buf = _ln_filled(agents, LN_SHAPES[obs], 300 if obs != "state" else 2100)
         if cached:  # the cache fills the first time each slot is sampled: fill it before timing (the steady state)
-            assert agents.attach_trunk_cache(ag, buf)
+            assert replay.attach_trunk_cache(ag, buf)
             buf.sample(len(buf) * 20)
-        sam = agents.Sampler(buf, None, batch)
+        sam = replay.Sampler(buf, None, batch)
         t_c = best_time(lambda: ag._critic_step(sam.sample()), n)             # critic-only update
         t_f = best_time(lambda: ag.update([sam.sample()]), n)                 # critic + actor + temperature
         utd = 2 if "UTD 2" in name else 8
@@ -253,7 +256,7 @@ def learner_rows():
         rows.append((f"{name}: learner steps/s", 1.0 / t_step, "1/s", f"= 1 / ({utd - 1}*{1e3 * t_c:.0f} + {1e3 * t_f:.0f} ms)"))
     rows += _ln_sb3_rows()
     for obs, shapes in LN_SHAPES.items():
-        b = agents.ReplayBuffer(shapes, 4).bytes_per_transition()
+        b = replay.ReplayBuffer(shapes, 4).bytes_per_transition()
         naive = 2 * sum(4 * int(np.prod(s)) for s in shapes.values())
         note = "goal <= 15 KB" if obs == "voxel" else ""
         rows.append((f"bytes / stored transition, {obs}", int(b), "B",
@@ -266,13 +269,14 @@ def _ln_sb3_rows(batch=256, n=30):
     import numpy as np
     import gymnasium as gym
     import agents
+    import replay
     rows = []
     cfgs = [("ours, E=2, plain MLP (= SB3 nets)", dict(layer_norm=False, dropout=0.0)),
             ("ours, E=2, LayerNorm + dropout (reference nets)", dict())]
     t_ours = {}
     for name, kw in cfgs:
         ag = agents.SACAgent(agents.AgentConfig(ensemble=2, subsample=2, batch_size=batch, **kw), "cpu")
-        sam = agents.Sampler(_ln_filled(agents, LN_SHAPES["state"], 2100), None, batch)
+        sam = replay.Sampler(_ln_filled(agents, LN_SHAPES["state"], 2100), None, batch)
         t_ours[name] = best_time(lambda: [ag.update([sam.sample()]) for _ in range(10)], 3) / 10
     try:
         from stable_baselines3 import SAC
@@ -320,15 +324,16 @@ def _as_actor_rate(agent, env_kw, busy: bool, steps: int, random_steps: int = 0)
     import dataclasses
     import numpy as np
     import torch.multiprocessing as tmp
-    import agents
+    import actors
+    import replay
     ctx = tmp.get_context("spawn")
     q, stop, lock, version = ctx.Queue(maxsize=256), ctx.Event(), ctx.Lock(), ctx.Value("i", 0)
-    shared = agents.shared_policy_weights(agent)
-    p = ctx.Process(target=agents.run_actor, daemon=True, args=(env_kw, False, dataclasses.asdict(agent.cfg), shared,
+    shared = actors.shared_policy_weights(agent)
+    p = ctx.Process(target=actors.run_actor, daemon=True, args=(env_kw, False, dataclasses.asdict(agent.cfg), shared,
                                                                  version, lock, q, stop, 0, 0, steps, random_steps))
     p.start()
-    buf = agents.ReplayBuffer({"state": (27,), "voxel": (50, 50, 40)}, steps + 200)
-    sam = agents.Sampler(buf, None, agent.cfg.batch_size)
+    buf = replay.ReplayBuffer({"state": (27,), "voxel": (50, 50, 40)}, steps + 200)
+    sam = replay.Sampler(buf, None, agent.cfg.batch_size)
     rates, n_upd, overruns, done = [], 0, 0, False
     while not done:
         while True:
@@ -343,12 +348,12 @@ def _as_actor_rate(agent, env_kw, busy: bool, steps: int, random_steps: int = 0)
                 rates.append(msg[1])
                 overruns = msg[2]
             else:
-                agents.store_actor_transition(buf, msg)
+                actors.store_actor_transition(buf, msg)
         if busy and len(buf) >= 16 and not done:
             agent.update([sam.sample() for _ in range(agent.cfg.utd)])
             n_upd += 1
             if n_upd % 10 == 0:
-                agents.push_policy_weights(agent, shared, version, lock)
+                actors.push_policy_weights(agent, shared, version, lock)
     p.join(timeout=10)
     return float(np.median(rates[1:] if len(rates) > 2 else rates)), n_upd, overruns
 
@@ -402,8 +407,8 @@ def main():
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--only", default="", help="comma-separated sections to run (default: all): " + ", ".join(SECTIONS))
     args = ap.parse_args()
-    import encoders
-    encoders.reuse_freed_memory()  # as train.py does
+    import fast
+    fast.reuse_freed_memory()  # as train.py does
     names = [s for s in args.only.split(",") if s] or list(SECTIONS)
     unknown = [s for s in names if s not in SECTIONS]
     if unknown:

@@ -36,28 +36,27 @@ Shipped: weights/depth_sim.pt (1.2 MB), the default of "depth-pretrained", made 
 """
 from __future__ import annotations
 
-import argparse
 import contextlib
 import glob
 import json
 import math
 import os
-import sys
-import time
 import warnings
-from dataclasses import asdict, dataclass, field
 
 import numpy as np
 import torch
 import torch.nn as nn
 import torch.nn.functional as F
 
+from backend import VOXEL_SHAPE
+from fast import autocast_context, bf16_supported
+from files import atomic_torch_save
+
 ENCODER_KINDS = ("resnet18", "resnet10", "depth", "depth-pretrained", "voxnet", "voxnet-pretrained", "pointnet")
 OBS_KEY = {"resnet18": "rgb", "resnet10": "rgb", "depth": "depth", "depth-pretrained": "depth", "voxnet": "voxel",
            "voxnet-pretrained": "voxel", "pointnet": "voxel"}
 IMAGENET_MEAN = (0.485, 0.456, 0.406)   # torchvision ImageNet normalisation (reference §6, SERL resnet_v1)
 IMAGENET_STD = (0.229, 0.224, 0.225)
-VOXEL_GRID = (50, 50, 40)               # voxels, 2 mm, 10x10x8 cm (reference §5)
 BOTTLENECK = 128                        # encoder output width (reference §6, --encoder_bottleneck_dim 128)
 LEAKY_SLOPE = 0.1                       # VoxNet leaky-ReLU slope (reference §6)
 VOXNET_WIDTHS = {"voxnet": (32, 16, 8), "voxnet-pretrained": (64, 64, 32)}  # F1/F2/F3 (reference §6 table)
@@ -72,61 +71,6 @@ DEPTH_SIM_WEIGHTS = os.path.join(WEIGHTS_DIR, "depth_sim.pt")    # shipped, made
 # 2-core AVX-512/AMX CPU (README encoders section); on CUDA bf16 is used for the conv encoders when supported.
 AUTO_AMP_CPU = {"resnet18": True, "resnet10": True, "depth": True, "depth-pretrained": True, "voxnet": True,
                 "voxnet-pretrained": True, "pointnet": True}
-
-
-# ---------------------------------------------------------------------------------------------- device / speed
-def pick_device(device: str | torch.device | None = None) -> torch.device:
-    """The given device, else CUDA when available, else CPU."""
-    if device is not None:
-        return torch.device(device)
-    return torch.device("cuda" if torch.cuda.is_available() else "cpu")
-
-
-def reuse_freed_memory() -> bool:
-    """Keep freed memory in this process (glibc: M_MMAP_MAX 0, M_TRIM_THRESHOLD 1 GiB) instead of returning every large
-    block to the OS. glibc serves each allocation above 128 KB-32 MB with a fresh mmap, and on a 2-core CPU the page
-    faults of re-touching those pages cost as much as the math in the conv encoders' big activations: a B=128 critic
-    update went 1262 -> 860 ms (VoxNet), 1842 -> 1060 ms (pretrained VoxNet), 971 -> 788 ms (depth CNN); an
-    out-of-place ReLU on a 130 MB tensor 62 -> 21 ms. Large requests still fall back to mmap when the heap cannot
-    grow. Cost: the process keeps its peak memory. Called by train.py, bench.py and the async actor; a no-op (False)
-    where libc has no mallopt."""
-    try:
-        import ctypes
-        libc = ctypes.CDLL("libc.so.6")
-        return bool(libc.mallopt(-4, 0) and libc.mallopt(-1, 1 << 30))  # M_MMAP_MAX = 0, M_TRIM_THRESHOLD = 1 GiB
-    except (OSError, AttributeError):
-        return False
-
-
-_CPU_BF16: bool | None = None
-
-
-def bf16_supported(device: str | torch.device) -> bool:
-    """True where bf16 runs natively: CUDA with bf16, or a CPU with AMX-BF16 / AVX512-BF16 (elsewhere oneDNN emulates
-    bf16 and it is slower than fp32, so autocast stays off)."""
-    global _CPU_BF16
-    device = torch.device(device)
-    if device.type == "cuda":
-        return torch.cuda.is_available() and torch.cuda.is_bf16_supported()
-    if device.type != "cpu":
-        return False
-    if _CPU_BF16 is None:
-        try:
-            with open("/proc/cpuinfo") as f:
-                flags = set(next((ln for ln in f if ln.startswith("flags")), "").split())
-            _CPU_BF16 = bool(flags & {"amx_bf16", "avx512_bf16"})
-        except OSError:  # not Linux: trust oneDNN
-            _CPU_BF16 = bool(getattr(torch.ops.mkldnn, "_is_mkldnn_bf16_supported", lambda: False)())
-    return _CPU_BF16
-
-
-def autocast_context(device: str | torch.device, enabled: bool = True):
-    """bf16 autocast for `device` where supported (else a no-op context). Outputs of autocast regions are bf16:
-    the encoders cast their outputs back to float32 themselves."""
-    device = torch.device(device)
-    if enabled and bf16_supported(device):
-        return torch.autocast(device_type=device.type, dtype=torch.bfloat16)
-    return contextlib.nullcontext()
 
 
 class _Encoder(nn.Module):
@@ -228,7 +172,7 @@ class _Encoder(nn.Module):
         obj = {"format": fmt, **header,
                "state_dict": {k: v.detach().cpu().contiguous() for k, v in self.state_dict().items()},
                "meta": json.loads(json.dumps(meta or {}))}
-        _atomic_torch_save(obj, path)
+        atomic_torch_save(obj, path)
 
 
 def _check_shape(kind: str, x: torch.Tensor, tail: tuple, what: str) -> None:
@@ -550,7 +494,7 @@ class VoxNet(_Encoder):
       -> ln2 + leaky -> flatten channels-last (B, 100*F3) -> Dense 128 -> LayerNorm -> tanh (B, 128).
     Widths F1/F2/F3: (32, 16, 8) from scratch, (64, 64, 32) pretrained."""
 
-    def __init__(self, widths=(32, 16, 8), frozen: bool = False, grid=VOXEL_GRID, amp: bool | None = None,
+    def __init__(self, widths=(32, 16, 8), frozen: bool = False, grid=VOXEL_SHAPE, amp: bool | None = None,
                  channels_last: bool = True, kind: str | None = None, freeze_trunk: bool = False):
         super().__init__(kind or ("voxnet-pretrained" if frozen else "voxnet"), amp)
         if freeze_trunk and not frozen:
@@ -657,14 +601,6 @@ class VoxNet(_Encoder):
         self._write_pt(path, "suction-serl-voxnet-v1", self._header(), meta)
 
 
-def _atomic_torch_save(obj, path: str) -> None:
-    d = os.path.dirname(os.path.abspath(path))
-    os.makedirs(d, exist_ok=True)
-    tmp = os.path.join(d, f".{os.path.basename(path)}.{os.getpid()}.tmp")
-    torch.save(obj, tmp)
-    os.replace(tmp, path)
-
-
 # ---------------------------------------------------------------------------------------------- PointNet
 class PointNetEncoder(_Encoder):
     """PointNet over the occupied voxels (the paper's future work): each occupied voxel is a point at its centre.
@@ -675,7 +611,7 @@ class PointNetEncoder(_Encoder):
     (B, P, 3) -> shared per-point MLP 3->64->128->256 (ReLU; no per-point norm, it doubled the cost here) ->
     max-pool over the valid points (B, 256; an empty grid gives zeros) -> Dense 128 -> LayerNorm -> tanh."""
 
-    def __init__(self, max_points: int = 512, hidden=(64, 128, 256), grid=VOXEL_GRID, amp: bool | None = None):
+    def __init__(self, max_points: int = 512, hidden=(64, 128, 256), grid=VOXEL_SHAPE, amp: bool | None = None):
         super().__init__("pointnet", amp)
         self.grid, self.max_points = tuple(grid), max_points
         n = int(np.prod(grid))
@@ -818,13 +754,13 @@ def make_encoder(kind: str, *, pretrained: str | None = None, allow_random: bool
         return DepthEncoder(**kw)
     if kind == "depth-pretrained":
         return _load_pretrained(DepthEncoder(frozen=True, **kw), pretrained, DEPTH_SIM_WEIGHTS, allow_random,
-                                "pretrain-depth", "convs")
+                                "depth", "convs")
     if kind == "pointnet":
         return PointNetEncoder(**kw)
     if kind == "voxnet":
         return VoxNet(kw.pop("widths", VOXNET_WIDTHS["voxnet"]), frozen=False, **kw)
     return _load_pretrained(VoxNet(kw.pop("widths", VOXNET_WIDTHS["voxnet-pretrained"]), frozen=True, **kw), pretrained,
-                            VOXNET_SIM_WEIGHTS, allow_random, "pretrain-voxnet", "conv1/conv2")
+                            VOXNET_SIM_WEIGHTS, allow_random, "voxnet", "conv1/conv2")
 
 
 def _load_pretrained(enc, pretrained: str | None, default: str, allow_random: bool, command: str, frozen: str):
@@ -837,7 +773,7 @@ def _load_pretrained(enc, pretrained: str | None, default: str, allow_random: bo
         else:
             enc.load_pt(path)
     elif pretrained is not None or not allow_random:
-        raise FileNotFoundError(f"{enc.kind}: weights file not found: {path} (make it with `python encoders.py "
+        raise FileNotFoundError(f"{enc.kind}: weights file not found: {path} (make it with `python pretrain.py "
                                 f"{command} --source sim --out {default}`, pass pretrained=PATH, or allow_random=True)")
     else:
         _warn_once(enc.kind, f"{enc.kind}: {path} not found, using RANDOM frozen {frozen} (allow_random=True)")
@@ -848,382 +784,3 @@ def param_counts(m: nn.Module) -> tuple[int, int]:
     """(trainable, frozen) parameter counts."""
     tr = sum(p.numel() for p in m.parameters() if p.requires_grad)
     return tr, sum(p.numel() for p in m.parameters()) - tr
-
-
-# ---------------------------------------------------------------------------------------------- VoxNet pretraining
-# What differs between the two pretrainable encoders: the obs key, the batch's rank (N + one observation), the DrQ
-# shift and its pad (the policy's own augmentation), and the shipped weights file.
-PRETRAIN = {"voxnet": dict(key="voxel", ndim=4, what="(N, X, Y, Z) grids", shift=random_shift_3d, pad=3,
-                           out=VOXNET_SIM_WEIGHTS),
-            "depth": dict(key="depth", ndim=5, what="(N, cameras, H, W, 1) depth images", shift=random_shift_2d, pad=4,
-                          out=DEPTH_SIM_WEIGHTS)}
-
-
-class Classifier(nn.Module):
-    """Pretraining model: an encoder (all layers trainable) + a linear class head on its output. encoder "voxnet":
-    the 64/64/32 VoxNet (or `widths`) on voxel grids; "depth": the depth CNN on the two wrist depth images."""
-
-    def __init__(self, n_classes: int, encoder: str = "voxnet", widths=VOXNET_WIDTHS["voxnet-pretrained"],
-                 shape=VOXEL_GRID, amp: bool | None = None):
-        super().__init__()  # shape: one observation's, (X, Y, Z) voxels or (cameras, H, W, 1) depth
-        if encoder == "voxnet":
-            self.encoder = VoxNet(widths, frozen=False, grid=shape, amp=amp, kind="voxnet-pretrained")
-        elif encoder == "depth":
-            self.encoder = DepthEncoder(num_cameras=shape[0], image_size=shape[1], amp=amp)
-        else:
-            raise ValueError(f"Classifier: encoder must be voxnet or depth, got {encoder!r}")
-        self.classifier = nn.Linear(self.encoder.out_dim, n_classes)
-
-    def forward(self, x):                         # (B, ...) uint8 -> (B, n_classes) logits
-        return self.classifier(self.encoder(x))
-
-
-def train_classifier(x: np.ndarray, labels: np.ndarray, classes: list[str], *, encoder: str = "voxnet",
-                     widths=VOXNET_WIDTHS["voxnet-pretrained"], epochs: int = 10, batch: int = 32,
-                     lr: float = 1e-3, val_frac: float = 0.2, seed: int = 0, shift_pad: int | None = None,
-                     rot90: bool = False, balanced: bool = True, device: str | None = None,
-                     amp: bool | None = None, progress: bool = True) -> tuple[nn.Module, dict]:
-    """Train a Classifier on uint8 observations with integer labels (N,); returns (encoder, history).
-    encoder "voxnet": grids (N, X, Y, Z); "depth": depth images (N, cameras, H, W, 1).
-
-    Augmentation: the DrQ shift of the policy's own training, random_shift_3d (pad shift_pad, default 3) for grids,
-    random_shift_2d (default pad 4, a shift per image) for depth; and, with rot90 (voxel grids with square X/Y only),
-    a random k*90 deg turn about the grid's z axis per sample (used for the sim: what lies under the cup does not
-    change with the turn; a turned depth image is no view the wrist cameras can have, so depth gets none).
-    balanced: cross-entropy weighted by inverse class frequency (the sim's classes are far from balanced).
-    A fixed, seeded split keeps val_frac of the samples out for history["val_acc"] (and, at the end, the confusion
-    matrix history["val_confusion"] and the mean per-class recall history["val_balanced_acc"])."""
-    from tqdm import tqdm
-    if len(x) != len(labels) or len(x) == 0:
-        raise ValueError(f"train_classifier: {len(x)} observations but {len(labels)} labels")
-    dev = pick_device(device)
-    g = torch.Generator().manual_seed(seed)
-    torch.manual_seed(seed)
-    n = len(x)
-    perm = torch.randperm(n, generator=g)
-    n_val = int(round(n * val_frac)) if n > 1 else 0
-    val_idx, tr_idx = perm[:n_val], perm[n_val:]
-    x_all = torch.as_tensor(np.asarray(x, dtype=np.uint8))
-    y_all = torch.as_tensor(np.asarray(labels, dtype=np.int64))
-    if encoder not in PRETRAIN:
-        raise ValueError(f"train_classifier: encoder must be one of {', '.join(PRETRAIN)}, got {encoder!r}")
-    spec = PRETRAIN[encoder]
-    if x_all.dim() != spec["ndim"] or encoder == "depth" and x_all.shape[-1] != 1:
-        raise ValueError(f"train_classifier: {encoder} takes {spec['what']}, got {tuple(x_all.shape)}")
-    if rot90 and (encoder != "voxnet" or x_all.shape[1] != x_all.shape[2]):
-        raise ValueError(f"train_classifier: rot90 needs voxel grids with a square X/Y, got {encoder} {tuple(x_all.shape[1:])}")
-    shift_pad = spec["pad"] if shift_pad is None else shift_pad
-    shift = spec["shift"]
-    model = Classifier(len(classes), encoder, widths, tuple(x_all.shape[1:]), amp=amp).to(dev)
-    opt = torch.optim.Adam(model.parameters(), lr=lr)
-    counts = torch.bincount(y_all[tr_idx], minlength=len(classes)).float()
-    weight = (counts.sum() / (len(classes) * counts.clamp(min=1))).clamp(max=10.0).to(dev) if balanced else None
-    sched = torch.optim.lr_scheduler.CosineAnnealingLR(opt, T_max=max(1, epochs * math.ceil(len(tr_idx) / batch)))
-    hist = {"loss": [], "train_acc": [], "val_acc": [], "classes": list(classes), "n_train": len(tr_idx), "n_val": n_val}
-    bar = tqdm(range(epochs), desc=f"pretrain-{encoder}", disable=not progress)
-    for _ in bar:
-        model.train()
-        order = tr_idx[torch.randperm(len(tr_idx), generator=g)]
-        tot, correct, seen = 0.0, 0, 0
-        for i in range(0, len(order), batch):
-            idx = order[i:i + batch]
-            xb, yb = x_all[idx], y_all[idx]
-            if rot90:                                   # a k*90 deg turn about z per sample (loop over k, not samples)
-                ks = torch.randint(0, 4, (len(idx),), generator=g)
-                xb = xb.clone()
-                for k in (1, 2, 3):
-                    xb[ks == k] = torch.rot90(xb[ks == k], k, dims=(1, 2))
-            xb = shift(xb, shift_pad, generator=g) if shift_pad > 0 else xb
-            xb, yb = xb.to(dev), yb.to(dev)
-            logits = model(xb)
-            loss = F.cross_entropy(logits.float(), yb, weight=weight)
-            opt.zero_grad(set_to_none=True)
-            loss.backward()
-            opt.step()
-            sched.step()                                # cosine decay of lr over all steps
-            tot += loss.item() * len(idx)
-            correct += int((logits.argmax(1) == yb).sum())
-            seen += len(idx)
-        hist["loss"].append(tot / max(seen, 1))
-        hist["train_acc"].append(correct / max(seen, 1))
-        hist["val_acc"].append(evaluate_classifier(model, x_all[val_idx], y_all[val_idx], batch, dev) if n_val else float("nan"))
-        bar.set_postfix(loss=f"{hist['loss'][-1]:.3f}", val_acc=f"{hist['val_acc'][-1]:.3f}")
-    if n_val:
-        cm = confusion_matrix(model, x_all[val_idx], y_all[val_idx], len(classes), batch, dev)
-        recall = [cm[i, i] / cm[i].sum() for i in range(len(classes)) if cm[i].sum()]
-        hist["val_confusion"], hist["val_balanced_acc"] = cm.tolist(), float(np.mean(recall))
-    model.encoder.cpu()
-    return model.encoder, hist
-
-
-@torch.no_grad()
-def evaluate_classifier(model: nn.Module, x: torch.Tensor, y: torch.Tensor, batch: int = 64, device=None) -> float:
-    """Accuracy of `model` on uint8 grids x (N, ...) and labels y (N,)."""
-    model.eval()
-    dev = pick_device(device)
-    correct = sum(int((model(x[i:i + batch].to(dev)).argmax(1) == y[i:i + batch].to(dev)).sum())
-                  for i in range(0, len(x), batch))
-    return correct / max(len(x), 1)
-
-
-@torch.no_grad()
-def confusion_matrix(model: nn.Module, x: torch.Tensor, y: torch.Tensor, n_classes: int, batch: int = 64,
-                     device=None) -> np.ndarray:
-    """(n_classes, n_classes) counts, rows = true class, columns = predicted."""
-    model.eval()
-    dev = pick_device(device)
-    cm = np.zeros((n_classes, n_classes), dtype=np.int64)
-    for i in range(0, len(x), batch):
-        pred = model(x[i:i + batch].to(dev)).argmax(1).cpu().numpy()
-        np.add.at(cm, (y[i:i + batch].numpy(), pred), 1)
-    return cm
-
-
-def voxelize_mesh(path: str, grid=VOXEL_GRID, margin: int = 3) -> np.ndarray:
-    """A mesh file (.off, any format open3d reads) -> uint8 occupancy grid: centred, scaled so its largest extent
-    fills the grid less `margin` voxels per side (aspect kept), voxelized with open3d. (X, Y, Z) uint8 0/1."""
-    import open3d as o3d  # lazy: only pretraining needs it
-    mesh = o3d.io.read_triangle_mesh(path)
-    if len(mesh.vertices) == 0 or len(mesh.triangles) == 0:
-        raise ValueError(f"{path}: no triangles read (not a mesh open3d can read?)")
-    v = np.asarray(mesh.vertices, dtype=np.float64)
-    lo, hi = v.min(0), v.max(0)
-    g = np.asarray(grid, dtype=np.float64)
-    scale = float(np.min((g - 2 * margin) / np.maximum(hi - lo, 1e-9)))     # voxels per mesh unit
-    mesh.vertices = o3d.utility.Vector3dVector((v - (lo + hi) / 2) * scale + g / 2)
-    vg = o3d.geometry.VoxelGrid.create_from_triangle_mesh_within_bounds(mesh, 1.0, np.zeros(3), g)
-    idx = np.array([vx.grid_index for vx in vg.get_voxels()], dtype=np.int64).reshape(-1, 3)
-    idx = idx[np.all((idx >= 0) & (idx < np.asarray(grid)), axis=1)]       # the bounds do not crop (env-scout §3)
-    out = np.zeros(grid, dtype=np.uint8)
-    out[tuple(idx.T)] = 1
-    return out
-
-
-def load_modelnet_folder(root: str, split: str = "train", grid=VOXEL_GRID, max_per_class: int | None = None,
-                         progress: bool = True) -> tuple[np.ndarray, np.ndarray, list[str]]:
-    """A ModelNet-layout folder (root/<class>/<split>/*.off) -> grids (N, X, Y, Z) uint8, labels (N,), class names."""
-    from tqdm import tqdm
-    if not os.path.isdir(root):
-        raise FileNotFoundError(f"ModelNet folder not found: {root}")
-    classes = sorted(c for c in os.listdir(root) if os.path.isdir(os.path.join(root, c, split)))
-    if not classes:
-        raise ValueError(f"{root}: no <class>/{split}/ folders (ModelNet layout expected)")
-    files = []
-    for ci, c in enumerate(classes):
-        fs = sorted(glob.glob(os.path.join(root, c, split, "*.off")))[:max_per_class]
-        files += [(f, ci) for f in fs]
-    if not files:
-        raise ValueError(f"{root}: no .off files under <class>/{split}/")
-    grids = np.stack([voxelize_mesh(f, grid) for f, _ in tqdm(files, desc=f"voxelize {split}", disable=not progress)])
-    return grids, np.array([c for _, c in files], dtype=np.int64), classes
-
-
-# --- (b) pretraining data from the sim: what lies under the cup
-UNDER_CUP_CLASSES = ("flat", "edge", "zip_tie", "hole", "dent", "tilt", "off")
-TIE_W_FALLBACK = 0.0048        # m, zip-tie strap width when env.py defines none (env.TIE_W, sim.md §5)
-SEAL_ANGLE_FALLBACK = 12.0     # deg, max cup-axis/surface-normal angle of a seal (env.SEAL_ANGLE_DEG, sim.md §2)
-SEAL_ANGLE_SOFT_DEG = 8.0      # deg, extra seal angle of a very soft box (rigidity 0), as env.py's seal_check
-
-
-def under_cup_label(priv: dict, tie_w: float = TIE_W_FALLBACK, seal_angle_deg: float = SEAL_ANGLE_FALLBACK) -> str:
-    """What lies under the cup, from the sim's privileged state (env.unwrapped.privileged()).
-
-    The cup axis from the lip centre is intersected with the box's top face (box_pos = the box centre, top at +size_z/2
-    in the box frame) and the cup disc (radius cup_radius) there is classified, first match wins:
-    off (the axis misses the top) | edge (the disc crosses the top's border) | hole (the disc meets the hole) |
-    zip_tie (the disc meets a strap) | dent (the disc meets the lowered cross of a dented top: env.py lowers the centre
-    and edge-middle tiles of a 3x3 tiling) | tilt (cup axis more than the seal angle off the top's normal) | flat.
-    The categories are env.py's seal-failure names (seal_check), judged from geometry instead of a grip attempt."""
-    from scipy.spatial.transform import Rotation
-    box = priv["box"]
-    r = float(priv.get("cup_radius", 0.015))
-    rb = Rotation.from_quat(priv["box_quat"])
-    sx, sy, sz = box.size
-    origin = rb.inv().apply(np.asarray(priv["tool_pos"]) - np.asarray(priv["box_pos"]))   # lip centre, box frame
-    axis = rb.inv().apply(Rotation.from_quat(priv["tool_quat"]).apply([0.0, 0.0, 1.0]))  # approach axis, box frame
-    if axis[2] > -1e-6:                                          # not pointing down at the top face
-        return "off"
-    t = (sz / 2 - origin[2]) / axis[2]
-    u, v = (origin + t * axis)[:2]                               # hit point on the top face, box frame
-    if abs(u) > sx / 2 or abs(v) > sy / 2:
-        return "off"
-    if abs(u) > sx / 2 - r or abs(v) > sy / 2 - r:
-        return "edge"
-    if box.hole is not None:
-        cx, cy, w, h = box.hole
-        du, dv = max(abs(u - cx) - w / 2, 0.0), max(abs(v - cy) - h / 2, 0.0)
-        if du * du + dv * dv < r * r:                            # disc meets the hole rectangle
-            return "hole"
-    for off, yaw in box.zip_ties:
-        y = math.radians(yaw)
-        if abs(-math.sin(y) * u + math.cos(y) * v - off) < r + tie_w / 2:   # distance to the strap's centre line
-            return "zip_tie"
-    if box.dent > 0 and (abs(u) < sx / 6 + r or abs(v) < sy / 6 + r):
-        return "dent"
-    if math.degrees(math.acos(min(1.0, -float(axis[2])))) > seal_angle_deg + SEAL_ANGLE_SOFT_DEG * (1 - box.rigidity):
-        return "tilt"
-    return "flat"
-
-
-def generate_sim_views(samples: int, seed: int = 0, boxes: str = "seen", margin: float = 0.02,
-                       focus_frac: float = 0.5, focus_xy: float = 0.035, offset_z: tuple = (-0.015, 0.02),
-                       offset_rot: float = 0.2, key: str = "voxel",
-                       progress: bool = True) -> tuple[np.ndarray, np.ndarray, dict]:
-    """Observations `key` from the sim (voxel grids, or the two wrist depth images with key="depth"), labelled with
-    what lies under the cup (under_cup_label).
-
-    Sample i resets box i % n_boxes with a start_offset [dx, dy, dz, rx, ry, rz] (start frame, m / rotation vector rad):
-    dx, dy uniform over the box top plus `margin` (so edges and off-box views are common) or, for a `focus_frac`
-    share, within +-focus_xy of the top's centre (where holes, straps and dents sit); dz uniform in offset_z;
-    rx, ry uniform in +-offset_rot (some views exceed the 12 deg seal angle: "tilt"), rz uniform in +-pi.
-    One env.reset per sample (no physics stepping). Returns observations (N, 50, 50, 40) (voxel) or (N, 2, 128, 128, 1)
-    (depth) uint8, labels (N,) int64 into UNDER_CUP_CLASSES and {"box": names, "offsets": (N, 6), "env_sha1"}."""
-    import env as env_mod  # the sim (ENV helper); imported only here
-    from tqdm import tqdm
-    if key not in ("voxel", "depth"):
-        raise ValueError(f"generate_sim_views: key must be voxel or depth, got {key!r}")
-    e = env_mod.BoxPickEnv(obs=(key,), boxes=boxes, seed=seed)
-    rng = np.random.default_rng(seed)
-    specs = env_mod.load_boxes(boxes)
-    tie_w = float(getattr(env_mod, "TIE_W", TIE_W_FALLBACK))
-    seal_angle = float(getattr(env_mod, "SEAL_ANGLE_DEG", SEAL_ANGLE_FALLBACK))
-    grids = np.zeros((samples, *e.observation_space[key].shape), dtype=np.uint8)
-    labels = np.zeros(samples, dtype=np.int64)
-    names, offsets = [], np.zeros((samples, 6), dtype=np.float32)
-    try:
-        for i in tqdm(range(samples), desc=f"sim {key}", disable=not progress):
-            bi = i % len(specs)
-            sx, sy, _ = specs[bi].size
-            half = np.array([sx / 2 + margin, sy / 2 + margin]) if rng.random() >= focus_frac else np.full(2, focus_xy)
-            off = np.concatenate([rng.uniform(-half, half), rng.uniform(*offset_z, 1),
-                                  rng.uniform(-offset_rot, offset_rot, 2), rng.uniform(-np.pi, np.pi, 1)])
-            obs, _ = e.reset(seed=seed + i, options={"box_index": bi, "start_offset": off.tolist()})
-            priv = e.unwrapped.privileged()
-            grids[i] = obs[key]
-            labels[i] = UNDER_CUP_CLASSES.index(under_cup_label(priv, tie_w, seal_angle))
-            names.append(priv["box"].name)
-            offsets[i] = off
-    finally:
-        e.close()
-    import hashlib
-    with open(env_mod.__file__, "rb") as f:
-        env_sha1 = hashlib.sha1(f.read()).hexdigest()
-    return grids, labels, {"box": names, "offsets": offsets, "env_sha1": env_sha1}
-
-
-# ---------------------------------------------------------------------------------------------- CLI
-@dataclass
-class PretrainConfig:
-    """python encoders.py pretrain-voxnet | pretrain-depth: pretrain the 64/64/32 VoxNet (voxel grids) or the depth CNN
-    (the two wrist depth images) as a classifier and write its weights."""
-    source: str = field(default="sim", metadata={"help": "sim (observations from env.py, labels: what lies under the "
-                                                         "cup) | modelnet (pretrain-voxnet only: a ModelNet-layout "
-                                                         "folder of .off meshes)"})
-    out: str = field(default="", metadata={"help": "weights file to write (default: weights/voxnet_sim.pt, "
-                                                   "suction-serl-voxnet-v1, or weights/depth_sim.pt, suction-serl-depth-v1)"})
-    root: str = field(default="", metadata={"help": "modelnet: the folder <root>/<class>/train/*.off"})
-    max_per_class: int = field(default=0, metadata={"help": "modelnet: at most this many meshes per class (0 = all)"})
-    samples: int = field(default=3000, metadata={"help": "sim: number of observations to generate"})
-    data: str = field(default="", metadata={"help": "sim: .npz cache of generated observations (read if it exists, else written)"})
-    boxes: str = field(default="seen", metadata={"help": "sim: box set (env.load_boxes argument)"})
-    epochs: int = field(default=15, metadata={"help": "training epochs"})
-    batch: int = field(default=32, metadata={"help": "batch size"})
-    lr: float = field(default=1e-3, metadata={"help": "Adam learning rate (cosine-decayed to 0 over the run)"})
-    val_frac: float = field(default=0.2, metadata={"help": "held-out fraction for the accuracy"})
-    seed: int = field(default=0, metadata={"help": "seed (data generation and training)"})
-    threads: int = field(default=0, metadata={"help": "torch threads (0 = torch's default)"})
-
-
-def _parser_from_dataclass(cls, **kw) -> argparse.ArgumentParser:
-    ap = argparse.ArgumentParser(**kw)
-    for f in cls.__dataclass_fields__.values():
-        ap.add_argument("--" + f.name.replace("_", "-"), type=type(f.default), default=f.default,
-                        help=f"{f.metadata.get('help', '')} (default: {f.default!r})")
-    return ap
-
-
-def pretrain(cfg: PretrainConfig, encoder: str = "voxnet") -> dict:
-    """Run one pretraining as configured (encoder voxnet or depth); writes cfg.out and returns the training history."""
-    if encoder not in PRETRAIN:
-        raise ValueError(f"pretrain: encoder must be one of {', '.join(PRETRAIN)}, got {encoder!r}")
-    name, spec = f"pretrain-{encoder}", PRETRAIN[encoder]
-    key, out = spec["key"], cfg.out or spec["out"]
-    if cfg.threads:
-        torch.set_num_threads(cfg.threads)
-    t0 = time.time()
-    if cfg.source == "modelnet" and encoder == "voxnet":
-        if not cfg.root:
-            raise ValueError(f"{name}: --source modelnet needs --root <ModelNet folder>")
-        x, labels, classes = load_modelnet_folder(cfg.root, "train", max_per_class=cfg.max_per_class or None)
-        extra = {}
-    elif cfg.source == "sim":
-        extra = {}
-        classes = list(UNDER_CUP_CLASSES)
-        if cfg.data and os.path.isfile(cfg.data):
-            try:
-                z = np.load(cfg.data)
-                x, labels, cached_classes = z["grids"], z["labels"], list(z["classes"])
-            except Exception as err:  # a damaged or foreign cache: one line, naming it
-                raise ValueError(f"{name}: {cfg.data} is not a readable observation cache ({type(err).__name__}: {err}); "
-                                 f"delete it to regenerate") from None
-            extra = {"env_sha1": str(z["env_sha1"])} if "env_sha1" in z.files else {}
-            if cached_classes != classes:
-                raise ValueError(f"{cfg.data}: classes {cached_classes} differ from {classes}")
-            if x.ndim != spec["ndim"]:
-                raise ValueError(f"{cfg.data}: holds observations of shape {x.shape[1:]}, not {key} for {name}")
-        else:
-            x, labels, extra = generate_sim_views(cfg.samples, cfg.seed, cfg.boxes, key=key)
-            if cfg.data:
-                tmp = cfg.data + f".{os.getpid()}.tmp.npz"
-                np.savez_compressed(tmp, grids=x, labels=labels, classes=np.array(classes), box=np.array(extra["box"]),
-                                    offsets=extra["offsets"], env_sha1=np.array(extra["env_sha1"]))
-                os.replace(tmp, cfg.data)
-    else:
-        raise ValueError(f"{name}: --source must be sim{' or modelnet' if encoder == 'voxnet' else ''}, got {cfg.source!r}")
-    t_data = time.time() - t0
-    counts = {c: int((labels == i).sum()) for i, c in enumerate(classes)}
-    print(f"{name}: {len(x)} observations ({key}) in {t_data:.0f} s, classes {counts}", flush=True)
-    enc, hist = train_classifier(x, labels, classes, encoder=encoder, epochs=cfg.epochs, batch=cfg.batch, lr=cfg.lr,
-                                 val_frac=cfg.val_frac, seed=cfg.seed, rot90=cfg.source == "sim" and encoder == "voxnet")
-    majority = max(counts.values()) / max(len(labels), 1)
-    cm = np.array(hist.get("val_confusion", np.zeros((len(classes),) * 2)))
-    per_class = {c: (float(cm[i, i] / cm[i].sum()) if cm[i].sum() else None) for i, c in enumerate(classes)}
-    print(f"{name}: held-out accuracy per class {per_class}", flush=True)
-    meta = {"config": asdict(cfg), "command": f"python encoders.py {name} " + " ".join(sys.argv[2:]),
-            "classes": classes, "class_counts": counts, "val_acc": hist["val_acc"][-1], "majority_baseline": majority,
-            "loss": hist["loss"], "val_acc_history": hist["val_acc"], "val_per_class": per_class,
-            "val_balanced_acc": hist.get("val_balanced_acc"),
-            "val_confusion": cm.tolist(), "data_seconds": round(t_data),
-            "train_seconds": round(time.time() - t0 - t_data), "torch": torch.__version__,
-            "env_sha1": extra.get("env_sha1")}
-    enc.save_pt(out, meta)
-    print(f"{name}: wrote {out} ({os.path.getsize(out) / 1e6:.1f} MB), held-out accuracy "
-          f"{hist['val_acc'][-1]:.3f} (majority class {majority:.3f}), mean per-class recall "
-          f"{hist.get('val_balanced_acc', float('nan')):.3f} (chance {1 / len(classes):.3f})", flush=True)
-    return hist
-
-
-def main(argv=None) -> None:
-    argv = sys.argv[1:] if argv is None else argv
-    top = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    top.add_argument("command", choices=["pretrain-voxnet", "pretrain-depth", "info"], help="pretrain-voxnet, "
-                     "pretrain-depth: see their --help; info: print each encoder's parameter counts")
-    args, rest = top.parse_known_args(argv[:1])
-    if args.command == "info":
-        for kind in ENCODER_KINDS:
-            with warnings.catch_warnings():
-                warnings.simplefilter("ignore")
-                enc = make_encoder(kind, allow_random=True)
-            tr, fr = param_counts(enc)
-            print(f"{kind:18s} obs {enc.obs_key:6s} out {enc.out_dim:4d}  trainable {tr:>10,}  frozen {fr:>11,}")
-        return
-    ap = _parser_from_dataclass(PretrainConfig, prog=f"encoders.py {args.command}", description=PretrainConfig.__doc__)
-    cfg = PretrainConfig(**vars(ap.parse_args(argv[1:])))
-    try:
-        pretrain(cfg, args.command.split("-", 1)[1])
-    except (ValueError, FileNotFoundError) as e:  # bad input (flag value, cache file, ModelNet folder): one line
-        raise SystemExit(f"encoders.py: {e}") from None
-
-
-if __name__ == "__main__":
-    main()

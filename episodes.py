@@ -13,10 +13,11 @@ from __future__ import annotations
 import json
 import math
 import os
-import tempfile
 import zipfile
 
 import numpy as np
+
+from files import atomic_write, atomic_write_json
 
 HZ = 10                                   # policy steps per second (paper Sec. V: 100 steps = 10 s)
 SUCCESS_REWARD = 50.0                     # an episode succeeded when its last reward > 50 (reference §12)
@@ -235,19 +236,7 @@ def save_demos(path: str, episodes: list[dict], meta: dict) -> str:
     meta = dict(meta, obs=keys)
     arrays["format"] = np.array(DEMO_FORMAT)
     arrays["meta"] = np.array(json.dumps(meta, sort_keys=True))
-    d = os.path.dirname(os.path.abspath(path))
-    os.makedirs(d, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=d, prefix=os.path.basename(path) + ".", suffix=".tmp")
-    try:
-        with os.fdopen(fd, "wb") as f:
-            np.savez_compressed(f, **arrays)
-        os.chmod(tmp, 0o644)                                              # mkstemp makes 0600
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.remove(tmp)
-        raise
-    return path
+    return atomic_write(path, lambda f: np.savez_compressed(f, **arrays))
 
 
 def _space_items(obs_space) -> dict:
@@ -345,10 +334,4 @@ def json_safe(x):
 
 def write_json(path: str, obj) -> None:
     """Atomic JSON write (temp file in the same directory + os.replace); NaN -> null."""
-    d = os.path.dirname(os.path.abspath(path))
-    os.makedirs(d, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=d, prefix=os.path.basename(path) + ".", suffix=".tmp")
-    with os.fdopen(fd, "w") as f:
-        json.dump(json_safe(obj), f, indent=1)
-    os.chmod(tmp, 0o644)
-    os.replace(tmp, path)
+    atomic_write_json(path, json_safe(obj))

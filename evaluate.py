@@ -25,6 +25,7 @@ from dataclasses import dataclass, field, fields
 import numpy as np
 
 import episodes
+from files import atomic_path, atomic_write
 
 CONTACT_FORCE_N = -3.0   # force z below this = contact (reference §10), used to pick the plot's middle moment
 
@@ -245,21 +246,14 @@ def write_video(spec: str, boxes: str, args: Args, out: str):
     h = max(f.shape[0] for f in frames) // 2 * 2
     w = max(f.shape[1] for f in frames) // 2 * 2          # even sizes for libx264 / yuv420p
     frames = [f[:h, :w] for f in frames]
-    d = os.path.dirname(os.path.abspath(out))
-    os.makedirs(d, exist_ok=True)
-    tmp = os.path.join(d, f".{os.path.basename(out)}.part.mp4")
-    imageio.mimwrite(tmp, frames, fps=episodes.HZ, macro_block_size=1)
-    os.replace(tmp, out)
+    with atomic_path(out, suffix=".tmp.mp4") as tmp:
+        imageio.mimwrite(tmp, frames, fps=episodes.HZ, macro_block_size=1)
     print(f"video: {len(frames)} frames -> {out}")
 
 
 # ---------------------------------------------------------------------------------------------- plots
 def _save_fig(fig, out: str):
-    d = os.path.dirname(os.path.abspath(out))
-    os.makedirs(d, exist_ok=True)
-    tmp = os.path.join(d, f".{os.path.basename(out)}.part.png")
-    fig.savefig(tmp, dpi=110, bbox_inches="tight")
-    os.replace(tmp, out)
+    atomic_write(out, lambda f: fig.savefig(f, format="png", dpi=110, bbox_inches="tight"))
 
 
 def plot_fig3(spec: str, boxes: str, args: Args, out: str):

@@ -292,23 +292,23 @@ def test_env_obs_helpers():
 
 
 def test_env_depth_noise_scales_with_camera_noise():
-    env = _env_mod()
+    import sim
     z = np.full((256, 128), 0.15, np.float32)                         # one (H, W) image, as each camera's
     z[:, 64:] = 0.12                                                   # a 3 cm step: a depth edge at column 64
-    rms = 0.15 ** 2 * env.D405_SUBPIXEL / (env.D405_F_NATIVE * env.D405_BASELINE)   # ~0.23 mm at 15 cm
-    assert np.array_equal(env.d405_noise(z, np.random.default_rng(0), 0.0), z)      # 0 = the exact render
+    rms = 0.15 ** 2 * sim.D405_SUBPIXEL / (sim.D405_F_NATIVE * sim.D405_BASELINE)   # ~0.23 mm at 15 cm
+    assert np.array_equal(sim.d405_noise(z, np.random.default_rng(0), 0.0), z)      # 0 = the exact render
     stats = {}
     for k in (1.0, 4.0):
-        n = env.d405_noise(z, np.random.default_rng(0), k)
+        n = sim.d405_noise(z, np.random.default_rng(0), k)
         flat = n[:, 8:56]                                              # away from the edge
         valid = flat > 0
         stats[k] = (float((flat[valid] - 0.15).std()), 1 - valid.mean(), (n[:, 64] == 0).mean())
         assert abs(stats[k][0] / (k * rms) - 1) < 0.1                  # the RMS scales (0.1 mm steps add ~1 %)
-        assert abs(stats[k][1] - k * env.DEPTH_DROPOUT) < 0.01         # so does the random dropout
+        assert abs(stats[k][1] - k * sim.DEPTH_DROPOUT) < 0.01         # so does the random dropout
     assert stats[4.0][2] == 1.0 and 0.45 < stats[1.0][2] < 0.6            # and the drops at the edge (0.5 -> 1)
     for bad in (-1.0, float("nan"), float("inf"), "loud", None):
         with pytest.raises(ValueError, match="camera_noise must be a finite scale"):
-            env.SimBackend([], camera_noise=bad)
+            sim.SimBackend([], camera_noise=bad)
 
 
 def test_env_controller_law_and_suction_logic():
@@ -527,7 +527,7 @@ def test_enc_missing_weights_give_clear_error(tmp_path, monkeypatch):
     with pytest.raises(FileNotFoundError, match="nope.npz"):
         encoders.make_encoder("voxnet-pretrained", pretrained=str(tmp_path / "nope.npz"))
     monkeypatch.setattr(encoders, "VOXNET_SIM_WEIGHTS", str(tmp_path / "none.pt"))
-    with pytest.raises(FileNotFoundError, match="pretrain-voxnet"):
+    with pytest.raises(FileNotFoundError, match="pretrain.py voxnet"):
         encoders.make_encoder("voxnet-pretrained")
     encoders._WARNED.clear()
     with pytest.warns(UserWarning, match="RANDOM"):
@@ -538,8 +538,8 @@ def test_enc_missing_weights_give_clear_error(tmp_path, monkeypatch):
 
 def test_enc_bf16_autocast_close_to_fp32_and_returns_fp32():
     torch = _enc_setup()
-    import encoders
-    if not encoders.bf16_supported("cpu"):
+    import fast
+    if not fast.bf16_supported("cpu"):
         pytest.skip("CPU without native bf16: autocast stays off")
     x = torch.zeros(2, 50, 50, 40, dtype=torch.uint8)
     x[:, :, :, 20:22] = 1
@@ -631,11 +631,13 @@ def test_enc_depth_pretraining_learns_and_the_frozen_depth_cnn_caches_exactly(tm
     torch = _enc_setup()
     import agents
     import encoders
+    import pretrain
+    import replay
     rng = np.random.default_rng(0)
     x = rng.integers(90, 110, (16, 2, 128, 128, 1)).astype(np.uint8)     # class 1: a raised block in both images
     y = np.arange(16) % 2
     x[y == 1, :, 40:88, 40:88] = 30
-    enc, hist = encoders.train_classifier(x, y, ["flat", "block"], encoder="depth", epochs=10, batch=4, lr=1e-3,
+    enc, hist = pretrain.train_classifier(x, y, ["flat", "block"], encoder="depth", epochs=10, batch=4, lr=1e-3,
                                           val_frac=0.0, seed=0, progress=False)   # 40 steps: slow to start, then learns
     assert hist["loss"][-1] < 0.5 * hist["loss"][0] and hist["train_acc"][-1] > 0.9, hist
     enc.save_pt(str(tmp_path / "d.pt"), meta={"note": "test"})
@@ -650,19 +652,19 @@ def test_enc_depth_pretraining_learns_and_the_frozen_depth_cnn_caches_exactly(tm
     with pytest.raises(ValueError, match="suction-serl-depth-v1"):
         encoders.make_encoder("depth-pretrained", pretrained=str(tmp_path / "bad.pt"))
     with pytest.raises(ValueError, match="depth images"):
-        encoders.train_classifier(x[:, 0], y, ["a", "b"], encoder="depth", epochs=1, progress=False)
+        pretrain.train_classifier(x[:, 0], y, ["a", "b"], encoder="depth", epochs=1, progress=False)
     # in an agent: the trunk (convs + SLE) is cached per slot, equal to the full encoder; an update trains the head only
     cfg = agents.AgentConfig(obs_keys=("state", "depth"), encoder="depth-pretrained", pretrained=str(tmp_path / "d.pt"),
                              freeze_encoder=True, augment=False, ensemble=2, hidden=(16,), batch_size=4, lr=1e-2)
     ag = agents.SACAgent(cfg, "cpu")
-    buf = agents.ReplayBuffer({"state": (27,), "depth": (2, 128, 128, 1)}, capacity=8, seed=0)
+    buf = replay.ReplayBuffer({"state": (27,), "depth": (2, 128, 128, 1)}, capacity=8, seed=0)
     imgs = {}
     for t in range(5):
         o = {"state": np.full(27, t, np.float32), "depth": x[t]}
         o2 = {"state": np.full(27, t + 0.5, np.float32), "depth": x[t + 8]}
         imgs[float(t)], imgs[t + 0.5] = x[t], x[t + 8]
         buf.add(o, np.zeros(7, np.float32), 0.0, o2, False, True)
-    assert agents.attach_trunk_cache(ag, buf)
+    assert replay.attach_trunk_cache(ag, buf)
     b = buf.sample(16)["obs"]
     assert "depth" not in b and b["depth_trunk"].shape == (16, 2, 256)
     ag.encoder.eval()
@@ -672,7 +674,7 @@ def test_enc_depth_pretraining_learns_and_the_frozen_depth_cnn_caches_exactly(tm
     assert torch.allclose(full, cached, rtol=1e-5, atol=1e-5)
     before = {n: p.detach().clone() for n, p in ag.encoder.net.named_parameters()}
     ag.encoder.train()
-    ag.update([agents.Sampler(buf, None, 4).sample() for _ in range(2)])
+    ag.update([replay.Sampler(buf, None, 4).sample() for _ in range(2)])
     now = dict(ag.encoder.net.named_parameters())
     assert all(torch.equal(now[n], v) for n, v in before.items() if not n.startswith("head."))
     assert not torch.equal(now["head.0.weight"], before["head.0.weight"])
@@ -714,6 +716,7 @@ def _write_off(path, verts, faces):
 def test_enc_modelnet_pretraining_runs_and_loss_falls(tmp_path):
     torch = _enc_setup()
     import encoders
+    import pretrain
     from scipy.spatial.transform import Rotation
     cube_v = np.array([[x, y, z] for x in (0, 1) for y in (0, 1) for z in (0, 1)], float)
     cube_f = [(0, 1, 3), (0, 3, 2), (4, 6, 7), (4, 7, 5), (0, 4, 5), (0, 5, 1), (2, 3, 7), (2, 7, 6), (0, 2, 6),
@@ -725,27 +728,27 @@ def test_enc_modelnet_pretraining_runs_and_loss_falls(tmp_path):
         for i in range(6):
             rot = Rotation.from_euler("z", 15 * i, degrees=True).as_matrix()
             _write_off(tmp_path / cls / "train" / f"{cls}_{i}.off", (v * (1 + 0.2 * i)) @ rot.T, f)
-    grids, labels, classes = encoders.load_modelnet_folder(str(tmp_path), progress=False)
+    grids, labels, classes = pretrain.load_modelnet_folder(str(tmp_path), progress=False)
     assert grids.shape == (12, 50, 50, 40) and classes == ["cube", "tetrahedron"] and labels.tolist() == [0] * 6 + [1] * 6
     assert (grids.reshape(12, -1).sum(1) > 100).all()
-    enc, hist = encoders.train_classifier(grids, labels, classes, widths=(8, 8, 4), epochs=6, batch=6,
+    enc, hist = pretrain.train_classifier(grids, labels, classes, widths=(8, 8, 4), epochs=6, batch=6,
                                           lr=3e-3, val_frac=0.0, seed=0, progress=False)
     assert hist["loss"][-1] < 0.7 * hist["loss"][0], hist["loss"]
     assert isinstance(enc, encoders.VoxNet) and enc.widths == (8, 8, 4)
 
 
 def test_enc_under_cup_label_geometry():
-    import encoders
     from types import SimpleNamespace
     from scipy.spatial.transform import Rotation
     down = Rotation.from_euler("x", 180, degrees=True)          # tool +z pointing down (world z up)
 
     def label(x, y, box=None, tool_rot=down, box_rot=Rotation.identity()):
+        import pretrain
         box = box or SimpleNamespace(size=(0.30, 0.20, 0.10), hole=None, zip_ties=[], dent=0.0, tilt=0.0, rigidity=1.0)
         top = box_rot.apply([x, y, 0.05])                         # the tool 4 cm above the top point (x, y)
         priv = {"box": box, "box_pos": np.zeros(3), "box_quat": box_rot.as_quat(), "cup_radius": 0.015,
                 "tool_pos": top + np.array([0, 0, 0.04]), "tool_quat": tool_rot.as_quat()}
-        return encoders.under_cup_label(priv)
+        return pretrain.under_cup_label(priv)
     assert label(0.0, 0.0) == "flat" and label(0.14, 0.0) == "edge" and label(0.0, -0.09) == "edge"
     assert label(0.16, 0.0) == "off" and label(0.0, 0.2) == "off"
     holed = SimpleNamespace(size=(0.30, 0.20, 0.10), hole=(0.05, 0.0, 0.02, 0.02), zip_ties=[], dent=0.0, tilt=0.0, rigidity=1.0)
@@ -879,12 +882,13 @@ def test_agents_encoder_trained_by_critic_only():
 def test_agents_trunk_cache_is_exact_trains_only_the_head_and_follows_overwrites(all_frozen):
     """all_frozen: --freeze-encoder, the cache holds the flattened conv3 output and only the Dense head trains; else
     the paper's split, the cache holds the max-pool output (the stop-gradient point) and ln1/conv3/ln2 train too."""
+    import replay
     torch, agents = _ag_setup()
     rng = np.random.default_rng(0)
     cfg = agents.AgentConfig(obs_keys=("state", "voxel"), encoder="voxnet-pretrained", freeze_encoder=all_frozen,
                              augment=False, ensemble=2, hidden=(16,), batch_size=4, lr=1e-2)
     ag = agents.SACAgent(cfg, "cpu")
-    buf = agents.ReplayBuffer({"state": (27,), "voxel": (50, 50, 40)}, capacity=6, seed=0)
+    buf = replay.ReplayBuffer({"state": (27,), "voxel": (50, 50, 40)}, capacity=6, seed=0)
     grids = {}
 
     def obs(uid):
@@ -898,7 +902,7 @@ def test_agents_trunk_cache_is_exact_trains_only_the_head_and_follows_overwrites
         nxt = obs(t)
         buf.add(prev, np.zeros(7, np.float32), 0.0, nxt, False, t == 4)
         prev = nxt
-    assert agents.attach_trunk_cache(ag, buf)
+    assert replay.attach_trunk_cache(ag, buf)
 
     def check(batch_obs):  # cached features == the full encoder on the voxel grid each state id was stored with
         ag.encoder.eval()
@@ -913,8 +917,9 @@ def test_agents_trunk_cache_is_exact_trains_only_the_head_and_follows_overwrites
     b = buf.sample(64)
     assert check(b["obs"]) | check(b["next_obs"]) == {0, 1, 2, 3, 4}
     # the storage itself is exact: a bf16 trunk output comes back as its 16 bits, on any CPU
-    raw = agents.ReplayBuffer({"state": (27,), "img": (3,)}, capacity=6, seed=0)
+    raw = replay.ReplayBuffer({"state": (27,), "img": (3,)}, capacity=6, seed=0)
     for t in range(4):
+        import replay
         raw.add({"state": np.full(27, t, np.float32), "img": np.uint8([t, 2 * t, 3 * t + 1])}, np.zeros(7, np.float32),
                 0.0, {"state": np.full(27, t + 1, np.float32), "img": np.uint8([t + 1, 2 * t + 2, 3 * t + 4])}, False, True)
     raw.attach_trunk_cache("img", lambda a: torch.as_tensor(a).mul(1.37).to(torch.bfloat16))
@@ -935,20 +940,21 @@ def test_agents_trunk_cache_is_exact_trains_only_the_head_and_follows_overwrites
     before = {n: p.detach().clone() for n, p in net.named_parameters()}
     assert {n for n, p in net.named_parameters() if p.requires_grad} == {n for n in before if n.startswith(trains)}
     ag.encoder.train()
-    ag.update([agents.Sampler(buf, None, 4).sample() for _ in range(2)])
+    ag.update([replay.Sampler(buf, None, 4).sample() for _ in range(2)])
     now = dict(net.named_parameters())
     assert all(torch.equal(now[n], v) for n, v in before.items() if not n.startswith(trains))
     assert all(not torch.equal(now[n], before[n]) for n in before if n.startswith(trains) and n.endswith("weight"))
 
 
 def test_agents_trunk_cache_refused_where_wrong_and_used_for_resnets():
+    import replay
     torch, agents = _ag_setup()
     rng = np.random.default_rng(0)
     # caching is refused where it would be wrong: augmentation on, or a trunk that trains
     for kw in (dict(encoder="voxnet-pretrained", freeze_encoder=True, augment=True), dict(encoder="voxnet", augment=False),
                dict(encoder="voxnet-pretrained", augment=True)):
         other = agents.SACAgent(agents.AgentConfig(obs_keys=("state", "voxel"), ensemble=2, hidden=(16,), **kw), "cpu")
-        assert not agents.attach_trunk_cache(other, agents.ReplayBuffer({"state": (27,), "voxel": (50, 50, 40)}, 4))
+        assert not replay.attach_trunk_cache(other, replay.ReplayBuffer({"state": (27,), "voxel": (50, 50, 40)}, 4))
     with pytest.raises(ValueError, match="freeze_encoder"):
         agents.SACAgent(agents.AgentConfig(obs_keys=("state", "voxel"), encoder="voxnet", freeze_encoder=True), "cpu")
     # trunk_shift (the cached max-pool features shifted): only where that cache exists, and never on raw voxels
@@ -963,6 +969,7 @@ def test_agents_trunk_cache_refused_where_wrong_and_used_for_resnets():
     out = agents.augment_obs({"state": s, "voxel_trunk": t}, False, trunk_shift=1)
     assert out["state"] is s and not torch.equal(out["voxel_trunk"], t)
     import encoders
+    import replay
     cands = [encoders._shift_axis_replicate(encoders._shift_axis_replicate(encoders._shift_axis_replicate(
         t, torch.full((6,), i), 2), torch.full((6,), j), 3), torch.full((6,), k), 4)
         for i in (-1, 0, 1) for j in (-1, 0, 1) for k in (-1, 0, 1)]
@@ -972,12 +979,12 @@ def test_agents_trunk_cache_refused_where_wrong_and_used_for_resnets():
         warnings.simplefilter("ignore")                                     # random weights
         rn = agents.SACAgent(agents.AgentConfig(obs_keys=("state", "rgb"), encoder="resnet18", allow_random=True,
                                                 augment=False, ensemble=2, hidden=(16,)), "cpu")
-    rbuf = agents.ReplayBuffer({"state": (27,), "rgb": (128, 128, 3)}, 8)
+    rbuf = replay.ReplayBuffer({"state": (27,), "rgb": (128, 128, 3)}, 8)
     imgs = rng.integers(0, 256, (4, 128, 128, 3), dtype=np.uint8)
     for t in range(3):
         rbuf.add({"state": np.zeros(27, np.float32), "rgb": imgs[t]}, np.zeros(7, np.float32), 0.0,
                  {"state": np.zeros(27, np.float32), "rgb": imgs[t + 1]}, False, t == 2)
-    assert agents.attach_trunk_cache(rn, rbuf)
+    assert replay.attach_trunk_cache(rn, rbuf)
     rn.encoder.eval()
     got = rbuf._gather(np.arange(4))
     assert got["rgb_trunk"].shape == (4, 512, 4, 4)
@@ -986,8 +993,9 @@ def test_agents_trunk_cache_refused_where_wrong_and_used_for_resnets():
 
 
 def test_agents_next_obs_across_episode_ends_and_wrap():
+    import replay
     torch, agents = _ag_setup()
-    buf = agents.ReplayBuffer({"state": (27,)}, capacity=7, seed=0)
+    buf = replay.ReplayBuffer({"state": (27,)}, capacity=7, seed=0)
     truth, uid = {}, 0
 
     def o(v):
@@ -1017,29 +1025,31 @@ def test_agents_next_obs_across_episode_ends_and_wrap():
 
 def test_agents_symmetric_batch_split():
     torch, agents = _ag_setup()
+    import replay
 
     def fill(buf, v, n):
         s = np.full(27, v, np.float32)
         for i in range(n):
             buf.add({"state": s}, np.zeros(7), 0.0, {"state": s}, False, True)
-    online, demo = agents.ReplayBuffer({"state": (27,)}, 50), agents.ReplayBuffer({"state": (27,)}, 50)
+    online, demo = replay.ReplayBuffer({"state": (27,)}, 50), replay.ReplayBuffer({"state": (27,)}, 50)
     fill(demo, 2.0, 5)
-    sam = agents.Sampler(online, demo, 10, "symmetric")
+    sam = replay.Sampler(online, demo, 10, "symmetric")
     assert (sam.sample_numpy()["obs"]["state"][:, 0] == 2.0).all()          # no online data yet: all demo
     fill(online, 1.0, 7)
     for _ in range(5):
         s = sam.sample_numpy()["obs"]["state"][:, 0]
         assert (s == 1.0).sum() == 5 and (s == 2.0).sum() == 5
-    s = agents.Sampler(online, None, 10, "shared").sample()["obs"]["state"][:, 0]
+    s = replay.Sampler(online, None, 10, "shared").sample()["obs"]["state"][:, 0]
     assert bool((s == 1.0).all())
     with pytest.raises(ValueError, match="demo sampling"):
-        agents.Sampler(online, demo, 10, "fifty-fifty")
+        replay.Sampler(online, demo, 10, "fifty-fifty")
 
 
 def test_agents_voxel_bitpack_roundtrip_and_bytes(tmp_path):
+    import replay
     torch, agents = _ag_setup()
     rng = np.random.default_rng(0)
-    buf = agents.ReplayBuffer({"state": (27,), "voxel": (50, 50, 40)}, 10)
+    buf = replay.ReplayBuffer({"state": (27,), "voxel": (50, 50, 40)}, 10)
     grids = [(rng.random((50, 50, 40)) < 0.1).astype(np.uint8) for _ in range(4)]
     for i in range(3):
         buf.add({"state": np.full(27, i, np.float32), "voxel": grids[i]}, np.zeros(7), 0.0,
@@ -1047,13 +1057,13 @@ def test_agents_voxel_bitpack_roundtrip_and_bytes(tmp_path):
     assert buf.bytes_per_transition() <= 15_000                             # goal: <= 15 KB per voxel transition
     assert buf.obs["voxel"].nbytes == 10 * 12_500                           # 1 bit per voxel
     buf.save(str(tmp_path / "b.npz"))
-    buf2 = agents.ReplayBuffer.load(str(tmp_path / "b.npz"))
+    buf2 = replay.ReplayBuffer.load(str(tmp_path / "b.npz"))
     for b in (buf, buf2):
         s = b.sample(20)
         for st, v, nv in zip(s["obs"]["state"][:, 0], s["obs"]["voxel"], s["next_obs"]["voxel"]):
             assert np.array_equal(v, grids[int(st)]) and np.array_equal(nv, grids[int(st) + 1])
     with pytest.raises(FileNotFoundError, match="nope.npz"):
-        agents.ReplayBuffer.load(str(tmp_path / "nope.npz"))
+        replay.ReplayBuffer.load(str(tmp_path / "nope.npz"))
 
 
 def _ag_scene_obs(rng):
@@ -1116,11 +1126,12 @@ def test_agents_symmetry_maps_rotated_scene_to_same_obs():
 
 
 def test_agents_sac_learns_point_task():
+    import replay
     torch, agents = _ag_setup()
     cfg = agents.AgentConfig(hidden=(64, 64), ensemble=2, subsample=2, utd=1, batch_size=64, lr=1e-3, dropout=0.0)
     ag = agents.SACAgent(cfg, "cpu", seed=0)
-    buf = agents.ReplayBuffer({"state": (27,)}, 5000)
-    sam = agents.Sampler(buf, None, 64)
+    buf = replay.ReplayBuffer({"state": (27,)}, 5000)
+    sam = replay.Sampler(buf, None, 64)
     env, rng = _AgPointEnv(), np.random.default_rng(0)
     random_ret = _ag_point_return(lambda o: rng.uniform(-1, 1, 7).astype(np.float32))
     o, _ = env.reset(seed=0)
@@ -1136,15 +1147,16 @@ def test_agents_sac_learns_point_task():
 
 
 def test_agents_bc_fits_demo_actions():
+    import replay
     torch, agents = _ag_setup()
     cfg = agents.AgentConfig(hidden=(32, 32), layer_norm=False, dropout=0.0, squash=False, lr=3e-3, augment=False)
     ag = agents.BCAgent(cfg, "cpu")
-    buf = agents.ReplayBuffer({"state": (27,)}, 300)
+    buf = replay.ReplayBuffer({"state": (27,)}, 300)
     rng = np.random.default_rng(0)
     for i in range(200):
         s = rng.normal(size=27).astype(np.float32)
         buf.add({"state": s}, np.clip([s[12], -s[13], 0.5, 0, 0, 0, 1.0], -1, 1), 0.0, {"state": s}, False, True)
-    sam = agents.Sampler(buf, None, 64)
+    sam = replay.Sampler(buf, None, 64)
     for _ in range(400):
         m = ag.update([sam.sample()])
     s = np.zeros(27, np.float32)
@@ -1169,11 +1181,12 @@ def _ag_suction_demos(rng, n=320):
 def test_agents_bc_std_floor_fits_rare_suction_decision():
     """BCAgent with the std floor 0.1 (train.py's BC default) turns suction on exactly at the demo's suction states;
     with the reference's 1e-5 the std absorbs the rare decision and the mean of a[6] stays far below 0.5 there."""
+    import replay
     torch, agents = _ag_setup()
     s, a = _ag_suction_demos(np.random.default_rng(0))
     on = a[:, 6] > 0.5
     assert 0.08 < on.mean() < 0.2
-    buf = agents.ReplayBuffer({"state": (27,)}, 1000, seed=0)
+    buf = replay.ReplayBuffer({"state": (27,)}, 1000, seed=0)
     for x, y in zip(s, a):
         buf.add({"state": x}, y, 0.0, {"state": x}, False, True)
     got = {}
@@ -1181,7 +1194,7 @@ def test_agents_bc_std_floor_fits_rare_suction_decision():
         cfg = agents.AgentConfig(hidden=(64, 64), layer_norm=False, dropout=0.0, squash=False, augment=False, lr=3e-3,
                                  state_mask="gripper_force_pos", bc_min_std=floor)
         ag = agents.BCAgent(cfg, "cpu", seed=0)
-        sam = agents.Sampler(buf, None, 256)
+        sam = replay.Sampler(buf, None, 256)
         for _ in range(1500):
             m = ag.update([sam.sample()])
         got[floor] = np.array([ag.act({"state": x})[6] for x in s])
@@ -1243,10 +1256,11 @@ def test_agents_shipped_policies_load_and_pick_a_box():
 
 
 def test_agents_load_policy_roundtrip_and_errors(tmp_path):
+    import files
     torch, agents = _ag_setup()
     cfg = agents.AgentConfig(hidden=(16,), ensemble=2)
     ag = agents.SACAgent(cfg, "cpu")
-    agents.atomic_torch_save(agents.policy_payload("sac", ag, True), str(tmp_path / "policy.pt"))
+    files.atomic_torch_save(agents.policy_payload("sac", ag, True), str(tmp_path / "policy.pt"))
     pol = agents.load_policy(str(tmp_path))
     rng = np.random.default_rng(0)
     s = rng.normal(size=27).astype(np.float32)
@@ -1289,6 +1303,7 @@ def test_agents_train_cli_help_and_bad_values(capsys, tmp_path, monkeypatch):
 def test_agents_drq_voxel_smoke_checkpoint_resume_evaluate(tmp_path, monkeypatch):
     """A few hundred DrQ-voxel env steps at tiny settings: trains, is interrupted (Ctrl-C -> checkpoint), resumes
     with its step counter and replay buffer restored, finishes, evaluates; load_policy reads the run."""
+    import replay
     torch, agents = _ag_setup()
     pytest.importorskip("pybullet")
     import train
@@ -1311,13 +1326,13 @@ def test_agents_drq_voxel_smoke_checkpoint_resume_evaluate(tmp_path, monkeypatch
     run = tmp_path / "smoke"
     ck = torch.load(run / "checkpoint.pt", weights_only=False)
     assert ck["step"] == 70 and ck["agent_state"]["updates"] > 0
-    assert len(agents.ReplayBuffer.load(str(run / "online.npz"))) == 70
+    assert len(replay.ReplayBuffer.load(str(run / "online.npz"))) == 70
     monkeypatch.setattr(agents.SACAgent, "act", real_act)
     cfg2 = train.load_config(str(run))
     cfg2.resume, cfg2.steps = str(run), 100
     out = train.train(cfg2)
     assert out["step"] == 100 and out["updates"] > ck["agent_state"]["updates"]
-    assert len(agents.ReplayBuffer.load(str(run / "online.npz"))) == 100   # 70 restored + 30 new
+    assert len(replay.ReplayBuffer.load(str(run / "online.npz"))) == 100   # 70 restored + 30 new
     assert 0.0 <= out["success_rate"] <= 1.0 and (run / "eval.json").exists()
     rows = (run / "progress.csv").read_text().splitlines()
     assert rows[0].startswith("step,episode,kind") and any(",final_eval," in r for r in rows)
@@ -1339,21 +1354,23 @@ def test_agents_async_actor_sends_each_obs_once_and_the_learner_rebuilds_the_epi
     import torch
     import agents
     import env as envmod
+    import actors
+    import replay
     torch.set_num_threads(1)
     agent = agents.SACAgent(agents.AgentConfig(obs_keys=("state", "voxel"), encoder="voxnet", batch_size=8, utd=1),
                             "cpu")
     env_kw = dict(backend="pybullet", obs=("state", "voxel"), boxes="seen", seed=0)
     q = queue.Queue()
-    agents.run_actor(env_kw, False, dataclasses.asdict(agent.cfg), agents.shared_policy_weights(agent),
+    actors.run_actor(env_kw, False, dataclasses.asdict(agent.cfg), actors.shared_policy_weights(agent),
                      types.SimpleNamespace(value=0), threading.Lock(), q, threading.Event(), 0, 0, 8, 0)
     msgs = [q.get_nowait() for _ in range(q.qsize())]
     tr = [m for m in msgs if m[0] == "transition"]
     assert len(tr) == 8 and msgs[-1] == ("done",)
     assert tr[0][1] is not None and all(m[1] is None for m in tr[1:])          # 8 steps: one episode, obs sent once
     assert tr[0][4]["voxel"].nbytes == 50 * 50 * 40 // 8                        # bit-packed on the wire
-    buf = agents.ReplayBuffer({"state": (27,), "voxel": (50, 50, 40)}, 64)
+    buf = replay.ReplayBuffer({"state": (27,), "voxel": (50, 50, 40)}, 64)
     for m in tr:
-        agents.store_actor_transition(buf, m)
+        actors.store_actor_transition(buf, m)
     e = envmod.BoxPickEnv(**env_kw)
     obs, _ = e.reset(seed=0, options={"box_index": 0})                          # the actor's episode 0 start
     got = buf._gather(np.arange(9))

@@ -25,7 +25,8 @@ import numpy as np
 import torch
 
 import agents
-import encoders
+import fast
+from files import atomic_torch_save, atomic_write, atomic_write_json
 
 OBS_ENCODER = {"state": "none", "rgb": "resnet18", "depth": "depth", "voxel": "voxnet"}  # --encoder auto
 
@@ -340,8 +341,8 @@ def save_checkpoint(run_dir: str, cfg: TrainConfig, agent, online, demo, state: 
     payload = agents.policy_payload(cfg.agent, agent, cfg.symmetry, {"train_config": dataclasses.asdict(cfg)})
     ck = {"format": "suction-serl-checkpoint-v1", "config": dataclasses.asdict(cfg), "agent_state": agent.state_dict(),
           "policy": payload, "rng": rng_states(), **state}
-    agents.atomic_torch_save(ck, os.path.join(run_dir, "checkpoint.pt"))
-    agents.atomic_torch_save(payload, os.path.join(run_dir, "policy.pt"))
+    atomic_torch_save(ck, os.path.join(run_dir, "checkpoint.pt"))
+    atomic_torch_save(payload, os.path.join(run_dir, "policy.pt"))
 
 
 def load_config(run_dir: str) -> TrainConfig:
@@ -357,6 +358,7 @@ def load_config(run_dir: str) -> TrainConfig:
 # --------------------------------------------------------------------------------------------- training
 def setup(cfg: TrainConfig):
     """-> run_dir, agent, online buffer, demo buffer (or None), sampler, resume state dict."""
+    import replay
     torch.set_num_threads(cfg.threads or max(1, (os.cpu_count() or 2) // 2))
     device = None if cfg.device == "auto" else cfg.device
     run_dir = cfg.resume or os.path.join(cfg.runs_dir, cfg.run_name or default_run_name(cfg))
@@ -373,14 +375,12 @@ def setup(cfg: TrainConfig):
         set_rng_states(ck["rng"])
         for k in state:
             state[k] = ck.get(k, state[k])
-        online = agents.ReplayBuffer.load(os.path.join(run_dir, "online.npz"))
+        online = replay.ReplayBuffer.load(os.path.join(run_dir, "online.npz"))
         online.end_episode()  # the env restarts with a fresh episode
         demo_path = os.path.join(run_dir, "demo.npz")
-        demo = agents.ReplayBuffer.load(demo_path) if os.path.exists(demo_path) else None
+        demo = replay.ReplayBuffer.load(demo_path) if os.path.exists(demo_path) else None
     else:
-        with open(os.path.join(run_dir, "config.json") + ".tmp", "w") as f:
-            json.dump(dataclasses.asdict(cfg), f, indent=1)
-        os.replace(os.path.join(run_dir, "config.json") + ".tmp", os.path.join(run_dir, "config.json"))
+        atomic_write_json(os.path.join(run_dir, "config.json"), dataclasses.asdict(cfg))
         import episodes
         path = cfg.demos or default_demo_path(cfg)
         if not os.path.exists(path):
@@ -392,14 +392,14 @@ def setup(cfg: TrainConfig):
         sym_seed = cfg.seed + 31337 if cfg.symmetry else None
         shapes = {k: d["obs"][k].shape[1:] for k in keys if k in d["obs"]}
         if cfg.demo_sampling == "shared" and cfg.agent != "bc":
-            online = agents.buffer_from_demos(d, keys, cfg.buffer_capacity, sym_seed, cfg.seed)
+            online = replay.buffer_from_demos(d, keys, cfg.buffer_capacity, sym_seed, cfg.seed)
             demo = None
         else:
-            demo = agents.buffer_from_demos(d, keys, None, sym_seed, cfg.seed + 1)
-            online = agents.ReplayBuffer(shapes, cfg.buffer_capacity if cfg.agent != "bc" else 2, cfg.seed)
+            demo = replay.buffer_from_demos(d, keys, None, sym_seed, cfg.seed + 1)
+            online = replay.ReplayBuffer(shapes, cfg.buffer_capacity if cfg.agent != "bc" else 2, cfg.seed)
     mode = "symmetric" if demo is not None else "shared"
-    sampler = agents.Sampler(online, demo, cfg.batch_size, mode, agent.device)
-    if agents.attach_trunk_cache(agent, online, demo):
+    sampler = replay.Sampler(online, demo, cfg.batch_size, mode, agent.device)
+    if replay.attach_trunk_cache(agent, online, demo):
         print(f"train.py: {acfg.encoder} starts with frozen layers and its input is not augmented: each stored "
               f"observation's output of them is computed once and cached"
               + (f" (--trunk-shift {acfg.trunk_shift} shifts the cached features)" if acfg.trunk_shift else ""), flush=True)
@@ -409,10 +409,11 @@ def setup(cfg: TrainConfig):
 def warm_start(cfg, agent, demo, logger, state) -> bool:
     """Optional, not in the paper: actor (+ encoder) max-likelihood on the demos, then critic-only steps on the
     demos (so the first actor updates see a critic that has seen the demos' returns). -> True if it ran."""
+    import replay
     from tqdm import tqdm
     if state["warm"] or cfg.agent == "bc" or demo is None or not (cfg.bc_warmstart or cfg.critic_warmup):
         return False
-    dsam = agents.Sampler(demo, None, cfg.batch_size, "shared", agent.device)
+    dsam = replay.Sampler(demo, None, cfg.batch_size, "shared", agent.device)
     bar = tqdm(total=cfg.bc_warmstart + cfg.critic_warmup, desc="warm start (BC, then critic)", disable=not cfg.progress)
     loss = float("nan")
     for i in range(cfg.bc_warmstart):
@@ -441,6 +442,7 @@ def evaluate_agent(cfg, agent, n: int, progress: bool) -> dict:
 
 
 def train(cfg: TrainConfig) -> dict:
+    import backend
     from tqdm import tqdm
     run_dir, agent, online, demo, sampler, state = setup(cfg)
     logger = Logger(run_dir)
@@ -468,7 +470,7 @@ def train(cfg: TrainConfig) -> dict:
     try:
         while state["step"] < cfg.steps:
             if state["step"] < cfg.random_steps:
-                a = rng.uniform(-1, 1, agents.ACTION_DIM).astype(np.float32)
+                a = rng.uniform(-1, 1, backend.ACTION_DIM).astype(np.float32)
             else:
                 a = agent.act(obs, deterministic=False)
             next_obs, r, term, trunc, info = env.step(a)
@@ -522,7 +524,7 @@ def periodic_eval(cfg, run_dir, agent, state, logger, t_start, bar):
     bar.write(f"step {state['step']}: eval success {ev['success_rate']:.2f} return {ev['return_mean']:.1f}")
     if ev["success_rate"] >= state.get("best_eval", -1.0):
         state["best_eval"] = ev["success_rate"]
-        agents.atomic_torch_save(agents.policy_payload(cfg.agent, agent, cfg.symmetry, {"step": state["step"]}),
+        atomic_torch_save(agents.policy_payload(cfg.agent, agent, cfg.symmetry, {"step": state["step"]}),
                                  os.path.join(run_dir, "policy_best.pt"))
 
 
@@ -606,6 +608,7 @@ def train_async(cfg: TrainConfig) -> dict:
     fast as it can (one learner step = utd critic updates + 1 actor update), as in the reference's agentlace split."""
     import queue as queue_mod
     import torch.multiprocessing as tmp
+    import actors
     from tqdm import tqdm
     run_dir, agent, online, demo, sampler, state = setup(cfg)
     if cfg.agent == "bc":
@@ -619,8 +622,8 @@ def train_async(cfg: TrainConfig) -> dict:
     ctx = tmp.get_context("spawn")
     q, stop, lock = ctx.Queue(maxsize=256), ctx.Event(), ctx.Lock()
     version = ctx.Value("i", 0)
-    shared = agents.shared_policy_weights(agent)
-    actor = ctx.Process(target=agents.run_actor, daemon=True,
+    shared = actors.shared_policy_weights(agent)
+    actor = ctx.Process(target=actors.run_actor, daemon=True,
                         args=(env_kwargs(cfg, cfg.boxes, cfg.seed), cfg.symmetry, dataclasses.asdict(agent.cfg), shared,
                               version, lock, q, stop, cfg.seed, state["episode"], cfg.steps - state["step"],
                               max(0, cfg.random_steps - state["step"])))
@@ -646,7 +649,7 @@ def train_async(cfg: TrainConfig) -> dict:
                         overruns = msg[2]
                         tqdm.write(f"train.py: the actor missed its 10 Hz step period {overruns} time(s) so far")
                     continue
-                r, summ = agents.store_actor_transition(online, msg)
+                r, summ = actors.store_actor_transition(online, msg)
                 got += 1
                 state["step"] += 1
                 ep_ret, ep_len = ep_ret + r, ep_len + 1
@@ -669,7 +672,7 @@ def train_async(cfg: TrainConfig) -> dict:
                 m = agent.update([sampler.sample() for _ in range(cfg.utd)])
                 learner_steps += 1
                 if learner_steps % cfg.weights_every == 0:
-                    agents.push_policy_weights(agent, shared, version, lock)
+                    actors.push_policy_weights(agent, shared, version, lock)
     except KeyboardInterrupt:
         interrupted = True
     finally:
@@ -717,9 +720,7 @@ def plot_curve(run_dir: str, out: str | None = None, baseline: float | None = No
     a2.legend(fontsize=8)
     fig.tight_layout()
     out = out or os.path.join(run_dir, "curve.png")
-    os.makedirs(os.path.dirname(os.path.abspath(out)), exist_ok=True)
-    fig.savefig(out + ".tmp.png", dpi=110)
-    os.replace(out + ".tmp.png", out)
+    atomic_write(out, lambda f: fig.savefig(f, format="png", dpi=110))
     plt.close(fig)
     return out
 
@@ -729,7 +730,7 @@ RESUME_OVERRIDES = ("steps", "threads", "device", "progress")  # --resume RUN_DI
 
 def main(argv=None):
     cfg, given = parse_config(argv)
-    encoders.reuse_freed_memory()  # measured: the conv encoders' updates are ~1.4x faster on CPU (encoders.py)
+    fast.reuse_freed_memory()  # measured: the conv encoders' updates are ~1.4x faster on CPU (encoders.py)
     try:
         if cfg.plot:
             print(plot_curve(cfg.plot, cfg.plot_out, cfg.baseline))

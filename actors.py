@@ -1,0 +1,103 @@
+"""actors.py — the asynchronous actor (train.py --async, bench.py's async row): env + policy in their own process.
+
+Owns: the actor loop (`run_actor`), the policy weights shared from the learner (`shared_policy_weights`,
+`push_policy_weights`: shared memory, versioned, under a lock) and what crosses the queue (`pack_for_queue`,
+`store_actor_transition`). The learner side is train.train_async.
+"""
+from __future__ import annotations
+
+import time
+
+import numpy as np
+import torch
+
+import fast
+from agents import LoadedPolicy, SymmetryWrapper, _cfg_from_dict
+from backend import ACTION_DIM, VOXEL_SHAPE
+from env import BoxPickEnv
+
+
+def shared_policy_weights(agent) -> dict:
+    """Encoder + actor weights copied into shared memory (the learner writes, the actor process reads)."""
+    sd = {f"encoder.{k}": v for k, v in agent.encoder.state_dict().items()}
+    sd.update({f"actor.{k}": v for k, v in agent.actor.state_dict().items()})
+    return {k: v.detach().cpu().clone().share_memory_() for k, v in sd.items()}
+
+
+def push_policy_weights(agent, shared: dict, version, lock):
+    """Learner side: copy the current encoder + actor weights into the shared tensors, bump the version."""
+    with lock, torch.no_grad():
+        for k, v in agent.encoder.state_dict().items():
+            shared[f"encoder.{k}"].copy_(v)
+        for k, v in agent.actor.state_dict().items():
+            shared[f"actor.{k}"].copy_(v)
+        version.value += 1
+
+
+def pack_for_queue(obs: dict) -> dict:
+    """An observation as the actor sends it: the voxel grid bit-packed (100 KB -> 12.5 KB of pickling per step)."""
+    return {k: (np.packbits(v.reshape(-1)) if k == "voxel" else v) for k, v in obs.items()}
+
+
+def unpack_from_queue(obs: dict | None) -> dict | None:
+    """Inverse of pack_for_queue (None passes through: the actor sends an episode's first obs only once)."""
+    if obs is None:
+        return None
+    return {k: (np.unpackbits(v, count=int(np.prod(VOXEL_SHAPE))).reshape(VOXEL_SHAPE) if k == "voxel" else v)
+            for k, v in obs.items()}
+
+
+def store_actor_transition(buffer, msg: tuple) -> tuple[float, dict | None]:
+    """The learner's side of run_actor's protocol: one ("transition", ...) message into `buffer` (unpacked).
+    Returns (reward, episode summary or None)."""
+    _, o, a, r, o2, term, trunc, summ = msg
+    buffer.add(unpack_from_queue(o), a, r, unpack_from_queue(o2), term, trunc)
+    return r, summ
+
+
+def run_actor(env_kwargs: dict, symmetry: bool, agent_cfg: dict, shared: dict, version, lock, queue, stop,
+              seed: int, episode0: int = 0, max_steps: int | None = None, random_steps: int = 0):
+    """Actor process: runs episodes with the latest shared weights (stochastic actions) and sends
+    ("transition", obs | None, action, reward, next_obs, terminated, truncated, info_summary) through `queue`
+    (obs only at an episode's first step, observations packed by pack_for_queue);
+    ("rate", env steps/s, step overruns so far) every 50 steps (overruns: paced backends, i.e. the real robot or the
+    sim with realtime=True, count the steps that missed their 10 Hz beat); ("done",) on exit. Stops on `stop` or
+    after max_steps."""
+    torch.set_num_threads(1)  # one core for env + B=1 inference; the learner has the other
+    fast.reuse_freed_memory()
+    e = BoxPickEnv(**env_kwargs)
+    if symmetry:
+        e = SymmetryWrapper(e, seed=seed)
+    cfg = _cfg_from_dict(agent_cfg)
+    split = lambda pre: {k[len(pre):]: v for k, v in shared.items() if k.startswith(pre)}
+    with lock:
+        pol = LoadedPolicy("async", cfg, split("encoder."), split("actor."), False, "cpu")
+    pol.deterministic = False
+    seen_version, rng, steps, episode = version.value, np.random.default_rng(seed), 0, episode0
+    n_boxes = e.unwrapped.n_boxes
+    t_rate, s_rate = time.perf_counter(), 0
+    try:
+        while not stop.is_set() and (max_steps is None or steps < max_steps):
+            obs, _ = e.reset(seed=seed * 100_000 + episode, options={"box_index": episode % n_boxes})
+            done, first = False, True
+            while not done and not stop.is_set() and (max_steps is None or steps < max_steps):
+                if version.value != seen_version:
+                    with lock:
+                        seen_version = version.value
+                        pol.load_weights(split("encoder."), split("actor."))
+                a = rng.uniform(-1, 1, ACTION_DIM).astype(np.float32) if steps < random_steps else pol.act(obs)
+                nxt, r, term, trunc, info = e.step(a)
+                done = bool(term or trunc)
+                # each observation crosses the queue once (obs only at an episode's start: ReplayBuffer.add reads it
+                # only then), voxels bit-packed
+                queue.put(("transition", pack_for_queue(obs) if first else None, a, float(r), pack_for_queue(nxt),
+                           bool(term), bool(trunc), {"success": bool(info.get("success", False))} if done else None))
+                obs, steps, first = nxt, steps + 1, False
+                if steps % 50 == 0:
+                    now = time.perf_counter()
+                    queue.put(("rate", 50 / (now - t_rate), int(getattr(e.unwrapped.backend, "step_overruns", 0))))
+                    t_rate = now
+            episode += 1
+    finally:
+        queue.put(("done",))
+        e.close()

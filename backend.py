@@ -1,0 +1,219 @@
+"""backend.py — what BoxPickEnv and its backends (sim.py, real_robot.py) share; it imports neither of them.
+
+Owns: the timing, action and observation constants of the contract (paper Sec. IV-A..C, V; reference
+voxel-serl.md §2, §5), the 27-D state layout, the box specs and box sets (`BoxSpec`, `BOX_SETS`, `load_boxes`), the
+sensor helpers both backends use (`depth_to_uint8`, `deproject`, `voxelize`, `pressure_register`, `grip_status`) and
+the `Backend` interface that env.py drives. Imports only numpy and controller.py.
+"""
+from __future__ import annotations
+
+import json
+import os
+from dataclasses import dataclass, field, fields
+
+import numpy as np
+
+from controller import RobotState
+
+HZ = 10                       # policy rate, Hz (paper IV-A)
+CONTROL_HZ = 100              # impedance controller rate, Hz (paper IV-A)
+MAX_STEPS = 100               # steps per episode (10 s; paper V)
+ACTION_SCALE_POS = 0.02       # m per unit action (voxel-serl ACTION_SCALE[0])
+ACTION_SCALE_ROT = 0.1 / 4    # MRP per unit action (ACTION_SCALE[1] / 4 -> ~0.1 rad)
+
+IMG = 128                     # camera resolution (paper V)
+DEPTH_CAP_M = 0.20            # depth observation cap (paper V)
+VOXEL_SIZE = 0.002            # m (paper V: 50x50x40 voxels of 2 mm)
+VOXEL_SHAPE = (50, 50, 40)
+FUSED_Z_IN_TOOL = -0.085      # m, the fused camera frame sits 8.5 cm behind the lip along the approach axis
+VOXEL_LO = np.array([-0.05, -0.05, 0.075 + FUSED_Z_IN_TOOL])  # tool frame (fused-frame bounds 0.075..0.155, §5)
+
+# state layout (voxel-serl §2 "Flattened 27-D state": gymnasium Dict keys sorted alphabetically)
+STATE_LAYOUT = {"action": slice(0, 7), "gripper": slice(7, 9), "force": slice(9, 12), "pos": slice(12, 15),
+                "mrp": slice(15, 18), "torque": slice(18, 21), "lin_vel": slice(21, 24), "ang_vel": slice(24, 27)}
+STATE_SCALE = {"force": 1.0, "pos": 100.0, "mrp": 10.0, "torque": 10.0, "lin_vel": 100.0, "ang_vel": 10.0}
+OBS_KEYS = ("state", "rgb", "depth", "voxel")
+STATE_DIM = 27               # length of the state vector (STATE_LAYOUT)
+ACTION_DIM = 7               # [dx, dy, dz, MRP (3), suction]
+
+
+# ---------------------------------------------------------------------------------------------------------------
+# boxes
+@dataclass
+class BoxSpec:
+    """One box. size (x, y, z) m; color rgb 0..1; rigidity 1 rigid .. 0 very soft; zip_ties [(offset_m, yaw_deg)]:
+    a strap across the top at that signed perpendicular offset from the top's centre and that angle from box x;
+    hole (cx, cy, w, h) m on the top face relative to its centre, or None; dent: depth m of a concave dent in the top;
+    tilt: degrees the box rests tilted (about its y axis, on a fixed wedge)."""
+    name: str
+    size: tuple
+    mass: float = 0.5
+    color: tuple = (0.72, 0.55, 0.35)
+    friction: float = 0.6
+    rigidity: float = 1.0
+    zip_ties: list = field(default_factory=list)
+    hole: tuple | None = None
+    dent: float = 0.0
+    tilt: float = 0.0
+
+    def __post_init__(self):
+        self.size = tuple(float(s) for s in self.size)
+        self.color = tuple(float(c) for c in self.color)
+        self.zip_ties = [(float(o), float(y)) for o, y in self.zip_ties]
+        self.hole = None if self.hole is None else tuple(float(h) for h in self.hole)
+        if len(self.size) != 3 or min(self.size) <= 0:
+            raise ValueError(f"BoxSpec {self.name!r}: size must be 3 positive numbers, got {self.size}")
+        if len(self.color) != 3:
+            raise ValueError(f"BoxSpec {self.name!r}: color must be (r, g, b), got {self.color}")
+        if self.hole is not None and len(self.hole) != 4:
+            raise ValueError(f"BoxSpec {self.name!r}: hole must be (cx, cy, w, h), got {self.hole}")
+        if self.hole is not None and self.dent > 0:
+            raise ValueError(f"BoxSpec {self.name!r}: a box has either a hole or a dent, not both")
+        if not (0.0 <= self.rigidity <= 1.0) or self.mass <= 0:
+            raise ValueError(f"BoxSpec {self.name!r}: need 0 <= rigidity <= 1 and mass > 0")
+
+
+def _seen_set():
+    B = BoxSpec
+    return [
+        B("brown_medium", (0.30, 0.22, 0.16), 0.8, (0.70, 0.52, 0.33), 0.6, 1.0),
+        B("white_small", (0.18, 0.14, 0.10), 0.3, (0.92, 0.92, 0.90), 0.5, 0.9),
+        B("zip_tie_cross", (0.26, 0.20, 0.14), 0.6, (0.62, 0.45, 0.30), 0.6, 1.0, [(0.0, 90.0)]),
+        B("blue_flat", (0.32, 0.26, 0.10), 1.2, (0.25, 0.40, 0.70), 0.7, 1.0),
+        B("dented_soft", (0.27, 0.27, 0.18), 0.5, (0.76, 0.60, 0.40), 0.6, 0.6, dent=0.012),
+        B("zip_tie_offset", (0.30, 0.24, 0.16), 0.9, (0.55, 0.40, 0.28), 0.5, 1.0, [(0.012, 0.0), (0.0, 90.0)]),
+        B("hole_top", (0.28, 0.22, 0.15), 0.5, (0.80, 0.66, 0.46), 0.6, 1.0, hole=(0.0, 0.0, 0.025, 0.02)),
+        B("heavy_grey", (0.24, 0.20, 0.20), 1.6, (0.55, 0.55, 0.55), 0.8, 1.0),
+        B("soft_light", (0.22, 0.18, 0.12), 0.2, (0.85, 0.75, 0.55), 0.4, 0.5),
+        B("red_tall", (0.20, 0.20, 0.26), 1.0, (0.70, 0.20, 0.18), 0.6, 0.9),
+    ]
+
+
+def _unseen_set():
+    B = BoxSpec
+    return [
+        B("green_large", (0.36, 0.28, 0.18), 1.1, (0.25, 0.55, 0.30), 0.6, 1.0),
+        B("black_small", (0.16, 0.16, 0.12), 0.4, (0.12, 0.12, 0.12), 0.5, 0.9),
+        B("tilted_15deg", (0.26, 0.20, 0.14), 0.6, (0.78, 0.62, 0.42), 0.9, 1.0, tilt=15.0),
+        B("zip_tie_and_hole", (0.30, 0.24, 0.16), 0.7, (0.66, 0.50, 0.34), 0.6, 1.0, [(0.03, 0.0)],
+          hole=(-0.01, -0.015, 0.03, 0.025)),
+        B("yellow_angle_error", (0.24, 0.20, 0.14), 0.6, (0.90, 0.78, 0.20), 0.6, 1.0),
+    ]
+
+
+BOX_SETS = {"seen": _seen_set(), "unseen": _unseen_set()}
+def parse_env_kw(text: str) -> dict:
+    """The scripts' `--env-kw`: a JSON object of extra BoxPickEnv / backend kwargs ('' -> {}), else one ValueError."""
+    if not text:
+        return {}
+    try:
+        kw = json.loads(text)
+    except json.JSONDecodeError as e:
+        raise ValueError(f"--env-kw is not valid JSON ({e.msg} at char {e.pos}): {text!r}") from None
+    if not isinstance(kw, dict):
+        raise ValueError(f"--env-kw must be a JSON object, got {text!r}")
+    return kw
+
+
+def load_boxes(arg) -> list:
+    """A set name ("seen" / "unseen"), a list of BoxSpec (or dicts), or a path to a JSON file holding a list of dicts
+    with BoxSpec's keys. Bad input -> one ValueError/FileNotFoundError naming the file and the key."""
+    if isinstance(arg, str) and arg in BOX_SETS:
+        return [BoxSpec(**{f.name: getattr(b, f.name) for f in fields(BoxSpec)}) for b in BOX_SETS[arg]]
+    if isinstance(arg, (list, tuple)):
+        return [b if isinstance(b, BoxSpec) else _box_from_dict(b, "<list>") for b in arg]
+    if isinstance(arg, (str, os.PathLike)):
+        path = os.fspath(arg)
+        if not os.path.isfile(path):
+            raise FileNotFoundError(f"{path}: no such box file (and not a box set name: {sorted(BOX_SETS)})")
+        try:
+            with open(path) as f:
+                data = json.load(f)
+        except (OSError, ValueError) as e:
+            raise ValueError(f"{path}: cannot read box JSON: {e}") from None
+        if not isinstance(data, list) or not data:
+            raise ValueError(f"{path}: expected a non-empty JSON list of box dicts")
+        return [_box_from_dict(d, path, i) for i, d in enumerate(data)]
+    raise ValueError(f"boxes: expected a set name {sorted(BOX_SETS)}, a list of BoxSpec or a JSON path, got {arg!r}")
+
+
+def _box_from_dict(d, where, i=0) -> BoxSpec:
+    known = {f.name for f in fields(BoxSpec)}
+    if not isinstance(d, dict):
+        raise ValueError(f"{where}: box {i} is not a dict")
+    unknown = sorted(set(d) - known)
+    if unknown:
+        raise ValueError(f"{where}: box {i}: unknown key {unknown[0]!r} (known: {sorted(known)})")
+    for k in ("name", "size"):
+        if k not in d:
+            raise ValueError(f"{where}: box {i}: missing key {k!r}")
+    try:
+        return BoxSpec(**d)
+    except (TypeError, ValueError) as e:
+        raise ValueError(f"{where}: box {i}: {e}") from None
+
+
+# ---------------------------------------------------------------------------------------------------------------
+# observation code shared by both backends
+def depth_to_uint8(depth_m: np.ndarray, cap: float = DEPTH_CAP_M) -> np.ndarray:
+    """Metric depth (m, 0 = invalid) -> uint8, near = bright, 0 = beyond the cap or invalid (voxel-serl §5)."""
+    d = np.asarray(depth_m, np.float32)
+    out = (cap - d) * (256.0 / cap)
+    out = np.where((d > 0) & (d <= cap), np.clip(out, 0, 255), 0)
+    return out.astype(np.uint8)
+
+
+def deproject(depth_m: np.ndarray, fx: float, fy: float, cx: float, cy: float) -> np.ndarray:
+    """(H, W) metric z-depth -> (N, 3) float32 points in the camera frame (x right, y down, z forward); 0 = invalid."""
+    h, w = depth_m.shape
+    v, u = np.nonzero(depth_m > 0)
+    z = depth_m[v, u].astype(np.float32)
+    return np.stack([(u - cx) * z / fx, (v - cy) * z / fy, z], axis=1).astype(np.float32)
+
+
+def voxelize(points_tool, lo=VOXEL_LO, size=VOXEL_SIZE, shape=VOXEL_SHAPE) -> np.ndarray:
+    """Points (N, 3) or a list of such, in the TOOL frame (m) -> uint8 occupancy grid `shape` (0/1).
+    Axis 0/1 = tool x/y, axis 2 = along the approach axis; index = floor((p - lo) / size) (voxel-serl §5)."""
+    if isinstance(points_tool, (list, tuple)):
+        pts = np.concatenate([np.asarray(p, np.float32).reshape(-1, 3) for p in points_tool], axis=0)
+    else:
+        pts = np.asarray(points_tool, np.float32).reshape(-1, 3)
+    grid = np.zeros(shape, np.uint8)
+    if len(pts) == 0:
+        return grid
+    q = (pts - np.asarray(lo, np.float32)) * np.float32(1.0 / size)
+    ok = (q[:, 0] >= 0) & (q[:, 0] < shape[0]) & (q[:, 1] >= 0) & (q[:, 1] < shape[1]) \
+        & (q[:, 2] >= 0) & (q[:, 2] < shape[2])
+    idx = q[ok].astype(np.int32)  # non-negative here, so truncation == floor
+    grid.reshape(-1)[(idx[:, 0] * shape[1] + idx[:, 1]) * shape[2] + idx[:, 2]] = 1
+    return grid
+
+
+def pressure_register(pressure_kpa: float) -> float:
+    """EPick POS register semantics of the reference: abs_kPa/98 if abs_kPa < 99 else 0 (abs = 100 + relative)."""
+    a = 100.0 + float(pressure_kpa)
+    return a / 98.0 if a < 99.0 else 0.0
+
+
+def grip_status(obj_status: int, pressure_kpa: float) -> float:
+    """OBJ 0 -> -1, 1/2 -> +1, 3 -> 0; forced +1 when the pressure register > 0 (voxel-serl §2)."""
+    s = (-1.0, 1.0, 1.0, 0.0)[int(obj_status)]
+    return 1.0 if pressure_register(pressure_kpa) > 0 else s
+
+
+# ---------------------------------------------------------------------------------------------------------------
+# backend interface
+class Backend:
+    """What BoxPickEnv needs from a robot (sim or real). All poses in the robot base frame, SI units."""
+    n_boxes: int
+
+    def box_name(self, i: int) -> str: raise NotImplementedError
+    def nominal_start(self, i: int, rng: np.random.Generator): raise NotImplementedError
+    def reset(self, pos, quat) -> None: raise NotImplementedError
+    def set_target(self, pos, quat) -> None: raise NotImplementedError
+    def suction(self, cmd: float) -> None: raise NotImplementedError
+    def advance(self, n_ticks: int) -> bool: raise NotImplementedError
+    def state(self) -> RobotState: raise NotImplementedError
+    def frames(self, need_rgb: bool, need_depth: bool, need_points: bool) -> dict: raise NotImplementedError
+    def info(self) -> dict: raise NotImplementedError
+    def close(self) -> None: pass
