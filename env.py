@@ -292,4 +292,11 @@ class BoxPickEnv(gym.Env):
             self.backend = None
 
 
+def make_env(backend="pybullet", obs=("state", "voxel"), boxes="seen", seed=None, env_kw="", **kw) -> BoxPickEnv:
+    """The scripts' one way to build the env: `env_kw` is --env-kw's JSON text (or a dict) of extra BoxPickEnv /
+    backend kwargs; a bad one is one ValueError. Repeated observation keys are dropped (first kept)."""
+    extra = parse_env_kw(env_kw) if isinstance(env_kw, str) else dict(env_kw)
+    return BoxPickEnv(backend=backend, obs=tuple(dict.fromkeys(obs)), boxes=boxes, seed=seed, **extra, **kw)
+
+
 gym.register(id="SuctionSERL/BoxPick-v0", entry_point="env:BoxPickEnv", max_episode_steps=MAX_STEPS)
