@@ -14,7 +14,7 @@ from __future__ import annotations
 import dataclasses
 import math
 import os
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import gymnasium as gym
 import numpy as np
@@ -346,42 +346,60 @@ def augment_obs(obs: dict, enabled: bool, trunk_shift: int = 0) -> dict:
 # ---------------------------------------------------------------------------------------------------------------------
 # Configs and agents
 # ---------------------------------------------------------------------------------------------------------------------
+def doc(default, help: str, group: str = "agent", **kw):
+    """A dataclass field with its --help line (`help`) and its --help group; lists/dicts get a default_factory."""
+    meta = {"help": help, "group": group, **kw}
+    if isinstance(default, (list, dict)):
+        return field(default_factory=lambda: default, metadata=meta)
+    return field(default=default, metadata=meta)
+
+
 @dataclass
-class AgentConfig:
-    """SAC / RLPD / DrQ in one: the reference's values (voxel-serl.md §9) as defaults unless marked."""
+class LearnerConfig:
+    """What the learner does, shared by AgentConfig and train.TrainConfig (one place for these fields). Defaults are
+    the reference's values (voxel-serl.md §9) unless the help says "not in the paper"."""
+    pretrained: str | None = doc(None, "encoder weights file (ResNet ImageNet .pth, VoxNet .pt/.npz, depth CNN .pt); "
+                                       "default: the shipped file where there is one", "encoder")
+    state_mask: str = doc("all", "which of the 27 state dims the nets see: all | none | gripper | no_force_torque | "
+                                 "gripper_force_pos (not in the paper)")
+    hidden: tuple = doc((256, 256), "actor and critic MLP widths")
+    ensemble: int = doc(10, "critic ensemble size (REDQ / RLPD)")
+    subsample: int = doc(2, "TD target = min over this many ensemble members, drawn without replacement")
+    layer_norm: bool = doc(True, "LayerNorm in the actor and critic MLPs (Dense -> Dropout -> LayerNorm -> tanh)")
+    dropout: float = doc(0.1, "dropout in the actor and critic MLPs")
+    discount: float = doc(0.99, "discount gamma")
+    tau: float = doc(0.005, "Polyak rate of the target critic")
+    init_temperature: float = doc(0.01, "initial SAC temperature alpha (softplus-parameterised, SERL)")
+    target_entropy: float = doc(-7.0, "target entropy (-|A|)")
+    backup_entropy: bool = doc(True, "subtract discount * mask * alpha * log pi in the TD target (RLPD form)")
+    lr: float = doc(3e-4, "Adam learning rate of actor, critic (+ encoder) and temperature")
+    utd: int = doc(8, "update-to-data ratio: critic updates per learner step (utd - 1 critic-only on fresh batches, "
+                      "then one critic + actor + temperature update)")
+    batch_size: int = doc(128, "batch size (half from the demos with symmetric sampling)")
+    augment: bool = doc(True, "DrQ random shifts of image-like observations (2-D pad 4, 3-D pad 3)", "encoder")
+    bf16: bool | None = doc(None, "bf16 autocast in the conv encoders (default: where the hardware runs bf16 "
+                                  "natively, fast.bf16_supported)", "encoder")
+    trunk_shift: int = doc(0, "voxnet-pretrained without augmentation: random-shift the cached max-pool features by up "
+                              "to N cells (1 cell = 4 voxels); not in the paper", "encoder")
+    freeze_encoder: bool = doc(False, "freeze ALL of the pretrained encoder's convs (the paper trains VoxNet's conv3); "
+                                      "without augmentation the frozen part's output is cached per stored observation; "
+                                      "not in the paper", "encoder")
+    bc_feature_dropout: float = doc(0.0, "warm start: zero the encoder features of this share of samples (modality "
+                                         "dropout); not in the paper")
+    bc_nll_weight: float = doc(0.01, "warm start loss = MSE(tanh(mean), a_demo) + this * NLL; not in the paper")
+    bc_weight: float = doc(0.0, "TD3+BC-style actor term on the demo rows of each batch, actor loss += bc_weight * "
+                                "max(mean|Q|, 10) * ||tanh(mean) - a_demo||^2 (0 = off); not in the paper")
+    bc_min_std: float = doc(1e-5, "agent bc: the Gaussian's std floor inside -log pi(a_demo) (the reference: 1e-5)")
+
+
+@dataclass
+class AgentConfig(LearnerConfig):
+    """SAC / RLPD / DrQ / BC in one (what a policy file stores): the learner's fields plus what it sees."""
     obs_keys: tuple = ("state",)
-    encoder: str = "none"            # none | resnet18 | resnet10 | depth | voxnet | voxnet-pretrained | pointnet
-    pretrained: str | None = None    # weights file for the encoder (ResNet ImageNet / VoxNet pretrained)
+    encoder: str = "none"            # none | resnet18 | resnet10 | depth | depth-pretrained | voxnet | voxnet-pretrained
+    #                                  | pointnet (encoders.ENCODER_KINDS)
     allow_random: bool = False       # go on with random encoder weights when no pretrained file is found
-    state_mask: str = "all"          # all | none | gripper | no_force_torque
-    hidden: tuple = (256, 256)
-    ensemble: int = 10               # critic ensemble size (REDQ/RLPD)
-    subsample: int = 2               # target = min over this many members, drawn without replacement
-    layer_norm: bool = True
-    dropout: float = 0.1             # Dense -> Dropout -> LayerNorm -> tanh
-    discount: float = 0.99
-    tau: float = 0.005
-    init_temperature: float = 0.01   # softplus-parameterised temperature (SERL GeqLagrangeMultiplier)
-    target_entropy: float = -7.0     # -|A|
-    backup_entropy: bool = True      # target -= discount * mask * alpha * logp (RLPD form)
-    lr: float = 3e-4                 # actor / critic / temperature Adam lr; the reference ran actor+critic at 3e-3
-    utd: int = 8                     # critic updates per actor update (utd-1 critic-only on fresh batches + 1 full)
-    batch_size: int = 128            # reference: 128 for images/voxels, 2048 for SAC on state
-    augment: bool = True             # DrQ random shifts on image-like keys (no effect on state-only)
-    bf16: bool | None = None         # bf16 autocast in the conv encoders; None = encoders.py's auto table (CPU AMX / CUDA)
-    trunk_shift: int = 0             # NOT in the paper: voxnet-pretrained, augment off: random-shift the cached max-pool
-                                     # features by up to this many cells (1 cell = 4 voxels), augmentation at cache speed
-    freeze_encoder: bool = False     # NOT in the paper: voxnet-pretrained with ALL its convs frozen (the paper trains conv3
-                                     # on; depth-pretrained: always so); with augment off, frozen trunks are cached per
-                                     # replay slot (the ResNets; voxnet-pretrained up to its max-pool, or all its convs
-                                     # with this flag; depth-pretrained's convs + SLE)
     squash: bool = True              # tanh-squashed policy (SAC); BC uses False (reference bc_noimg)
-    bc_feature_dropout: float = 0.0  # NOT in the paper: warm start only, zero the encoder features of this share of samples
-    bc_nll_weight: float = 0.01      # NOT in the paper: warm start loss = MSE(tanh(mean), a_demo) + this * NLL
-    bc_weight: float = 0.0           # NOT in the paper (0 = off): TD3+BC-style term on the batch's demo rows,
-                                     # actor loss += bc_weight * max(mean|Q|, 10) * ||tanh(mean) - a_demo||^2
-    bc_min_std: float = 1e-5         # BCAgent: the Gaussian's std clipped below at this inside -log pi(a_demo); the reference
-                                     # (bc_noimg) clips at 1e-5, train.py's BC default is 0.1 (README agents: BC)
 
     def __post_init__(self):
         # trunk_shift needs the cached max-pool grid: voxnet-pretrained with conv3 training and no input augmentation
