@@ -1689,128 +1689,32 @@ def test_bl_evaluate_cli_outputs(tmp_path):
 # ==== end baselines ====
 
 # ==== real ====
-# Real-robot backend tests (real_robot.py): library-level fakes of ur_rtde's RTDEControlInterface /
-# RTDEReceiveInterface and of a pyrealsense2 pipeline, a local URCap socket server and a pymodbus EPick server.
-# No hardware and no network beyond 127.0.0.1.
-import asyncio as _real_asyncio
+# Real-robot backend tests (real_robot.py, hardware.py) against the library-level fakes in testing_fakes.py
+# (ur_rtde's RTDEControlInterface / RTDEReceiveInterface, a pyrealsense2 pipeline, a local URCap socket server and a
+# pymodbus EPick server). No hardware and no network beyond 127.0.0.1.
 import os as _real_os
 import signal as _real_signal
 import socket as _real_socket
 import threading as _real_threading
 import time as _real_time
 
-
-class _FakeRTDEReceive:
-    """Same getters as rtde_receive.RTDEReceiveInterface; the pose is the fake robot's state."""
-
-    def __init__(self, pose=(0.1, -0.4, 0.05, 3.1, 0.1, 0.0), speed=(0.0,) * 6, force=(0.0,) * 6):
-        self.pose, self.speed, self.force = list(pose), list(speed), list(force)
-        self.connected, self.fail_after, self.calls = True, None, 0
-        self.reconnects = 0
-        self.q = [0.0, -1.5, 1.5, -1.5, -1.5, 0.0]                 # joint positions, rad (elbow 1.5: not stretched)
-
-    def getActualTCPPose(self):
-        self.calls += 1
-        if self.fail_after is not None and self.calls > self.fail_after:
-            raise ValueError("injected receive failure")
-        return list(self.pose)
-
-    def getActualTCPSpeed(self):
-        return list(self.speed)
-
-    def getActualTCPForce(self):
-        return list(self.force)
-
-    def getActualQ(self):
-        return list(self.q)
-
-    def isConnected(self):
-        return self.connected
-
-    def reconnect(self):
-        self.reconnects += 1
-        self.connected = True
-        return True
-
-    def disconnect(self):
-        self.connected = False
-
-
-class _FakeRTDEControl:
-    """Same methods as rtde_control.RTDEControlInterface; records every call; moves the fake receive pose."""
-
-    def __init__(self, recv):
-        self.recv, self.calls, self.force_mode_results = recv, [], []
-        self.frozen = False                                         # True: speed commands do not move the fake arm
-
-    def _rec(self, name, *args):
-        self.calls.append((name, args))
-
-    def names(self):
-        return [c[0] for c in self.calls]
-
-    def forceMode(self, task_frame, selection, wrench, ftype, limits):
-        self._rec("forceMode", list(task_frame), list(selection), list(wrench), ftype, list(limits))
-        return self.force_mode_results.pop(0) if self.force_mode_results else True
-
-    def speedL(self, xd, acc=0.25, t=0.0):
-        self._rec("speedL", list(xd), acc)
-        if not self.frozen:
-            self.recv.pose[2] = max(self.recv.pose[2], 0.1)
-
-    def speedJ(self, qd, acc=0.5, t=0.0):                           # 2 cm and 10 ms of joint motion per command
-        self._rec("speedJ", list(qd), acc, list(self.recv.q))
-        if not self.frozen:
-            self.recv.q = list(np.asarray(self.recv.q) + 0.01 * np.asarray(qd))
-            self.recv.pose[2] += 0.02
-        return True
-
-    def moveL(self, pose, speed=0.25, acc=1.2, asynchronous=False):
-        self._rec("moveL", list(pose), speed, acc)
-        self.recv.pose = list(pose)
-        return True
-
-    def moveJ(self, q, speed=1.05, acc=1.4, asynchronous=False):
-        self._rec("moveJ", list(q), speed, acc)
-        return True
-
-    def __getattr__(self, name):        # forceModeStop, speedStop, zeroFtSensor, forceModeSetDamping, ...
-        if name.startswith("_"):
-            raise AttributeError(name)
-        return lambda *a: (self._rec(name, *a), True)[1]
-
-
-class _FakeGripper:
-    def __init__(self):
-        self.calls, self.pressure, self.obj = [], 0.0, 3
-
-    def grip(self):
-        self.calls.append("grip")
-        self.pressure, self.obj = -50.0, 2
-
-    def release(self):
-        self.calls.append("release")
-        self.pressure, self.obj = 0.0, 3
-
-    def read(self):
-        return self.pressure, self.obj
-
-    def close(self):
-        self.calls.append("close")
+from testing_fakes import (FakeEpickModbus, FakeGripper, FakeRealSense, FakeRTDEControl,  # noqa: E402
+                           FakeRTDEReceive, FakeUrcapServer)
 
 
 def _real_backend(dry_run=False, config=None, **kw):
     import real_robot
-    recv = _FakeRTDEReceive()
+    recv = FakeRTDEReceive()
     ctrl = {}
 
     def factory(kind, ip):
         if kind == "receive":
             return recv
-        ctrl.setdefault("c", _FakeRTDEControl(recv))
+        ctrl.setdefault("c", FakeRTDEControl(recv))
         return ctrl["c"]
-    grip = _FakeGripper()
-    cfg = config or real_robot.RealConfig(reset_poses=[[0.1, -0.4, 0.05, 3.1, 0.1, 0.0], [0.2, -0.5, 0.06, 3.14, 0.0, 0.0]])
+    grip = FakeGripper()
+    cfg = config or real_robot.RealConfig(reset_poses=[[0.1, -0.4, 0.05, 3.1, 0.1, 0.0],
+                                                       [0.2, -0.5, 0.06, 3.14, 0.0, 0.0]])
     kw.setdefault("handle_sigint", False)
     logs = []
     b = real_robot.RealBackend("127.0.0.1", camera_serials=(), config=cfg, dry_run=dry_run, rtde_factory=factory,
@@ -2022,6 +1926,7 @@ def test_real_dry_run_prints_wrenches_and_never_moves():
 
 
 def test_real_unreachable_hardware_fails_fast_naming_it(monkeypatch, tmp_path):
+    import hardware
     import real_robot
     port = _real_closed_port()
     monkeypatch.setattr(real_robot, "RTDE_PORT", port)
@@ -2035,73 +1940,25 @@ def test_real_unreachable_hardware_fails_fast_naming_it(monkeypatch, tmp_path):
     with pytest.raises(real_robot.HardwareUnavailable, match=f"127.0.0.1:{port}"):
         _env.BoxPickEnv(backend="real", obs=("state",), robot_ip="127.0.0.1", gripper="none", handle_sigint=False)
     assert _real_time.monotonic() - t0 < 3.0
-    with pytest.raises(real_robot.HardwareUnavailable, match=f"127.0.0.1:{port}"):
-        real_robot.make_gripper(real_robot.RealConfig(robot_ip="127.0.0.1", gripper_port=str(port)))
-    with pytest.raises(real_robot.HardwareUnavailable, match=f"tcp:127.0.0.1:{port}|127.0.0.1:{port}"):
-        real_robot.ModbusTransport(f"tcp:127.0.0.1:{port}", timeout_s=0.5)
-    with pytest.raises(real_robot.HardwareUnavailable, match="/dev/ttyNOPE0"):
-        real_robot.ModbusTransport("/dev/ttyNOPE0")
-    with pytest.raises(real_robot.HardwareUnavailable, match="serial 999"):
-        real_robot.RealSenseCameras(["999"], rs=_FakeRealSense())
+    with pytest.raises(hardware.HardwareUnavailable, match=f"127.0.0.1:{port}"):
+        hardware.make_gripper(real_robot.RealConfig(robot_ip="127.0.0.1", gripper_port=str(port)))
+    with pytest.raises(hardware.HardwareUnavailable, match=f"tcp:127.0.0.1:{port}|127.0.0.1:{port}"):
+        hardware.ModbusTransport(f"tcp:127.0.0.1:{port}", timeout_s=0.5)
+    with pytest.raises(hardware.HardwareUnavailable, match="/dev/ttyNOPE0"):
+        hardware.ModbusTransport("/dev/ttyNOPE0")
+    with pytest.raises(hardware.HardwareUnavailable, match="serial 999"):
+        hardware.RealSenseCameras(["999"], rs=FakeRealSense())
     bad = tmp_path / "cfg.json"
     bad.write_text('{"robot_ip": "127.0.0.1", "reset_pose": []}')
     with pytest.raises(ValueError, match="reset_pose"):
         real_robot.RealConfig.from_json(str(bad))
 
 
-# --- URCap socket server speaking the Robotiq ASCII protocol ---------------------------------------------------------
-class _FakeUrcapServer:
-    def __init__(self, object_present=True):
-        self.sock = _real_socket.socket()
-        self.sock.bind(("127.0.0.1", 0))
-        self.sock.listen(1)
-        self.port = self.sock.getsockname()[1]
-        self.vars = {"ACT": 0, "GTO": 0, "MOD": 0, "ATR": 0, "STA": 0, "OBJ": 3, "POS": 100, "PR": 0}
-        self.object_present, self.mute, self.lines = object_present, False, []
-        self.thread = _real_threading.Thread(target=self._serve, daemon=True)
-        self.thread.start()
-
-    def _serve(self):
-        conn, _ = self.sock.accept()
-        buf = b""
-        with conn:
-            while True:
-                data = conn.recv(1024)
-                if not data:
-                    return
-                buf += data
-                while b"\n" in buf:
-                    line, buf = buf.split(b"\n", 1)
-                    words = line.decode().split()
-                    self.lines.append(" ".join(words))
-                    if self.mute:
-                        continue
-                    if words[0] == "SET":
-                        if "ACT 0" in line.decode():                 # deactivation resets the request
-                            self.vars.update(GTO=0, ATR=0)
-                        for k, v in zip(words[1::2], words[2::2]):
-                            self.vars["PR" if k == "POS" else k] = int(v)
-                        self._update()
-                        conn.sendall(b"ack\n")
-                    elif words[0] == "GET":
-                        conn.sendall(f"{words[1]} {self.vars[words[1]]}\n".encode())
-
-    def _update(self):
-        v = self.vars
-        v["STA"] = 3 if v["ACT"] else 0
-        if v["ACT"] and v["ATR"]:
-            v["POS"], v["OBJ"] = 100, 3
-        elif v["ACT"] and v["GTO"]:
-            v["POS"], v["OBJ"] = (v["PR"], 2) if self.object_present else (98, 0)
-
-    def close(self):
-        self.sock.close()
-
-
 def test_real_urcap_gripper_protocol():
+    import hardware
     import real_robot
-    srv = _FakeUrcapServer()
-    g = real_robot.Gripper(real_robot.UrcapTransport("127.0.0.1", srv.port, timeout_s=0.3))
+    srv = FakeUrcapServer()
+    g = hardware.Gripper(hardware.UrcapTransport("127.0.0.1", srv.port, timeout_s=0.3))
     try:
         assert g.read() == (0.0, 3)
         g.grip()
@@ -2123,64 +1980,15 @@ def test_real_urcap_gripper_protocol():
         srv.close()
 
 
-# --- pymodbus server holding the EPick registers ---------------------------------------------------------------------
-class _FakeEpickModbus:
-    """EPick on Modbus RTU framing over TCP: output registers 0x03E8.., input registers 0x07D0.. (sim.md §6)."""
-
-    def __init__(self, object_present=True):
-        import real_robot
-        from pymodbus.framer import FramerType
-        from pymodbus.server import ModbusTcpServer
-        from pymodbus.simulator import SimData, SimDevice
-        from pymodbus.simulator.simutils import DataType
-        self.rr, self.object_present = real_robot, object_present
-        self.base = real_robot.EPICK_OUT_ADDR
-        n = real_robot.EPICK_IN_ADDR + 8 - self.base
-        values = [0] * n
-        off = real_robot.EPICK_IN_ADDR - self.base
-        values[off:off + 3] = real_robot.epick_pack_status({"POS": 100, "OBJ": 3})
-        self.device = SimDevice(9, simdata=[SimData(self.base, values=values, datatype=DataType.REGISTERS)],
-                                action=self._action)
-        self.loop = _real_asyncio.new_event_loop()
-        ready = _real_threading.Event()
-
-        async def start():
-            self.server = ModbusTcpServer(self.device, framer=FramerType.RTU, address=("127.0.0.1", 0))
-            await self.server.serve_forever(background=True)
-            self.port = self.server.transport.sockets[0].getsockname()[1]
-            ready.set()
-        self.thread = _real_threading.Thread(target=lambda: (self.loop.run_until_complete(start()), self.loop.run_forever()),
-                                             daemon=True)
-        self.thread.start()
-        assert ready.wait(5)
-
-    async def _action(self, fc, start, address, count, regs, values):
-        if fc == 16 and address == self.base:
-            req = self.rr.epick_unpack_request(values)
-            st = {"ACT": req["ACT"], "MOD": req["MOD"], "GTO": req["GTO"], "STA": 3 if req["ACT"] else 0,
-                  "PR": req["POS"], "POS": 100, "OBJ": 3, "VAS": 0}
-            if req["ACT"] and req["ATR"]:
-                st.update(VAS=3)
-            elif req["ACT"] and req["GTO"]:
-                st.update(VAS=1, POS=req["POS"], OBJ=2) if self.object_present else st.update(VAS=1, POS=98, OBJ=0)
-            off = self.rr.EPICK_IN_ADDR - start
-            regs[off:off + 3] = self.rr.epick_pack_status(st)
-        return None
-
-    def close(self):
-        _real_asyncio.run_coroutine_threadsafe(self.server.shutdown(), self.loop).result(5)
-        self.loop.call_soon_threadsafe(self.loop.stop)
-        self.thread.join(5)
-
-
 def test_real_modbus_gripper_registers():
-    import real_robot
-    assert real_robot.epick_unpack_status(real_robot.epick_pack_status(
+    import hardware
+    assert hardware.epick_unpack_status(hardware.epick_pack_status(
         {"ACT": 1, "GTO": 1, "STA": 3, "OBJ": 2, "VAS": 1, "FLT": 6, "PR": 50, "POS": 52})) == {
         "ACT": 1, "MOD": 0, "GTO": 1, "STA": 3, "OBJ": 2, "VAS": 1, "FLT": 6, "PR": 50, "POS": 52}
-    assert real_robot.epick_pack_request({"ACT": 1, "GTO": 1, "POS": 50, "SPE": 20, "FOR": 90}) == [0x0900, 50, (20 << 8) | 90]
-    srv = _FakeEpickModbus()
-    g = real_robot.Gripper(real_robot.ModbusTransport(f"tcp:127.0.0.1:{srv.port}", timeout_s=0.5))
+    assert hardware.epick_pack_request({"ACT": 1, "GTO": 1, "POS": 50, "SPE": 20, "FOR": 90}) == [
+        0x0900, 50, (20 << 8) | 90]
+    srv = FakeEpickModbus()
+    g = hardware.Gripper(hardware.ModbusTransport(f"tcp:127.0.0.1:{srv.port}", timeout_s=0.5))
     try:
         assert g.read() == (0.0, 3)                                  # powered, inactive, no object
         g.grip()
@@ -2197,148 +2005,19 @@ def test_real_modbus_gripper_registers():
     mute = _real_socket.socket()
     mute.bind(("127.0.0.1", 0))
     mute.listen(1)
-    t = real_robot.ModbusTransport(f"tcp:127.0.0.1:{mute.getsockname()[1]}", timeout_s=0.3)
+    t = hardware.ModbusTransport(f"tcp:127.0.0.1:{mute.getsockname()[1]}", timeout_s=0.3)
     t0 = _real_time.monotonic()
     with pytest.raises(TimeoutError, match="status read"):
-        real_robot.Gripper(t).read()
+        hardware.Gripper(t).read()
     assert _real_time.monotonic() - t0 < 3.0
     t.close()
     mute.close()
 
 
-# --- fake pyrealsense2 -----------------------------------------------------------------------------------------------
-class _FakeIntr:
-    def __init__(self, w, h):
-        self.width, self.height, self.fx, self.fy, self.ppx, self.ppy = w, h, 0.667 * w, 0.667 * w, w / 2, h / 2
-
-
-class _FakeFrame:
-    def __init__(self, data, intr=None):
-        self.data, self.intr = data, intr
-        self.profile = self
-
-    def get_data(self):
-        return self.data
-
-    def as_video_stream_profile(self):
-        return self
-
-    def get_intrinsics(self):
-        return self.intr
-
-
-class _FakeFrameset:
-    def __init__(self, depth, color):
-        self.depth, self.color = depth, color
-
-    def get_depth_frame(self):
-        return self.depth
-
-    def get_color_frame(self):
-        return self.color
-
-
-class _FakeRealSense:
-    """The parts of pyrealsense2 real_robot uses: context/devices, config, pipeline, align and the three filters.
-    Each camera sees a flat plane 0.1 m in front of it (depth unit 0.1 mm), with one 'near' pixel at 0.05 m."""
-    class camera_info:
-        serial_number = "serial_number"
-
-    class stream:
-        depth, color = "depth", "color"
-
-    class format:
-        z16, bgr8 = "z16", "bgr8"
-
-    def __init__(self, serials=("111", "222")):
-        self.serials = list(serials)
-        self.started = []
-
-    def context(self):
-        fake = self
-
-        class _Dev:
-            def __init__(self, s):
-                self.s = s
-
-            def get_info(self, key):
-                return self.s
-
-        class _Ctx:
-            def query_devices(self):
-                return [_Dev(s) for s in fake.serials]
-        return _Ctx()
-
-    def config(self):
-        class _Conf:
-            def enable_device(self, s):
-                self.serial = s
-
-            def enable_stream(self, *a):
-                pass
-        return _Conf()
-
-    def pipeline(self):
-        fake = self
-
-        class _Pipe:
-            def start(self, conf):
-                fake.started.append(conf.serial)
-                self.serial = conf.serial
-                return self
-
-            def get_device(self):
-                return self
-
-            def first_depth_sensor(self):
-                return self
-
-            def get_depth_scale(self):
-                return 1e-4
-
-            def wait_for_frames(self, timeout_ms=5000):
-                _real_time.sleep(0.01)
-                d = np.full((480, 640), 1000, np.uint16)
-                d[240, 300] = 500
-                d[0:10, 200:210] = 0
-                c = np.zeros((480, 640, 3), np.uint8)
-                c[..., 0] = 255                                     # blue in BGR
-                return _FakeFrameset(_FakeFrame(d, _FakeIntr(640, 480)), _FakeFrame(c))
-
-            def stop(self):
-                pass
-        return _Pipe()
-
-    def align(self, to):
-        class _Align:
-            def process(self, fs):
-                return fs
-        return _Align()
-
-    def decimation_filter(self, m):
-        class _Dec:
-            def process(self, f):
-                return _FakeFrame(f.data[::2, ::2], _FakeIntr(f.intr.width // 2, f.intr.height // 2))
-        return _Dec()
-
-    def threshold_filter(self, lo, hi):
-        class _Thr:
-            def process(self, f):
-                d = f.data.astype(np.float64) * 1e-4
-                return _FakeFrame(np.where((d >= lo) & (d <= hi), f.data, 0).astype(np.uint16), f.intr)
-        return _Thr()
-
-    def temporal_filter(self, *a):
-        class _Tmp:
-            def process(self, f):
-                return f
-        return _Tmp()
-
-
 def test_real_cameras_frames_from_a_fake_pipeline():
-    import real_robot
-    rs = _FakeRealSense()
-    cams = real_robot.RealSenseCameras(["111", "222"], rs=rs, need_rgb=True, need_points=True)
+    import hardware
+    rs = FakeRealSense()
+    cams = hardware.RealSenseCameras(["111", "222"], rs=rs, need_rgb=True, need_points=True)
     try:
         f = cams.frames(True, True, True)
         assert rs.started == ["111", "222"]
@@ -2346,20 +2025,21 @@ def test_real_cameras_frames_from_a_fake_pipeline():
         assert (f["rgb"][..., 2] == 255).all() and (f["rgb"][..., 0] == 0).all()    # BGR -> RGB
         d = f["depth_m"]
         assert d.shape == (2, 128, 128) and d.dtype == np.float32
-        # pixel (240, 300) -> crop col 176 -> cell (64, 47) (cells start at floor(k * 3.75)): the near pixel wins the pool
+        # pixel (240, 300) -> crop col 176 -> cell (64, 47) (cells start at floor(k * 3.75)): the near pixel wins
+        # the pool
         assert d[0, 64, 47] == pytest.approx(0.05) and np.median(d[0]) == pytest.approx(0.1)
         assert d[0, 0, 21] == 0.0 and d[0, 0, 23] > 0                                    # invalid block stays invalid
         p1, p2 = f["points"]
         assert p1.dtype == np.float32 and p1.shape[1] == 3 and len(p1) > 70000
         # camera 1 is tilted +31 deg about x, shifted +0.1025 m in y, and the fused frame sits 8.5 cm behind the lip:
-        T = cams.fused_to_tool @ real_robot.nominal_extrinsics()[0]
+        T = cams.fused_to_tool @ hardware.nominal_extrinsics()[0]
         assert T[2, 3] == pytest.approx(-0.085)
-        centre = real_robot.transform_points(T, np.array([[0.0, 0.0, 0.1]], np.float32))[0]
+        centre = hardware.transform_points(T, np.array([[0.0, 0.0, 0.1]], np.float32))[0]
         assert np.min(np.linalg.norm(p1 - centre, axis=1)) < 2e-3
     finally:
         cams.close()
     assert not any(c.thread.is_alive() for c in cams.cams)
-    lazy = real_robot.RealSenseCameras(["111", "222"], rs=rs, open_now=False)      # serials checked, nothing streams
+    lazy = hardware.RealSenseCameras(["111", "222"], rs=rs, open_now=False)      # serials checked, nothing streams
     try:
         assert rs.started == ["111", "222"] and lazy.cams == []
         assert set(lazy.frames(False, True, False)) == {"depth_m"} and not lazy.has_rgb
@@ -2370,7 +2050,7 @@ def test_real_cameras_frames_from_a_fake_pipeline():
 
 
 def test_real_icp_calibration_recovers_a_small_misalignment(tmp_path):
-    import real_robot
+    import hardware
     from scipy.spatial.transform import Rotation as R
     rng = np.random.default_rng(0)
 
@@ -2379,34 +2059,34 @@ def test_real_icp_calibration_recovers_a_small_misalignment(tmp_path):
         faces = [np.c_[u[0], np.full(n, 0.12)], np.c_[np.full(n, -0.02), u[1, :, 0], 0.12 + (u[1, :, 1] - 0.02)],
                  np.c_[u[2, :, 0], np.full(n, -0.02), 0.12 + (u[2, :, 1] - 0.02)]]
         return np.concatenate(faces)
-    T0 = real_robot.nominal_extrinsics()
+    T0 = hardware.nominal_extrinsics()
     delta = np.eye(4)
     delta[:3, :3] = R.from_rotvec([0.002, -0.003, 0.002]).as_matrix()
     delta[:3, 3] = [0.0003, -0.0002, 0.0004]
     true = np.stack([delta @ T0[0], T0[1]])                          # camera 1 is really mounted slightly off
-    src = lambda: [real_robot.transform_points(np.linalg.inv(true[i]), corner(4000)) for i in range(2)]
+    src = lambda: [hardware.transform_points(np.linalg.inv(true[i]), corner(4000)) for i in range(2)]
     out = str(tmp_path / "fusion.json")
-    got = real_robot.calibrate(src, out, samples=3, initial=T0, log=lambda m: None)
+    got = hardware.calibrate(src, out, samples=3, initial=T0, log=lambda m: None)
     rel = lambda T: np.linalg.inv(T[1]) @ T[0]                       # what matters: camera 1 relative to camera 2
     err = lambda T: (np.degrees(R.from_matrix((rel(T) @ np.linalg.inv(rel(true)))[:3, :3]).magnitude()),
                      np.linalg.norm((rel(T) @ np.linalg.inv(rel(true)))[:3, 3]))
     assert err(T0)[0] > 0.2
     assert err(got)[0] < 0.05 and err(got)[1] < 1e-4
-    np.testing.assert_allclose(real_robot.load_calibration(out), got)
-    real_robot.save_calibration(str(tmp_path / "fusion.npy"), got)
-    np.testing.assert_allclose(real_robot.load_calibration(str(tmp_path / "fusion.npy")), got)
+    np.testing.assert_allclose(hardware.load_calibration(out), got)
+    hardware.save_calibration(str(tmp_path / "fusion.npy"), got)
+    np.testing.assert_allclose(hardware.load_calibration(str(tmp_path / "fusion.npy")), got)
     with pytest.raises(FileNotFoundError, match="nope.npy"):
-        real_robot.load_calibration(str(tmp_path / "nope.npy"))
+        hardware.load_calibration(str(tmp_path / "nope.npy"))
 
 
 def test_real_env_episode_through_the_backend_flag():
     import env as _env
-    recv = _FakeRTDEReceive()
-    ctrl = _FakeRTDEControl(recv)
-    grip = _FakeGripper()
+    recv = FakeRTDEReceive()
+    ctrl = FakeRTDEControl(recv)
+    grip = FakeGripper()
     import real_robot
     cfg = real_robot.RealConfig(reset_poses=[[0.1, -0.4, 0.05, 3.1, 0.1, 0.0]], box_names=["shelf_box"])
-    rs = _FakeRealSense()
+    rs = FakeRealSense()
     e = _env.BoxPickEnv(backend="real", obs=("state", "rgb", "depth", "voxel"), robot_ip="127.0.0.1", config=cfg,
                         camera_serials=("111", "222"), realsense=rs, gripper_driver=grip,
                         rtde_factory=lambda kind, ip: recv if kind == "receive" else ctrl, handle_sigint=False)
@@ -2428,10 +2108,10 @@ def test_real_env_episode_through_the_backend_flag():
 
 def test_real_camera_freeze_mid_episode_stops_cleanly():
     import real_robot
-    rs = _FakeRealSense()
-    recv = _FakeRTDEReceive()
-    ctrl = _FakeRTDEControl(recv)
-    grip = _FakeGripper()
+    rs = FakeRealSense()
+    recv = FakeRTDEReceive()
+    ctrl = FakeRTDEControl(recv)
+    grip = FakeGripper()
     b = real_robot.RealBackend("127.0.0.1", camera_serials=("111", "222"), obs=("state", "depth"), realsense=rs,
                                rtde_factory=lambda kind, ip: recv if kind == "receive" else ctrl,
                                gripper_driver=grip, handle_sigint=False, log=lambda m: None,
@@ -2484,11 +2164,13 @@ def test_real_ur5e_fk_matches_the_zero_pose_and_the_urdf():
         rob = pybullet.loadURDF(urdf, useFixedBase=True, physicsClientId=cid)
         joints = {pybullet.getJointInfo(rob, j, physicsClientId=cid)[1].decode(): j
                   for j in range(pybullet.getNumJoints(rob, physicsClientId=cid))}
-        arm = [joints[n + "_joint"] for n in ("shoulder_pan", "shoulder_lift", "elbow", "wrist_1", "wrist_2", "wrist_3")]
+        arm = [joints[n + "_joint"]
+               for n in ("shoulder_pan", "shoulder_lift", "elbow", "wrist_1", "wrist_2", "wrist_3")]
         for q in np.random.default_rng(0).uniform(-np.pi, np.pi, (5, 6)):
             for j, qi in zip(arm, q):
                 pybullet.resetJointState(rob, j, qi, physicsClientId=cid)
-            link = pybullet.getLinkState(rob, joints["flange_joint"], computeForwardKinematics=True, physicsClientId=cid)
+            link = pybullet.getLinkState(rob, joints["flange_joint"], computeForwardKinematics=True,
+                                         physicsClientId=cid)
             T = real_robot.ur5e_frames(q)[-1]
             np.testing.assert_allclose(link[4], T[:3, 3], atol=1e-6)
             np.testing.assert_allclose(R.from_quat(link[5]).as_matrix(), T[:3, :3], atol=1e-6)
@@ -2576,10 +2258,10 @@ def test_real_reset_lifts_with_speedj_near_the_singularity_else_speedl():
 
 def test_real_rtde_down_at_construction_reconnects_before_the_first_read():
     import real_robot
-    recv = _FakeRTDEReceive()
+    recv = FakeRTDEReceive()
     recv.connected = False                                           # the receive interface reports a drop at once
-    ctrl, logs = _FakeRTDEControl(recv), []
-    b = real_robot.RealBackend("127.0.0.1", camera_serials=(), gripper_driver=_FakeGripper(), log=logs.append,
+    ctrl, logs = FakeRTDEControl(recv), []
+    b = real_robot.RealBackend("127.0.0.1", camera_serials=(), gripper_driver=FakeGripper(), log=logs.append,
                                rtde_factory=lambda kind, ip: recv if kind == "receive" else ctrl, handle_sigint=False)
     try:
         assert recv.reconnects == 1 and b.reconnects == 1 and not any("failed" in m for m in logs)
@@ -2592,15 +2274,15 @@ def test_real_rtde_down_at_construction_reconnects_before_the_first_read():
 def test_real_reads_that_keep_failing_after_reconnects_end_with_one_clear_error():
     import real_robot
 
-    class Flaky(_FakeRTDEReceive):                                    # reconnect() says yes, the link stays down
+    class Flaky(FakeRTDEReceive):                                    # reconnect() says yes, the link stays down
         def reconnect(self):
             self.reconnects += 1
             return True
     recv = Flaky()
     recv.connected = False
-    ctrl = _FakeRTDEControl(recv)
+    ctrl = FakeRTDEControl(recv)
     with pytest.raises(real_robot.HardwareUnavailable, match="keep failing after 3 reconnects"):
-        real_robot.RealBackend("127.0.0.1", camera_serials=(), gripper_driver=_FakeGripper(), log=lambda m: None,
+        real_robot.RealBackend("127.0.0.1", camera_serials=(), gripper_driver=FakeGripper(), log=lambda m: None,
                                rtde_factory=lambda kind, ip: recv if kind == "receive" else ctrl, handle_sigint=False)
     assert recv.reconnects == 3
 
@@ -2625,16 +2307,24 @@ def test_real_non_finite_target_or_wrench_never_reaches_forcemode():
         b.close()
 
 
-# --- the README's example configuration, exactly as printed ----------------------------------------------------------
+# --- the documented example configuration, exactly as printed --------------------------------------------------------
 def _real_readme_example_json() -> str:
-    text = open(_real_os.path.join(_real_os.path.dirname(_real_os.path.abspath(__file__)), "README.md")).read()
-    section = text[text.index("<!-- ==== real ==== -->"):text.index("<!-- ==== end real ==== -->")]
+    """The example configuration block: the first json block of docs/REAL_ROBOT.md, or where that file is not yet
+    there, of README.md's real section."""
+    here = _real_os.path.dirname(_real_os.path.abspath(__file__))
+    doc = _real_os.path.join(here, "docs", "REAL_ROBOT.md")
+    if _real_os.path.isfile(doc):
+        section = open(doc).read()
+    else:   # MERGE: the block moves to docs/REAL_ROBOT.md; drop this README branch once that file is in
+        text = open(_real_os.path.join(here, "README.md")).read()
+        section = text[text.index("<!-- ==== real ==== -->"):text.index("<!-- ==== end real ==== -->")]
     return section.split("```json\n", 1)[1].split("```", 1)[0]
 
 
 def test_real_readme_example_config_runs_check_dry_run_and_the_env(monkeypatch, capsys, tmp_path):
     import json
     import env as _env
+    import hardware
     import real_robot
     text = _real_readme_example_json()
     kw = json.loads(text)
@@ -2647,12 +2337,13 @@ def test_real_readme_example_config_runs_check_dry_run_and_the_env(monkeypatch, 
     path.write_text(text)
     assert real_robot.RealConfig.from_json(str(path)) == cfg         # the same block as a config file
     # the CLI with the exact block; the hardware replaced at the library boundary (sockets, ur_rtde, pyrealsense2)
-    rs, seen = _FakeRealSense(kw["camera_serials"]), []
+    rs, seen = FakeRealSense(kw["camera_serials"]), []
     monkeypatch.setattr(real_robot, "probe_tcp", lambda host, port, timeout_s, what: seen.append((host, port)))
     monkeypatch.setattr(real_robot, "default_rtde_factory",   # a fresh receive interface per run (close disconnects)
-                        lambda kind, ip: _FakeRTDEReceive() if kind == "receive" else pytest.fail("dry run: rtde_control"))
-    monkeypatch.setattr(real_robot, "make_gripper", lambda c: seen.append((c.gripper, c.gripper_port)) or _FakeGripper())
-    cams = real_robot.RealSenseCameras
+                        lambda kind, ip: FakeRTDEReceive() if kind == "receive"
+                        else pytest.fail("dry run: rtde_control"))
+    monkeypatch.setattr(real_robot, "make_gripper", lambda c: seen.append((c.gripper, c.gripper_port)) or FakeGripper())
+    cams = hardware.RealSenseCameras
     monkeypatch.setattr(real_robot, "RealSenseCameras", lambda serials, c=None, r=None, **k: cams(serials, c, rs, **k))
     assert real_robot._cli(["check", "--env-kw", text]) == 0
     out = capsys.readouterr().out
@@ -2667,9 +2358,9 @@ def test_real_readme_example_config_runs_check_dry_run_and_the_env(monkeypatch, 
     assert real_robot._cli(["check", "--env-kw", json.dumps(dict(kw, camera_serials=kw["camera_serials"][0]))]) == 1
     assert "camera_serials must be a list" in capsys.readouterr().err
     # the env (what train/evaluate/teleop build from --env-kw), with the test's fakes added
-    recv = _FakeRTDEReceive()
-    ctrl = _FakeRTDEControl(recv)
-    e = _env.BoxPickEnv(backend="real", obs=("state",), **kw, gripper_driver=_FakeGripper(), handle_sigint=False,
+    recv = FakeRTDEReceive()
+    ctrl = FakeRTDEControl(recv)
+    e = _env.BoxPickEnv(backend="real", obs=("state",), **kw, gripper_driver=FakeGripper(), handle_sigint=False,
                         rtde_factory=lambda kind, ip: recv if kind == "receive" else ctrl)
     try:
         assert e.unwrapped.n_boxes == 2

@@ -1,0 +1,625 @@
+"""hardware.py — the real robot's device drivers: UR5e RTDE connection, Robotiq EPick gripper, two RealSense D405s.
+
+Owns: `HardwareConfig` (where the devices are and how they are driven; real_robot.RealConfig adds the backend's
+fields on top), the fail-fast TCP probe (`probe_tcp`) and the ur_rtde factory (`default_rtde_factory`), the EPick
+register layout (`epick_pack_*` / `epick_unpack_*`), its two transports (`UrcapTransport`: ASCII over the URCap socket;
+`ModbusTransport`: Modbus RTU) and the driver `Gripper` over either (`make_gripper`), the D405 capture and image
+resizing to 128x128 (`RealSenseCameras`, `depth_to_128`, `rgb_to_128`), the camera -> fused-frame extrinsics and their
+file I/O (`nominal_extrinsics`, `save_calibration`, `load_calibration`) and the ICP fine-calibration (`calibrate`).
+It does not own the control loop, the safety box or the reset motion (real_robot.py), nor observation building
+(env.py). Hardware libraries (ur_rtde, pyrealsense2, pymodbus, pyserial, open3d) are imported lazily, only when a
+driver is built; install them with `pip install -r requirements-real.txt`. Nothing here moves the arm.
+"""
+from __future__ import annotations
+
+import json
+import os
+import socket
+import threading
+import time
+from dataclasses import dataclass
+from typing import Callable, Sequence
+
+import numpy as np
+from scipy.spatial.transform import Rotation as R
+
+RTDE_PORT = 30004            # UR RTDE interface (ur_rtde receive + control)
+SCRIPT_PORT = 30003          # UR real-time/script interface, used by RTDEControlInterface to upload its script
+URCAP_PORT = 63352           # Robotiq URCap gripper socket (voxel-serl.md §4)
+ATMOSPHERE_KPA = 100.0       # EPick pressure bytes are absolute kPa, 100 = atmosphere (sim.md §6)
+RGB_CROP = (124, 604)        # columns of the 640x480 image kept -> 480x480 (voxel-serl.md §5)
+REFERENCE_SERIALS = ("218622277164", "218622279756")  # the paper's two wrist D405s (voxel-serl.md §5)
+
+
+class HardwareUnavailable(ConnectionError):
+    """A device (robot, gripper, camera) could not be reached; the message names it."""
+
+
+@dataclass
+class HardwareConfig:
+    """The drivers' settings; defaults are the reference's `UR5CameraConfigFinal` values where it has them.
+    real_robot.RealConfig extends it with the backend's fields (reset poses, safety box, force mode, reset motion)."""
+    robot_ip: str = ""
+    camera_serials: tuple = REFERENCE_SERIALS  # D405 serials, camera 1 first (it gives the rgb)
+    gripper: str = "urcap"                     # "urcap" | "modbus" | "none"
+    gripper_port: str = ""                     # urcap: port or "host:port", "" = 63352 on robot_ip;
+                                               #   modbus: "/dev/ttyUSB0" (the default) or "tcp:HOST:PORT"
+    calibration: str = ""                      # fusion extrinsics file; "" = nominal geometry below
+    connect_timeout_s: float = 2.0             # TCP probe timeout per address
+    # gripper (sim.md §6, voxel-serl.md §4)
+    grip_max_kpa_abs: int = 50                 # vacuum request, absolute kPa (URCap "POS 50")
+    grip_min_kpa_abs: int = 90                 # min vacuum (advanced mode only), absolute kPa (= -10 kPa)
+    grip_timeout_s: float = 2.0                # EPick grip timeout byte, 0.1 s units
+    gripper_timeout_s: float = 1.0             # one request/answer round trip
+    modbus_baudrate: int = 115200              # bit/s (EPick RS-485 default)
+    modbus_device_id: int = 9                  # EPick Modbus slave id (default)
+    # cameras (voxel-serl.md §5, sim.md §4a)
+    width: int = 640                           # px, depth and colour streams
+    height: int = 480                          # px
+    fps: int = 15                              # Hz
+    decimation: int = 2                        # point-cloud depth: decimation filter factor
+    depth_min_m: float = 0.0                   # point-cloud depth: threshold filter range (m)
+    depth_max_m: float = 0.25
+    temporal: tuple = (0.53, 24.0, 2)          # point-cloud depth: temporal filter alpha, delta, persistence
+    camera_timeout_s: float = 5.0              # no frame for this long -> the camera has stopped
+    fusion_angle_deg: float = 31.0             # nominal extrinsics (nominal_extrinsics); paper time; HEAD 30.5
+    fusion_x_distance: float = 0.205           # m; HEAD 0.185
+    fusion_y_distance: float = 0.0             # m; HEAD -0.01
+    # fused camera frame -> TOOL frame (cup lip, +z approach): the cup lip's z in the fused frame. 0.085 m matches the
+    # sim mount (env.FUSED_Z_IN_TOOL = -0.085), so env.voxelize's tool-frame box is the reference's fused-frame box
+    # z 0.075..0.155 m; measure it on your mount (the voxel box must start just past the lip).
+    cup_lip_z_in_fused_m: float = 0.085
+
+    def validate(self, where: str = "HardwareConfig") -> None:
+        """The drivers' checks; one ValueError naming `where`."""
+        if self.gripper not in ("urcap", "modbus", "none"):
+            raise ValueError(f"{where}: gripper must be 'urcap', 'modbus' or 'none', got {self.gripper!r}")
+        if isinstance(self.camera_serials, str) or not all(isinstance(c, (str, int)) for c in self.camera_serials):
+            raise ValueError(f"{where}: camera_serials must be a list of serial strings (camera 1 first), "
+                             f"got {self.camera_serials!r}")
+
+
+def atomic_write_text(path: str, text: str) -> None:
+    """Write `text` to `path` via a temporary file and a rename (a reader never sees half a file)."""
+    # MERGE: files.atomic_write
+    tmp = f"{path}.{os.getpid()}.tmp"
+    with open(tmp, "w") as f:
+        f.write(text)
+    os.replace(tmp, path)
+
+
+# ---------------------------------------------------------------------------------------------------------------------
+# Reachability and lazy imports
+# ---------------------------------------------------------------------------------------------------------------------
+def probe_tcp(host: str, port: int, timeout_s: float, what: str) -> None:
+    """Fail fast (within timeout_s) with a message naming `what` at host:port, before a library would hang on it."""
+    try:
+        with socket.create_connection((host, int(port)), timeout=timeout_s):
+            pass
+    except OSError as e:
+        reason = f"no answer within {timeout_s:g} s" if isinstance(e, socket.timeout) else (e.strerror or str(e))
+        raise HardwareUnavailable(f"{what} not reachable at {host}:{port} ({reason}); "
+                                  f"check the address, the cable and that the device is powered on") from None
+
+
+def _require(module: str, package: str):
+    try:
+        return __import__(module)
+    except ImportError:
+        raise ImportError(f"the real backend needs `{module}` (pip package `{package}`): "
+                          f"pip install -r requirements-real.txt") from None
+
+
+def default_rtde_factory(kind: str, ip: str):
+    """ur_rtde's interfaces: kind "receive" -> RTDEReceiveInterface, "control" -> RTDEControlInterface."""
+    if kind == "receive":
+        return _require("rtde_receive", "ur-rtde").RTDEReceiveInterface(ip)
+    if kind == "control":
+        return _require("rtde_control", "ur-rtde").RTDEControlInterface(ip)
+    raise ValueError(f"rtde kind must be 'receive' or 'control', got {kind!r}")
+
+
+# ---------------------------------------------------------------------------------------------------------------------
+# Gripper: Robotiq EPick, one driver over two transports
+# ---------------------------------------------------------------------------------------------------------------------
+# Action request fields (Modbus output registers from 0x03E8, sim.md §6): byte 0 = rACT bit0 | rMOD bits1-2 |
+# rGTO bit3 | rATR bit4; bytes 1-2 reserved; byte 3 = max vacuum request (abs kPa; URCap "POS"); byte 4 = grip timeout
+# (0.1 s; URCap "SPE"); byte 5 = min vacuum (abs kPa; URCap "FOR"). Status (input registers from 0x07D0): byte 0 =
+# gACT | gMOD<<1 | gGTO<<3 | gSTA<<4 | gOBJ<<6; byte 1 = gVAS (bits 0-1); byte 2 = gFLT; byte 3 = gPR; byte 4 = gPO.
+EPICK_OUT_ADDR = 0x03E8      # first action request (output) register (sim.md §6)
+EPICK_IN_ADDR = 0x07D0       # first status (input) register (sim.md §6)
+
+
+def epick_pack_request(f: dict) -> list[int]:
+    """Action fields {ACT, MOD, GTO, ATR, POS, SPE, FOR} -> the three 16-bit output registers (big-endian bytes)."""
+    b0 = (f.get("ACT", 0) & 1) | ((f.get("MOD", 0) & 3) << 1) | ((f.get("GTO", 0) & 1) << 3) \
+        | ((f.get("ATR", 0) & 1) << 4)
+    return [b0 << 8, f.get("POS", 0) & 0xFF, ((f.get("SPE", 0) & 0xFF) << 8) | (f.get("FOR", 0) & 0xFF)]
+
+
+def epick_unpack_request(regs: Sequence[int]) -> dict:
+    b0 = regs[0] >> 8
+    return {"ACT": b0 & 1, "MOD": (b0 >> 1) & 3, "GTO": (b0 >> 3) & 1, "ATR": (b0 >> 4) & 1,
+            "POS": regs[1] & 0xFF, "SPE": regs[2] >> 8, "FOR": regs[2] & 0xFF}
+
+
+def epick_pack_status(s: dict) -> list[int]:
+    b0 = (s.get("ACT", 0) & 1) | ((s.get("MOD", 0) & 3) << 1) | ((s.get("GTO", 0) & 1) << 3) \
+        | ((s.get("STA", 0) & 3) << 4) | ((s.get("OBJ", 0) & 3) << 6)
+    return [(b0 << 8) | (s.get("VAS", 0) & 3), ((s.get("FLT", 0) & 0xFF) << 8) | (s.get("PR", 0) & 0xFF),
+            (s.get("POS", 0) & 0xFF) << 8]
+
+
+def epick_unpack_status(regs: Sequence[int]) -> dict:
+    """Three input registers from 0x07D0 -> {ACT, MOD, GTO, STA, OBJ, VAS, FLT, PR, POS (= gPO, abs kPa)}."""
+    b0, b1, b2, b3, b4 = regs[0] >> 8, regs[0] & 0xFF, regs[1] >> 8, regs[1] & 0xFF, regs[2] >> 8
+    return {"ACT": b0 & 1, "MOD": (b0 >> 1) & 3, "GTO": (b0 >> 3) & 1, "STA": (b0 >> 4) & 3, "OBJ": (b0 >> 6) & 3,
+            "VAS": b1 & 3, "FLT": b2 & 0x0F, "PR": b3, "POS": b4}
+
+
+class UrcapTransport:
+    """ASCII SET/GET over the Robotiq URCap socket (robot_ip:63352): `SET ACT 1 ATR 1` -> `ack`,
+    `GET POS` -> `POS 50`."""
+
+    def __init__(self, host: str, port: int = URCAP_PORT, timeout_s: float = 1.0):
+        self.where = f"{host}:{port}"
+        self.timeout_s = timeout_s
+        try:
+            self.sock = socket.create_connection((host, int(port)), timeout=timeout_s)
+        except OSError as e:
+            raise HardwareUnavailable(f"gripper URCap socket not reachable at {self.where} ({e.strerror or e}); "
+                                      f"is the Robotiq URCap installed and the gripper plugged in?") from None
+        self.sock.settimeout(timeout_s)
+        self._buf = b""
+        self._lock = threading.Lock()
+
+    def _ask(self, line: str) -> str:
+        with self._lock:
+            try:
+                self.sock.sendall((line + "\n").encode())
+                deadline = time.monotonic() + self.timeout_s
+                while b"\n" not in self._buf:
+                    self.sock.settimeout(max(1e-3, deadline - time.monotonic()))
+                    chunk = self.sock.recv(1024)
+                    if not chunk:
+                        raise ConnectionError(f"gripper URCap socket {self.where} closed the connection")
+                    self._buf += chunk
+            except socket.timeout:
+                self._buf = b""
+                raise TimeoutError(f"gripper at {self.where} did not answer {line!r} "
+                                   f"within {self.timeout_s:g} s") from None
+            answer, self._buf = self._buf.split(b"\n", 1)
+            return answer.decode(errors="replace").strip()
+
+    def set(self, **fields: int) -> None:
+        line = "SET " + " ".join(f"{k} {int(v)}" for k, v in fields.items())
+        answer = self._ask(line)
+        if answer != "ack":
+            raise RuntimeError(f"gripper at {self.where} answered {answer!r} to {line!r} (expected 'ack')")
+
+    def get(self, *names: str) -> dict:
+        out = {}
+        for name in names:
+            answer = self._ask(f"GET {name}").split()
+            if len(answer) != 2 or answer[0] != name or not answer[1].lstrip("-").isdigit():
+                raise RuntimeError(f"gripper at {self.where} answered {' '.join(answer)!r} to 'GET {name}'")
+            out[name] = int(answer[1])
+        return out
+
+    def close(self) -> None:
+        try:
+            self.sock.close()
+        except OSError:
+            pass
+
+
+class ModbusTransport:
+    """Modbus RTU (pymodbus) over RS-485 ("/dev/ttyUSB0") or RTU framing over TCP ("tcp:HOST:PORT", e.g. an RS-485
+    to Ethernet converter, and the tests). Holds a shadow of the action fields; every `set` writes all three
+    registers."""
+
+    def __init__(self, port: str, baudrate: int = 115200, device_id: int = 9, timeout_s: float = 1.0):
+        from pymodbus.client import ModbusSerialClient, ModbusTcpClient
+        from pymodbus.framer import FramerType
+        self.where, self.device_id = port, device_id
+        if port.startswith("tcp:"):
+            host, _, p = port[4:].rpartition(":")
+            probe_tcp(host, int(p), timeout_s, "gripper (Modbus RTU over TCP)")
+            self.client = ModbusTcpClient(host, port=int(p), framer=FramerType.RTU, timeout=timeout_s, retries=0)
+        else:
+            if not os.path.exists(port):
+                raise HardwareUnavailable(f"gripper serial port {port} does not exist; check the RS-485 adapter "
+                                          f"(ls /dev/ttyUSB*) and gripper_port")
+            _require("serial", "pyserial")
+            self.client = ModbusSerialClient(port, framer=FramerType.RTU, baudrate=baudrate, bytesize=8, parity="N",
+                                             stopbits=1, timeout=timeout_s, retries=1)
+        if not self.client.connect():
+            raise HardwareUnavailable(f"gripper not reachable on {port} (Modbus connect failed)")
+        self.fields = {"ACT": 0, "MOD": 0, "GTO": 0, "ATR": 0, "POS": 0, "SPE": 0, "FOR": 0}
+        self._lock = threading.Lock()
+
+    def _check(self, rr, what: str):
+        if rr is None or rr.isError():
+            raise TimeoutError(f"gripper on {self.where} (device {self.device_id}) did not answer {what}: {rr}")
+        return rr
+
+    def set(self, **fields: int) -> None:
+        from pymodbus.exceptions import ModbusException
+        with self._lock:
+            if fields.get("ACT", 1) == 0:        # deactivation resets the whole request (GTO, ATR, ...)
+                self.fields = dict.fromkeys(self.fields, 0)
+            self.fields.update({k: int(v) for k, v in fields.items()})
+            try:
+                self._check(self.client.write_registers(EPICK_OUT_ADDR, epick_pack_request(self.fields),
+                                                        device_id=self.device_id), f"the action request {fields}")
+            except ModbusException as e:
+                raise TimeoutError(f"gripper on {self.where}: action request {fields} failed ({e})") from None
+
+    def get(self, *names: str) -> dict:
+        from pymodbus.exceptions import ModbusException
+        with self._lock:
+            try:
+                rr = self._check(self.client.read_input_registers(EPICK_IN_ADDR, count=3, device_id=self.device_id),
+                                 "the status read")
+            except ModbusException as e:
+                raise TimeoutError(f"gripper on {self.where}: status read failed ({e})") from None
+        st = epick_unpack_status(rr.registers)
+        return {n: st[n] for n in names}
+
+    def close(self) -> None:
+        self.client.close()
+
+
+class Gripper:
+    """Robotiq EPick driver over either transport; the same sequences as the reference's URCap driver (§4)."""
+
+    def __init__(self, transport, cfg: HardwareConfig | None = None):
+        self.t = transport
+        self.cfg = cfg or HardwareConfig()
+
+    def activate(self, timeout_s: float = 5.0) -> None:
+        """GTO 0, ACT 0, ACT 1, then wait for STA == 3 (operational)."""
+        self.t.set(GTO=0)
+        self.t.set(ACT=0)
+        self.t.set(ACT=1)
+        deadline = time.monotonic() + timeout_s
+        while self.t.get("STA")["STA"] != 3:
+            if time.monotonic() > deadline:
+                raise TimeoutError(f"gripper {getattr(self.t, 'where', '')} did not become active "
+                                   f"within {timeout_s:g} s")
+            time.sleep(0.02)
+
+    def grip(self) -> None:
+        """Automatic grip: activate (clears a previous release), vacuum request POS + automatic mode, then GTO 1.
+        Over Modbus the grip timeout and min vacuum bytes are written too (the URCap keeps its own settings)."""
+        self.activate()
+        if isinstance(self.t, ModbusTransport):
+            self.t.set(POS=self.cfg.grip_max_kpa_abs, MOD=0, SPE=int(round(self.cfg.grip_timeout_s * 10)),
+                       FOR=self.cfg.grip_min_kpa_abs)
+        else:
+            self.t.set(POS=self.cfg.grip_max_kpa_abs, MOD=0)
+        self.t.set(GTO=1)
+
+    def release(self) -> None:
+        """Automatic release: ACT 1, ATR 1."""
+        self.t.set(ACT=1, ATR=1)
+
+    def read(self) -> tuple[float, int]:
+        """-> (pressure_kpa relative: 0 atmosphere, -100 vacuum; gOBJ 0..3)."""
+        st = self.t.get("POS", "OBJ")
+        return float(st["POS"]) - ATMOSPHERE_KPA, int(st["OBJ"])
+
+    def close(self) -> None:
+        self.t.close()
+
+
+def make_gripper(cfg: HardwareConfig) -> Gripper | None:
+    """The EPick driver `cfg.gripper` names (None for "none"); the URCap socket is probed first (fails in seconds)."""
+    if cfg.gripper == "none":
+        return None
+    if cfg.gripper == "urcap":
+        host, port = cfg.robot_ip, URCAP_PORT
+        if cfg.gripper_port:
+            host, _, p = str(cfg.gripper_port).rpartition(":")
+            host, port = (host or cfg.robot_ip), int(p)
+        probe_tcp(host, port, cfg.connect_timeout_s, "gripper (Robotiq URCap socket)")
+        return Gripper(UrcapTransport(host, port, cfg.gripper_timeout_s), cfg)
+    return Gripper(ModbusTransport(cfg.gripper_port or "/dev/ttyUSB0", cfg.modbus_baudrate, cfg.modbus_device_id,
+                                   cfg.gripper_timeout_s), cfg)
+
+
+# ---------------------------------------------------------------------------------------------------------------------
+# Cameras: processing (pure numpy), fusion geometry, capture
+# ---------------------------------------------------------------------------------------------------------------------
+def _area_bounds(n_in: int, n_out: int) -> np.ndarray:
+    """Start index of each output cell when n_in pixels are split evenly into n_out cells (every pixel used once)."""
+    return np.floor(np.arange(n_out) * n_in / n_out).astype(int)
+
+
+def depth_to_128(depth_m: np.ndarray) -> np.ndarray:
+    """(480, 640) metres (0 = invalid) -> (128, 128) float32 metres: crop columns 124:604, then pool 3.75x3.75-pixel
+    cells. The reference resizes the near-is-bright uint8 image to 384x384 and 3x3 max-pools it; the same thing in
+    metres is a min over the valid pixels of each cell (a cell with no valid pixel stays 0 = invalid). Pooling the
+    480x480 crop directly keeps every pixel (a resize would drop or blend some)."""
+    crop = depth_m[:, RGB_CROP[0]:RGB_CROP[1]].astype(np.float32)        # (480, 480)
+    big = np.where(crop > 0, crop, np.inf)
+    idx = _area_bounds(crop.shape[0], 128)
+    pooled = np.minimum.reduceat(np.minimum.reduceat(big, idx, axis=0), idx, axis=1)   # (128, 128)
+    return np.where(np.isfinite(pooled), pooled, 0.0).astype(np.float32)
+
+
+def rgb_to_128(bgr: np.ndarray) -> np.ndarray:
+    """(480, 640, 3) BGR uint8 -> (128, 128, 3) RGB uint8: crop columns 124:604, area-average resize, BGR -> RGB."""
+    crop = bgr[:, RGB_CROP[0]:RGB_CROP[1]].astype(np.float32)            # (480, 480, 3)
+    idx = _area_bounds(crop.shape[0], 128)
+    sums = np.add.reduceat(np.add.reduceat(crop, idx, axis=0), idx, axis=1)   # (128, 128, 3)
+    counts = np.diff(np.r_[idx, crop.shape[0]])
+    small = sums / (counts[:, None, None] * counts[None, :, None])
+    return np.round(small[..., ::-1]).astype(np.uint8)
+
+
+def deproject(depth_m: np.ndarray, fx: float, fy: float, ppx: float, ppy: float) -> np.ndarray:
+    """(H, W) metres -> (N, 3) float32 points in the camera frame (x right, y down, z forward), invalid dropped.
+    Pinhole deprojection (the D405's small lens distortion is ignored)."""
+    # MERGE: duplicate of backend.grip_status/deproject (env.deproject computes (u - cx) * z / fx, this one
+    #   (u - ppx) / fx * z: the same points up to float32 rounding; keep this order where bit-equal points matter)
+    v, u = np.nonzero(depth_m > 0)
+    z = depth_m[v, u].astype(np.float32)
+    return np.stack([(u - ppx) / fx * z, (v - ppy) / fy * z, z], axis=1).astype(np.float32)
+
+
+def nominal_extrinsics(angle_deg: float = 31.0, x_distance: float = 0.205, y_distance: float = 0.0) -> np.ndarray:
+    """(2, 4, 4) camera -> fused-frame transforms (voxel-serl.md §5 PointCloudFusion): camera 1 rotated about x by
+    +angle at (y_distance/2, x_distance/2, 0), camera 2 by -angle at the mirrored place."""
+    out = np.zeros((2, 4, 4))
+    for i, s in enumerate((1.0, -1.0)):
+        out[i, :3, :3] = R.from_euler("x", s * angle_deg, degrees=True).as_matrix()
+        out[i, :3, 3] = [s * y_distance / 2, s * x_distance / 2, 0.0]
+        out[i, 3, 3] = 1.0
+    return out
+
+
+def transform_points(T: np.ndarray, pts: np.ndarray) -> np.ndarray:
+    return (pts @ T[:3, :3].T + T[:3, 3]).astype(np.float32)
+
+
+def save_calibration(path: str, transforms: np.ndarray) -> None:
+    """(2, 4, 4) camera -> fused transforms, atomically, as .npy or .json (by extension)."""
+    transforms = np.asarray(transforms, dtype=np.float64)
+    if transforms.shape != (2, 4, 4):
+        raise ValueError(f"{path}: calibration must be (2, 4, 4) transforms, got {transforms.shape}")
+    if path.endswith(".json"):
+        atomic_write_text(path, json.dumps({"format": "suction-serl-fusion-v1",
+                                            "camera_to_fused": transforms.tolist()}))
+    elif path.endswith(".npy"):
+        tmp = f"{path}.{os.getpid()}.tmp.npy"            # MERGE: files.atomic_write
+        np.save(tmp, transforms)
+        os.replace(tmp, path)
+    else:
+        raise ValueError(f"{path}: calibration file must end in .npy or .json")
+
+
+def load_calibration(path: str) -> np.ndarray:
+    if not os.path.isfile(path):
+        raise FileNotFoundError(f"{path}: calibration file not found "
+                                f"(write it with `python real_robot.py calibrate --out {path}`)")
+    try:
+        T = np.asarray(json.load(open(path))["camera_to_fused"] if path.endswith(".json") else np.load(path), float)
+    except (ValueError, KeyError, OSError) as e:
+        raise ValueError(f"{path}: not a calibration file ({e})") from None
+    if T.shape != (2, 4, 4) or not np.allclose(T[:, 3], [0, 0, 0, 1]) or \
+            not np.allclose(T[:, :3, :3] @ T[:, :3, :3].transpose(0, 2, 1), np.eye(3), atol=1e-5):
+        raise ValueError(f"{path}: expected two rigid 4x4 transforms, got shape {T.shape}")
+    return T
+
+
+class _Camera:
+    """One D405 by serial: a daemon reader thread keeps the latest depth (aligned to colour when colour is on),
+    colour, and filtered depth (decimation 2, threshold 0-0.25 m, temporal) for point clouds."""
+
+    def __init__(self, rs, serial: str, cfg: HardwareConfig, color: bool, points: bool):
+        self.rs, self.serial, self.cfg, self.color, self.points = rs, serial, cfg, color, points
+        self.conf = rs.config()
+        self.conf.enable_device(serial)
+        self.conf.enable_stream(rs.stream.depth, cfg.width, cfg.height, rs.format.z16, cfg.fps)
+        if color:
+            self.conf.enable_stream(rs.stream.color, cfg.width, cfg.height, rs.format.bgr8, cfg.fps)
+        self.align = rs.align(rs.stream.color) if color else None
+        self.filters = [rs.decimation_filter(cfg.decimation), rs.threshold_filter(cfg.depth_min_m, cfg.depth_max_m),
+                        rs.temporal_filter(*cfg.temporal)] if points else []
+        self.pipe = rs.pipeline()
+        try:
+            profile = self.pipe.start(self.conf)
+        except RuntimeError as e:
+            raise HardwareUnavailable(f"camera {serial}: the streams did not start ({e}); is it on a USB 3 port and "
+                                      f"not open in another program?") from None
+        self.depth_scale = float(profile.get_device().first_depth_sensor().get_depth_scale())
+        self.latest: dict | None = None
+        self.error: BaseException | None = None
+        self._cv = threading.Condition()
+        self._stop = threading.Event()
+        self.thread = threading.Thread(target=self._run, name=f"d405-{serial}", daemon=True)
+        self.thread.start()
+
+    def _grab(self) -> dict:
+        fs = self.pipe.wait_for_frames(int(self.cfg.camera_timeout_s * 1000))
+        out = {"t": time.monotonic()}
+        if self.points:
+            f = fs.get_depth_frame()
+            for flt in self.filters:
+                f = flt.process(f)
+            intr = f.profile.as_video_stream_profile().get_intrinsics()
+            out["filtered"] = np.asanyarray(f.get_data()).astype(np.float32) * self.depth_scale
+            out["intrinsics"] = (intr.fx, intr.fy, intr.ppx, intr.ppy)
+        if self.align is not None:
+            fs = self.align.process(fs)
+            out["color"] = np.asanyarray(fs.get_color_frame().get_data()).copy()
+        out["depth"] = np.asanyarray(fs.get_depth_frame().get_data()).astype(np.float32) * self.depth_scale
+        return out
+
+    def _run(self) -> None:
+        restarted = False
+        while not self._stop.is_set():
+            try:
+                frame = self._grab()
+            except Exception as e:                   # freeze/unplug: restart the pipeline once, then give up
+                if self._stop.is_set():
+                    break
+                if not restarted:
+                    restarted = True
+                    try:
+                        self.pipe.stop()
+                        self.pipe.start(self.conf)
+                        continue
+                    except Exception:
+                        pass
+                with self._cv:
+                    self.error = RuntimeError(f"camera {self.serial} stopped delivering frames: {e}")
+                    self._cv.notify_all()
+                break
+            restarted = False
+            with self._cv:
+                self.latest = frame
+                self._cv.notify_all()
+
+    def get(self) -> dict:
+        deadline = time.monotonic() + self.cfg.camera_timeout_s
+        with self._cv:
+            while self.latest is None and self.error is None:
+                if not self._cv.wait(timeout=max(0.0, deadline - time.monotonic())):
+                    break
+            if self.error is not None:
+                raise self.error
+            if self.latest is None or time.monotonic() - self.latest["t"] > self.cfg.camera_timeout_s:
+                raise RuntimeError(f"camera {self.serial}: no frame for {self.cfg.camera_timeout_s:g} s")
+            return self.latest
+
+    def close(self) -> None:
+        self._stop.set()
+        self.thread.join(timeout=self.cfg.camera_timeout_s + 1)
+        try:
+            self.pipe.stop()
+        except Exception:
+            pass
+
+
+class RealSenseCameras:
+    """The wrist D405s by serial (camera 1 first: it gives the rgb), their processing and the fusion into the TOOL
+    frame. The serials are checked at construction; the streams open then (open_now) or at the first `frames` call,
+    with colour only if rgb is needed and the point-cloud filters only if points are (reopened if a later call needs
+    more)."""
+
+    def __init__(self, serials: Sequence[str], cfg: HardwareConfig | None = None, rs=None, need_rgb: bool = True,
+                 need_points: bool = True, calibration: str | np.ndarray | None = None, open_now: bool = True):
+        self.cfg = cfg or HardwareConfig()
+        self.rs = rs = rs or _require("pyrealsense2", "pyrealsense2")
+        self.serials = [str(s) for s in serials]
+        found = [d.get_info(rs.camera_info.serial_number) for d in rs.context().query_devices()]
+        for s in serials:
+            if str(s) not in found:
+                raise HardwareUnavailable(f"RealSense camera serial {s} not found "
+                                          f"(connected: {', '.join(found) or 'none'}); "
+                                          f"check the USB cable and camera_serials")
+        if isinstance(calibration, str) and calibration:
+            self.camera_to_fused = load_calibration(calibration)
+        elif calibration is not None and not isinstance(calibration, str):
+            self.camera_to_fused = np.asarray(calibration, float)
+        else:
+            self.camera_to_fused = nominal_extrinsics(self.cfg.fusion_angle_deg, self.cfg.fusion_x_distance,
+                                                      self.cfg.fusion_y_distance)
+        self.fused_to_tool = np.eye(4)
+        self.fused_to_tool[2, 3] = -self.cfg.cup_lip_z_in_fused_m
+        self.cams: list[_Camera] = []
+        self.has_rgb = self.has_points = False
+        if open_now:
+            self.open(need_rgb, need_points)
+
+    def open(self, need_rgb: bool, need_points: bool) -> None:
+        self.close()
+        try:
+            for i, s in enumerate(self.serials):
+                self.cams.append(_Camera(self.rs, s, self.cfg, color=(i == 0 and need_rgb), points=need_points))
+        except BaseException:
+            self.close()
+            raise
+        self.has_rgb, self.has_points = bool(need_rgb), bool(need_points)
+
+    def raw(self) -> list[dict]:
+        return [c.get() for c in self.cams]
+
+    def frames(self, need_rgb: bool, need_depth: bool, need_points: bool) -> dict:
+        if not self.cams or (need_rgb and not self.has_rgb) or (need_points and not self.has_points):
+            self.open(need_rgb or self.has_rgb, need_points or self.has_points)
+        latest = self.raw()
+        out = {}
+        if need_rgb:
+            out["rgb"] = rgb_to_128(latest[0]["color"])                                        # (128, 128, 3)
+        if need_depth:
+            d = [depth_to_128(f["depth"]) for f in latest]
+            while len(d) < 2:
+                d.append(np.zeros((128, 128), np.float32))
+            out["depth_m"] = np.stack(d[:2])                                                    # (2, 128, 128)
+        if need_points:
+            out["points"] = [transform_points(self.fused_to_tool @ self.camera_to_fused[i],
+                                              deproject(f["filtered"], *f["intrinsics"]))
+                             for i, f in enumerate(latest)]                                     # [(N_i, 3)] tool frame
+        return out
+
+    def close(self) -> None:
+        for c in self.cams:
+            c.close()
+        self.cams = []
+
+
+def _half_transform(T: np.ndarray) -> np.ndarray:
+    """H with H @ H == T (rigid): rotation by half the angle, translation (R_h + I)^-1 t."""
+    rh = R.from_matrix(T[:3, :3]) ** 0.5
+    H = np.eye(4)
+    H[:3, :3] = rh.as_matrix()
+    H[:3, 3] = np.linalg.solve(H[:3, :3] + np.eye(3), T[:3, 3])
+    return H
+
+
+def calibrate(sample_source: Callable[[], list], out: str, samples: int = 20, initial: np.ndarray | None = None,
+              max_correspondence_m: float = 1e-3, voxel_normal_radius_m: float = 0.005,
+              between: Callable[[int], None] | None = None, log=print) -> np.ndarray:
+    """Fine-tune the two camera -> fused extrinsics with point-to-plane ICP (voxel-serl.md §5 CalibrationTread).
+
+    `sample_source()` returns [(N1, 3), (N2, 3)] raw camera-frame points; `between(i)` runs between samples (move the
+    robot or the scene so the samples differ). Each sample: both clouds into the fused frame with `initial`, normals,
+    pairwise point-to-plane ICP of cloud 1 onto cloud 2 from identity. The corrections are averaged (scipy
+    Rotation.mean, translation mean), split in half between the cameras, saved atomically to `out` (.npy/.json)."""
+    o3d = _require("open3d", "open3d")
+    T0 = nominal_extrinsics() if initial is None else np.asarray(initial, float)
+    rots, trans = [], []
+    for i in range(samples):
+        if between is not None and i:
+            between(i)
+        c1, c2 = sample_source()[:2]
+        pcs = []
+        for T, c in ((T0[0], c1), (T0[1], c2)):
+            fused = transform_points(T, np.asarray(c)).astype(np.float64)                        # (N, 3)
+            pc = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(fused))
+            pc.estimate_normals(o3d.geometry.KDTreeSearchParamHybrid(radius=voxel_normal_radius_m, max_nn=30))
+            pcs.append(pc)
+        reg = o3d.pipelines.registration.registration_icp(
+            pcs[0], pcs[1], max_correspondence_m, np.eye(4),
+            o3d.pipelines.registration.TransformationEstimationPointToPlane())
+        log(f"calibration sample {i + 1}/{samples}: fitness {reg.fitness:.3f}, rmse {reg.inlier_rmse * 1e3:.3f} mm")
+        if reg.fitness <= 0:
+            continue
+        rots.append(np.asarray(reg.transformation)[:3, :3])
+        trans.append(np.asarray(reg.transformation)[:3, 3])
+    if not rots:
+        raise RuntimeError("calibration: ICP found no overlap in any sample; point both cameras at a textured, "
+                           "non-planar object in the voxel box and retry")
+    T = np.eye(4)
+    T[:3, :3] = R.from_matrix(np.stack(rots)).mean().as_matrix()
+    T[:3, 3] = np.mean(trans, axis=0)
+    H = _half_transform(T)                  # H T0[0] c1 ~ H^-1 T0[1] c2  (since H H = T)
+    result = np.stack([H @ T0[0], np.linalg.inv(H) @ T0[1]])
+    save_calibration(out, result)
+    log(f"calibration: {len(rots)} samples, correction {np.degrees(R.from_matrix(T[:3, :3]).magnitude()):.3f} deg, "
+        f"{np.linalg.norm(T[:3, 3]) * 1e3:.3f} mm -> {out}")
+    return result
+

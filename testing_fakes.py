@@ -1,0 +1,344 @@
+"""testing_fakes.py — the hardware fakes test_all.py's real-robot tests drive the backend with.
+
+Library-level stand-ins, so that hardware.py and hardware.py run unchanged against them: ur_rtde's
+RTDEReceiveInterface / RTDEControlInterface (`FakeRTDEReceive`, `FakeRTDEControl`), a gripper driver
+(`FakeGripper`), a local socket server speaking the Robotiq URCap ASCII protocol (`FakeUrcapServer`), a pymodbus
+server holding the EPick registers (`FakeEpickModbus`) and the parts of pyrealsense2 the cameras use
+(`FakeRealSense`). No hardware and no network beyond 127.0.0.1.
+"""
+import asyncio
+import socket
+import threading
+import time
+
+import numpy as np
+
+import hardware
+
+
+# --- ur_rtde and a gripper driver ------------------------------------------------------------------------------------
+class FakeRTDEReceive:
+    """Same getters as rtde_receive.RTDEReceiveInterface; the pose is the fake robot's state."""
+
+    def __init__(self, pose=(0.1, -0.4, 0.05, 3.1, 0.1, 0.0), speed=(0.0,) * 6, force=(0.0,) * 6):
+        self.pose, self.speed, self.force = list(pose), list(speed), list(force)
+        self.connected, self.fail_after, self.calls = True, None, 0
+        self.reconnects = 0
+        self.q = [0.0, -1.5, 1.5, -1.5, -1.5, 0.0]                 # joint positions, rad (elbow 1.5: not stretched)
+
+    def getActualTCPPose(self):
+        self.calls += 1
+        if self.fail_after is not None and self.calls > self.fail_after:
+            raise ValueError("injected receive failure")
+        return list(self.pose)
+
+    def getActualTCPSpeed(self):
+        return list(self.speed)
+
+    def getActualTCPForce(self):
+        return list(self.force)
+
+    def getActualQ(self):
+        return list(self.q)
+
+    def isConnected(self):
+        return self.connected
+
+    def reconnect(self):
+        self.reconnects += 1
+        self.connected = True
+        return True
+
+    def disconnect(self):
+        self.connected = False
+
+
+class FakeRTDEControl:
+    """Same methods as rtde_control.RTDEControlInterface; records every call; moves the fake receive pose."""
+
+    def __init__(self, recv):
+        self.recv, self.calls, self.force_mode_results = recv, [], []
+        self.frozen = False                                         # True: speed commands do not move the fake arm
+
+    def _rec(self, name, *args):
+        self.calls.append((name, args))
+
+    def names(self):
+        return [c[0] for c in self.calls]
+
+    def forceMode(self, task_frame, selection, wrench, ftype, limits):
+        self._rec("forceMode", list(task_frame), list(selection), list(wrench), ftype, list(limits))
+        return self.force_mode_results.pop(0) if self.force_mode_results else True
+
+    def speedL(self, xd, acc=0.25, t=0.0):
+        self._rec("speedL", list(xd), acc)
+        if not self.frozen:
+            self.recv.pose[2] = max(self.recv.pose[2], 0.1)
+
+    def speedJ(self, qd, acc=0.5, t=0.0):                           # 2 cm and 10 ms of joint motion per command
+        self._rec("speedJ", list(qd), acc, list(self.recv.q))
+        if not self.frozen:
+            self.recv.q = list(np.asarray(self.recv.q) + 0.01 * np.asarray(qd))
+            self.recv.pose[2] += 0.02
+        return True
+
+    def moveL(self, pose, speed=0.25, acc=1.2, asynchronous=False):
+        self._rec("moveL", list(pose), speed, acc)
+        self.recv.pose = list(pose)
+        return True
+
+    def moveJ(self, q, speed=1.05, acc=1.4, asynchronous=False):
+        self._rec("moveJ", list(q), speed, acc)
+        return True
+
+    def __getattr__(self, name):        # forceModeStop, speedStop, zeroFtSensor, forceModeSetDamping, ...
+        if name.startswith("_"):
+            raise AttributeError(name)
+        return lambda *a: (self._rec(name, *a), True)[1]
+
+
+class FakeGripper:
+    def __init__(self):
+        self.calls, self.pressure, self.obj = [], 0.0, 3
+
+    def grip(self):
+        self.calls.append("grip")
+        self.pressure, self.obj = -50.0, 2
+
+    def release(self):
+        self.calls.append("release")
+        self.pressure, self.obj = 0.0, 3
+
+    def read(self):
+        return self.pressure, self.obj
+
+    def close(self):
+        self.calls.append("close")
+
+
+# --- URCap socket server speaking the Robotiq ASCII protocol ---------------------------------------------------------
+class FakeUrcapServer:
+    def __init__(self, object_present=True):
+        self.sock = socket.socket()
+        self.sock.bind(("127.0.0.1", 0))
+        self.sock.listen(1)
+        self.port = self.sock.getsockname()[1]
+        self.vars = {"ACT": 0, "GTO": 0, "MOD": 0, "ATR": 0, "STA": 0, "OBJ": 3, "POS": 100, "PR": 0}
+        self.object_present, self.mute, self.lines = object_present, False, []
+        self.thread = threading.Thread(target=self._serve, daemon=True)
+        self.thread.start()
+
+    def _serve(self):
+        conn, _ = self.sock.accept()
+        buf = b""
+        with conn:
+            while True:
+                data = conn.recv(1024)
+                if not data:
+                    return
+                buf += data
+                while b"\n" in buf:
+                    line, buf = buf.split(b"\n", 1)
+                    words = line.decode().split()
+                    self.lines.append(" ".join(words))
+                    if self.mute:
+                        continue
+                    if words[0] == "SET":
+                        if "ACT 0" in line.decode():                 # deactivation resets the request
+                            self.vars.update(GTO=0, ATR=0)
+                        for k, v in zip(words[1::2], words[2::2]):
+                            self.vars["PR" if k == "POS" else k] = int(v)
+                        self._update()
+                        conn.sendall(b"ack\n")
+                    elif words[0] == "GET":
+                        conn.sendall(f"{words[1]} {self.vars[words[1]]}\n".encode())
+
+    def _update(self):
+        v = self.vars
+        v["STA"] = 3 if v["ACT"] else 0
+        if v["ACT"] and v["ATR"]:
+            v["POS"], v["OBJ"] = 100, 3
+        elif v["ACT"] and v["GTO"]:
+            v["POS"], v["OBJ"] = (v["PR"], 2) if self.object_present else (98, 0)
+
+    def close(self):
+        self.sock.close()
+
+
+# --- pymodbus server holding the EPick registers ---------------------------------------------------------------------
+class FakeEpickModbus:
+    """EPick on Modbus RTU framing over TCP: output registers 0x03E8.., input registers 0x07D0.. (sim.md §6)."""
+
+    def __init__(self, object_present=True):
+        from pymodbus.framer import FramerType
+        from pymodbus.server import ModbusTcpServer
+        from pymodbus.simulator import SimData, SimDevice
+        from pymodbus.simulator.simutils import DataType
+        self.object_present = object_present
+        self.base = hardware.EPICK_OUT_ADDR
+        n = hardware.EPICK_IN_ADDR + 8 - self.base
+        values = [0] * n
+        off = hardware.EPICK_IN_ADDR - self.base
+        values[off:off + 3] = hardware.epick_pack_status({"POS": 100, "OBJ": 3})
+        self.device = SimDevice(9, simdata=[SimData(self.base, values=values, datatype=DataType.REGISTERS)],
+                                action=self._action)
+        self.loop = asyncio.new_event_loop()
+        ready = threading.Event()
+
+        async def start():
+            self.server = ModbusTcpServer(self.device, framer=FramerType.RTU, address=("127.0.0.1", 0))
+            await self.server.serve_forever(background=True)
+            self.port = self.server.transport.sockets[0].getsockname()[1]
+            ready.set()
+        self.thread = threading.Thread(target=lambda: (self.loop.run_until_complete(start()), self.loop.run_forever()),
+                                             daemon=True)
+        self.thread.start()
+        assert ready.wait(5)
+
+    async def _action(self, fc, start, address, count, regs, values):
+        if fc == 16 and address == self.base:
+            req = hardware.epick_unpack_request(values)
+            st = {"ACT": req["ACT"], "MOD": req["MOD"], "GTO": req["GTO"], "STA": 3 if req["ACT"] else 0,
+                  "PR": req["POS"], "POS": 100, "OBJ": 3, "VAS": 0}
+            if req["ACT"] and req["ATR"]:
+                st.update(VAS=3)
+            elif req["ACT"] and req["GTO"]:
+                st.update(VAS=1, POS=req["POS"], OBJ=2) if self.object_present else st.update(VAS=1, POS=98, OBJ=0)
+            off = hardware.EPICK_IN_ADDR - start
+            regs[off:off + 3] = hardware.epick_pack_status(st)
+        return None
+
+    def close(self):
+        asyncio.run_coroutine_threadsafe(self.server.shutdown(), self.loop).result(5)
+        self.loop.call_soon_threadsafe(self.loop.stop)
+        self.thread.join(5)
+
+
+# --- fake pyrealsense2 -----------------------------------------------------------------------------------------------
+class _FakeIntr:
+    def __init__(self, w, h):
+        self.width, self.height, self.fx, self.fy, self.ppx, self.ppy = w, h, 0.667 * w, 0.667 * w, w / 2, h / 2
+
+
+class _FakeFrame:
+    def __init__(self, data, intr=None):
+        self.data, self.intr = data, intr
+        self.profile = self
+
+    def get_data(self):
+        return self.data
+
+    def as_video_stream_profile(self):
+        return self
+
+    def get_intrinsics(self):
+        return self.intr
+
+
+class _FakeFrameset:
+    def __init__(self, depth, color):
+        self.depth, self.color = depth, color
+
+    def get_depth_frame(self):
+        return self.depth
+
+    def get_color_frame(self):
+        return self.color
+
+
+class FakeRealSense:
+    """The parts of pyrealsense2 hardware.RealSenseCameras uses: context/devices, config, pipeline, align and the
+    three filters.
+    Each camera sees a flat plane 0.1 m in front of it (depth unit 0.1 mm), with one 'near' pixel at 0.05 m."""
+    class camera_info:
+        serial_number = "serial_number"
+
+    class stream:
+        depth, color = "depth", "color"
+
+    class format:
+        z16, bgr8 = "z16", "bgr8"
+
+    def __init__(self, serials=("111", "222")):
+        self.serials = list(serials)
+        self.started = []
+
+    def context(self):
+        fake = self
+
+        class _Dev:
+            def __init__(self, s):
+                self.s = s
+
+            def get_info(self, key):
+                return self.s
+
+        class _Ctx:
+            def query_devices(self):
+                return [_Dev(s) for s in fake.serials]
+        return _Ctx()
+
+    def config(self):
+        class _Conf:
+            def enable_device(self, s):
+                self.serial = s
+
+            def enable_stream(self, *a):
+                pass
+        return _Conf()
+
+    def pipeline(self):
+        fake = self
+
+        class _Pipe:
+            def start(self, conf):
+                fake.started.append(conf.serial)
+                self.serial = conf.serial
+                return self
+
+            def get_device(self):
+                return self
+
+            def first_depth_sensor(self):
+                return self
+
+            def get_depth_scale(self):
+                return 1e-4
+
+            def wait_for_frames(self, timeout_ms=5000):
+                time.sleep(0.01)
+                d = np.full((480, 640), 1000, np.uint16)
+                d[240, 300] = 500
+                d[0:10, 200:210] = 0
+                c = np.zeros((480, 640, 3), np.uint8)
+                c[..., 0] = 255                                     # blue in BGR
+                return _FakeFrameset(_FakeFrame(d, _FakeIntr(640, 480)), _FakeFrame(c))
+
+            def stop(self):
+                pass
+        return _Pipe()
+
+    def align(self, to):
+        class _Align:
+            def process(self, fs):
+                return fs
+        return _Align()
+
+    def decimation_filter(self, m):
+        class _Dec:
+            def process(self, f):
+                return _FakeFrame(f.data[::2, ::2], _FakeIntr(f.intr.width // 2, f.intr.height // 2))
+        return _Dec()
+
+    def threshold_filter(self, lo, hi):
+        class _Thr:
+            def process(self, f):
+                d = f.data.astype(np.float64) * 1e-4
+                return _FakeFrame(np.where((d >= lo) & (d <= hi), f.data, 0).astype(np.uint16), f.intr)
+        return _Thr()
+
+    def temporal_filter(self, *a):
+        class _Tmp:
+            def process(self, f):
+                return f
+        return _Tmp()
