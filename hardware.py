@@ -35,6 +35,9 @@ class HardwareUnavailable(ConnectionError):
     """A device (robot, gripper, camera) could not be reached; the message names it."""
 
 
+# ---------------------------------------------------------------------------------------------------------------------
+# Configuration
+# ---------------------------------------------------------------------------------------------------------------------
 @dataclass
 class HardwareConfig:
     """The drivers' settings; defaults are the reference's `UR5CameraConfigFinal` values where it has them.
@@ -138,12 +141,14 @@ def epick_pack_request(f: dict) -> list[int]:
 
 
 def epick_unpack_request(regs: Sequence[int]) -> dict:
+    """The three output registers -> the action fields (the inverse of epick_pack_request)."""
     b0 = regs[0] >> 8
     return {"ACT": b0 & 1, "MOD": (b0 >> 1) & 3, "GTO": (b0 >> 3) & 1, "ATR": (b0 >> 4) & 1,
             "POS": regs[1] & 0xFF, "SPE": regs[2] >> 8, "FOR": regs[2] & 0xFF}
 
 
 def epick_pack_status(s: dict) -> list[int]:
+    """Status fields -> the three input registers (the inverse of epick_unpack_status; the tests' fake EPick)."""
     b0 = (s.get("ACT", 0) & 1) | ((s.get("MOD", 0) & 3) << 1) | ((s.get("GTO", 0) & 1) << 3) \
         | ((s.get("STA", 0) & 3) << 4) | ((s.get("OBJ", 0) & 3) << 6)
     return [(b0 << 8) | (s.get("VAS", 0) & 3), ((s.get("FLT", 0) & 0xFF) << 8) | (s.get("PR", 0) & 0xFF),
@@ -329,7 +334,7 @@ def make_gripper(cfg: HardwareConfig) -> Gripper | None:
 
 
 # ---------------------------------------------------------------------------------------------------------------------
-# Cameras: processing (pure numpy), fusion geometry, capture
+# Cameras: image processing (pure numpy)
 # ---------------------------------------------------------------------------------------------------------------------
 def _area_bounds(n_in: int, n_out: int) -> np.ndarray:
     """Start index of each output cell when n_in pixels are split evenly into n_out cells (every pixel used once)."""
@@ -368,6 +373,9 @@ def deproject(depth_m: np.ndarray, fx: float, fy: float, ppx: float, ppy: float)
     return np.stack([(u - ppx) / fx * z, (v - ppy) / fy * z, z], axis=1).astype(np.float32)
 
 
+# ---------------------------------------------------------------------------------------------------------------------
+# Fusion geometry: camera -> fused-frame extrinsics and their files
+# ---------------------------------------------------------------------------------------------------------------------
 def nominal_extrinsics(angle_deg: float = 31.0, x_distance: float = 0.205, y_distance: float = 0.0) -> np.ndarray:
     """(2, 4, 4) camera -> fused-frame transforms (voxel-serl.md §5 PointCloudFusion): camera 1 rotated about x by
     +angle at (y_distance/2, x_distance/2, 0), camera 2 by -angle at the mirrored place."""
@@ -380,6 +388,7 @@ def nominal_extrinsics(angle_deg: float = 31.0, x_distance: float = 0.205, y_dis
 
 
 def transform_points(T: np.ndarray, pts: np.ndarray) -> np.ndarray:
+    """(N, 3) points -> (N, 3) float32 points moved by the rigid (4, 4) transform T."""
     return (pts @ T[:3, :3].T + T[:3, 3]).astype(np.float32)
 
 
@@ -400,6 +409,7 @@ def save_calibration(path: str, transforms: np.ndarray) -> None:
 
 
 def load_calibration(path: str) -> np.ndarray:
+    """The (2, 4, 4) camera -> fused transforms of a file save_calibration wrote; one clear error otherwise."""
     if not os.path.isfile(path):
         raise FileNotFoundError(f"{path}: calibration file not found "
                                 f"(write it with `python real_robot.py calibrate --out {path}`)")
@@ -413,6 +423,9 @@ def load_calibration(path: str) -> np.ndarray:
     return T
 
 
+# ---------------------------------------------------------------------------------------------------------------------
+# Cameras: capture
+# ---------------------------------------------------------------------------------------------------------------------
 class _Camera:
     """One D405 by serial: a daemon reader thread keeps the latest depth (aligned to colour when colour is on),
     colour, and filtered depth (decimation 2, threshold 0-0.25 m, temporal) for point clouds."""
@@ -571,6 +584,9 @@ class RealSenseCameras:
         self.cams = []
 
 
+# ---------------------------------------------------------------------------------------------------------------------
+# Extrinsics fine-calibration (ICP)
+# ---------------------------------------------------------------------------------------------------------------------
 def _half_transform(T: np.ndarray) -> np.ndarray:
     """H with H @ H == T (rigid): rotation by half the angle, translation (R_h + I)^-1 t."""
     rh = R.from_matrix(T[:3, :3]) ** 0.5

@@ -63,6 +63,17 @@ from hardware import (ATMOSPHERE_KPA, RTDE_PORT, SCRIPT_PORT, Gripper, HardwareC
 TASK_FRAME = [0.0] * 6       # forceMode task frame = robot base (voxel-serl.md §4)
 SELECTION = [1] * 6          # all axes compliant (voxel-serl.md §4)
 FORCE_MODE_TYPE = 2          # forceMode type 2: force frame not transformed (voxel-serl.md §4)
+OBJ_NONE = 3                 # EPick gOBJ 3: no object (0 regulating, 1 / 2 object at min / max vacuum; sim.md §6)
+# the backend's own timings (our choices)
+RELEASE_WAIT_S = 1.0         # s, the reset waits at most this for the box to drop (read-back OBJ_NONE)
+FT_ZERO_SETTLE_S = 0.05      # s, pause after zeroFtSensor
+SETTLE_MIN_S = 0.2           # s, the move to the start pose runs at least this long before |v| is checked
+STALL_SLACK = 4.0            # a wait for n ticks fails after STALL_SLACK x their nominal time + STALL_MARGIN_S
+STALL_MARGIN_S = 2.0         # s
+OVERRUN_RESET_TICKS = 4      # a control tick this many periods late (40 ms at 100 Hz) re-anchors the clock
+RECONNECT_PAUSE_S = 0.5      # s, between RTDE reconnect attempts
+JOIN_TIMEOUT_S = 5.0         # s, per thread at close
+DRY_RUN_LOG_HZ = 10          # Hz, the dry run's wrench prints
 
 
 # ---------------------------------------------------------------------------------------------------------------------
@@ -325,7 +336,7 @@ class RealBackend:
             self.ctrl = ImpedanceController(controller_config or ControllerConfig())
             self.suction_logic = SuctionLogic()
             self._f_lp, self._tau_lp, self._raw_ft = np.zeros(3), np.zeros(3), np.zeros(6)
-            self._pressure, self._obj = 0.0, 3
+            self._pressure, self._obj = 0.0, OBJ_NONE
             if self.gripper is not None:
                 self._pressure, self._obj = self.gripper.read()
             self._state = self._read_state()
@@ -372,8 +383,8 @@ class RealBackend:
             with self._lock:
                 self.suction_logic.reset()
             self._gripper_q.put("release")
-            t_rel = time.monotonic() + 1.0       # let the box go before moving up (the read-back says no object)
-            while not self.dry_run and self.gripper is not None and self._obj != 3 and time.monotonic() < t_rel:
+            t_rel = time.monotonic() + RELEASE_WAIT_S    # let the box go before moving up
+            while not self.dry_run and self.gripper is not None and self._obj != OBJ_NONE and time.monotonic() < t_rel:
                 self._wait_ticks(1)
             if self.dry_run:
                 self.log(f"[dry-run] reset: would move up to z >= {self.cfg.safe_z} m, to reset pose {self._box}, "
@@ -382,7 +393,7 @@ class RealBackend:
                 self._move_to_reset_pose()
             self._call_c("forceModeSetDamping", self.cfg.forcemode_damping)
             self._call_c("zeroFtSensor")
-            time.sleep(0.05)
+            time.sleep(FT_ZERO_SETTLE_S)
             with self._lock:
                 self._f_lp[:], self._tau_lp[:] = 0.0, 0.0
                 self._reset_quat = quat.copy()
@@ -392,7 +403,7 @@ class RealBackend:
                 self._truncated = False
             self._set_mode("force")
             t_end = time.monotonic() + self.cfg.settle_timeout_s
-            self._wait_ticks(int(0.2 * self.cfg.hz))
+            self._wait_ticks(int(SETTLE_MIN_S * self.cfg.hz))
             while np.linalg.norm(self._state.lin_vel) >= self.cfg.settle_vel and time.monotonic() < t_end:
                 self._wait_ticks(1)
             if time.monotonic() >= t_end:
@@ -441,7 +452,7 @@ class RealBackend:
         """Block until the control thread has run tick `goal` (closes the backend on any error or Ctrl-C)."""
         try:
             with self._tick_cv:
-                deadline = time.monotonic() + 4.0 * max(goal - self._ticks, 0) / self.cfg.hz + 2.0
+                deadline = time.monotonic() + STALL_SLACK * max(goal - self._ticks, 0) / self.cfg.hz + STALL_MARGIN_S
                 while self._ticks < goal and not self._stop.is_set():
                     if time.monotonic() > deadline:
                         raise TimeoutError(f"control loop stalled: {goal - self._ticks} ticks missing")
@@ -489,7 +500,7 @@ class RealBackend:
         me = threading.current_thread()
         for t in self._threads:
             if t is not me and t.is_alive():
-                t.join(timeout=5.0)
+                t.join(timeout=JOIN_TIMEOUT_S)
         self._stop_robot()
         if self.gripper is not None:
             if not self._threads:            # the gripper thread releases on its way out; without it, do it here
@@ -604,7 +615,7 @@ class RealBackend:
                 return
             except Exception as e:
                 self.log(f"[real] reconnect attempt {attempt}/{self.cfg.reconnect_attempts} failed: {e}")
-                time.sleep(0.5)
+                time.sleep(RECONNECT_PAUSE_S)
         raise HardwareUnavailable(f"RTDE connection to {self.cfg.robot_ip} lost and not restored after "
                                   f"{self.cfg.reconnect_attempts} attempts")
 
@@ -632,7 +643,7 @@ class RealBackend:
                 delay = next_t - time.monotonic()
                 if delay > 0:
                     time.sleep(delay)
-                elif delay < -4 * period:        # overran by > 40 ms: count it and re-anchor the clock
+                elif delay < -OVERRUN_RESET_TICKS * period:      # overran: count it and re-anchor the clock
                     self.tick_overruns += 1
                     next_t = time.monotonic()
         except BaseException as e:
@@ -659,7 +670,7 @@ class RealBackend:
                     self._truncated = True
         if mode == "force":
             if self.dry_run:
-                if self._ticks % int(self.cfg.hz / 10) == 0:
+                if self._ticks % int(self.cfg.hz / DRY_RUN_LOG_HZ) == 0:
                     self.log(f"[dry-run] wrench F {np.round(wrench[:3], 2).tolist()} N, "
                              f"tau {np.round(wrench[3:], 3).tolist()} N m")
             elif self._rtde_c.forceMode(TASK_FRAME, SELECTION, wrench.tolist(), FORCE_MODE_TYPE,
