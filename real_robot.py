@@ -23,7 +23,7 @@ Constructor (env.py does `RealBackend(**kw)` with the kwargs given to `BoxPickEn
                                                     #   None: serials checked now, streams opened at first frames()
                 controller_config=None,             # controller.ControllerConfig (defaults = the robot's values)
                 **fields)                           # any other RealConfig field (reset_poses=[...], pos_low=...):
-                                                    #   a flat --env-kw JSON works as is (README real section)
+                                                    #   a flat --env-kw JSON works as is (docs/REAL_ROBOT.md)
 
 Explicit arguments override the config's fields. Tests inject fakes with the keyword-only `rtde_factory(kind, ip)`,
 `realsense` (a pyrealsense2-like module) and `gripper_driver`. Construction without hardware fails within seconds
