@@ -217,3 +217,9 @@ class Backend:
     def frames(self, need_rgb: bool, need_depth: bool, need_points: bool) -> dict: raise NotImplementedError
     def info(self) -> dict: raise NotImplementedError
     def close(self) -> None: pass
+
+
+# BoxPickEnv's own keyword arguments; every other --env-kw key goes to the backend (test_all.py checks this against
+# env.BoxPickEnv's signature). real_robot.py's CLI drops these when it builds a RealBackend without the env.
+ENV_KWARGS = ("backend", "obs", "boxes", "render_mode", "seed", "rot_limit", "start_xy_error", "start_rot_error",
+              "camera_noise")

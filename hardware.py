@@ -23,6 +23,9 @@ from typing import Callable, Sequence
 import numpy as np
 from scipy.spatial.transform import Rotation as R
 
+from backend import deproject
+from files import atomic_write, atomic_write_text
+
 RTDE_PORT = 30004            # UR RTDE interface (ur_rtde receive + control)
 SCRIPT_PORT = 30003          # UR real-time/script interface, used by RTDEControlInterface to upload its script
 URCAP_PORT = 63352           # Robotiq URCap gripper socket (voxel-serl.md §4)
@@ -80,15 +83,6 @@ class HardwareConfig:
         if isinstance(self.camera_serials, str) or not all(isinstance(c, (str, int)) for c in self.camera_serials):
             raise ValueError(f"{where}: camera_serials must be a list of serial strings (camera 1 first), "
                              f"got {self.camera_serials!r}")
-
-
-def atomic_write_text(path: str, text: str) -> None:
-    """Write `text` to `path` via a temporary file and a rename (a reader never sees half a file)."""
-    # MERGE: files.atomic_write
-    tmp = f"{path}.{os.getpid()}.tmp"
-    with open(tmp, "w") as f:
-        f.write(text)
-    os.replace(tmp, path)
 
 
 # ---------------------------------------------------------------------------------------------------------------------
@@ -363,16 +357,6 @@ def rgb_to_128(bgr: np.ndarray) -> np.ndarray:
     return np.round(small[..., ::-1]).astype(np.uint8)
 
 
-def deproject(depth_m: np.ndarray, fx: float, fy: float, ppx: float, ppy: float) -> np.ndarray:
-    """(H, W) metres -> (N, 3) float32 points in the camera frame (x right, y down, z forward), invalid dropped.
-    Pinhole deprojection (the D405's small lens distortion is ignored)."""
-    # MERGE: duplicate of backend.grip_status/deproject (env.deproject computes (u - cx) * z / fx, this one
-    #   (u - ppx) / fx * z: the same points up to float32 rounding; keep this order where bit-equal points matter)
-    v, u = np.nonzero(depth_m > 0)
-    z = depth_m[v, u].astype(np.float32)
-    return np.stack([(u - ppx) / fx * z, (v - ppy) / fy * z, z], axis=1).astype(np.float32)
-
-
 # ---------------------------------------------------------------------------------------------------------------------
 # Fusion geometry: camera -> fused-frame extrinsics and their files
 # ---------------------------------------------------------------------------------------------------------------------
@@ -401,9 +385,7 @@ def save_calibration(path: str, transforms: np.ndarray) -> None:
         atomic_write_text(path, json.dumps({"format": "suction-serl-fusion-v1",
                                             "camera_to_fused": transforms.tolist()}))
     elif path.endswith(".npy"):
-        tmp = f"{path}.{os.getpid()}.tmp.npy"            # MERGE: files.atomic_write
-        np.save(tmp, transforms)
-        os.replace(tmp, path)
+        atomic_write(path, lambda f: np.save(f, transforms))
     else:
         raise ValueError(f"{path}: calibration file must end in .npy or .json")
 

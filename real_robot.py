@@ -56,9 +56,10 @@ import numpy as np
 from scipy.spatial.transform import Rotation as R
 
 from controller import ControllerConfig, ImpedanceController, RobotState, SuctionLogic
-from hardware import (ATMOSPHERE_KPA, RTDE_PORT, SCRIPT_PORT, Gripper, HardwareConfig, HardwareUnavailable,
-                      RealSenseCameras, atomic_write_text, calibrate, default_rtde_factory, deproject, make_gripper,
-                      probe_tcp)
+from backend import ENV_KWARGS, deproject, grip_status, parse_env_kw
+from files import atomic_write_text
+from hardware import (RTDE_PORT, SCRIPT_PORT, Gripper, HardwareConfig, HardwareUnavailable,
+                      RealSenseCameras, calibrate, default_rtde_factory, make_gripper, probe_tcp)
 
 TASK_FRAME = [0.0] * 6       # forceMode task frame = robot base (voxel-serl.md §4)
 SELECTION = [1] * 6          # all axes compliant (voxel-serl.md §4)
@@ -208,16 +209,6 @@ def clip_to_safety_box(pos, quat, reset_quat, cfg: RealConfig) -> tuple[np.ndarr
     lim = np.asarray(cfg.rot_limit_mrp, float)
     quat = (R.from_mrp(np.clip(mrp, -lim, lim)) * r_reset).as_quat()
     return pos, quat
-
-
-def grip_status(obj: int, pressure_kpa: float) -> float:
-    """The reference's 2nd gripper entry: OBJ 0 -> -1, 1/2 -> +1, 3 -> 0; +1 whenever pressure > 0 (voxel-serl.md §2).
-    Same as env.grip_status (not imported: env imports this module)."""
-    # MERGE: duplicate of backend.grip_status/deproject (this one masks obj with & 3; env's indexes with obj as is)
-    absolute = ATMOSPHERE_KPA + pressure_kpa
-    pressure = absolute / 98.0 if absolute < 99 else 0.0
-    status = (-1.0, 1.0, 1.0, 0.0)[int(obj) & 3]
-    return 1.0 if pressure > 0 else status
 
 
 # ---------------------------------------------------------------------------------------------------------------------
@@ -686,7 +677,7 @@ class RealBackend:
             self._call_c("forceModeStop")
         self._mode_ack = mode
         with self._lock:                         # the stored a[6] is consumed by a grip/release (SuctionLogic)
-            action = self.suction_logic.tick(None, grip_status(state.obj_status, state.pressure_kpa), time.monotonic())
+            action = self.suction_logic.tick(None, grip_status(int(state.obj_status) & 3, state.pressure_kpa), time.monotonic())
         if action is not None:
             self._gripper_q.put(action)
 
@@ -829,15 +820,10 @@ def _cli(argv=None) -> int:
 
 
 def _cli_backend_kwargs(a: argparse.Namespace) -> dict:
-    """--env-kw (parsed like train/evaluate's, env.parse_env_kw) minus the BoxPickEnv-only keys and the ones the CLI
-    sets itself (dry_run, obs), with the explicit flags on top."""
-    import inspect
-    import env                                   # lazily: the one --env-kw parser; env imports this module lazily too
-    kw = env.parse_env_kw(a.env_kw)              # MERGE: parse_env_kw moves to backend.py
-    # MERGE: the BoxPickEnv-only keys are read from env.BoxPickEnv's signature (the other upward use of env here);
-    #   a list of them below env (e.g. in backend.py, tested equal to that signature) removes `import env`
-    env_only = set(inspect.signature(env.BoxPickEnv.__init__).parameters) - {"self", "kw"}
-    kw = {k: v for k, v in kw.items() if k not in env_only | {"dry_run", "obs"}}
+    """--env-kw (parsed like train/evaluate's, backend.parse_env_kw) minus BoxPickEnv's own keys (backend.ENV_KWARGS)
+    and the ones the CLI sets itself (dry_run, obs), with the explicit flags on top."""
+    kw = parse_env_kw(a.env_kw)
+    kw = {k: v for k, v in kw.items() if k not in set(ENV_KWARGS) | {"dry_run", "obs"}}
     for name in ("robot_ip", "camera_serials", "gripper", "gripper_port", "config"):
         if getattr(a, name) is not None:
             kw[name] = getattr(a, name)

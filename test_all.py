@@ -291,6 +291,15 @@ def test_env_obs_helpers():
     assert env.STATE_LAYOUT["force"] == slice(9, 12) and env.STATE_LAYOUT["ang_vel"] == slice(24, 27)
 
 
+def test_env_kwargs_list_matches_box_pick_env_signature():
+    """backend.ENV_KWARGS (what real_robot.py's CLI strips from --env-kw) is exactly BoxPickEnv's own keywords."""
+    import inspect
+    import backend
+    env = _env_mod()
+    own = set(inspect.signature(env.BoxPickEnv.__init__).parameters) - {"self", "kw"}
+    assert set(backend.ENV_KWARGS) == own
+
+
 def test_env_depth_noise_scales_with_camera_noise():
     import sim
     z = np.full((256, 128), 0.15, np.float32)                         # one (H, W) image, as each camera's
