@@ -2335,15 +2335,9 @@ def test_real_non_finite_target_or_wrench_never_reaches_forcemode():
 
 # --- the documented example configuration, exactly as printed --------------------------------------------------------
 def _real_readme_example_json() -> str:
-    """The example configuration block: the first json block of docs/REAL_ROBOT.md, or where that file is not yet
-    there, of README.md's real section."""
+    """The example configuration block: the first json block of docs/REAL_ROBOT.md."""
     here = _real_os.path.dirname(_real_os.path.abspath(__file__))
-    doc = _real_os.path.join(here, "docs", "REAL_ROBOT.md")
-    if _real_os.path.isfile(doc):
-        section = open(doc).read()
-    else:   # MERGE: the block moves to docs/REAL_ROBOT.md; drop this README branch once that file is in
-        text = open(_real_os.path.join(here, "README.md")).read()
-        section = text[text.index("<!-- ==== real ==== -->"):text.index("<!-- ==== end real ==== -->")]
+    section = open(_real_os.path.join(here, "docs", "REAL_ROBOT.md")).read()
     return section.split("```json\n", 1)[1].split("```", 1)[0]
 
 
