@@ -1,6 +1,7 @@
 """sim.py — the pybullet backend (`SimBackend`): UR5e from ur5e.urdf under torque-level impedance control, an
 EPick-like suction cup with a ray-cast Dex-Net-3.0-style seal model, compound boxes with zip-ties / holes / dents /
-tilt, and two D405-like wrist cameras with their noise model (`d405_noise`).
+tilt, and two D405-like wrist cameras with their noise model (`d405_noise`). The seal model's judgement is pure
+numpy on the ray hits (`ray_kinds`, `classify_seal`, `hold_ratio`): only the ray casting needs pybullet.
 
 Implements backend.Backend; env.BoxPickEnv chooses it with backend="pybullet". Never imports env.py.
 Specification: reference/sim.md (seal recipe, UR5e DH, D405, boxes, EPick read-back); the models are described in
@@ -12,6 +13,7 @@ import dataclasses
 import math
 import os
 import time
+from typing import NamedTuple
 
 import numpy as np
 from scipy.spatial.transform import Rotation as R
@@ -31,6 +33,22 @@ GRIP_TIMEOUT_S = 1.0          # EPick grip timeout: no object by then -> gOBJ 3,
 # steady pressure while pumping without a seal: open leaks (nothing / edge / hole) stay above -1 kPa, i.e. the
 # register reads 0 and the status -1 ("sucking, nothing"); partial seals (tie, tilt, crease) read weak vacuum
 LEAK_KPA = {"no_contact": -0.3, "edge": -0.6, "hole": -0.8, "tilt": -4.0, "zip_tie": -6.0, "leak": -8.0}
+
+# seal model (Dex-Net 3.0 after sim.md §2 "A pybullet ray-cast seal test"), for a rigid box; a softer box (rigidity r)
+# loosens them: the plane and obstruction tolerances x (1 + 2 (1 - r)), the gap x (1 + (1 - r)), the angle below
+SEAL_RING_N, SEAL_DISC_N = 24, 24   # rays on the ring just inside the lip / on a sunflower disc inside it
+SEAL_RAY_REACH = 0.03         # m, each seal ray runs from this far above the lip plane to this far below it
+SEAL_TOL_PLANE = 0.0010       # m, max ring residual from its best-fit plane
+SEAL_ANGLE_DEG = 12.0         # max angle between the surface normal and the cup axis ...
+SEAL_ANGLE_SOFT_DEG = 8.0     # ... plus this much on a very soft box (rigidity 0), linearly in 1 - rigidity
+SEAL_GAP = 0.004              # m, the vacuum pulls the surface in from this far below the lip
+SEAL_TOL_HOLE = 0.005         # m, a disc ray deeper than the ring plane by this -> hole
+SEAL_TOL_OBST = 0.0008        # m, a disc ray above the ring plane by this -> obstruction (zip-tie)
+SEAL_DRIFT = 0.004            # m, the box slipped this far from where it was sealed -> the seal is lost
+TIE_RAY_BAND = 0.005          # m, a hit this close to a strap's centre line and ...
+TIE_RAY_ABOVE = 0.0004        # m, ... this far above the top face landed on the strap
+SIDE_DEPTH = 0.05             # m, a hit this far below the top face landed on the box's side (off the top)
+# hold limits of a sealed cup (Dex-Net 3.0's wrench resistance, sim.md §2), with f_N = vacuum force - pull
 CUP_MU = 0.8                  # cup-on-cardboard friction for the shear part of the hold limit (sim.md §5: 0.5-1.0)
 CUP_BEND = 4.0                # peel moment capacity, in units of r * f_N (sim choice: 1.5 kg holds ~5 cm off-centre)
 
@@ -51,7 +69,6 @@ FORCEMODE_LIMIT_DAMPING = np.array([1500.0, 1500.0, 1500.0, 10.0, 10.0, 10.0])  
 GROUP_WORLD, GROUP_ROBOT = 1, 2  # collision filter groups: seal rays see only the world (boxes, wedges, ground)
 # D405-like camera (sim.md §4): 480x480 centre crop of 848x480 scaled to 128 -> f = 113.8 px, 58.7 deg FOV
 CAM_F = 426.564 * IMG / 480.0
-CAM_C = (IMG - 1) / 2.0
 CAM_FOV_DEG = math.degrees(2 * math.atan(IMG / 2 / CAM_F))
 CAM_NEAR, CAM_FAR = 0.07, 0.50    # m: D405 min-Z at 848x480; beyond 0.5 m invalid
 D405_F_NATIVE, D405_BASELINE, D405_SUBPIXEL = 426.564, 0.018, 0.08   # RMS_z = z^2 s / (f B)
@@ -63,15 +80,6 @@ BOX_PLACE_YAW_NOISE = math.radians(3.0)
 PARK = np.array([10.0, 10.0])  # boxes not in use wait far away
 TIE_W, TIE_H = 0.0048, 0.0013   # zip-tie strap width/height (sim.md §5)
 TIE_HEAD = (0.007, 0.006, 0.005)
-# seal model (sim.md §2), for a rigid box; softer boxes (rigidity r) loosen: tol * (1 + 2 (1 - r))
-SEAL_RING_N, SEAL_DISC_N = 24, 24
-SEAL_TOL_PLANE = 0.0010       # m, max ring residual from its best-fit plane
-SEAL_ANGLE_DEG = 12.0         # max angle between the surface normal and the cup axis ...
-SEAL_ANGLE_SOFT_DEG = 8.0     # ... plus this much on a very soft box (rigidity 0), linearly in 1 - rigidity
-SEAL_GAP = 0.004              # m, the vacuum pulls the surface in from this far below the lip
-SEAL_TOL_HOLE = 0.005         # m, a disc ray deeper than the ring plane by this -> hole
-SEAL_DRIFT = 0.004            # m, the box slipped this far from where it was sealed -> the seal is lost
-SEAL_TOL_OBST = 0.0008        # m, a disc ray above the ring plane by this -> obstruction (zip-tie)
 
 
 def _slots(n: int):
@@ -101,6 +109,113 @@ def d405_noise(z: np.ndarray, rng: np.random.Generator, scale: float = 1.0) -> n
     drop |= edge & (rng.random(z.shape, dtype=np.float32) < min(1.0, scale * DEPTH_EDGE_DROP))
     z = np.round(z * 1e4) * np.float32(1e-4)
     return np.where(valid & ~drop & (z <= CAM_FAR), z, 0.0).astype(np.float32)
+
+
+# ---------------------------------------------------------------------------------------------------------------
+# seal model: pure functions of the ray hits (no pybullet), after Dex-Net 3.0 (sim.md §2)
+class RayHits(NamedTuple):
+    """The hits of one part (ring or disc) of a seal test's rays, cast along the cup axis.
+    depth: (n,) m below the lip plane where each ray hit the box (inf: it missed the box); points: (n, 3) world
+    hit points; kind: (n,) where each landed (`ray_kinds`): "top", "off", "hole" or "tie"."""
+    depth: np.ndarray
+    points: np.ndarray
+    kind: np.ndarray
+
+
+def seal_ray_pattern() -> tuple[np.ndarray, np.ndarray]:
+    """Ray origins (tool xy, m): a ring of SEAL_RING_N just inside the lip and a sunflower disc of SEAL_DISC_N
+    inside it (sim.md §2 steps 2-3)."""
+    th = np.arange(SEAL_RING_N) * 2 * np.pi / SEAL_RING_N
+    ring_xy = (CUP_RADIUS - 0.001) * np.stack([np.cos(th), np.sin(th)], 1)
+    k = np.arange(SEAL_DISC_N) + 0.5
+    rr = 0.85 * (CUP_RADIUS - 0.001) * np.sqrt(k / SEAL_DISC_N)
+    ga = k * np.pi * (3 - np.sqrt(5))
+    return ring_xy, np.stack([rr * np.cos(ga), rr * np.sin(ga)], 1)
+
+
+def ray_kinds(spec: BoxSpec, on_box, hit, ray_from, ray_to) -> np.ndarray:
+    """Where each seal ray landed on box `spec`; hit / ray_from / ray_to: (n, 3) in the box frame (origin at its
+    centre), on_box: (n,) the ray hit this box. "hole": a hit in the top's hole, or a miss whose line crosses the
+    top plane inside it; "off": any other miss, or a hit beside the top face or SIDE_DEPTH down its side; "tie": a
+    hit on a zip-tie strap; "top": the top face."""
+    sx, sy, sz = spec.size
+    n = len(on_box)
+    dz = ray_to[:, 2] - ray_from[:, 2]
+    s_top = np.where(np.abs(dz) > 1e-9, (sz / 2 - ray_from[:, 2]) / np.where(np.abs(dz) > 1e-9, dz, 1.0), 0.0)
+    at_top = ray_from + s_top[:, None] * (ray_to - ray_from)   # where each ray crosses the top plane
+    loc = np.where(on_box[:, None], hit, at_top)
+    if spec.hole is not None:
+        cx, cy, w, h = spec.hole
+        in_hole = (np.abs(loc[:, 0] - cx) < w / 2) & (np.abs(loc[:, 1] - cy) < h / 2)
+    else:
+        in_hole = np.zeros(n, bool)
+    off = on_box & ((np.abs(hit[:, 0]) > sx / 2 + 1e-4) | (np.abs(hit[:, 1]) > sy / 2 + 1e-4)
+                    | (hit[:, 2] < sz / 2 - SIDE_DEPTH))
+    tie = np.zeros(n, bool)
+    for o, yw in spec.zip_ties:
+        yr = math.radians(yw)
+        tie |= np.abs(-math.sin(yr) * hit[:, 0] + math.cos(yr) * hit[:, 1] - o) < TIE_RAY_BAND
+    tie &= on_box & (hit[:, 2] > sz / 2 + TIE_RAY_ABOVE)
+    return np.where(~on_box, np.where(in_hole, "hole", "off"),
+                    np.where(off, "off", np.where(in_hole, "hole", np.where(tie, "tie", "top"))))
+
+
+def classify_seal(ring: RayHits, disc: RayHits, axis: np.ndarray, rigidity: float) -> tuple[bool, float, str]:
+    """Dex-Net 3.0's seal criteria (sim.md §2) on one seal test's ray hits. axis: the cup's approach axis (world,
+    unit); rigidity: the box's (1 rigid .. 0 very soft: the tolerances loosen). Returns (True, quality in (0, 1],
+    "") or (False, 0.0, failure), the checks in this order:
+    no_contact (no ring ray within reach of the vacuum, none over a hole); edge (a ring ray off the top face);
+    hole / zip_tie (any ray in a hole / on a strap); tilt (the ring's plane turned beyond the seal angle);
+    leak (the ring too far from flat); hole (a disc ray that missed, or below the ring plane); zip_tie (a disc ray
+    above it); no_contact (the lip on average too far above the surface)."""
+    soft = 1.0 - rigidity
+    gap = SEAL_GAP * (1 + soft)
+    if not np.any(ring.depth <= gap) and not np.any(ring.kind == "hole"):
+        return False, 0.0, "no_contact"
+    if np.any(ring.kind == "off"):
+        return False, 0.0, "edge"
+    if np.any(ring.kind == "hole") or np.any(disc.kind == "hole"):
+        return False, 0.0, "hole"
+    if np.any(ring.kind == "tie") or np.any(disc.kind == "tie"):
+        return False, 0.0, "zip_tie"
+    centre = ring.points.mean(0)
+    _, _, vt = np.linalg.svd(ring.points - centre)
+    normal = vt[2]                                             # of the ring's best-fit plane
+    angle = math.degrees(math.acos(min(abs(float(normal @ axis)), 1.0)))
+    max_angle = SEAL_ANGLE_DEG + SEAL_ANGLE_SOFT_DEG * soft
+    if angle > max_angle:
+        return False, 0.0, "tilt"
+    residual = float(np.max(np.abs((ring.points - centre) @ normal)))
+    plane_tol = SEAL_TOL_PLANE * (1 + 2 * soft)
+    if residual > plane_tol:
+        return False, 0.0, "leak"
+    if np.any(~np.isfinite(disc.depth)):
+        return False, 0.0, "hole"
+    along = ((disc.points - centre) @ normal) / (normal @ axis)  # signed distance below the ring plane, on the axis
+    if np.any(along > SEAL_TOL_HOLE):
+        return False, 0.0, "hole"
+    if np.any(along < -SEAL_TOL_OBST * (1 + 2 * soft)):
+        return False, 0.0, "zip_tie"
+    if float(np.mean(ring.depth)) > gap:
+        return False, 0.0, "no_contact"
+    # quality: 1 on a flat, square-on, rigid top; down to 0.85^3 at the angle and plane limits on a very soft box
+    quality = (1 - 0.15 * (angle / max_angle) ** 2) * (1 - 0.15 * (residual / plane_tol) ** 2) \
+        * (0.85 + 0.15 * rigidity)
+    return True, float(quality), ""
+
+
+def hold_ratio(force: np.ndarray, torque: np.ndarray, vacuum_n: float) -> float:
+    """Load / capacity (> 1 tears the seal) of a sealed cup holding a free-hanging box, after Dex-Net 3.0's
+    suction contact (sim.md §2) with f_N = vacuum_n - pull: shear <= mu f_N, bending |tau_xy| <= CUP_BEND r f_N
+    (bellows lip + stiff backing), torsion <= mu r f_N. force / torque (3,): on the tool in the tool frame (torque
+    about the TCP); the pull itself (+z: the box pulls the tool towards it) is capped at the vacuum force by the
+    constraint and shows up as drift."""
+    fn = vacuum_n - force[2]
+    if fn <= 0:
+        return np.inf
+    return max(math.hypot(force[0], force[1]) / (CUP_MU * fn),
+               math.hypot(torque[0], torque[1]) / (CUP_BEND * CUP_RADIUS * fn),
+               abs(torque[2]) / (CUP_MU * CUP_RADIUS * fn))
 
 
 class SimBackend(Backend):
@@ -186,13 +301,7 @@ class SimBackend(Backend):
                 self._arm_rgba[(vs[1], k)] = list(vs[7])
         self._show_arm(gui)
         self.state_id = p.saveState()
-        # seal ray pattern in the tool xy plane: ring just inside the lip, sunflower disc inside it
-        th = np.arange(SEAL_RING_N) * 2 * np.pi / SEAL_RING_N
-        self.ring_xy = (CUP_RADIUS - 0.001) * np.stack([np.cos(th), np.sin(th)], 1)
-        k = np.arange(SEAL_DISC_N) + 0.5
-        rr = 0.85 * (CUP_RADIUS - 0.001) * np.sqrt(k / SEAL_DISC_N)
-        ga = k * np.pi * (3 - np.sqrt(5))
-        self.disc_xy = np.stack([rr * np.cos(ga), rr * np.sin(ga)], 1)
+        self.ring_xy, self.disc_xy = seal_ray_pattern()
 
     # ---- scene -------------------------------------------------------------------------------------------------
     def _build_box(self, spec: BoxSpec, i: int):
@@ -375,9 +484,6 @@ class SimBackend(Backend):
         ls = p.getLinkState(self.robot, self.TCP, computeLinkVelocity=1, computeForwardKinematics=1)
         pos = np.array(ls[4])
         f, tq = self._ext_wrench(pos)
-        self._f_acc += f
-        self._t_acc += tq
-        self._n_acc += 1
         st = RobotState(pos, np.array(ls[5]), np.array(ls[6]), np.array(ls[7]), f, tq)
         w = self.ctrl.wrench(st)
         vel = np.concatenate([st.lin_vel, st.ang_vel])
@@ -398,7 +504,6 @@ class SimBackend(Backend):
                 self._grip()
             elif cmd == "release":
                 self._release()
-            self._f_acc, self._t_acc, self._n_acc = np.zeros(3), np.zeros(3), 0
             for _ in range(SUBSTEPS):
                 self._substep()
             self.t += 1.0 / CONTROL_HZ
@@ -430,12 +535,9 @@ class SimBackend(Backend):
         self.p_target = 0.0
         self.gobj = 3
         self.grip_t0 = 0.0
-        self.seal_quality = 0.0
         self.seal_fail = ""
         self.torn = False
-        self.seal_t = 0.0
         self._seal_key, self._seal_last = None, None
-        self._f_acc, self._t_acc, self._n_acc = np.zeros(3), np.zeros(3), 0
 
     def _detach(self):
         if getattr(self, "cid", None) is not None:
@@ -476,8 +578,6 @@ class SimBackend(Backend):
                                           [0, 0, 0], [0, 0, 0], cp, [0, 0, 0, 1], cq)
             p.changeConstraint(self.cid, maxForce=1.0)
             self.attach_rel = (np.asarray(p.invertTransform(cp, cq)[0]), np.asarray(p.invertTransform(cp, cq)[1]))
-            self.seal_quality = q
-            self.seal_t = self.t
             self.seal_fail = ""
             self.p_target = VACUUM_MAX_KPA * q
         else:
@@ -530,35 +630,27 @@ class SimBackend(Backend):
         return float(max(d[2], 0.0) + math.hypot(d[0], d[1]) + 0.02 * ang)  # pressing in (d_z < 0) is no slip
 
     def _hold_ratio(self, vacuum_n: float) -> float:
-        """Load / capacity of the seal (> 1 tears it) for a free-hanging box, after Dex-Net 3.0's suction contact
-        (sim.md §2) with f_N = V - pull: shear <= mu f_N, bending |tau_xy| <= CUP_BEND r f_N (bellows lip + stiff
-        backing), torsion <= mu r f_N
-        (the pull itself is capped at V by the constraint's maxForce and shows up as drift).
-        Forces/torques: the constraint's (world, on the tool, about the TCP) in the tool frame."""
+        """`hold_ratio` of the suction constraint's wrench (world, on the tool, about the TCP) in the tool frame;
+        0 while the box rests on something: the rigid constraint then also carries the arm-vs-support torques that
+        a real bellows would absorb by bending (the pull is capped by the constraint's maxForce -> drift)."""
         cs = np.asarray(self.p.getConstraintState(self.cid), float)
         _, tq = self._link_pose(self.TCP)
         rinv = R.from_quat(tq).inv()
-        fl, tl = rinv.apply(cs[:3]), rinv.apply(cs[3:6])
-        pull = fl[2]                      # + = the box pulls the tool towards it (away from the cup)
-        fn = vacuum_n - pull
+        force, torque = rinv.apply(cs[:3]), rinv.apply(cs[3:6])
         box = self.box_ids[self.cur]
         if any(c[2] != self.robot for c in self.p.getContactPoints(bodyA=box)):
-            # resting on something: the rigid constraint also carries the arm-vs-support torques that a real
-            # bellows would absorb by bending; the pull is capped by the constraint's maxForce (-> drift)
             return 0.0
-        if fn <= 0:
-            return np.inf
-        return max(math.hypot(fl[0], fl[1]) / (CUP_MU * fn),
-                   math.hypot(tl[0], tl[1]) / (CUP_BEND * CUP_RADIUS * fn), abs(tl[2]) / (CUP_MU * CUP_RADIUS * fn))
-
-    @staticmethod
-    def _in_hole(spec, lp) -> bool:
-        return spec.hole is not None and abs(lp[0] - spec.hole[0]) < spec.hole[2] / 2 \
-            and abs(lp[1] - spec.hole[1]) < spec.hole[3] / 2
+        return hold_ratio(force, torque, vacuum_n)
 
     def seal_check(self):
-        """Ray-cast seal test at the current TCP pose (Dex-Net 3.0 criteria, sim.md §2).
+        """Seal test at the current TCP pose: cast the rays (`_cast_seal_rays`), judge them (`classify_seal`).
         Returns (ok, quality in (0, 1], fail in {"", edge, hole, zip_tie, tilt, leak, no_contact})."""
+        ring, disc, axis = self._cast_seal_rays()
+        return classify_seal(ring, disc, axis, self.boxes[self.cur].rigidity)
+
+    def _cast_seal_rays(self):
+        """Cast the ring and disc rays along the cup axis (through the world only: boxes, wedges, ground) and say
+        where each landed on the current box. Returns (ring RayHits, disc RayHits, cup axis (3,) world)."""
         p = self.p
         spec = self.boxes[self.cur]
         box = self.box_ids[self.cur]
@@ -567,77 +659,17 @@ class SimBackend(Backend):
         ax = rm[:, 2]
         xy = np.concatenate([self.ring_xy, self.disc_xy])
         pts = tp + xy[:, :1] * rm[:, 0] + xy[:, 1:] * rm[:, 1]
-        fr, to = pts - 0.03 * ax, pts + 0.03 * ax
+        fr, to = pts - SEAL_RAY_REACH * ax, pts + SEAL_RAY_REACH * ax
         hits = p.rayTestBatch(fr.tolist(), to.tolist(), numThreads=1, collisionFilterMask=GROUP_WORLD)
-        soft = 1.0 - spec.rigidity
-        gap = SEAL_GAP * (1 + soft)
         bp, bq = p.getBasePositionAndOrientation(box)
         rbm = R.from_quat(bq).as_matrix()  # box -> world; world -> box is x @ rbm
-        n = len(xy)
-        sx, sy, sz = spec.size
-        obj = np.array([h[0] for h in hits])
+        on_box = np.array([h[0] for h in hits]) == box
         frac = np.array([h[2] for h in hits])
-        hp = np.array([h[3] for h in hits], float)
-        onbox = obj == box
-        depth = np.where(onbox, -0.03 + 0.06 * frac, np.inf)
-        lf, lt = (fr - bp) @ rbm, (to - bp) @ rbm          # ray ends in the box frame
-        lp = (hp - bp) @ rbm                                # hit points in the box frame
-        dz = lt[:, 2] - lf[:, 2]
-        s_top = np.where(np.abs(dz) > 1e-9, (sz / 2 - lf[:, 2]) / np.where(np.abs(dz) > 1e-9, dz, 1.0), 0.0)
-        xt = lf + s_top[:, None] * (lt - lf)                # where each ray crosses the top plane
-        # misses / other bodies: inside the hole -> "hole", else off the box
-        loc = np.where(onbox[:, None], lp, xt)
-        if spec.hole is not None:
-            cx, cy, w, h = spec.hole
-            in_hole = (np.abs(loc[:, 0] - cx) < w / 2) & (np.abs(loc[:, 1] - cy) < h / 2)
-        else:
-            in_hole = np.zeros(n, bool)
-        off = onbox & ((np.abs(lp[:, 0]) > sx / 2 + 1e-4) | (np.abs(lp[:, 1]) > sy / 2 + 1e-4)
-                       | (lp[:, 2] < sz / 2 - 0.05))
-        tie = np.zeros(n, bool)
-        for o, yw in spec.zip_ties:
-            yr = math.radians(yw)
-            tie |= np.abs(-math.sin(yr) * lp[:, 0] + math.cos(yr) * lp[:, 1] - o) < 0.005
-        tie &= onbox & (lp[:, 2] > sz / 2 + 0.0004)
-        cat = np.where(~onbox, np.where(in_hole, "hole", "off"),
-                       np.where(off, "off", np.where(in_hole, "hole", np.where(tie, "tie", "top")))).tolist()
-        ring = slice(0, SEAL_RING_N)
-        rcat = cat[ring]
-        rd = depth[ring]
-        if not np.any(rd <= gap) and "hole" not in rcat:
-            return False, 0.0, "no_contact"
-        if "off" in rcat:
-            return False, 0.0, "edge"
-        if "hole" in cat:
-            return False, 0.0, "hole"
-        if "tie" in cat:
-            return False, 0.0, "zip_tie"
-        rp = hp[ring]
-        cen = rp.mean(0)
-        _, _, vt = np.linalg.svd(rp - cen)
-        nrm = vt[2]
-        angle = math.degrees(math.acos(min(abs(float(nrm @ ax)), 1.0)))
-        lim = SEAL_ANGLE_DEG + SEAL_ANGLE_SOFT_DEG * soft
-        if angle > lim:
-            return False, 0.0, "tilt"
-        resid = float(np.max(np.abs((rp - cen) @ nrm)))
-        tol = SEAL_TOL_PLANE * (1 + 2 * soft)
-        if resid > tol:
-            return False, 0.0, "leak"
-        # disc: holes (deeper than the ring plane) and obstructions (above it), measured along the cup axis
-        dd = depth[SEAL_RING_N:]
-        dp = hp[SEAL_RING_N:]
-        if np.any(~np.isfinite(dd)):
-            return False, 0.0, "hole"
-        along = ((dp - cen) @ nrm) / (nrm @ ax)  # signed distance from the ring plane along the axis
-        if np.any(along > SEAL_TOL_HOLE):
-            return False, 0.0, "hole"
-        if np.any(along < -SEAL_TOL_OBST * (1 + 2 * soft)):
-            return False, 0.0, "zip_tie"
-        if float(np.mean(rd)) > gap:
-            return False, 0.0, "no_contact"
-        q = (1 - 0.15 * (angle / lim) ** 2) * (1 - 0.15 * (resid / tol) ** 2) * (0.85 + 0.15 * spec.rigidity)
-        return True, float(q), ""
+        points = np.array([h[3] for h in hits], float)
+        depth = np.where(on_box, -SEAL_RAY_REACH + 2 * SEAL_RAY_REACH * frac, np.inf)
+        kind = ray_kinds(spec, on_box, (points - bp) @ rbm, (fr - bp) @ rbm, (to - bp) @ rbm)
+        n = SEAL_RING_N
+        return RayHits(depth[:n], points[:n], kind[:n]), RayHits(depth[n:], points[n:], kind[n:]), ax
 
     def info(self) -> dict:
         return {"seal": self.cid is not None, "seal_fail": self.seal_fail, "grasped": self.cid is not None}
