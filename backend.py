@@ -1,9 +1,10 @@
 """backend.py — what BoxPickEnv and its backends (sim.py, real_robot.py) share; it imports neither of them.
 
 Owns: the timing, action and observation constants of the contract (paper Sec. IV-A..C, V; reference
-voxel-serl.md §2, §5), the 27-D state layout, the box specs and box sets (`BoxSpec`, `BOX_SETS`, `load_boxes`), the
-sensor helpers both backends use (`depth_to_uint8`, `deproject`, `voxelize`, `pressure_register`, `grip_status`) and
-the `Backend` interface that env.py drives. Imports only numpy and controller.py.
+voxel-serl.md §2, §5), the 27-D state layout, the box specs and box sets (`BoxSpec`, `BOX_SETS`, `load_boxes`;
+`parse_env_kw` for the scripts' --env-kw), the sensor helpers both backends use (`depth_to_uint8`, `deproject`,
+`voxelize`, `pressure_register`, `grip_status`) and the `Backend` interface that env.py drives. Imports only numpy and
+controller.py.
 """
 from __future__ import annotations
 
@@ -102,6 +103,8 @@ def _unseen_set():
 
 
 BOX_SETS = {"seen": _seen_set(), "unseen": _unseen_set()}
+
+
 def parse_env_kw(text: str) -> dict:
     """The scripts' `--env-kw`: a JSON object of extra BoxPickEnv / backend kwargs ('' -> {}), else one ValueError."""
     if not text:
@@ -165,7 +168,6 @@ def depth_to_uint8(depth_m: np.ndarray, cap: float = DEPTH_CAP_M) -> np.ndarray:
 
 def deproject(depth_m: np.ndarray, fx: float, fy: float, cx: float, cy: float) -> np.ndarray:
     """(H, W) metric z-depth -> (N, 3) float32 points in the camera frame (x right, y down, z forward); 0 = invalid."""
-    h, w = depth_m.shape
     v, u = np.nonzero(depth_m > 0)
     z = depth_m[v, u].astype(np.float32)
     return np.stack([(u - cx) * z / fx, (v - cy) * z / fy, z], axis=1).astype(np.float32)

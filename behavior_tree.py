@@ -14,6 +14,8 @@ from dataclasses import dataclass, field
 import numpy as np
 from scipy.spatial.transform import Rotation as R
 
+from backend import ACTION_SCALE_POS, ACTION_SCALE_ROT, STATE_LAYOUT
+
 # ------------------------------------------------------------------------------------ behaviour tree
 DOWN = np.array([0, 0, 1, 0, 0, 0, 0], dtype=np.float32)   # full-speed descent, 2 cm/step (reference §10)
 UP = np.array([0, 0, -1, 0, 0, 0, 0], dtype=np.float32)
@@ -22,7 +24,9 @@ CONTACT_FORCE_N = -3.0      # state[11] (force z, N, x1) below this = contact; c
 STATUS_GRIPPED = 0.5        # state[8] (grip status) above this = object attached
 STATUS_EMPTY = -0.5         # state[8] below this = sucking with nothing attached
 N_UP, N_SIDE, N_SUCK = 4, 6, 3   # failed grip: 4x up then 6x a random unit xy step; contact: 3x suck
-I_PRESSURE, I_STATUS, I_FORCE_Z = 7, 8, 11  # 27-D state indices (env.STATE_LAYOUT: gripper 7:9, force 9:12)
+I_PRESSURE = STATE_LAYOUT["gripper"].start      # 27-D state index of the pressure register (7)
+I_STATUS = STATE_LAYOUT["gripper"].start + 1      # ... of the grip status (8)
+I_FORCE_Z = STATE_LAYOUT["force"].start + 2       # ... of the force's z (start frame, N) (11)
 
 
 @dataclass
@@ -88,8 +92,6 @@ class BehaviorTree:
 
 
 # ------------------------------------------------------------------------------------- scripted expert
-ACTION_SCALE_POS = 0.02      # m per unit action (env contract; voxel-serl ACTION_SCALE[0])
-ACTION_SCALE_ROT = 0.1 / 4   # MRP per unit action (env contract)
 TIE_HALF_WIDTH = 0.0045      # m: half of a 4.8 mm strap plus its ~7 mm locking head (sim.md §5), conservative
 GRID_STEP = 0.004            # m, candidate spacing on the top face
 HOVER = 0.015                # m above the chosen point (along the top's normal) before the final descent

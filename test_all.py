@@ -75,6 +75,28 @@ def test_env_plain_box_seal_then_success():
     e.close()
 
 
+def test_env_reward_terms_and_success_by_hand():
+    """reward(): the paper's terms (voxel-serl §2) by hand; at the goal no step/suction terms; is_success()."""
+    env = _env_mod()
+    from scipy.spatial.transform import Rotation as R
+    a, last = np.full(7, 0.5, np.float32), np.zeros(7, np.float32)
+    start, turned = R.identity(), R.from_rotvec([0.3, 0, 0])           # sin^2(0.15) = 0.0223 > the 0.005 free
+    pos, start_pos = np.array([0.08, -0.01, 0.3]), np.zeros(3)         # 3 cm beyond the free 5 cm in x
+    r, t = env.reward(a, last, pos, turned, start_pos, start, -1.0, False, True)
+    want = {"action_cost": 0.1 * 7 * 0.25, "action_diff_cost": 0.1 * 7 * 0.25, "step_cost": 0.1, "goal": 0.0,
+            "orientation_cost": 25 * (np.sin(0.15) ** 2 - 0.005), "position_cost": 10 * 0.03, "suction_reward": 0.0,
+            "suction_cost": 3.0, "truncation_cost": 10.0}
+    assert set(t) == set(env.REWARD_TERMS) and all(np.isclose(t[k], v) for k, v in want.items()), t
+    assert np.isclose(r, -sum(want.values()))
+    r, t = env.reward(a, a, start_pos, start, start_pos, start, 1.0, False, False)
+    assert np.isclose(r, 0.3 - 0.175 - 0.1) and t["action_diff_cost"] == 0.0 and t["suction_reward"] == 0.3
+    r, t = env.reward(a, a, start_pos, start, start_pos, start, 1.0, True, False)
+    assert np.isclose(r, 100 - 0.175) and t["step_cost"] == t["suction_reward"] == t["suction_cost"] == 0.0
+    assert env.is_success(True, 0.4, 0.02) and not env.is_success(False, 0.4, 0.02)
+    assert not env.is_success(True, 0.05, 0.02) and not env.is_success(True, 1.0, 0.02)   # no vacuum / open valve
+    assert not env.is_success(True, 0.4, 0.01)                                            # not 1 cm up yet
+
+
 @pytest.fixture(scope="module")
 def _env_fail_env():
     env = _env_mod()
@@ -97,6 +119,73 @@ def test_env_seal_fails_and_says_why(_env_fail_env, box, offset, reason):
     infos = _env_bt(e, o, max_steps=22)
     assert not any(i["seal"] or i["grasped"] or i["success"] for i in infos)
     assert reason in [i["seal_fail"] for i in infos], [i["seal_fail"] for i in infos]
+
+
+def _env_synthetic_hits(depth_fn, ring_kind=None, disc_kind=None):
+    """Seal hits on a synthetic surface under a cup at the origin with axis +z: each ray hits at z = depth_fn(x, y)."""
+    import sim
+    hits = []
+    for xy, kind in zip(sim.seal_ray_pattern(), (ring_kind, disc_kind)):
+        depth = np.array([depth_fn(x, y) for x, y in xy], float)
+        points = np.column_stack([xy, np.where(np.isfinite(depth), depth, 0.0)])
+        hits.append(sim.RayHits(depth, points, np.array(kind if kind is not None else ["top"] * len(xy))))
+    return hits
+
+
+def test_env_seal_classification_on_synthetic_hits():
+    """classify_seal is pure numpy: a flat top seals, and each failure is named (no pybullet anywhere)."""
+    import sim
+    ax = np.array([0.0, 0.0, 1.0])
+    n_ring, n_disc = sim.SEAL_RING_N, sim.SEAL_DISC_N
+
+    def classify(depth_fn, rigidity=1.0, ring_kind=None, disc_kind=None):
+        return sim.classify_seal(*_env_synthetic_hits(depth_fn, ring_kind, disc_kind), ax, rigidity)
+
+    assert classify(lambda x, y: 0.001) == (True, 1.0, "")                          # flat, square on, rigid
+    ok, q, fail = classify(lambda x, y: 0.001 + x * np.tan(np.radians(6.0)))       # 6 deg: half the seal angle
+    assert ok and fail == "" and abs(q - (1 - 0.15 * 0.25)) < 1e-6
+    assert classify(lambda x, y: 0.001, rigidity=0.5)[1] == 0.85 + 0.15 * 0.5       # softer box: lower quality
+    assert classify(lambda x, y: 0.010) == (False, 0.0, "no_contact")               # lip 1 cm above the surface
+    assert classify(lambda x, y: 0.005 + x * np.tan(np.radians(10.0)))[2] == "no_contact"   # touches only on one side
+    off = ["top"] * (n_ring - 1) + ["off"]
+    assert classify(lambda x, y: 0.001, ring_kind=off) == (False, 0.0, "edge")
+    assert classify(lambda x, y: 0.001, disc_kind=["top"] * (n_disc - 1) + ["hole"])[2] == "hole"
+    assert classify(lambda x, y: 0.001, disc_kind=["top"] * (n_disc - 1) + ["tie"])[2] == "zip_tie"
+    r_in = sim.CUP_RADIUS - 0.002                                                  # inside the ring: disc rays only
+    assert classify(lambda x, y: 0.001 if np.hypot(x, y) > r_in or x < 0.006 else np.inf)[2] == "hole"   # a miss
+    assert classify(lambda x, y: 0.001 if np.hypot(x, y) > r_in or x < 0.006 else 0.007)[2] == "hole"    # deeper
+    assert classify(lambda x, y: 0.001 if np.hypot(x, y) > r_in or abs(y) > 0.002 else 0.0)[2] == "zip_tie"  # strap
+    tilted = lambda x, y: 0.001 + x * np.tan(np.radians(15.0))                     # noqa: E731
+    assert classify(tilted)[2] == "tilt" and classify(tilted, rigidity=0.0)[0]     # a very soft box: 20 deg
+    wavy = lambda x, y: 0.001 + 0.0015 * np.sign(np.sin(6 * np.arctan2(y, x)))     # noqa: E731  (3 mm steps)
+    assert classify(wavy)[2] == "leak" and classify(wavy, rigidity=0.0)[0]        # very soft: plane tol 3 mm
+
+
+def test_env_seal_ray_kinds_and_hold_ratio_without_pybullet():
+    """Where each ray landed (box frame) and the hold limits of a sealed cup; sim imports without pybullet."""
+    import subprocess
+    import sys
+    import sim
+    box = sim.BoxSpec("b", (0.2, 0.2, 0.1), hole=(0.05, 0.0, 0.02, 0.02), zip_ties=[(-0.05, 0.0)])
+    xy = np.array([[0, 0], [0, -0.05], [0.05, 0], [0.3, 0], [0.0995, 0], [0.1002, 0], [0.05, 0.001], [0, 0.01]])
+    hit_z = np.array([0.05, 0.0513, 0.0, 0.0, 0.05, 0.03, 0.03, -0.011])
+    on_box = np.array([True, True, False, False, True, True, True, True])
+    hit = np.column_stack([xy, hit_z])
+    kinds = sim.ray_kinds(box, on_box, hit, np.column_stack([xy, np.full(8, 0.08)]),
+                          np.column_stack([xy, np.full(8, 0.02)]))
+    assert kinds.tolist() == ["top", "tie", "hole", "off", "top", "off", "hole", "off"]
+    assert sim.hold_ratio(np.zeros(3), np.zeros(3), 40.0) == 0.0
+    assert sim.hold_ratio(np.array([0, 0, 40.0]), np.zeros(3), 40.0) == np.inf      # the pull takes all the vacuum
+    assert np.isclose(sim.hold_ratio(np.array([4.0, 0, 5.0]), np.zeros(3), 10.0), 4.0 / (sim.CUP_MU * 5.0))
+    tau = sim.CUP_BEND * sim.CUP_RADIUS * 10.0                                     # the peel moment at capacity
+    assert np.isclose(sim.hold_ratio(np.zeros(3), np.array([0, tau, 0]), 10.0), 1.0)
+    assert np.isclose(sim.hold_ratio(np.zeros(3), np.array([0, 0, 0.06]), 10.0), 0.06 / (sim.CUP_MU * 0.15))
+    code = ("import sys; sys.modules['pybullet'] = None; import numpy as np, sim; "
+            "h = [sim.RayHits(np.full(len(p), 1e-3), np.column_stack([p, np.full(len(p), 1e-3)]), "
+            "np.array(['top'] * len(p))) for p in sim.seal_ray_pattern()]; "
+            "print(sim.classify_seal(*h, np.array([0, 0, 1.0]), 1.0))")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, cwd=os.path.dirname(__file__))
+    assert out.returncode == 0 and out.stdout.strip() == "(True, 1.0, '')", out.stderr
 
 
 def test_env_gripper_read_back_in_free_air(_env_fail_env):
@@ -167,7 +256,8 @@ def _env_iou(a, b):
 
 def test_env_voxel_and_state_rotation_statement():
     """Starting with yaw +90 deg turns the scene by -90 deg about the start z: voxel ~ rot90(voxel, -1) (up to the
-    cameras' own viewpoints: they turn with the tool) and state 3-vectors rotate by Rz(-90) for the same world motion."""
+    cameras' own viewpoints: they turn with the tool) and state 3-vectors rotate by Rz(-90) for the same world
+    motion."""
     env = _env_mod()
     box = env.BoxSpec("asym", (0.26, 0.20, 0.15), hole=(-0.03, 0.02, 0.025, 0.02), zip_ties=[(0.025, 0.0)])
     e = env.BoxPickEnv(obs=("state", "voxel"), boxes=[box], seed=0, camera_noise=False)
@@ -244,7 +334,8 @@ def test_env_bad_box_json_one_clear_error(tmp_path):
 
 
 def test_env_realtime_paces_steps_like_the_robot():
-    """realtime=True: a metronome at 10 Hz; the caller's work between steps is absorbed, a too-slow caller is counted."""
+    """realtime=True: a metronome at 10 Hz; the caller's work between steps is absorbed, a too-slow caller is
+    counted."""
     import time
     env = _env_mod()
     e = env.BoxPickEnv(obs=("state",), seed=0, realtime=True)
@@ -1595,7 +1686,8 @@ def test_bl_evaluate_same_seed_same_numbers():
     e = _BLFakeEnv()
     r1 = episodes.evaluate(BehaviorTree(0), e, episodes=6, seed=5, progress=False)
     r2 = episodes.evaluate(BehaviorTree(0), e, episodes=6, seed=5, progress=False)
-    assert r1 == r2 and r1["episodes"] == 6 and [r["box"] for r in r1["rows"]][:4] == ["fake0", "fake1", "fake2", "fake0"]
+    assert r1 == r2 and r1["episodes"] == 6
+    assert [r["box"] for r in r1["rows"]][:4] == ["fake0", "fake1", "fake2", "fake0"]
     assert [r["seed"] for r in r1["rows"]] == list(range(5, 11))
     r3 = episodes.evaluate(BehaviorTree(0), e, episodes=6, seed=5, temporal_ensemble=True, progress=False)
     assert r3["smoothness"] < r1["smoothness"]                                # ensembling smooths the BT's steps
@@ -1609,7 +1701,7 @@ def test_bl_expert_grasp_points_avoid_ties_holes_edges():
     assert len(pts) > 20 and (clear > 0.004).all()
     assert (np.abs(pts[:, 1] - 0.03) > 0.015 + TIE_HALF_WIDTH).all()                   # tie along x at y = 3 cm
     n60 = np.array([-np.sin(np.pi / 3), np.cos(np.pi / 3)])
-    assert (np.abs(pts @ n60) > 0.015 + TIE_HALF_WIDTH).all()                          # tie through the centre at 60 deg
+    assert (np.abs(pts @ n60) > 0.015 + TIE_HALF_WIDTH).all()                        # tie through the centre at 60 deg
     gap = np.hypot(np.maximum(np.abs(pts[:, 0] + 0.06) - 0.025, 0), np.maximum(np.abs(pts[:, 1] + 0.05) - 0.02, 0))
     assert (gap > 0.015).all() and (np.abs(pts) < np.array([0.15, 0.12]) - 0.015).all()  # hole rim and edges
 
