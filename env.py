@@ -112,7 +112,14 @@ def _mrp(rot: R) -> np.ndarray:
 
 
 class BoxPickEnv(gym.Env):
-    """Last-inch vacuum box picking (paper Sec. IV-B). See the module docstring and README for the layout."""
+    """Last-inch vacuum box picking (paper Sec. IV-B).
+    obs: any of OBS_KEYS: "state" (27-D float32, backend.STATE_LAYOUT), "rgb" (camera 1, 128x128x3 uint8), "depth"
+    (both cameras, 2x128x128x1 uint8), "voxel" (50x50x40 uint8 0/1). Action: 7 numbers in [-1, 1]: a start-frame
+    step [dx, dy, dz] x 2 cm, an MRP turn x 0.025, suction (> 0.5 grip, < -0.5 release). Reward: `reward`. An episode
+    ends at success or force truncation (terminated) or after MAX_STEPS steps (truncated).
+    backend: "pybullet" (boxes: a set name, a BoxSpec list or a JSON path), "real" or a Backend object; rot_limit,
+    start_xy_error and start_rot_error replace the box set's safety-box and start-error values; camera_noise and **kw
+    go to the backend."""
     metadata = {"render_modes": ["human", "rgb_array"], "render_fps": HZ}
 
     def __init__(self, backend="pybullet", obs=("state", "voxel"), boxes="seen", render_mode=None, seed=None,
@@ -145,7 +152,6 @@ class BoxPickEnv(gym.Env):
         self.observation_space = spaces.Dict(sp)
         self.action_space = spaces.Box(-1.0, 1.0, (ACTION_DIM,), np.float32)
         self._episode = 0
-        self._seed0 = seed
         self.np_random, _ = gym.utils.seeding.np_random(seed)
         self.start_pos = np.zeros(3)
         self.start_rot = R.identity()

@@ -6,6 +6,14 @@ numpy on the ray hits (`ray_kinds`, `classify_seal`, `hold_ratio`): only the ray
 Implements backend.Backend; env.BoxPickEnv chooses it with backend="pybullet". Never imports env.py.
 Specification: reference/sim.md (seal recipe, UR5e DH, D405, boxes, EPick read-back); the models are described in
 docs/SIM.md.
+
+Deliberate deviations from the robot (each for a reason):
+- the controller gains differ from the robot's (controller.SIM_CONTROLLER_CONFIG, reasons there) and the law runs at
+  the 200 Hz physics rate; UR force mode's speed limits are emulated as extra damping above the limit.
+- voxel point clouds come from 96 px renders (the depth/rgb observations are 128 px): 98 % of the 128 px occupancy at
+  58 % of the cost; the wrist renders leave out what they cannot see (identical observations, fewer pixels).
+- the suction constraint's force is capped at the vacuum force dP*A; the seal tears when the box slips off the lip
+  (pull > dP*A) or, hanging free, on shear/peel/torsion beyond Dex-Net 3.0's contact limits (`hold_ratio`).
 """
 from __future__ import annotations
 
@@ -19,7 +27,7 @@ import numpy as np
 from scipy.spatial.transform import Rotation as R
 
 from backend import CONTROL_HZ, DEPTH_CAP_M, IMG, Backend, BoxSpec, RobotState, grip_status
-from controller import ControllerConfig, ImpedanceController, SIM_CONTROLLER_CONFIG, SuctionLogic
+from controller import SIM_CONTROLLER_CONFIG, ControllerConfig, ImpedanceController, SuctionLogic
 
 START_HEIGHT = 0.04           # m, nominal start: cup lip this far above the box top centre
 
@@ -57,7 +65,7 @@ CUP_BEND = 4.0                # peel moment capacity, in units of r * f_N (sim c
 URDF_PATH = os.path.join(os.path.dirname(os.path.abspath(__file__)), "ur5e.urdf")
 PHYSICS_HZ = 200              # physics + control-law rate, stable with SIM_CONTROLLER_CONFIG: 2 substeps per tick
 SUBSTEPS = PHYSICS_HZ // CONTROL_HZ
-SOLVER_ITERATIONS = 15
+SOLVER_ITERATIONS = 15        # pybullet constraint-solver iterations per physics step (sim choice)
 JOINT_EFFORT = np.array([150.0, 150.0, 150.0, 28.0, 28.0, 28.0])  # N m (UR5e joint_limits.yaml)
 JOINT_DAMPING = 0.5           # N m s/rad, viscous joint damping added to the torque command
 CUP_CONTACT_STIFFNESS = 1000.0  # N/m, compliant cup/bellows contact (soft contact of the tool link)
@@ -141,7 +149,8 @@ def ray_kinds(spec: BoxSpec, on_box, hit, ray_from, ray_to) -> np.ndarray:
     sx, sy, sz = spec.size
     n = len(on_box)
     dz = ray_to[:, 2] - ray_from[:, 2]
-    s_top = np.where(np.abs(dz) > 1e-9, (sz / 2 - ray_from[:, 2]) / np.where(np.abs(dz) > 1e-9, dz, 1.0), 0.0)
+    crosses = np.abs(dz) > 1e-9                                # not parallel to the top plane
+    s_top = np.where(crosses, (sz / 2 - ray_from[:, 2]) / np.where(crosses, dz, 1.0), 0.0)
     at_top = ray_from + s_top[:, None] * (ray_to - ray_from)   # where each ray crosses the top plane
     loc = np.where(on_box[:, None], hit, at_top)
     if spec.hole is not None:
