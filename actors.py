@@ -12,25 +12,28 @@ import numpy as np
 import torch
 
 import fast
-from agents import LoadedPolicy, SymmetryWrapper, _cfg_from_dict
+from agents import AgentConfig, LoadedPolicy, SymmetryWrapper
 from backend import ACTION_DIM, VOXEL_SHAPE
 from env import BoxPickEnv
 
 
-def shared_policy_weights(agent) -> dict:
-    """Encoder + actor weights copied into shared memory (the learner writes, the actor process reads)."""
+def _policy_weights(agent) -> dict:
+    """The encoder + actor state dicts in one: "encoder.<name>" and "actor.<name>" -> tensor."""
     sd = {f"encoder.{k}": v for k, v in agent.encoder.state_dict().items()}
     sd.update({f"actor.{k}": v for k, v in agent.actor.state_dict().items()})
-    return {k: v.detach().cpu().clone().share_memory_() for k, v in sd.items()}
+    return sd
+
+
+def shared_policy_weights(agent) -> dict:
+    """Encoder + actor weights copied into shared memory (the learner writes, the actor process reads)."""
+    return {k: v.detach().cpu().clone().share_memory_() for k, v in _policy_weights(agent).items()}
 
 
 def push_policy_weights(agent, shared: dict, version, lock):
     """Learner side: copy the current encoder + actor weights into the shared tensors, bump the version."""
     with lock, torch.no_grad():
-        for k, v in agent.encoder.state_dict().items():
-            shared[f"encoder.{k}"].copy_(v)
-        for k, v in agent.actor.state_dict().items():
-            shared[f"actor.{k}"].copy_(v)
+        for k, v in _policy_weights(agent).items():
+            shared[k].copy_(v)
         version.value += 1
 
 
@@ -68,14 +71,16 @@ def run_actor(env_kwargs: dict, symmetry: bool, agent_cfg: dict, shared: dict, v
     e = BoxPickEnv(**env_kwargs)
     if symmetry:
         e = SymmetryWrapper(e, seed=seed)
-    cfg = _cfg_from_dict(agent_cfg)
-    split = lambda pre: {k[len(pre):]: v for k, v in shared.items() if k.startswith(pre)}
+    cfg = AgentConfig.from_dict(agent_cfg)
+
+    def split(prefix: str) -> dict:  # the shared tensors of one net, under their own names
+        return {k[len(prefix):]: v for k, v in shared.items() if k.startswith(prefix)}
     with lock:
         pol = LoadedPolicy("async", cfg, split("encoder."), split("actor."), False, "cpu")
     pol.deterministic = False
     seen_version, rng, steps, episode = version.value, np.random.default_rng(seed), 0, episode0
     n_boxes = e.unwrapped.n_boxes
-    t_rate, s_rate = time.perf_counter(), 0
+    t_rate = time.perf_counter()
     try:
         while not stop.is_set() and (max_steps is None or steps < max_steps):
             obs, _ = e.reset(seed=seed * 100_000 + episode, options={"box_index": episode % n_boxes})

@@ -1,17 +1,24 @@
-"""agents.py — the learning side: one SAC that becomes SAC / RLPD / DrQ by config, BC, replay buffers,
-the 4-fold z-rotation symmetry (wrapper + the same functions inside loaded policies), and `load_policy`.
+"""agents.py — the learning side: one SAC that becomes SAC / RLPD / DrQ by config, BC, the 4-fold z-rotation
+symmetry, and the policy files.
 
-Owns: AgentConfig, SACAgent, BCAgent, ReplayBuffer (+ demo loading, RLPD symmetric sampling), SymmetryWrapper,
-state masks, checkpoint save/load of agents, load_policy. Does NOT own the encoders (encoders.py), the env (env.py),
-rollouts/metrics (episodes.py) or the training loop (train.py). Imports no script.
+Owns: the state masks, the symmetry (SymmetryWrapper, and Symmetry inside loaded policies), the networks (a batched
+critic ensemble, the tanh-Gaussian actor, ObsEncoder: encoder + masked state), DrQ's augmentation of a batch,
+LearnerConfig / AgentConfig, SACAgent, BCAgent, make_agent, and the policy files (policy_payload, load_policy).
+Does NOT own the encoders (encoders.py), the replay buffers (replay.py), the env (env.py), rollouts/metrics
+(episodes.py) or the training loop (train.py). The speed tricks the networks use (byte-mask dropout, the
+shared-input ensemble matmul, foreach Polyak, fused Adam) are named functions in fast.py, each tested equal to the
+plain operation.
 
 Reference: paper Sec. III-IV, voxel-serl.md §2 (27-D state, masks), §8 (symmetry), §9 (agent), agents.md §1-§3.
-Gradient rule (SERL / DrQ-v2): the observation encoder is ONE module shared by actor and critic and is trained by the
-critic loss only; the actor always sees `features.detach()`. Frozen trunks (ResNets) run without grad inside encoders.py.
+Gradient rule (SERL / DrQ-v2): the observation encoder is ONE module shared by actor and critic and is trained by
+the critic loss only; the actor always sees `features.detach()`. Frozen trunks (ResNets, the pretrained CNNs' convs)
+run without grad inside encoders.py.
 """
 from __future__ import annotations
 
+import copy
 import dataclasses
+import itertools
 import math
 import os
 from dataclasses import dataclass, field
@@ -19,9 +26,11 @@ from dataclasses import dataclass, field
 import gymnasium as gym
 import numpy as np
 import torch
-import torch.nn as nn
 import torch.nn.functional as F
+from torch import nn
 
+import encoders
+import fast
 from backend import ACTION_DIM
 from fast import pick_device
 
@@ -35,7 +44,7 @@ STATE_MASKS = {  # name -> kept indices (reference common/encoding.py::create_st
     "none": [],
     "gripper": [7, 8],
     "no_force_torque": [i for i in range(27) if not (9 <= i < 12 or 18 <= i < 21)],
-    # NOT in the reference: gripper 7:9, force 9:12, pos 12:15 only (BC on the scripted demos, README agents: BC)
+    # NOT in the reference: gripper 7:9, force 9:12, pos 12:15 only (BC on the scripted demos, docs/RESULTS.md, BC)
     "gripper_force_pos": list(range(7, 15)),
 }
 IMAGE_KEYS = ("rgb", "depth", "voxel")
@@ -153,19 +162,9 @@ class SymmetryWrapper(gym.Wrapper):
 # ---------------------------------------------------------------------------------------------------------------------
 # Networks
 # ---------------------------------------------------------------------------------------------------------------------
-def dropout_mask(x: torch.Tensor, p: float, scale: bool = True) -> torch.Tensor:
-    """A dropout mask for x (same shape and dtype: 0 or 1/(1-p')) drawn from random BYTES (8 per int64 draw): ~3x
-    cheaper than F.dropout on CPU, where the RNG dominates these small MLPs. p is quantised to 1/256 (0.1 -> 26/256 =
-    0.1016). scale=False leaves the kept values at 1: right before a LayerNorm the 1/(1-p) factor cancels anyway."""
-    t = max(1, min(255, round(p * 256)))
-    n = x.numel()
-    r = torch.randint(-2 ** 63, 2 ** 63 - 1, ((n + 7) // 8,), dtype=torch.int64, device=x.device)
-    keep = (r.view(torch.uint8)[:n].view(x.shape) >= t).to(x.dtype)
-    return keep.mul_(256.0 / (256 - t)) if scale else keep
-
-
 class EnsembleLinear(nn.Module):
-    """E independent Linear layers as one batched op: (E, B, in) -> (E, B, out) with torch.baddbmm."""
+    """E independent Linear layers as one batched op: (E, B, in) -> (E, B, out), y_e = x_e W_e + b_e. A (B, in) input
+    is shared by all members."""
 
     def __init__(self, e: int, d_in: int, d_out: int):
         super().__init__()
@@ -174,7 +173,9 @@ class EnsembleLinear(nn.Module):
         bound = math.sqrt(6.0 / (d_in + d_out))  # Xavier-uniform per member (reference init)
         nn.init.uniform_(self.weight, -bound, bound)
 
-    def forward(self, x):  # (E, B, in) -> (E, B, out)
+    def forward(self, x):  # (E, B, in) or (B, in) -> (E, B, out)
+        if x.dim() == 2:
+            return fast.ensemble_linear_shared_input(x, self.weight, self.bias)
         return torch.baddbmm(self.bias, x, self.weight)
 
 
@@ -187,7 +188,7 @@ class EnsembleLayerNorm(nn.Module):
         self.bias = nn.Parameter(torch.zeros(e, 1, d))
 
     def forward(self, x):  # (E, B, d)
-        return torch.addcmul(self.bias, F.layer_norm(x, x.shape[-1:]), self.weight)  # one op for * weight + bias
+        return torch.addcmul(self.bias, F.layer_norm(x, x.shape[-1:]), self.weight)  # bias + normed * weight
 
 
 class EnsembleMLP(nn.Module):
@@ -196,23 +197,19 @@ class EnsembleMLP(nn.Module):
 
     def __init__(self, e: int, d_in: int, hidden: tuple, d_out: int, layer_norm: bool, dropout: float):
         super().__init__()
-        self.e, self.dropout = e, dropout
+        self.e, self.dropout, self.layer_norm = e, dropout, layer_norm
         dims = (d_in,) + tuple(hidden)
-        self.linears = nn.ModuleList(EnsembleLinear(e, a, b) for a, b in zip(dims[:-1], dims[1:]))
+        self.linears = nn.ModuleList(EnsembleLinear(e, a, b) for a, b in itertools.pairwise(dims))
         self.norms = nn.ModuleList(EnsembleLayerNorm(e, b) if layer_norm else nn.Identity() for b in dims[1:])
         self.head = EnsembleLinear(e, dims[-1], d_out)
 
     def forward(self, x):
-        for i, (lin, norm) in enumerate(zip(self.linears, self.norms)):
-            if i == 0 and x.dim() == 2:  # input shared by all members: one (B, in) @ (in, E*out) matmul
-                w = lin.weight.permute(1, 0, 2).reshape(x.shape[-1], -1)            # (in, E*out)
-                x = (x @ w).view(x.shape[0], self.e, -1).transpose(0, 1) + lin.bias  # (E, B, out)
-            else:
-                x = lin(x if x.dim() == 3 else x.unsqueeze(0).expand(self.e, -1, -1))
+        for lin, norm in zip(self.linears, self.norms):
+            x = lin(x)                                                         # (E, B, width)
             if self.dropout > 0 and self.training:
-                # Dense -> Dropout -> LayerNorm: the LayerNorm removes the per-row 1/(1-p) scale, so the unscaled
-                # 0/1 mask gives the same output (up to LayerNorm's eps) with one multiply less
-                x = x * dropout_mask(x, self.dropout, scale=isinstance(norm, nn.Identity))
+                # right before a LayerNorm the mask is left unscaled: LayerNorm removes the per-row 1/(1-p) factor,
+                # so the output is the same (up to LayerNorm's eps) with one multiply less
+                x = x * fast.dropout_mask(x, self.dropout, scale=not self.layer_norm)
             x = torch.tanh(norm(x))
         return self.head(x)
 
@@ -246,13 +243,15 @@ class Actor(nn.Module):
         return mean, log_std.clamp(LOG_STD_MIN, LOG_STD_MAX).exp()
 
     def forward(self, feat, deterministic: bool = False):
-        """-> action (B, 7) in [-1, 1] (squashed) and log-prob (B,)."""
+        """-> action a (B, 7) in [-1, 1] (squashed) and log pi(a | feat) (B,). The sample is reparameterised
+        (u = mean + std * noise), so gradients of the actor loss flow through it."""
         mean, std = self.dist_params(feat)
         u = mean if deterministic else mean + std * torch.randn_like(mean)
         logp = _normal_logp(u, mean, std)
         if not self.squash:
             return u, logp
-        # tanh change of variables, stable form: log(1 - tanh(u)^2) = 2 (log 2 - u - softplus(-2u))
+        # a = tanh(u): log pi(a) = log N(u) - sum log(1 - tanh(u)^2), in the stable form
+        # log(1 - tanh(u)^2) = 2 (log 2 - u - softplus(-2u))
         logp = logp - (2 * (math.log(2) - u - F.softplus(-2 * u))).sum(-1)
         return torch.tanh(u), logp
 
@@ -276,7 +275,12 @@ def _normal_logp(u, mean, std):
     return (-0.5 * ((u - mean) / std) ** 2 - std.log() - 0.5 * math.log(2 * math.pi)).sum(-1)
 
 
-TRUNK_SUFFIX = "_trunk"  # obs key of a cached frozen-trunk output, e.g. "voxel_trunk" (ReplayBuffer.attach_trunk_cache)
+def action_mse(action, target):
+    """Squared error of actions summed over the 7 dims, mean over the batch: (B, 7), (B, 7) -> ()."""
+    return (action - target).pow(2).sum(-1).mean()
+
+
+TRUNK_SUFFIX = "_trunk"  # obs key of a cached frozen-trunk output, e.g. "voxel_trunk" (replay.attach_trunk_cache)
 
 
 class ObsEncoder(nn.Module):
@@ -293,8 +297,7 @@ class ObsEncoder(nn.Module):
         self.register_buffer("state_idx", torch.tensor(idx, dtype=torch.long), persistent=False)
         self.net, self.image_key = None, None
         d = len(idx)
-        if encoder != "none":
-            import encoders  # library module (ENCODERS helper); bf16 autocast / channels_last live there (amp=None: auto)
+        if encoder != "none":  # bf16 autocast / channels_last live in encoders.py (amp=None: where native)
             if freeze_encoder and encoder not in ("voxnet-pretrained", "depth-pretrained"):
                 raise ValueError(f"freeze_encoder freezes voxnet-pretrained's convs (depth-pretrained's are always "
                                  f"frozen); encoder {encoder!r} "
@@ -309,7 +312,7 @@ class ObsEncoder(nn.Module):
 
     def forward(self, obs: dict):  # obs tensors (B, ...) -> (B, out_dim)
         parts = []
-        if self.net is not None and self.image_key + TRUNK_SUFFIX in obs:  # cached frozen-trunk output (ReplayBuffer)
+        if self.net is not None and self.image_key + TRUNK_SUFFIX in obs:  # cached frozen-trunk output (replay.py)
             parts.append(self.net.forward_from_trunk(obs[self.image_key + TRUNK_SUFFIX]))
         elif self.net is not None:
             parts.append(self.net(obs[self.image_key]))  # uint8 (B, ...) -> (B, out_dim) float32
@@ -329,11 +332,9 @@ def augment_obs(obs: dict, enabled: bool, trunk_shift: int = 0) -> dict:
                              "(no trunk cache attached: it needs voxnet-pretrained, augment off, freeze_encoder off)")
         key = "voxel" + TRUNK_SUFFIX
         if key in obs:
-            import encoders
             obs = {**obs, key: encoders.random_shift_cells(obs[key], pad=trunk_shift)}
     if not enabled or not any(k in obs for k in IMAGE_KEYS):
         return obs
-    import encoders
     out = dict(obs)
     if "voxel" in out:
         out["voxel"] = encoders.random_shift_3d(out["voxel"], pad=3)
@@ -344,13 +345,13 @@ def augment_obs(obs: dict, enabled: bool, trunk_shift: int = 0) -> dict:
 
 
 # ---------------------------------------------------------------------------------------------------------------------
-# Configs and agents
+# Configs
 # ---------------------------------------------------------------------------------------------------------------------
 def doc(default, help: str, group: str = "agent", **kw):
     """A dataclass field with its --help line (`help`) and its --help group; lists/dicts get a default_factory."""
     meta = {"help": help, "group": group, **kw}
     if isinstance(default, (list, dict)):
-        return field(default_factory=lambda: default, metadata=meta)
+        return field(default_factory=lambda: copy.deepcopy(default), metadata=meta)
     return field(default=default, metadata=meta)
 
 
@@ -363,15 +364,16 @@ class LearnerConfig:
     state_mask: str = doc("all", "which of the 27 state dims the nets see: all | none | gripper | no_force_torque | "
                                  "gripper_force_pos (not in the paper)")
     hidden: tuple = doc((256, 256), "actor and critic MLP widths")
-    ensemble: int = doc(10, "critic ensemble size (REDQ / RLPD)")
-    subsample: int = doc(2, "TD target = min over this many ensemble members, drawn without replacement")
+    ensemble: int = doc(10, "critic ensemble size E (REDQ / RLPD)")
+    subsample: int = doc(2, "the TD target takes the min over this many of the E target critics, drawn without "
+                            "replacement at every update")
     layer_norm: bool = doc(True, "LayerNorm in the actor and critic MLPs (Dense -> Dropout -> LayerNorm -> tanh)")
-    dropout: float = doc(0.1, "dropout in the actor and critic MLPs")
+    dropout: float = doc(0.1, "dropout rate in the actor and critic MLPs")
     discount: float = doc(0.99, "discount gamma")
-    tau: float = doc(0.005, "Polyak rate of the target critic")
+    tau: float = doc(0.005, "Polyak rate of the target critic: target <- (1 - tau) target + tau critic")
     init_temperature: float = doc(0.01, "initial SAC temperature alpha (softplus-parameterised, SERL)")
-    target_entropy: float = doc(-7.0, "target entropy (-|A|)")
-    backup_entropy: bool = doc(True, "subtract discount * mask * alpha * log pi in the TD target (RLPD form)")
+    target_entropy: float = doc(-7.0, "target entropy of the policy (-|A|)")
+    backup_entropy: bool = doc(True, "subtract discount * mask * alpha * log pi(a'|s') in the TD target (RLPD form)")
     lr: float = doc(3e-4, "Adam learning rate of actor, critic (+ encoder) and temperature")
     utd: int = doc(8, "update-to-data ratio: critic updates per learner step (utd - 1 critic-only on fresh batches, "
                       "then one critic + actor + temperature update)")
@@ -395,11 +397,11 @@ class LearnerConfig:
 @dataclass
 class AgentConfig(LearnerConfig):
     """SAC / RLPD / DrQ / BC in one (what a policy file stores): the learner's fields plus what it sees."""
-    obs_keys: tuple = ("state",)
-    encoder: str = "none"            # none | resnet18 | resnet10 | depth | depth-pretrained | voxnet | voxnet-pretrained
-    #                                  | pointnet (encoders.ENCODER_KINDS)
-    allow_random: bool = False       # go on with random encoder weights when no pretrained file is found
-    squash: bool = True              # tanh-squashed policy (SAC); BC uses False (reference bc_noimg)
+    obs_keys: tuple = doc(("state",), "observation keys the agent reads (env.OBS_KEYS)")
+    encoder: str = doc("none", "none | resnet18 | resnet10 | depth | depth-pretrained | voxnet | voxnet-pretrained | "
+                               "pointnet (encoders.ENCODER_KINDS)", "encoder")
+    allow_random: bool = doc(False, "go on with random encoder weights when no pretrained file is found", "encoder")
+    squash: bool = doc(True, "tanh-squashed policy (SAC); BC uses False (reference bc_noimg)")
 
     def __post_init__(self):
         # trunk_shift needs the cached max-pool grid: voxnet-pretrained with conv3 training and no input augmentation
@@ -410,14 +412,36 @@ class AgentConfig(LearnerConfig):
                              f"voxnet-pretrained, augment off and freeze_encoder off (got encoder {self.encoder!r}, "
                              f"augment={self.augment}, freeze_encoder={self.freeze_encoder})")
 
+    @classmethod
+    def from_dict(cls, d: dict) -> AgentConfig:
+        """The config as a policy file stores it (dataclasses.asdict, maybe through JSON: lists become tuples
+        again); keys this version does not know are left out."""
+        names = {f.name for f in dataclasses.fields(cls)}
+        return cls(**{k: (tuple(v) if isinstance(v, list) else v) for k, v in d.items() if k in names})
 
-def _adam(params, lr: float) -> torch.optim.Optimizer:
-    """Adam with the fused (one kernel for all tensors) implementation where this torch has it, else foreach."""
-    params = list(params)
-    try:
-        return torch.optim.Adam(params, lr=lr, fused=True)
-    except (RuntimeError, TypeError, ValueError):
-        return torch.optim.Adam(params, lr=lr, foreach=True)
+
+# ---------------------------------------------------------------------------------------------------------------------
+# What every agent shares: the policy's nets, features, one gradient step, acting
+# ---------------------------------------------------------------------------------------------------------------------
+def make_policy_nets(cfg: AgentConfig, device) -> tuple[ObsEncoder, Actor]:
+    """The observation encoder and the actor on it, as cfg says, on `device` (the encoder is built first: the
+    random initialisation draws from torch's global RNG in this order)."""
+    encoder = ObsEncoder(cfg.obs_keys, cfg.encoder, cfg.state_mask, cfg.pretrained, cfg.allow_random, cfg.bf16,
+                         cfg.freeze_encoder).to(device)
+    actor = Actor(encoder.out_dim, cfg.hidden, cfg.layer_norm, cfg.dropout, cfg.squash).to(device)
+    return encoder, actor
+
+
+def features(encoder: ObsEncoder, obs: dict, cfg: AgentConfig) -> torch.Tensor:
+    """Features of a batch of observations, DrQ-augmented where cfg says so: obs tensors (B, ...) -> (B, D)."""
+    return encoder(augment_obs(obs, cfg.augment, cfg.trunk_shift))
+
+
+def gradient_step(opt: torch.optim.Optimizer, loss: torch.Tensor):
+    """One optimizer step on loss: zero the grads, backpropagate, step."""
+    opt.zero_grad(set_to_none=True)
+    loss.backward()
+    opt.step()
 
 
 def _inv_softplus(x: float) -> float:
@@ -434,37 +458,42 @@ def act_once(encoder: nn.Module, actor: nn.Module, obs_keys, obs: dict, device, 
     """Unbatched numpy obs dict -> action (7,) float32 in [-1, 1]; both nets in eval mode (no dropout) for the
     call, then back in the mode they were in. The one acting path of SACAgent, BCAgent and loaded policies."""
     modes = encoder.training, actor.training
-    encoder.eval(); actor.eval()
+    encoder.eval()
+    actor.eval()
     o = {k: torch.as_tensor(np.asarray(obs[k])[None], device=device) for k in obs_keys}
     a, _ = actor(encoder(o), deterministic)
-    encoder.train(modes[0]); actor.train(modes[1])
+    encoder.train(modes[0])
+    actor.train(modes[1])
     return np.clip(a[0].float().cpu().numpy(), -1, 1).astype(np.float32)
 
 
+# ---------------------------------------------------------------------------------------------------------------------
+# Agents
+# ---------------------------------------------------------------------------------------------------------------------
 class SACAgent:
-    """SAC (encoder 'none'), RLPD (ensemble 10/2, LayerNorm, UTD, 50/50 demo sampling in the sampler) and DrQ
-    (+ an encoder and random-shift augmentation) from one AgentConfig."""
+    """SAC (encoder 'none'), RLPD (ensemble 10 / subsample 2, LayerNorm + dropout, UTD; the 50/50 demo sampling is
+    replay.Sampler's) and DrQ (+ an encoder and random-shift augmentation) from one AgentConfig.
+
+    Nets: the encoder (shared; trained by the critic loss only), the actor, the critic ensemble and its target copy
+    (MLPs only: next observations go through the online encoder under no_grad, DrQ-v2 style; the reference also kept
+    a target copy of the encoder, one more encoder pass per update), and the temperature alpha = softplus(param)."""
 
     def __init__(self, cfg: AgentConfig, device=None, seed: int = 0):
         self.cfg = cfg
         self.device = pick_device(device)
         torch.manual_seed(seed)
-        self.encoder = ObsEncoder(cfg.obs_keys, cfg.encoder, cfg.state_mask, cfg.pretrained, cfg.allow_random, cfg.bf16,
-                                  cfg.freeze_encoder).to(self.device)
+        self.encoder, self.actor = make_policy_nets(cfg, self.device)
         d = self.encoder.out_dim
-        self.actor = Actor(d, cfg.hidden, cfg.layer_norm, cfg.dropout, cfg.squash).to(self.device)
         self.critic = Critic(d, cfg.hidden, cfg.ensemble, cfg.layer_norm, cfg.dropout).to(self.device)
-        # target network = the target critic MLPs; next observations are encoded by the online encoder under no_grad
-        # (DrQ-v2 style; the reference also kept a target copy of the encoder, one more encoder pass per update)
         self.critic_target = Critic(d, cfg.hidden, cfg.ensemble, cfg.layer_norm, cfg.dropout).to(self.device)
         self.critic_target.load_state_dict(self.critic.state_dict())
-        for p in self.critic_target.parameters():
-            p.requires_grad_(False)
+        self.critic_target.requires_grad_(False)  # moves only by Polyak averaging
         self.temp_param = torch.tensor(_inv_softplus(cfg.init_temperature), device=self.device, requires_grad=True)
         enc_params = [p for p in self.encoder.parameters() if p.requires_grad]  # frozen trunks excluded
-        self.critic_opt = _adam(list(self.critic.parameters()) + enc_params, cfg.lr)  # the critic loss trains the encoder
-        self.actor_opt = _adam(self.actor.parameters(), cfg.lr)
-        self.temp_opt = _adam([self.temp_param], cfg.lr)
+        self.critic_opt = fast.adam(list(self.critic.parameters()) + enc_params, cfg.lr)  # critic loss trains encoder
+        self.actor_opt = fast.adam(self.actor.parameters(), cfg.lr)
+        self.temp_opt = fast.adam([self.temp_param], cfg.lr)
+        self.bc_opt = fast.adam(list(self.actor.parameters()) + enc_params, cfg.lr)  # warm start only
         self._critic_params = list(self.critic.parameters())
         self._target_params = list(self.critic_target.parameters())
         self.gen = torch.Generator().manual_seed(seed)  # ensemble subsample draws
@@ -474,39 +503,42 @@ class SACAgent:
     def alpha(self) -> torch.Tensor:
         return F.softplus(self.temp_param)
 
-    # -- acting -------------------------------------------------------------------------------------------------------
     def act(self, obs: dict, deterministic: bool = False) -> np.ndarray:
         """Unbatched obs dict (numpy) -> action (7,) float32. Deterministic = tanh of the mean."""
         return act_once(self.encoder, self.actor, self.cfg.obs_keys, obs, self.device, deterministic)
 
-    # -- learning -----------------------------------------------------------------------------------------------------
-    def critic_loss(self, batch: dict, feat=None, next_feat=None, next_pi=None):
-        """-> (loss, features of obs (with grad into the encoder), metrics). batch: torch dict of obs, action (B,7),
-        reward (B,), mask (B,) = 1 - terminated, next_obs. feat / next_feat / next_pi (next action, logp): optional
-        precomputed values (update() shares one actor pass between the TD target and the actor loss)."""
-        cfg = self.cfg
-        if feat is None:
-            feat = self.encoder(augment_obs(batch["obs"], cfg.augment, cfg.trunk_shift))  # (B, D), grad -> encoder
+    # -- losses -------------------------------------------------------------------------------------------------------
+    def critic_loss(self, batch: dict) -> tuple[torch.Tensor, torch.Tensor, dict]:
+        """Soft TD loss of the ensemble with a randomised clipped double-Q target (REDQ / RLPD):
+            y   = r + gamma * mask * (min_{i in M} Q'_i(s', a') - alpha * log pi(a'|s')),   a' ~ pi(.|s')
+            L_Q = mean over members e and batch of (Q_e(s, a) - y)^2
+        M: cfg.subsample of the cfg.ensemble target members, drawn without replacement at every update; mask =
+        1 - terminated (a truncated episode still bootstraps); without cfg.backup_entropy the alpha term is left out.
+        batch: torch dict of obs, action (B, 7), reward (B,), mask (B,), next_obs.
+        -> (L_Q, features of s (with grad: this loss is what trains the encoder), metrics)."""
+        cfg, r, mask = self.cfg, batch["reward"], batch["mask"]
+        feat = features(self.encoder, batch["obs"], cfg)                          # (B, D), grad -> encoder
         with torch.no_grad():
-            if next_feat is None:
-                next_feat = self.encoder(augment_obs(batch["next_obs"], cfg.augment, cfg.trunk_shift))  # online encoder
-            next_a, next_logp = self.actor(next_feat) if next_pi is None else next_pi  # (B, 7), (B,)
-            q_next = self.critic_target(next_feat, next_a)                          # (E, B)
-            idx = torch.randperm(cfg.ensemble, generator=self.gen)[:cfg.subsample].to(self.device)  # no replacement
-            q_next = q_next.index_select(0, idx).min(0).values                      # (B,)
-            alpha = self.alpha.detach()
-            target = batch["reward"] + cfg.discount * batch["mask"] * q_next
+            next_feat = features(self.encoder, batch["next_obs"], cfg)            # own random shift, online encoder
+            next_a, next_logp = self.actor(next_feat)                             # a' ~ pi(.|s'): (B, 7), (B,)
+            # the target critic is never put in eval mode: its dropout is on here, as in the critic
+            q_next = self.critic_target(next_feat, next_a)                        # (E, B)
+            subset = torch.randperm(cfg.ensemble, generator=self.gen)[:cfg.subsample].to(self.device)
+            q_next = q_next.index_select(0, subset).min(0).values                 # (B,) min over M
+            y = r + cfg.discount * mask * q_next
             if cfg.backup_entropy:
-                target = target - cfg.discount * batch["mask"] * alpha * next_logp
-        q = self.critic(feat, batch["action"])                                      # (E, B)
-        loss = (q - target.unsqueeze(0)).pow(2).mean()                              # mean over ensemble and batch
+                y = y - cfg.discount * mask * self.alpha * next_logp
+        q = self.critic(feat, batch["action"])                                    # (E, B)
+        loss = (q - y.unsqueeze(0)).pow(2).mean()
         return loss, feat, {"critic_loss": loss.detach(), "q": q.detach().mean()}
 
-    def actor_loss(self, feat: torch.Tensor, pi=None):
-        """feat must already be detached: the actor never trains the encoder. -> (actor loss, temperature loss, metrics).
-        pi: optional precomputed (action, logp) of the actor on feat (with grad)."""
-        a, logp = self.actor(feat) if pi is None else pi
-        q = self.critic(feat, a).mean(0)                                            # mean over ensemble (SERL, RLPD)
+    def actor_loss(self, feat: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, dict]:
+        """Actor and temperature losses; feat must already be detached (the actor never trains the encoder):
+            L_pi    = mean_b (alpha * log pi(a|s) - mean_e Q_e(s, a)),   a ~ pi(.|s) reparameterised
+            L_alpha = alpha * (H - H_target),   H = -mean_b log pi(a|s)   (alpha grows while H < H_target)
+        The mean over the ensemble, not the min, as SERL and RLPD. -> (L_pi, L_alpha, metrics)."""
+        a, logp = self.actor(feat)                                                # (B, 7), (B,)
+        q = self.critic(feat, a).mean(0)                                          # (B,)
         alpha = self.alpha
         loss = (alpha.detach() * logp - q).mean()
         entropy = -logp.detach().mean()
@@ -514,80 +546,74 @@ class SACAgent:
         return loss, temp_loss, {"actor_loss": loss.detach(), "entropy": entropy, "alpha": alpha.detach(),
                                  "q_abs": q.detach().abs().mean()}
 
-    def _critic_step(self, batch, feat=None, next_feat=None, next_pi=None):
-        loss, feat, m = self.critic_loss(batch, feat, next_feat, next_pi)
-        self.critic_opt.zero_grad(set_to_none=True)
-        loss.backward()
-        self.critic_opt.step()
-        with torch.no_grad():  # Polyak after every critic step (one foreach kernel over all tensors)
-            torch._foreach_lerp_(self._target_params, self._critic_params, self.cfg.tau)
+    # -- updates ------------------------------------------------------------------------------------------------------
+    def update_critic(self, batch: dict) -> dict:
+        """One critic step (the critic and the encoder's trainable parts) and the target's Polyak step -> metrics."""
+        return self._critic_step(batch)[1]
+
+    def _critic_step(self, batch: dict) -> tuple[torch.Tensor, dict]:
+        """update_critic, also returning the features of s it computed (update() hands them to the actor step)."""
+        loss, feat, metrics = self.critic_loss(batch)
+        gradient_step(self.critic_opt, loss)
+        fast.polyak_update_(self._target_params, self._critic_params, self.cfg.tau)  # target <- lerp(target, Q, tau)
         self.updates += 1
-        return feat, m
+        return feat, metrics
+
+    def update_actor(self, batch: dict, feat: torch.Tensor) -> dict:
+        """One actor step and one temperature step on the features of batch's obs (from its critic step). With
+        cfg.bc_weight (not in the paper) the actor loss gets a TD3+BC term on the batch's demo rows."""
+        cfg = self.cfg
+        feat = feat.detach()  # the actor sees detached features: only the critic loss trains the encoder
+        with fast.no_weight_grads(self._critic_params):  # the actor loss needs dQ/da only, not the critic's grads
+            loss, temp_loss, metrics = self.actor_loss(feat)
+            q_abs = metrics.pop("q_abs")
+            if cfg.bc_weight > 0 and "is_demo" in batch and bool(batch["is_demo"].any()):
+                demo = batch["is_demo"] > 0
+                mean, _ = self.actor.dist_params(feat[demo])
+                bc = action_mse(torch.tanh(mean), batch["action"][demo])
+                loss = loss + cfg.bc_weight * max(float(q_abs), 10.0) * bc  # floor: early Q is ~0
+                metrics["bc_mse"] = bc.detach()
+            gradient_step(self.actor_opt, loss)
+        gradient_step(self.temp_opt, temp_loss)
+        return metrics
 
     def update(self, batches: list) -> dict:
-        """One learner step: len(batches)-1 critic-only updates, then critic + actor + temperature on the last batch
-        (reference: utd-1 update_critics + 1 update_high_utd). Each batch is a fresh sample. -> metrics (floats)."""
-        cfg = self.cfg
-        for b in batches[:-1]:
-            self._critic_step(b)
-        b = batches[-1]
-        feat = self.encoder(augment_obs(b["obs"], cfg.augment, cfg.trunk_shift))         # (B, D), grad -> encoder
-        with torch.no_grad():
-            next_feat = self.encoder(augment_obs(b["next_obs"], cfg.augment, cfg.trunk_shift))
-            next_pi = self.actor(next_feat)                                          # (B, 7), (B,) for the TD target
-        _, m = self._critic_step(b, feat, next_feat, next_pi)
-        for p in self._critic_params:  # the actor loss needs dQ/da only, not critic weight grads
-            p.requires_grad_(False)
-        # the actor sees detached features: the encoder is trained by the critic loss only
-        a_loss, t_loss, m2 = self.actor_loss(feat.detach())
-        if cfg.bc_weight > 0 and "is_demo" in b and bool(b["is_demo"].any()):
-            d = b["is_demo"] > 0
-            mean, _ = self.actor.dist_params(feat.detach()[d])
-            bc = (torch.tanh(mean) - b["action"][d]).pow(2).sum(-1).mean()
-            a_loss = a_loss + cfg.bc_weight * max(float(m2.pop("q_abs")), 10.0) * bc  # floor: early Q is ~0
-            m2["bc_mse"] = bc.detach()
-        m2.pop("q_abs", None)
-        self.actor_opt.zero_grad(set_to_none=True)
-        a_loss.backward()
-        self.actor_opt.step()
-        for p in self._critic_params:
-            p.requires_grad_(True)
-        self.temp_opt.zero_grad(set_to_none=True)
-        t_loss.backward()
-        self.temp_opt.step()
-        m.update(m2)
-        return {k: float(v) for k, v in m.items()}
+        """One learner step at update-to-data ratio len(batches) (RLPD; reference: utd-1 update_critics + 1
+        update_high_utd): a critic step on each batch (each a fresh sample), then the actor and temperature steps
+        on the last batch with the features its critic step computed. -> metrics of the last batch (floats)."""
+        for batch in batches[:-1]:
+            self.update_critic(batch)
+        feat, metrics = self._critic_step(batches[-1])
+        metrics.update(self.update_actor(batches[-1], feat))
+        return {k: float(v) for k, v in metrics.items()}
 
     def bc_pretrain_step(self, batch) -> float:
         """Warm start (NOT in the paper): one maximum-likelihood step of the tanh-Gaussian actor on demo actions.
         Here the BC loss also trains the trainable encoder (own Adam), so the actor starts from useful features;
         once RL starts, only the critic trains the encoder again."""
-        if not hasattr(self, "_bc_opt"):
-            self._bc_opt = _adam(list(self.actor.parameters()) + [p for p in self.encoder.parameters() if p.requires_grad],
-                                 self.cfg.lr)
-        feat = self.encoder(augment_obs(batch["obs"], self.cfg.augment, self.cfg.trunk_shift))
-        if self.encoder.net is not None and self.cfg.bc_feature_dropout > 0:
+        cfg = self.cfg
+        feat = features(self.encoder, batch["obs"], cfg)
+        if self.encoder.net is not None and cfg.bc_feature_dropout > 0:
             # modality dropout: drop the image/voxel features of some samples so that 20 demos cannot be memorised
             # through them alone (the state part of the features is always kept)
             d = self.encoder.net.out_dim
-            keep = (torch.rand(feat.shape[0], 1, device=feat.device) >= self.cfg.bc_feature_dropout).to(feat.dtype)
+            keep = (torch.rand(feat.shape[0], 1, device=feat.device) >= cfg.bc_feature_dropout).to(feat.dtype)
             feat = torch.cat([feat[:, :d] * keep, feat[:, d:]], -1)
         # NLL alone lets the std head absorb rare, sharp decisions (suction on at contact: ~12 % of demo steps);
         # the MSE of the deterministic action tanh(mean) makes the mean itself fit them
         mean, std = self.actor.dist_params(feat)
-        loss = -self.actor.log_prob_given(mean, std, batch["action"]).mean() * self.cfg.bc_nll_weight + \
-            (torch.tanh(mean) - batch["action"]).pow(2).sum(-1).mean()
-        self._bc_opt.zero_grad(set_to_none=True)
-        loss.backward()
-        self._bc_opt.step()
+        loss = -self.actor.log_prob_given(mean, std, batch["action"]).mean() * cfg.bc_nll_weight + \
+            action_mse(torch.tanh(mean), batch["action"])
+        gradient_step(self.bc_opt, loss)
         return loss.item()
 
     # -- state --------------------------------------------------------------------------------------------------------
     def state_dict(self) -> dict:
-        return {"encoder": self.encoder.state_dict(), "actor": self.actor.state_dict(), "critic": self.critic.state_dict(),
-                "critic_target": self.critic_target.state_dict(), "temp_param": self.temp_param.detach().cpu(),
-                "critic_opt": self.critic_opt.state_dict(), "actor_opt": self.actor_opt.state_dict(),
-                "temp_opt": self.temp_opt.state_dict(), "gen": self.gen.get_state(), "updates": self.updates}
+        return {"encoder": self.encoder.state_dict(), "actor": self.actor.state_dict(),
+                "critic": self.critic.state_dict(), "critic_target": self.critic_target.state_dict(),
+                "temp_param": self.temp_param.detach().cpu(), "critic_opt": self.critic_opt.state_dict(),
+                "actor_opt": self.actor_opt.state_dict(), "temp_opt": self.temp_opt.state_dict(),
+                "gen": self.gen.get_state(), "updates": self.updates}
 
     def load_state_dict(self, sd: dict, policy_only: bool = False):
         self.encoder.load_state_dict(sd["encoder"])
@@ -615,9 +641,7 @@ class BCAgent:
         self.cfg = cfg
         self.device = pick_device(device)
         torch.manual_seed(seed)
-        self.encoder = ObsEncoder(cfg.obs_keys, cfg.encoder, cfg.state_mask, cfg.pretrained, cfg.allow_random, cfg.bf16,
-                                  cfg.freeze_encoder).to(self.device)
-        self.actor = Actor(self.encoder.out_dim, cfg.hidden, cfg.layer_norm, cfg.dropout, cfg.squash).to(self.device)
+        self.encoder, self.actor = make_policy_nets(cfg, self.device)
         params = list(self.actor.parameters()) + [p for p in self.encoder.parameters() if p.requires_grad]
         self.opt = torch.optim.Adam(params, lr=cfg.lr)
         self.updates = 0
@@ -627,8 +651,8 @@ class BCAgent:
         policy; a squashed one uses Actor.log_prob as is). Why the floor: on deterministic demos some action dims
         are fitted almost exactly (std -> 1e-5, weight 1/std^2 ~ 1e10 on the shared layers), while the rare, sharp
         suction decision (a[6] = 1 in ~12 % of steps) is cheaper to absorb in a large std than to fit with the mean:
-        with the reference's 1e-5 the mean of a[6] stays ~0.25 at the demos' suction steps (README agents: BC)."""
-        feat = self.encoder(augment_obs(batch["obs"], self.cfg.augment, self.cfg.trunk_shift))  # (B, D)
+        with the reference's 1e-5 the mean of a[6] stays ~0.25 at the demos' suction steps (docs/RESULTS.md, BC)."""
+        feat = features(self.encoder, batch["obs"], self.cfg)                   # (B, D), grad -> encoder
         a = batch["action"]                                                       # (B, 7)
         mean, std = self.actor.dist_params(feat)                                  # (B, 7) each
         if not self.actor.squash:
@@ -638,15 +662,14 @@ class BCAgent:
             mean = torch.tanh(mean)                                               # the action it acts with
         with torch.no_grad():
             on = a[:, 6] > 0.5
-            m = {"bc_loss": nll.detach(), "bc_mse": (mean - a).pow(2).sum(-1).mean(),
+            m = {"bc_loss": nll.detach(), "bc_mse": action_mse(mean, a),
                  "suction_on_mean": mean[on, 6].mean() if bool(on.any()) else torch.tensor(float("nan"))}
         return nll, m
 
     def update(self, batches: list) -> dict:
+        """One BC step on the last batch -> metrics (floats)."""
         loss, m = self.loss(batches[-1])
-        self.opt.zero_grad(set_to_none=True)
-        loss.backward()
-        self.opt.step()
+        gradient_step(self.opt, loss)
         self.updates += 1
         return {k: float(v) for k, v in m.items()}
 
@@ -666,6 +689,7 @@ class BCAgent:
 
 
 def make_agent(kind: str, cfg: AgentConfig, device=None, seed: int = 0):
+    """Agent kind (train.py --agent) -> agent: sac and drq are the same SACAgent (DrQ = an encoder + augment)."""
     if kind in ("sac", "drq"):
         return SACAgent(cfg, device, seed)
     if kind == "bc":
@@ -674,7 +698,7 @@ def make_agent(kind: str, cfg: AgentConfig, device=None, seed: int = 0):
 
 
 # ---------------------------------------------------------------------------------------------------------------------
-# Checkpoints and loaded policies
+# Policy files and loaded policies
 # ---------------------------------------------------------------------------------------------------------------------
 def policy_payload(kind: str, agent, symmetry: bool, extra: dict | None = None) -> dict:
     """What a loaded policy needs (small: no critic/optimizers): agent kind, AgentConfig, encoder + actor weights."""
@@ -683,25 +707,19 @@ def policy_payload(kind: str, agent, symmetry: bool, extra: dict | None = None) 
             **(extra or {})}
 
 
-def _cfg_from_dict(d: dict) -> AgentConfig:
-    names = {f.name for f in dataclasses.fields(AgentConfig)}
-    d = {k: (tuple(v) if isinstance(v, list) else v) for k, v in d.items() if k in names}
-    return AgentConfig(**d)
-
-
 class LoadedPolicy:
     """policy contract: reset(seed), act(obs) -> (7,) float32, deterministic (tanh of the mean; BC: clipped mean),
     with the run's symmetry and state mask applied internally."""
 
     def __init__(self, kind: str, cfg: AgentConfig, encoder_sd, actor_sd, symmetry: bool, device=None):
         self.kind, self.cfg = kind, cfg
-        cfg = dataclasses.replace(cfg, allow_random=True, pretrained=None)  # weights come from the checkpoint
         self.device = pick_device(device)
-        self.encoder = ObsEncoder(cfg.obs_keys, cfg.encoder, cfg.state_mask, None, True, cfg.bf16,
-                                  cfg.freeze_encoder).to(self.device).eval()
-        self.actor = Actor(self.encoder.out_dim, cfg.hidden, cfg.layer_norm, cfg.dropout, cfg.squash).to(self.device).eval()
-        self.encoder.load_state_dict(encoder_sd)
-        self.actor.load_state_dict(actor_sd)
+        # the weights come from the file: no pretrained file is read, the random init is overwritten
+        self.encoder, self.actor = make_policy_nets(dataclasses.replace(cfg, allow_random=True, pretrained=None),
+                                                    self.device)
+        self.encoder.eval()
+        self.actor.eval()
+        self.load_weights(encoder_sd, actor_sd)
         self.sym = Symmetry(0) if symmetry else None
         self.deterministic = True  # the async actor process samples (False); evaluation uses the mode
 
@@ -721,7 +739,7 @@ class LoadedPolicy:
 
 
 def load_policy(path: str, device=None) -> LoadedPolicy:
-    """Run dir (uses its checkpoint.pt / policy.pt) or a checkpoint/policy file -> deterministic policy object."""
+    """Run dir (uses its policy.pt, else checkpoint.pt) or a checkpoint/policy file -> deterministic policy object."""
     if os.path.isdir(path):
         for name in ("policy.pt", "checkpoint.pt"):
             if os.path.exists(os.path.join(path, name)):
@@ -740,5 +758,5 @@ def load_policy(path: str, device=None) -> LoadedPolicy:
     pol = ck.get("policy", ck)  # checkpoint.pt nests the policy payload under 'policy'
     if pol.get("format") != "suction-serl-policy-v1":
         raise ValueError(f"{path}: not a suction-serl policy (format {pol.get('format')!r})")
-    return LoadedPolicy(pol["agent"], _cfg_from_dict(pol["agent_config"]), pol["encoder"], pol["actor"],
+    return LoadedPolicy(pol["agent"], AgentConfig.from_dict(pol["agent_config"]), pol["encoder"], pol["actor"],
                         bool(pol["symmetry"]), device)

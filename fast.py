@@ -64,3 +64,57 @@ def autocast_context(device: str | torch.device, enabled: bool = True):
     if enabled and bf16_supported(device):
         return torch.autocast(device_type=device.type, dtype=torch.bfloat16)
     return contextlib.nullcontext()
+
+
+# ---- learner's speed tricks (agents.py)
+def dropout_mask(x: torch.Tensor, p: float, scale: bool = True) -> torch.Tensor:
+    """The dropout mask for x: same shape and dtype, each entry 0 with probability p' and else 1/(1-p') (scale=False:
+    1), so that x * dropout_mask(x, p) is F.dropout(x, p') with this mask. Drawn from random BYTES (8 per int64 draw):
+    ~3x cheaper than F.dropout on CPU, where the RNG dominates the small MLPs. p is quantised to 1/256: p' =
+    round(256 p) / 256 (0.1 -> 26/256 = 0.1016). scale=False is for right before a LayerNorm, where the 1/(1-p')
+    factor cancels anyway."""
+    t = max(1, min(255, round(p * 256)))
+    n = x.numel()
+    r = torch.randint(-2 ** 63, 2 ** 63 - 1, ((n + 7) // 8,), dtype=torch.int64, device=x.device)
+    keep = (r.view(torch.uint8)[:n].view(x.shape) >= t).to(x.dtype)
+    return keep.mul_(256.0 / (256 - t)) if scale else keep
+
+
+def ensemble_linear_shared_input(x: torch.Tensor, weight: torch.Tensor, bias: torch.Tensor) -> torch.Tensor:
+    """E Linear layers on ONE input that all members share: x (B, in), weight (E, in, out), bias (E, 1, out) ->
+    (E, B, out) = x @ weight[e] + bias[e] for each member e, computed as one (B, in) @ (in, E*out) matmul instead of
+    a batched matmul over E copies of x."""
+    w = weight.permute(1, 0, 2).reshape(x.shape[-1], -1)                          # (in, E*out)
+    return (x @ w).view(x.shape[0], weight.shape[0], -1).transpose(0, 1) + bias   # (E, B, out)
+
+
+def polyak_update_(target: list, online: list, tau: float):
+    """p_t <- (1 - tau) p_t + tau p for every pair (p_t, p) of target and online tensors, in place and without grad,
+    as one foreach kernel over all tensors (torch.lerp's form: p_t + tau (p - p_t))."""
+    with torch.no_grad():
+        torch._foreach_lerp_(target, online, tau)
+
+
+def adam(params, lr: float) -> torch.optim.Optimizer:
+    """torch.optim.Adam in its fused implementation (one kernel updates every tensor) where this torch has it, else
+    the foreach one: the same update rule as the plain per-tensor loop."""
+    params = list(params)
+    try:
+        return torch.optim.Adam(params, lr=lr, fused=True)
+    except (RuntimeError, TypeError, ValueError):
+        return torch.optim.Adam(params, lr=lr, foreach=True)
+
+
+@contextlib.contextmanager
+def no_weight_grads(params: list):
+    """Within the block these parameters take no gradient: a loss that differentiates THROUGH a network but must not
+    train it (the actor loss's dQ/da through the critic) then skips the network's weight-gradient work. The
+    requires_grad flags are restored on exit."""
+    flags = [p.requires_grad for p in params]
+    for p in params:
+        p.requires_grad_(False)
+    try:
+        yield
+    finally:
+        for p, f in zip(params, flags):
+            p.requires_grad_(f)

@@ -1,9 +1,17 @@
 """replay.py — the replay buffers and what feeds the learner from them.
 
-Owns: `ReplayBuffer` (a ring buffer that stores every observation once, with next-observation links; file layout in
-its docstring), `buffer_from_demos` (demo files -> a buffer, symmetry-canonicalised where asked), `Sampler` (RLPD's
-50/50 demo/online batches, paper Sec. IV-D, or the public code's shared FIFO) and `attach_trunk_cache` (the buffers
-keep the frozen encoder prefix's output per stored observation, an exact speed-up; see encoders.py).
+Owns: `ReplayBuffer` (layout below), `buffer_from_demos` (demo files -> a buffer, symmetry-canonicalised where
+asked), `Sampler` (RLPD's 50/50 demo/online batches, paper Sec. IV-D, or the public code's shared FIFO) and
+`attach_trunk_cache` (the buffers keep the frozen encoder prefix's output per stored observation, an exact speed-up;
+see encoders.py). Does NOT own the networks or the update (agents.py) nor the demo files (episodes.py).
+
+ReplayBuffer layout: a ring of `capacity` slots that stores every observation ONCE. Slot i holds o_i; if valid[i],
+slot (i+1) % capacity holds its next observation, and action[i], reward[i], terminated[i] are that transition's.
+An episode end (terminated or truncated) leaves the final observation in its own slot (invalid as a transition
+start) and the next episode starts in a fresh slot, so next-obs lookups never cross episodes and truncated episodes
+keep their real final obs for bootstrapping. Voxels are bit-packed (np.packbits, 12.5 KB per grid), images uint8,
+state float32. On disk (save/load): one uncompressed npz with obs.<key>, action, reward, terminated, valid for the
+filled slots, meta (JSON: capacity, shapes, head, size, the open episode's slot) and rng (the sampling RNG's state).
 """
 from __future__ import annotations
 
@@ -18,12 +26,19 @@ from backend import ACTION_DIM
 from files import atomic_write
 
 
+def bf16_bits(t: torch.Tensor) -> np.ndarray:
+    """A bfloat16 tensor's 16 bits per value as uint16 (what the trunk cache stores: exact, half of float32)."""
+    return t.view(torch.int16).numpy().view(np.uint16)
+
+
+def float32_from_bf16_bits(v: np.ndarray) -> np.ndarray:
+    """uint16 bfloat16 bits -> the same values as float32 (a bfloat16 is the upper half of a float32)."""
+    return (v.astype(np.uint32) << 16).view(np.float32)
+
+
 class ReplayBuffer:
-    """Ring buffer that stores every observation ONCE: slot i holds o_i; if valid[i], slot (i+1) % capacity holds
-    its next observation. An episode end (terminated or truncated) leaves the final observation in its own slot
-    (invalid as a transition start) and the next episode starts in a fresh slot, so next-obs lookups never cross
-    episodes and truncated episodes keep their real final obs for bootstrapping. Voxels are bit-packed
-    (np.packbits, 12.5 KB per grid), images uint8, state float32."""
+    """Ring buffer of transitions that stores every observation once (layout: the module docstring); uniform
+    sampling over the valid transition starts with its own seeded RNG."""
 
     def __init__(self, obs_shapes: dict, capacity: int, seed: int = 0):
         self.capacity = int(capacity)
@@ -73,10 +88,10 @@ class ReplayBuffer:
             bf16 = t.dtype == torch.bfloat16
             if self._trunk is None:
                 self._trunk = np.zeros((self.capacity,) + tuple(t.shape[1:]), np.uint16 if bf16 else np.float32)
-            self._trunk[j] = t.view(torch.int16).numpy().view(np.uint16) if bf16 else t.float().numpy()
+            self._trunk[j] = bf16_bits(t) if bf16 else t.float().numpy()
             self._trunk_ok[j] = True
         v = self._trunk[idx]
-        return (v.astype(np.uint32) << 16).view(np.float32) if v.dtype == np.uint16 else v
+        return float32_from_bf16_bits(v) if v.dtype == np.uint16 else v
 
     def _write_obs(self, obs: dict) -> int:
         i = self.head
@@ -94,7 +109,7 @@ class ReplayBuffer:
         return i
 
     def add(self, obs: dict, action, reward, next_obs: dict, terminated: bool, truncated: bool):
-        """Add one transition; obs is written only at the start of an episode (afterwards it is the previous next_obs)."""
+        """Add one transition; obs is written only at the start of an episode (later it is the previous next_obs)."""
         if self._open is None:
             self._open = self._write_obs(obs)
         i = self._open
@@ -141,14 +156,15 @@ class ReplayBuffer:
         """Atomic npz (uncompressed: voxels are already bit-packed)."""
         n = self.size  # slots 0..size-1 are the filled ones (writes start at 0 and wrap only when full)
         arrays = {f"obs.{k}": v[:n] for k, v in self.obs.items()}
-        arrays.update(action=self.action[:n], reward=self.reward[:n], terminated=self.terminated[:n], valid=self.valid[:n],
-                      meta=np.array(json.dumps({"capacity": self.capacity, "shapes": self.shapes, "head": self.head,
-                                                "size": self.size, "open": self._open})))
+        meta = {"capacity": self.capacity, "shapes": self.shapes, "head": self.head, "size": self.size,
+                "open": self._open}
+        arrays.update(action=self.action[:n], reward=self.reward[:n], terminated=self.terminated[:n],
+                      valid=self.valid[:n], meta=np.array(json.dumps(meta)))
         arrays["rng"] = np.array(json.dumps(self.rng.bit_generator.state))
         atomic_write(path, lambda f: np.savez(f, **arrays))
 
     @classmethod
-    def load(cls, path: str) -> "ReplayBuffer":
+    def load(cls, path: str) -> ReplayBuffer:
         if not os.path.exists(path):
             raise FileNotFoundError(f"{path}: replay buffer file not found")
         with np.load(path) as z:
@@ -238,7 +254,9 @@ class Sampler:
         self.online, self.demo, self.batch_size, self.mode, self.device = online, demo, batch_size, mode, device
 
     def ready(self, min_size: int) -> bool:
-        return len(self.online) + (len(self.demo) if self.demo is not None and self.mode == "symmetric" else 0) >= min_size
+        """Whether the buffers it samples from hold min_size transitions (the demo buffer counts when symmetric)."""
+        demo = len(self.demo) if self.demo is not None and self.mode == "symmetric" else 0
+        return len(self.online) + demo >= min_size
 
     def sample_numpy(self) -> dict:
         n = self.batch_size

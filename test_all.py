@@ -830,6 +830,94 @@ def test_agents_batched_ensemble_equals_members():
     assert not torch.allclose(q[0], q[1])                                   # members really differ
 
 
+# the learner's speed tricks (fast.py), each equal to the plain operation
+def test_agents_fast_dropout_mask_is_dropout_with_that_mask():
+    torch, agents = _ag_setup()
+    import fast
+    import torch.nn.functional as Fn
+    x = torch.randn(4, 300, 257)
+    p, pq = 0.1, 26 / 256                                                    # p quantised to 1/256
+    torch.manual_seed(1)
+    m = fast.dropout_mask(x, p)
+    torch.manual_seed(1)
+    m0 = fast.dropout_mask(x, p, scale=False)                                # the same draws, unscaled
+    torch.manual_seed(1)                                                     # the draws: n / 8 int64, one byte each
+    r = torch.randint(-2 ** 63, 2 ** 63 - 1, ((x.numel() + 7) // 8,), dtype=torch.int64)
+    keep = r.view(torch.uint8)[:x.numel()].view(x.shape) >= 26
+    assert m.shape == x.shape and m.dtype == x.dtype
+    assert torch.equal(m0, keep.float()) and torch.equal(m != 0, keep)
+    # x * mask is F.dropout(x, p') with that mask: the kept entries scaled by 1/(1-p') as F.dropout scales them
+    plain = Fn.dropout(x, pq, training=True)
+    kept = plain != 0
+    assert torch.allclose(plain[kept], x[kept] / (1 - pq))
+    assert torch.allclose((x * m)[keep], x[keep] / (1 - pq)) and bool(((x * m)[~keep] == 0).all())
+    for k in (keep, kept):                                                   # each entry dropped with probability p'
+        assert abs(1 - k.float().mean().item() - pq) < 0.003                 # 5.5 sigma of 308,400 draws
+    # right before a LayerNorm the 1/(1-p') scale cancels: the unscaled mask gives the same output up to its eps
+    assert torch.allclose(Fn.layer_norm(x * m0, (257,)), Fn.layer_norm(x * m, (257,)), atol=1e-5)
+
+
+def test_agents_fast_ensemble_linear_shared_input_equals_each_member():
+    torch, agents = _ag_setup()
+    import fast
+    x, w, b = torch.randn(5, 9), torch.randn(4, 9, 3), torch.randn(4, 1, 3)
+    got = fast.ensemble_linear_shared_input(x, w, b)
+    assert got.shape == (4, 5, 3)
+    assert torch.allclose(got, torch.stack([x @ w[e] + b[e] for e in range(4)]), atol=1e-5)
+    assert torch.allclose(got, torch.baddbmm(b, x.expand(4, -1, -1), w), atol=1e-5)
+    lin = agents.EnsembleLinear(4, 9, 3)                                     # what the first critic layer calls
+    assert torch.equal(lin(x), fast.ensemble_linear_shared_input(x, lin.weight, lin.bias))
+
+
+def test_agents_fast_polyak_update_is_the_convex_combination():
+    torch, agents = _ag_setup()
+    import fast
+    tau = 0.005
+    target = [torch.randn(3, 4), torch.randn(7)]
+    online = [torch.randn(3, 4, requires_grad=True), torch.randn(7, requires_grad=True)]
+    lerp = [torch.lerp(t, p.detach(), tau) for t, p in zip(target, online)]
+    convex = [(1 - tau) * t + tau * p.detach() for t, p in zip(target, online)]
+    fast.polyak_update_(target, online, tau)
+    assert all(torch.equal(t, want) for t, want in zip(target, lerp))       # each tensor: torch.lerp exactly
+    assert all(torch.allclose(t, want, atol=1e-6) for t, want in zip(target, convex))
+    assert not any(t.requires_grad for t in target)
+
+
+def test_agents_fast_adam_equals_plain_adam():
+    torch, agents = _ag_setup()
+    import fast
+    w0 = [torch.randn(5, 3), torch.randn(3)]
+    a, b = [w.clone().requires_grad_() for w in w0], [w.clone().requires_grad_() for w in w0]
+    opt_a, opt_b = fast.adam(a, 1e-2), torch.optim.Adam(b, lr=1e-2, foreach=False)  # b: the per-tensor loop
+    for _ in range(5):
+        grads = [torch.randn_like(w) for w in w0]
+        for p, q, g in zip(a, b, grads):
+            p.grad, q.grad = g.clone(), g.clone()
+        opt_a.step()
+        opt_b.step()
+    assert all(torch.allclose(p, q, atol=1e-6) for p, q in zip(a, b)) and not torch.equal(a[0], w0[0])
+
+
+def test_agents_fast_no_weight_grads_keeps_the_action_gradient():
+    import contextlib
+    torch, agents = _ag_setup()
+    import fast
+    crit = agents.Critic(5, (8,), e=3, layer_norm=True, dropout=0.0)
+    params, feat = list(crit.parameters()), torch.randn(4, 5)
+
+    def action_grad(no_weight_grads):
+        a = torch.randn(4, 7, generator=torch.Generator().manual_seed(0)).requires_grad_()
+        crit.zero_grad(set_to_none=True)
+        with fast.no_weight_grads(params) if no_weight_grads else contextlib.nullcontext():
+            crit(feat, a).mean().backward()
+        return a.grad
+    plain = action_grad(False)
+    assert all(p.grad is not None for p in params)
+    got = action_grad(True)
+    assert torch.equal(got, plain) and all(p.grad is None for p in params)  # dQ/da alone, the same numbers
+    assert all(p.requires_grad for p in params)                             # flags restored
+
+
 def test_agents_td_target_and_losses_hand_computed():
     torch, agents = _ag_setup()
     cfg = agents.AgentConfig(ensemble=2, subsample=2, hidden=(8,), discount=0.99, init_temperature=0.01,
