@@ -423,9 +423,11 @@ class AgentConfig(LearnerConfig):
 # ---------------------------------------------------------------------------------------------------------------------
 # What every agent shares: the policy's nets, features, one gradient step, acting
 # ---------------------------------------------------------------------------------------------------------------------
-def make_policy_nets(cfg: AgentConfig, device) -> tuple[ObsEncoder, Actor]:
-    """The observation encoder and the actor on it, as cfg says, on `device` (the encoder is built first: the
-    random initialisation draws from torch's global RNG in this order)."""
+def make_policy_nets(cfg: AgentConfig, device, seed: int | None = None) -> tuple[ObsEncoder, Actor]:
+    """The observation encoder and the actor on it, as cfg says, on `device`. Their random initialisation draws
+    from torch's global RNG, seeded here with `seed` where given, the encoder first."""
+    if seed is not None:
+        torch.manual_seed(seed)
     encoder = ObsEncoder(cfg.obs_keys, cfg.encoder, cfg.state_mask, cfg.pretrained, cfg.allow_random, cfg.bf16,
                          cfg.freeze_encoder).to(device)
     actor = Actor(encoder.out_dim, cfg.hidden, cfg.layer_norm, cfg.dropout, cfg.squash).to(device)
@@ -481,8 +483,7 @@ class SACAgent:
     def __init__(self, cfg: AgentConfig, device=None, seed: int = 0):
         self.cfg = cfg
         self.device = pick_device(device)
-        torch.manual_seed(seed)
-        self.encoder, self.actor = make_policy_nets(cfg, self.device)
+        self.encoder, self.actor = make_policy_nets(cfg, self.device, seed)
         d = self.encoder.out_dim
         self.critic = Critic(d, cfg.hidden, cfg.ensemble, cfg.layer_norm, cfg.dropout).to(self.device)
         self.critic_target = Critic(d, cfg.hidden, cfg.ensemble, cfg.layer_norm, cfg.dropout).to(self.device)
@@ -640,8 +641,7 @@ class BCAgent:
     def __init__(self, cfg: AgentConfig, device=None, seed: int = 0):
         self.cfg = cfg
         self.device = pick_device(device)
-        torch.manual_seed(seed)
-        self.encoder, self.actor = make_policy_nets(cfg, self.device)
+        self.encoder, self.actor = make_policy_nets(cfg, self.device, seed)
         params = list(self.actor.parameters()) + [p for p in self.encoder.parameters() if p.requires_grad]
         self.opt = torch.optim.Adam(params, lr=cfg.lr)
         self.updates = 0

@@ -951,6 +951,27 @@ def test_agents_td_target_and_losses_hand_computed():
     assert abs(m["alpha"] - 0.01) < 1e-6
 
 
+def test_agents_update_returns_metric_dicts_and_steps_the_critic_once_per_batch():
+    import replay
+    torch, agents = _ag_setup()
+    rng = np.random.default_rng(0)
+    online, demo = replay.ReplayBuffer({"state": (27,)}, 40), replay.ReplayBuffer({"state": (27,)}, 40)
+    for buf in (online, demo):
+        for t in range(30):
+            buf.add({"state": rng.normal(size=27).astype(np.float32)}, rng.uniform(-1, 1, 7), float(rng.normal()),
+                    {"state": rng.normal(size=27).astype(np.float32)}, False, t % 10 == 9)
+    ag = agents.SACAgent(agents.AgentConfig(hidden=(16,), ensemble=3, batch_size=8, bc_weight=1.0), "cpu")
+    sam = replay.Sampler(online, demo, 8)
+    target0 = [p.detach().clone() for p in ag.critic_target.parameters()]
+    m = ag.update([sam.sample() for _ in range(3)])                          # UTD 3
+    assert list(m) == ["critic_loss", "q", "actor_loss", "entropy", "alpha", "bc_mse"]
+    assert all(isinstance(v, float) and np.isfinite(v) for v in m.values()) and ag.updates == 3
+    assert not any(torch.equal(p, q) for p, q in zip(ag.critic_target.parameters(), target0))  # Polyak moved it
+    mc = ag.update_critic(sam.sample())
+    assert set(mc) == {"critic_loss", "q"} and ag.updates == 4
+    assert set(ag.update_actor(sam.sample(), torch.zeros(8, 27))) == {"actor_loss", "entropy", "alpha", "bc_mse"}
+
+
 def test_agents_encoder_trained_by_critic_only():
     torch, agents = _ag_setup()
     cfg = agents.AgentConfig(obs_keys=("state", "voxel"), encoder="voxnet", ensemble=2, hidden=(16,), batch_size=2)
@@ -1007,9 +1028,9 @@ def test_agents_trunk_cache_is_exact_trains_only_the_head_and_follows_overwrites
     # the storage itself is exact: a bf16 trunk output comes back as its 16 bits, on any CPU
     raw = replay.ReplayBuffer({"state": (27,), "img": (3,)}, capacity=6, seed=0)
     for t in range(4):
-        import replay
+        nxt = {"state": np.full(27, t + 1, np.float32), "img": np.uint8([t + 1, 2 * t + 2, 3 * t + 4])}
         raw.add({"state": np.full(27, t, np.float32), "img": np.uint8([t, 2 * t, 3 * t + 1])}, np.zeros(7, np.float32),
-                0.0, {"state": np.full(27, t + 1, np.float32), "img": np.uint8([t + 1, 2 * t + 2, 3 * t + 4])}, False, True)
+                0.0, nxt, False, True)
     raw.attach_trunk_cache("img", lambda a: torch.as_tensor(a).mul(1.37).to(torch.bfloat16))
     rb = raw.sample(16)["obs"]
     u = rb["state"][:, 0]
@@ -1039,8 +1060,8 @@ def test_agents_trunk_cache_refused_where_wrong_and_used_for_resnets():
     torch, agents = _ag_setup()
     rng = np.random.default_rng(0)
     # caching is refused where it would be wrong: augmentation on, or a trunk that trains
-    for kw in (dict(encoder="voxnet-pretrained", freeze_encoder=True, augment=True), dict(encoder="voxnet", augment=False),
-               dict(encoder="voxnet-pretrained", augment=True)):
+    for kw in (dict(encoder="voxnet-pretrained", freeze_encoder=True, augment=True),
+               dict(encoder="voxnet", augment=False), dict(encoder="voxnet-pretrained", augment=True)):
         other = agents.SACAgent(agents.AgentConfig(obs_keys=("state", "voxel"), ensemble=2, hidden=(16,), **kw), "cpu")
         assert not replay.attach_trunk_cache(other, replay.ReplayBuffer({"state": (27,), "voxel": (50, 50, 40)}, 4))
     with pytest.raises(ValueError, match="freeze_encoder"):
@@ -1057,7 +1078,6 @@ def test_agents_trunk_cache_refused_where_wrong_and_used_for_resnets():
     out = agents.augment_obs({"state": s, "voxel_trunk": t}, False, trunk_shift=1)
     assert out["state"] is s and not torch.equal(out["voxel_trunk"], t)
     import encoders
-    import replay
     cands = [encoders._shift_axis_replicate(encoders._shift_axis_replicate(encoders._shift_axis_replicate(
         t, torch.full((6,), i), 2), torch.full((6,), j), 3), torch.full((6,), k), 4)
         for i in (-1, 0, 1) for j in (-1, 0, 1) for k in (-1, 0, 1)]
@@ -1101,7 +1121,8 @@ def test_agents_next_obs_across_episode_ends_and_wrap():
             prev = nxt
     b = buf.sample(200)
     seen = set()
-    for s, ns, m, r, a in zip(b["obs"]["state"][:, 0], b["next_obs"]["state"][:, 0], b["mask"], b["reward"], b["action"]):
+    for s, ns, m, r, a in zip(b["obs"]["state"][:, 0], b["next_obs"]["state"][:, 0], b["mask"], b["reward"],
+                              b["action"]):
         assert truth[float(s)] == (float(ns), float(m))                     # next obs of the same episode, right mask
         assert r == s and abs(a[0] - s / 100) < 1e-6
         seen.add(float(s))
