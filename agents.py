@@ -197,7 +197,7 @@ class EnsembleMLP(nn.Module):
 
     def __init__(self, e: int, d_in: int, hidden: tuple, d_out: int, layer_norm: bool, dropout: float):
         super().__init__()
-        self.e, self.dropout, self.layer_norm = e, dropout, layer_norm
+        self.dropout, self.layer_norm = dropout, layer_norm
         dims = (d_in,) + tuple(hidden)
         self.linears = nn.ModuleList(EnsembleLinear(e, a, b) for a, b in itertools.pairwise(dims))
         self.norms = nn.ModuleList(EnsembleLayerNorm(e, b) if layer_norm else nn.Identity() for b in dims[1:])
@@ -230,7 +230,8 @@ LOG_STD_MIN, LOG_STD_MAX = math.log(1e-5), math.log(5.0)  # std clipped to [1e-5
 
 class Actor(nn.Module):
     """Diagonal Gaussian policy on features; `squash=True`: tanh-squashed (SAC), else plain Gaussian (BC, ref. §9).
-    Separate Dense heads for mean and log-std ("exp" std parameterisation)."""
+    Mean and log-std come from one Dense head of 2 x 7 outputs (= separate Dense heads; "exp" std
+    parameterisation)."""
 
     def __init__(self, d_feat: int, hidden, layer_norm: bool, dropout: float, squash: bool = True):
         super().__init__()
