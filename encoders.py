@@ -1,38 +1,32 @@
-"""encoders.py — the observation encoders of suction-serl, their augmentations, weight loaders and VoxNet pretraining.
+"""encoders.py — the observation encoders of suction-serl, their DrQ augmentations and their weight files.
 
-Owns: frozen ImageNet ResNet18 / SERL ResNet10 + trainable spatial-softmax head (RGB), the small Conv2D depth
-encoder (one instance shared by both cameras; scratch, or sim-pretrained with its convs frozen), VoxNet Conv3D
-(scratch 32/16/8 and pretrained 64/64/32 with the first two convs frozen), a PointNet over occupied voxels (the
-paper's future work), DrQ random shifts (2-D and 3-D), the bf16/channels_last speed switches, and pretraining as a
-classifier: VoxNet on ModelNet .off folders or sim voxel grids, the depth CNN on sim depth images.
-Does NOT own: the RL agents (agents.py), who trains what (the critic trains the trainable encoder parts, see agents.py).
-Layers and numbers: the paper Sec. IV-C/IV-D and reference/voxel-serl.md §6-§7.
+Owns: the frozen ImageNet ResNet18 / SERL ResNet10 with a trainable spatial-softmax head (RGB), the small depth CNN
+(one instance for both cameras; from scratch, or sim-pretrained with its convs frozen), VoxNet (from scratch 32/16/8,
+or pretrained 64/64/32 with conv1/conv2 frozen), a PointNet over occupied voxels (the paper's future work), the DrQ
+random shifts (2-D, 3-D, feature cells) and `make_encoder`. Layers and numbers: the paper Sec. IV-C/IV-D and
+reference/voxel-serl.md §6-§7. Does NOT own: pretraining (pretrain.py), who trains the encoder (agents.py: the critic
+loss), the speed tricks (fast.py: each called as what it computes, e.g. VoxNet's conv1 is a `fast.Conv3dStride2`).
 
-Every encoder made by `make_encoder(kind)` has `.out_dim` (int), `.obs_key` (the observation key it reads) and
-`forward(x_uint8) -> (B, out_dim) float32`.  Frozen parts have requires_grad=False, run under no_grad and stay in
-eval mode whatever `.train()` is called with.
+Every encoder from `make_encoder(kind)` has `.out_dim`, `.obs_key` (the observation key it reads) and
+`forward(x_uint8) -> (B, out_dim) float32`. Frozen parts have requires_grad=False, run under no_grad and stay in eval
+mode. Where a frozen prefix exists (`trunk_frozen`), forward(x) == forward_from_trunk(encode_trunk(x)) exactly: the
+replay buffers cache encode_trunk's output per observation (replay.attach_trunk_cache).
 
-Weight file formats:
+Weight files:
 - ResNet18: torchvision's ImageNet state_dict (`resnet18-f37072fd.pth`: conv1.weight, bn1.*, layer1.0.conv1.weight,
-  ..., layer2.0.downsample.{0,1}.*, fc.* ignored).
-- ResNet10: our own .pt, `{"format": "suction-serl-resnet10-v1", "state_dict": {...}}` (or the bare state_dict) with the
-  same torchvision key layout, GroupNorm affine params under the bn* / downsample.1 names.
-- Depth CNN ("depth-pretrained"): our own .pt, `{"format": "suction-serl-depth-v1", "num_cameras": 2, "image_size": 128,
-  "state_dict": {...}, "meta": {...}}` written by `python encoders.py pretrain-depth ...`.
-- VoxNet: (i) the reference's `c-11.npz` (keys `voxnet/conv{1,2,3}/conv3d/{kernel,bias}:0`, TF layout DHWIO, plus the
-  BN `beta:0`/`gamma:0` of conv1/conv2 that become LayerNorm 0/1 bias/scale); (ii) our own .pt,
-  `{"format": "suction-serl-voxnet-v1", "widths": [64, 64, 32], "grid": [50, 50, 40], "state_dict": {...}, "meta": {...}}`
-  written by `python encoders.py pretrain-voxnet ...`.
-
-Shipped: weights/voxnet_sim.pt (2.2 MB), the default of "voxnet-pretrained", made by
-  python encoders.py pretrain-voxnet --source sim --samples 8000 --epochs 6 --seed 0 --threads 2 \
+  ..., layer2.0.downsample.{0,1}.*; fc.* ignored), from torch hub's cache.
+- ResNet10: `{"format": "suction-serl-resnet10-v1", "state_dict": {...}}` (or the bare state_dict) in the same key
+  layout, GroupNorm affine parameters under the bn* / downsample.1 names.
+- Depth CNN: `{"format": "suction-serl-depth-v1", "num_cameras": 2, "image_size": 128, "state_dict", "meta"}`.
+- VoxNet: the reference's `c-11.npz` (keys `voxnet/conv{1,2,3}/conv3d/{kernel,bias}:0`, TF layout DHWIO, and the BN
+  `beta:0`/`gamma:0` of conv1/conv2 that become LayerNorm 0/1 bias/scale), or
+  `{"format": "suction-serl-voxnet-v1", "widths": [64, 64, 32], "grid": [50, 50, 40], "state_dict", "meta"}`.
+Shipped, the defaults of voxnet-pretrained and depth-pretrained (each file's meta holds its training record, under the
+command's name then, `python encoders.py pretrain-voxnet | pretrain-depth`; the numbers are in docs/RESULTS.md):
+  python pretrain.py voxnet --source sim --samples 8000 --epochs 6 --seed 0 --threads 2 \
       --out weights/voxnet_sim.pt --data /tmp/enc/sim8000.npz
-(8000 sim grids of seen boxes labelled with what lies under the cup; held-out accuracy 0.721, majority 0.562,
-mean per-class recall 0.776 over 7 classes; the file's meta holds the full record). README: "Encoders".
-Shipped: weights/depth_sim.pt (1.2 MB), the default of "depth-pretrained", made by
-  python encoders.py pretrain-depth --source sim --samples 8000 --epochs 6 --seed 0 --threads 2 \
+  python pretrain.py depth --source sim --samples 8000 --epochs 6 --seed 0 --threads 2 \
       --out weights/depth_sim.pt --data /tmp/enc/depth8000.npz
-(the same 8000 starts and labels, the two wrist depth images; held-out accuracy 0.607, mean per-class recall 0.677).
 """
 from __future__ import annotations
 
@@ -48,6 +42,7 @@ import torch
 import torch.nn as nn
 import torch.nn.functional as F
 
+import fast
 from backend import VOXEL_SHAPE
 from fast import autocast_context, bf16_supported
 from files import atomic_torch_save
@@ -57,6 +52,7 @@ OBS_KEY = {"resnet18": "rgb", "resnet10": "rgb", "depth": "depth", "depth-pretra
            "voxnet-pretrained": "voxel", "pointnet": "voxel"}
 IMAGENET_MEAN = (0.485, 0.456, 0.406)   # torchvision ImageNet normalisation (reference §6, SERL resnet_v1)
 IMAGENET_STD = (0.229, 0.224, 0.225)
+PIXEL_MAX = 255.0                       # uint8 image -> [0, 1] (reference §6: RGB and depth are divided by 255)
 BOTTLENECK = 128                        # encoder output width (reference §6, --encoder_bottleneck_dim 128)
 LEAKY_SLOPE = 0.1                       # VoxNet leaky-ReLU slope (reference §6)
 VOXNET_WIDTHS = {"voxnet": (32, 16, 8), "voxnet-pretrained": (64, 64, 32)}  # F1/F2/F3 (reference §6 table)
@@ -64,17 +60,26 @@ RESNET18_FILE = "resnet18-f37072fd.pth"  # torchvision ImageNet-1K v1 weights
 RESNET18_URL = "https://download.pytorch.org/models/" + RESNET18_FILE
 RESNET10_FILE = "resnet10.pt"
 WEIGHTS_DIR = os.path.join(os.path.dirname(os.path.abspath(__file__)), "weights")
-VOXNET_SIM_WEIGHTS = os.path.join(WEIGHTS_DIR, "voxnet_sim.pt")  # shipped, made by `encoders.py pretrain-voxnet sim`
-DEPTH_SIM_WEIGHTS = os.path.join(WEIGHTS_DIR, "depth_sim.pt")    # shipped, made by `encoders.py pretrain-depth`
+VOXNET_SIM_WEIGHTS = os.path.join(WEIGHTS_DIR, "voxnet_sim.pt")  # shipped, made by `pretrain.py voxnet --source sim`
+DEPTH_SIM_WEIGHTS = os.path.join(WEIGHTS_DIR, "depth_sim.pt")    # shipped, made by `pretrain.py depth --source sim`
 
-# Where bf16 autocast (+ channels_last) is used when amp=None ("auto"). Filled from bench.py measurements on the
-# 2-core AVX-512/AMX CPU (README encoders section); on CUDA bf16 is used for the conv encoders when supported.
-AUTO_AMP_CPU = {"resnet18": True, "resnet10": True, "depth": True, "depth-pretrained": True, "voxnet": True,
-                "voxnet-pretrained": True, "pointnet": True}
+
+def conv_out(n: int, kernel: int, stride: int = 1) -> int:
+    """Output length of a VALID (unpadded) conv or pool along one axis of length n."""
+    return (n - kernel) // stride + 1
+
+
+def _check_shape(kind: str, x: torch.Tensor, tail: tuple, what: str) -> None:
+    if x.dim() != len(tail) + 1 or tuple(x.shape[1:]) != tuple(tail):
+        raise ValueError(f"{kind}: expected {what} of shape (B, {', '.join(map(str, tail))}), got {tuple(x.shape)}")
 
 
 class _Encoder(nn.Module):
-    """Base: `.out_dim`, `.obs_key`, frozen submodules kept in eval mode, optional bf16 autocast for forward."""
+    """Base: `.out_dim`, `.obs_key`, frozen submodules kept in eval mode, bf16 autocast around forward, and the split
+    into a frozen trunk and the rest for the feature cache (`encode_trunk`, `forward_from_trunk`).
+
+    A subclass defines `_forward(x)` (the encoder, top to bottom) and, where `frozen`, `_trunk(x)` (its frozen prefix)
+    and `_head(t)` (what follows it), with _forward(x) == _head(_trunk(x)) bit for bit."""
 
     out_dim: int
     obs_key: str
@@ -83,57 +88,51 @@ class _Encoder(nn.Module):
         super().__init__()
         self.kind = kind
         self.obs_key = OBS_KEY[kind]
-        self._amp = amp                 # None = auto (AUTO_AMP_CPU on CPU, True on CUDA with bf16), or forced
-        self._frozen: list[str] = []    # names of frozen child modules
+        self.amp = amp                  # bf16 autocast: True / False as asked, None = wherever bf16 runs natively
+        self.frozen = False             # True: a frozen prefix exists (the ResNet trunk, the pretrained convs)
+        self._frozen: list[str] = []    # names of the frozen child modules
         self.memory_format = torch.contiguous_format
 
-    def use_channels_last(self, on: bool = True, dims: int = 2) -> "_Encoder":
-        """Keep conv weights and activations channels_last (2-D) / channels_last_3d (3-D): faster oneDNN convs."""
-        cl = torch.channels_last if dims == 2 else torch.channels_last_3d
-        self.memory_format = cl if on else torch.contiguous_format
+    def use_channels_last(self, on: bool, dims: int) -> "_Encoder":
+        """Keep conv weights and activations channels-last (2-D) / channels_last_3d (3-D) when on."""
+        self.memory_format = fast.channels_last_format(dims, on)
         self.to(memory_format=self.memory_format)
         return self
 
     def freeze(self, *names: str) -> None:
-        """Mark child modules as frozen: no grads, eval mode forever."""
+        """Freeze child modules by name ("convs", "pool.0"): no grads, eval mode whatever .train() says."""
         for n in names:
-            m = getattr(self, n)
-            for p in m.parameters():
-                p.requires_grad_(False)
-            m.eval()
+            self.get_submodule(n).requires_grad_(False).eval()
             self._frozen.append(n)
 
     def train(self, mode: bool = True):
         super().train(mode)
         for n in self._frozen:
-            getattr(self, n).eval()    # frozen parts stay in eval mode (BN running stats, no dropout)
+            self.get_submodule(n).eval()  # frozen parts stay in eval mode (BN running stats, no dropout)
         return self
 
     def amp_enabled(self, device: torch.device) -> bool:
-        if self._amp is None:
-            want = AUTO_AMP_CPU.get(self.kind, False) if device.type == "cpu" else device.type == "cuda"
-        else:
-            want = self._amp
-        return want and bf16_supported(device)
+        """bf16 autocast for a forward on `device`: as asked by `amp`, or (amp None) wherever bf16 runs natively."""
+        return (True if self.amp is None else self.amp) and bf16_supported(device)
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         with autocast_context(x.device, self.amp_enabled(x.device)):
             out = self._forward(x)
         return out.float()
 
-    def _forward(self, x: torch.Tensor) -> torch.Tensor:  # pragma: no cover - abstract
-        raise NotImplementedError
-
-    # --- frozen trunk + trainable head: forward(x) == forward_from_trunk(encode_trunk(x)), exactly
-    trunk_frozen = False  # True: _trunk is a frozen prefix (no layer in it trains), so a stored observation's trunk
-    #                       output never changes and a learner without augmentation can compute it once
-    #                       (agents.ReplayBuffer cache); _head is everything after it, trainable
+    @property
+    def trunk_frozen(self) -> bool:
+        """True: `_trunk` is a frozen prefix, so a stored observation's trunk output never changes and a learner
+        without augmentation can compute it once (replay.attach_trunk_cache); `_head` is everything after it."""
+        return self.frozen
 
     @torch.no_grad()
     def encode_trunk(self, x: torch.Tensor) -> torch.Tensor:
-        """Observation batch -> frozen trunk output (B, ...) in the dtype the head receives (bf16 under autocast)."""
+        """Observation batch -> the frozen trunk's output (B, ...) in the dtype the head receives (bf16 under
+        autocast)."""
         if not self.trunk_frozen:
-            raise ValueError(f"{self.kind}: encode_trunk needs a frozen trunk (a ResNet, voxnet-pretrained or depth-pretrained)")
+            raise ValueError(f"{self.kind}: encode_trunk needs a frozen trunk (a ResNet, voxnet-pretrained or "
+                             f"depth-pretrained)")
         with autocast_context(x.device, self.amp_enabled(x.device)):
             return self._trunk(x)
 
@@ -143,20 +142,31 @@ class _Encoder(nn.Module):
             out = self._head(t)
         return out.float()
 
-    # --- our own weight files: {"format": ..., <header fields>, "state_dict": {...}, "meta": {...}}
+
+class _PretrainedEncoder(_Encoder):
+    """An encoder with our own weights file: {"format": WEIGHTS_FORMAT, <_header() fields>, "state_dict", "meta"}."""
+
+    WEIGHTS_FORMAT: str
+
+    def _header(self) -> dict:  # pragma: no cover - abstract
+        raise NotImplementedError
+
     def trunk_state_dict(self) -> dict:
         """Everything but the Dense bottleneck `head.*` (which a policy starts fresh)."""
         return {k: v for k, v in self.state_dict().items() if not k.startswith("head.")}
 
-    def _read_pt(self, path: str, fmt: str, header: dict, load_head: bool) -> dict:
-        """Load a `fmt` file whose header fields must equal `header`: the trunk always, `head.*` only with load_head.
+    def load_pt(self, path: str, load_head: bool = False) -> dict:
+        """Load our own .pt whose header fields must match this encoder: every layer but the Dense bottleneck always,
+        `head.*` only with load_head (default off: like the reference, the policy's bottleneck starts fresh).
         Returns the file's meta."""
+        fmt = self.WEIGHTS_FORMAT
         if not os.path.isfile(path):
             raise FileNotFoundError(f"{self.kind}: pretrained weights file not found: {path}")
         obj = torch.load(path, map_location="cpu", weights_only=True)
         if not isinstance(obj, dict) or obj.get("format") != fmt:
-            raise ValueError(f"{path}: not a {fmt} file (format={obj.get('format') if isinstance(obj, dict) else None!r})")
-        wrong = [f"{k} {obj.get(k)} (the encoder's: {v})" for k, v in header.items() if obj.get(k) != v]
+            found = obj.get("format") if isinstance(obj, dict) else None
+            raise ValueError(f"{path}: not a {fmt} file (format={found!r})")
+        wrong = [f"{k} {obj.get(k)} (the encoder's: {v})" for k, v in self._header().items() if obj.get(k) != v]
         if wrong:
             raise ValueError(f"{path}: made for another encoder: {', '.join(wrong)}")
         sd = obj["state_dict"]
@@ -167,17 +177,12 @@ class _Encoder(nn.Module):
         self.load_state_dict({k: sd[k] for k in want}, strict=False)
         return obj.get("meta", {})
 
-    def _write_pt(self, path: str, fmt: str, header: dict, meta: dict | None) -> None:
-        """Write the whole state_dict as a `fmt` file with `header` fields, atomically."""
-        obj = {"format": fmt, **header,
+    def save_pt(self, path: str, meta: dict | None = None) -> None:
+        """Write the whole state_dict in our .pt format, atomically."""
+        obj = {"format": self.WEIGHTS_FORMAT, **self._header(),
                "state_dict": {k: v.detach().cpu().contiguous() for k, v in self.state_dict().items()},
                "meta": json.loads(json.dumps(meta or {}))}
         atomic_torch_save(obj, path)
-
-
-def _check_shape(kind: str, x: torch.Tensor, tail: tuple, what: str) -> None:
-    if x.dim() != len(tail) + 1 or tuple(x.shape[1:]) != tuple(tail):
-        raise ValueError(f"{kind}: expected {what} of shape (B, {', '.join(map(str, tail))}), got {tuple(x.shape)}")
 
 
 class Bottleneck(nn.Sequential):
@@ -206,7 +211,8 @@ class SpatialLearnedEmbeddings(nn.Module):
 
     def __init__(self, height: int, width: int, channels: int, features: int = 8):
         super().__init__()
-        self.kernel = nn.Parameter(torch.randn(height, width, channels, features) / math.sqrt(height * width * channels))
+        self.kernel = nn.Parameter(torch.randn(height, width, channels, features)
+                                   / math.sqrt(height * width * channels))
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         return torch.einsum("bchw,hwcf->bcf", x, self.kernel.to(x.dtype)).flatten(1)
@@ -214,7 +220,7 @@ class SpatialLearnedEmbeddings(nn.Module):
 
 # ---------------------------------------------------------------------------------------------- ResNets (RGB)
 class BasicBlock(nn.Module):
-    """ResNet basic block (two 3x3 convs), torchvision parameter names."""
+    """ResNet basic block (two 3x3 convs and the identity, or a strided 1x1 conv), torchvision parameter names."""
 
     def __init__(self, cin: int, cout: int, stride: int, norm):
         super().__init__()
@@ -232,39 +238,46 @@ class BasicBlock(nn.Module):
         return F.relu(self.bn2(self.conv2(y)) + idt)
 
 
+def _group_norm_4(channels: int) -> nn.GroupNorm:
+    return nn.GroupNorm(4, channels)  # SERL ResNet10: GroupNorm with 4 groups
+
+
 class ResNetTrunk(nn.Module):
     """ResNet v1 up to the last stage, no pooling/fc: (B, 3, 128, 128) -> (B, 512, 4, 4). torchvision key layout.
 
-    stages=(2,2,2,2) + BatchNorm = ResNet18; stages=(1,1,1,1) + GroupNorm(4) = SERL's ResNet10."""
+    stages=(2, 2, 2, 2) + BatchNorm = ResNet18; stages=(1, 1, 1, 1) + GroupNorm(4) = SERL's ResNet10."""
 
     def __init__(self, stages=(2, 2, 2, 2), norm: str = "batch"):
         super().__init__()
-        if norm == "batch":
-            mk = nn.BatchNorm2d
-        elif norm == "group":
-            def mk(c):
-                return nn.GroupNorm(4, c)  # SERL ResNet10: GroupNorm with 4 groups
-        else:
+        if norm not in ("batch", "group"):
             raise ValueError(f"ResNetTrunk: norm must be 'batch' or 'group', got {norm!r}")
+        if len(stages) != 4:
+            raise ValueError(f"ResNetTrunk: 4 stages (blocks per stage), got {stages!r}")
+        mk = nn.BatchNorm2d if norm == "batch" else _group_norm_4
         self.conv1 = nn.Conv2d(3, 64, 7, 2, 3, bias=False)
         self.bn1 = mk(64)
         self.maxpool = nn.MaxPool2d(3, 2, 1)
-        cin = 64
-        for i, n in enumerate(stages):
-            cout = 64 * 2 ** i
-            blocks = [BasicBlock(cin if j == 0 else cout, cout, (1 if i == 0 else 2) if j == 0 else 1, mk) for j in range(n)]
-            setattr(self, f"layer{i + 1}", nn.Sequential(*blocks))
-            cin = cout
-        self.n_stages = len(stages)
+        self.layer1 = self._stage(64, 64, stages[0], 1, mk)
+        self.layer2 = self._stage(64, 128, stages[1], 2, mk)
+        self.layer3 = self._stage(128, 256, stages[2], 2, mk)
+        self.layer4 = self._stage(256, 512, stages[3], 2, mk)
         for m in self.modules():
             if isinstance(m, nn.Conv2d):
                 nn.init.kaiming_normal_(m.weight, mode="fan_out", nonlinearity="relu")
 
+    @staticmethod
+    def _stage(cin: int, cout: int, blocks: int, stride: int, norm) -> nn.Sequential:
+        """`blocks` basic blocks; the first one changes the width and the stride."""
+        return nn.Sequential(*[BasicBlock(cin if j == 0 else cout, cout, stride if j == 0 else 1, norm)
+                               for j in range(blocks)])
+
     def forward(self, x):                                     # (B, 3, 128, 128)
-        x = self.maxpool(F.relu(self.bn1(self.conv1(x))))     # (B, 64, 32, 32)
-        for i in range(self.n_stages):
-            x = getattr(self, f"layer{i + 1}")(x)
-        return x                                              # (B, 512, 4, 4)
+        x = F.relu(self.bn1(self.conv1(x)))                   # 7x7 conv, stride 2 -> (B, 64, 64, 64)
+        x = self.maxpool(x)                                   # 3x3 max-pool, stride 2 -> (B, 64, 32, 32)
+        x = self.layer1(x)                                    # (B, 64, 32, 32)
+        x = self.layer2(x)                                    # (B, 128, 16, 16)
+        x = self.layer3(x)                                    # (B, 256, 8, 8)
+        return self.layer4(x)                                 # (B, 512, 4, 4)
 
 
 def load_torchvision_resnet(trunk: ResNetTrunk, state_dict: dict, source: str = "state_dict") -> None:
@@ -275,10 +288,12 @@ def load_torchvision_resnet(trunk: ResNetTrunk, state_dict: dict, source: str = 
     unexpected = [k for k in sd if k not in own]
     if missing or unexpected:
         raise ValueError(f"{source}: not a matching torchvision ResNet state_dict: missing {missing[:4]}"
-                         f"{'...' if len(missing) > 4 else ''}, unexpected {unexpected[:4]}{'...' if len(unexpected) > 4 else ''}")
+                         f"{'...' if len(missing) > 4 else ''}, unexpected {unexpected[:4]}"
+                         f"{'...' if len(unexpected) > 4 else ''}")
     bad = [k for k in own if tuple(own[k].shape) != tuple(sd[k].shape)]
     if bad:
-        raise ValueError(f"{source}: shape mismatch for {bad[0]}: {tuple(sd[bad[0]].shape)} vs {tuple(own[bad[0]].shape)}")
+        raise ValueError(f"{source}: shape mismatch for {bad[0]}: {tuple(sd[bad[0]].shape)} vs "
+                         f"{tuple(own[bad[0]].shape)}")
     trunk.load_state_dict(sd)
 
 
@@ -306,7 +321,7 @@ def _find_resnet_weights(kind: str, pretrained: str | None) -> str | None:
 
 
 class ResNetEncoder(_Encoder):
-    """Frozen ImageNet ResNet trunk (running-stat BN / GroupNorm) + trainable pooling head.
+    """Frozen ImageNet ResNet trunk (running-stat BN / GroupNorm) + trainable pooling head (reference §6).
 
     rgb (B, 128, 128, 3) uint8 -> /255, ImageNet mean/std -> trunk (B, 512, 4, 4) [frozen, no_grad] ->
       spatial_softmax: 1x1 conv 512->128 keypoints (no bias) -> SpatialSoftmax (B, 256)
@@ -323,11 +338,13 @@ class ResNetEncoder(_Encoder):
                  channels_last: bool = True):
         super().__init__(kind, amp)
         if pooling not in ("spatial_softmax", "spatial_learned_embeddings"):
-            raise ValueError(f"{kind}: pooling must be 'spatial_softmax' or 'spatial_learned_embeddings', got {pooling!r}")
+            raise ValueError(f"{kind}: pooling must be 'spatial_softmax' or 'spatial_learned_embeddings', "
+                             f"got {pooling!r}")
         self.pooling = pooling
         self.image_size = image_size
         self.trunk = ResNetTrunk((2, 2, 2, 2), "batch") if kind == "resnet18" else ResNetTrunk((1, 1, 1, 1), "group")
         self.freeze("trunk")
+        self.frozen = True                                     # the trunk always: its features can be cached
         hw = image_size // 32                                  # 128 -> 4
         if pooling == "spatial_softmax":
             self.keypoints = nn.Conv2d(512, num_kp, 1, bias=False)
@@ -345,6 +362,7 @@ class ResNetEncoder(_Encoder):
         self.use_channels_last(channels_last, 2)
 
     def load_weights(self, path: str) -> None:
+        """A torchvision-layout state_dict file (bare, or under "state_dict") into the trunk."""
         obj = torch.load(path, map_location="cpu", weights_only=True)
         if isinstance(obj, dict) and "state_dict" in obj and isinstance(obj["state_dict"], dict):
             obj = obj["state_dict"]
@@ -352,18 +370,17 @@ class ResNetEncoder(_Encoder):
             raise ValueError(f"{path}: expected a state_dict (dict of tensors), got {type(obj).__name__}")
         load_torchvision_resnet(self.trunk, obj, source=path)
 
-    trunk_frozen = True  # the ResNet is always frozen: its features can be cached (see _Encoder.encode_trunk)
+    def _forward(self, rgb):
+        return self._head(self._trunk(rgb))
 
-    def _forward(self, x):
-        return self._head(self._trunk(x))
-
-    def _trunk(self, x):
-        if x.dim() == 4 and x.shape[-1] == 1:
-            x = x.expand(*x.shape[:-1], 3)                    # grey -> 3 channels (reference §6)
+    def _trunk(self, rgb):
+        """(B, 128, 128, 3) uint8 (grey (B, 128, 128, 1) is repeated, reference §6) -> (B, 512, 4, 4), no grad."""
+        if rgb.dim() == 4 and rgb.shape[-1] == 1:
+            rgb = rgb.expand(*rgb.shape[:-1], 3)
         s = self.image_size
-        _check_shape(self.kind, x, (s, s, 3), "rgb")
-        x = x.permute(0, 3, 1, 2).float().div(255.0)          # (B, 128, 128, 3) -> (B, 3, 128, 128)
-        x = ((x - self.mean) / self.std).contiguous(memory_format=self.memory_format)
+        _check_shape(self.kind, rgb, (s, s, 3), "rgb")
+        x = rgb.permute(0, 3, 1, 2).float().div(PIXEL_MAX)    # (B, 128, 128, 3) -> (B, 3, 128, 128) in [0, 1]
+        x = ((x - self.mean) / self.std).contiguous(memory_format=self.memory_format)  # ImageNet normalisation
         with torch.no_grad():                                 # frozen trunk: stop-gradient
             return self.trunk(x)                              # (B, 512, 4, 4)
 
@@ -373,126 +390,70 @@ class ResNetEncoder(_Encoder):
 
 
 # ---------------------------------------------------------------------------------------------- depth (Conv2D)
-def conv_s2_space_to_depth(x: torch.Tensor, conv: nn.Module, scale: float = 1.0) -> torch.Tensor:
-    """A 1-channel, stride-2, VALID conv (`conv`: nn.Conv2d / nn.Conv3d) of x (B, *S) (no channel axis, e.g. uint8),
-    computed in bf16 as the equal stride-1 conv over 2x2(x2) blocks folded into 4 (8) channels; `scale` multiplies x
-    (folded into the weight). Same sums: the kernel is zero-padded to even size and split like the input,
-    w'[o, r, p] = w[o, 2p + r]. Why: oneDNN's bf16/AMX kernels are slow on 1 input channel (VoxNet conv1 at B=64:
-    134 -> 9 ms). Output (B, O, *S_out) bf16, channels-last; conv.weight keeps its shape (weights files load as is)."""
-    nd = x.dim() - 1
-    b, size = x.shape[0], x.shape[1:]
-    x = F.pad(x, [p for n in reversed(size) for p in (0, n % 2)])        # even sizes (extra cells meet 0 taps)
-    half = [n // 2 for n in x.shape[1:]]
-    # (B, S1, S2[, S3]) -> (B, S1/2, 2, S2/2, 2, ...) -> block offsets last: they become the channels (channels-last)
-    x = x.reshape(b, *[d for h in half for d in (h, 2)])
-    x = x.permute(0, *range(1, 2 * nd, 2), *range(2, 2 * nd + 1, 2)).reshape(b, *half, 2 ** nd)
-    x = x.to(torch.bfloat16).movedim(-1, 1)                              # (B, 2^nd, *S/2), channels-last memory
-    w = conv.weight * scale                                              # (O, 1, k, k[, k])
-    k = w.shape[2:]
-    w = F.pad(w, [p for n in reversed(k) for p in (0, n % 2)])           # (O, 1, k', ...), k' even, last taps 0
-    kh = [n // 2 for n in w.shape[2:]]
-    w = w.reshape(w.shape[0], *[d for h in kh for d in (h, 2)])
-    w = w.permute(0, *range(2, 2 * nd + 1, 2), *range(1, 2 * nd, 2)).reshape(w.shape[0], 2 ** nd, *kh)
-    w = w.to(torch.bfloat16).contiguous(memory_format=torch.channels_last if nd == 2 else torch.channels_last_3d)
-    op = F.conv2d if nd == 2 else F.conv3d
-    return op(x, w, None if conv.bias is None else conv.bias.to(torch.bfloat16))
+class DepthEncoder(_PretrainedEncoder):
+    """Reference "small" depth CNN (§6), ONE instance shared by all cameras, outputs concatenated.
 
+    depth (B, N=2, 128, 128, 1) uint8 -> (B*N, 1, 128, 128) / 255 -> 4 VALID convs k3 with ReLU, widths (64, 64, 32,
+    32), strides (2, 2, 1, 1): 128 -> 63 -> 31 -> 29 -> 27 -> 1x1 conv to 32 (no bias) -> SLE 8 features (B*N, 256)
+    -> Dropout 0.1 -> Dense 128 -> LayerNorm -> tanh -> (B, N*128), camera 0 first.
 
-def _bf16_autocast_on(device: torch.device) -> bool:
-    return torch.is_autocast_enabled(device.type) and torch.get_autocast_dtype(device.type) == torch.bfloat16
+    frozen=True ("depth-pretrained", NOT in the paper: the depth counterpart of voxnet-pretrained with all convs
+    frozen): the five convs and the SLE readout come from a sim-pretrained file (`pretrain.py depth`) and stay frozen,
+    only the Dropout + Dense bottleneck trains; the frozen part is the cacheable trunk, (B, N, 256) per observation."""
 
-
-class DepthEncoder(_Encoder):
-    """Reference "small" depth CNN, ONE instance shared by all cameras, outputs concatenated.
-
-    depth (B, N=2, 128, 128, 1) uint8 -> (B*N, 1, 128, 128) /255 -> 4x Conv k3 (64, 64, 32, 32), strides (2, 2, 1, 1),
-    VALID, ReLU: 128 -> 63 -> 31 -> 29 -> 27 -> 1x1 conv to 32 (no bias) -> SLE 8 features (B*N, 256) -> Dropout 0.1
-    -> Dense 128 -> LayerNorm -> tanh -> (B, N*128).
-
-    frozen=True ("depth-pretrained", NOT in the paper: the depth counterpart of voxnet-pretrained with all convs frozen):
-    the five convs and the SLE readout come from a sim-pretrained file (`pretrain-depth`) and stay frozen, only the
-    Dropout + Dense bottleneck trains; the frozen part is the cacheable trunk, (B, N, 256) per observation."""
+    WEIGHTS_FORMAT = "suction-serl-depth-v1"
 
     def __init__(self, num_cameras: int = 2, image_size: int = 128, dropout: float = 0.1, amp: bool | None = None,
                  channels_last: bool = True, frozen: bool = False):
         super().__init__("depth-pretrained" if frozen else "depth", amp)
         self.num_cameras, self.image_size, self.frozen = num_cameras, image_size, frozen
-        layers, cin, s = [], 1, image_size
-        for cout, stride in zip((64, 64, 32, 32), (2, 2, 1, 1)):
-            layers += [nn.Conv2d(cin, cout, 3, stride), nn.ReLU(inplace=True)]  # in place: one big tensor less
-            cin, s = cout, (s - 3) // stride + 1
-        layers += [nn.Conv2d(cin, 32, 1, bias=False)]
-        self.convs = nn.Sequential(*layers)
-        self.pool = nn.Sequential(SpatialLearnedEmbeddings(s, s, 32, 8), nn.Dropout(dropout))
+        s = conv_out(conv_out(conv_out(conv_out(image_size, 3, 2), 3, 2), 3), 3)  # 128 -> 63 -> 31 -> 29 -> 27
+        self.convs = nn.Sequential(                              # shapes for 128 px images, B*N images
+            fast.Conv2dStride2(1, 64, 3, input_divisor=PIXEL_MAX),  # depth / 255: (1, 128, 128) -> (64, 63, 63)
+            nn.ReLU(inplace=True),                               # in place: one big tensor less
+            nn.Conv2d(64, 64, 3, 2), nn.ReLU(inplace=True),      # -> (64, 31, 31)
+            nn.Conv2d(64, 32, 3, 1), nn.ReLU(inplace=True),      # -> (32, 29, 29)
+            nn.Conv2d(32, 32, 3, 1), nn.ReLU(inplace=True),      # -> (32, 27, 27)
+            nn.Conv2d(32, 32, 1, bias=False))                    # 1x1 -> (32, 27, 27)
+        self.pool = nn.Sequential(SpatialLearnedEmbeddings(s, s, 32, 8), nn.Dropout(dropout))  # (256,), Dropout 0.1
         self.head = Bottleneck(32 * 8)
         self.out_dim = num_cameras * BOTTLENECK
         self.use_channels_last(channels_last, 2)
         if frozen:
-            self.freeze("convs")
-            self.pool[0].requires_grad_(False)    # the SLE readout (no mode-dependent layers); pool[1], Dropout, trains
+            self.freeze("convs", "pool.0")        # the convs and the SLE readout; pool.1 (Dropout) and the head train
 
-    @property
-    def trunk_frozen(self) -> bool:
-        return self.frozen
+    def _forward(self, depth):
+        return self._head(self._trunk(depth))
 
-    def _trunk(self, x):
+    def _trunk(self, depth):
         """(B, N, 128, 128, 1) uint8 -> convs + SLE readout (B, N, 256); under no_grad when frozen."""
         n, s = self.num_cameras, self.image_size
-        _check_shape(self.kind, x, (n, s, s, 1), "depth")
-        b = x.shape[0]
+        _check_shape(self.kind, depth, (n, s, s, 1), "depth")
+        b = depth.shape[0]
+        x = depth.reshape(b * n, s, s, 1).permute(0, 3, 1, 2)   # one CNN for all cameras: (B*N, 1, 128, 128) uint8
         with torch.no_grad() if self.frozen else contextlib.nullcontext():
-            if _bf16_autocast_on(x.device):  # the first conv over 2x2 blocks (faster in bf16; same sums)
-                x = self.convs[1](conv_s2_space_to_depth(x.reshape(b * n, s, s), self.convs[0], 1.0 / 255.0))
-                x = self.convs[2:](x)                             # (B*N, 64, 63, 63) -> (B*N, 32, 27, 27)
-            else:
-                x = x.reshape(b * n, s, s, 1).permute(0, 3, 1, 2).float().div(255.0)  # (B*N, 1, 128, 128)
-                x = self.convs(x.contiguous(memory_format=self.memory_format))          # -> (B*N, 32, 27, 27)
-            return self.pool[0](x).reshape(b, n, -1)                # (B, N, 256)
+            x = self.convs(x)                                    # (B*N, 32, 27, 27)
+            return self.pool[0](x).reshape(b, n, -1)             # SLE: (B, N, 256)
 
     def _head(self, t):
         b = t.shape[0]
         f = self.head(self.pool[1](t.reshape(b * self.num_cameras, -1)))  # Dropout, Dense -> (B*N, 128)
         return f.reshape(b, self.num_cameras * BOTTLENECK)       # (B, N*128), camera 0 first
 
-    def _forward(self, x):
-        return self._head(self._trunk(x))
-
-    # --- weights (depth-pretrained): our own .pt, format suction-serl-depth-v1, written by `pretrain-depth`
     def _header(self) -> dict:
         return {"num_cameras": self.num_cameras, "image_size": self.image_size}
 
-    def load_pt(self, path: str, load_head: bool = False) -> dict:
-        """Load a suction-serl-depth-v1 .pt: the convs and the SLE readout always, the Dense head only with load_head
-        (default off: the policy's bottleneck starts fresh, as for VoxNet). Returns the file's meta."""
-        return self._read_pt(path, "suction-serl-depth-v1", self._header(), load_head)
-
-    def save_pt(self, path: str, meta: dict | None = None) -> None:
-        """Write the encoder's state_dict in the suction-serl-depth-v1 .pt format, atomically."""
-        self._write_pt(path, "suction-serl-depth-v1", self._header(), meta)
-
 
 # ---------------------------------------------------------------------------------------------- VoxNet (Conv3D)
-class ChannelLayerNorm(nn.LayerNorm):
-    """LayerNorm over the channel axis only (Flax LayerNorm on channels-last): (B, C, D, H, W) in and out."""
+class VoxNet(_PretrainedEncoder):
+    """VoxNet as in reference §6: VALID convs, xavier-normal init, zero bias, leaky-ReLU 0.1, LayerNorm over channels.
+    Widths F1/F2/F3: (32, 16, 8) from scratch, (64, 64, 32) pretrained. The layer list is `_forward`'s.
 
-    def forward(self, x):
-        if x.dtype == torch.bfloat16:
-            # bf16 in (under autocast): normalise in bf16 (the kernel accumulates in fp32) and stay bf16 for the next
-            # leaky-ReLU and conv; autocast would cast to fp32 and back, two full copies of the largest activation
-            with torch.autocast(x.device.type, enabled=False):
-                return F.layer_norm(x.movedim(1, -1), self.normalized_shape, self.weight.to(x.dtype),
-                                    self.bias.to(x.dtype), self.eps).movedim(-1, 1)
-        return super().forward(x.movedim(1, -1)).movedim(-1, 1)
+    frozen=True (voxnet-pretrained): conv1, ln0 and conv2 come from a pretrained file and stay frozen (the paper's
+    stop_gradient after the max-pool); the rest trains. freeze_trunk=True (NOT in the paper) freezes conv3 and the
+    LayerNorms too, so that only the Dense bottleneck trains."""
 
-
-class VoxNet(_Encoder):
-    """VoxNet as in reference §6 (valid convs, xavier-normal init, zero bias, leaky-ReLU 0.1, channel LayerNorm).
-
-    voxel (B, 50, 50, 40) uint8 0/1 -> (B, 1, 50, 50, 40) float
-      conv1 F1 k5 s2 (B, F1, 23, 23, 18) -> ln0 + leaky -> conv2 F2 k3 (B, F2, 21, 21, 16) -> maxpool 2 (10, 10, 8)
-      -> [stop-gradient when pretrained: conv1, ln0, conv2 frozen] -> ln1 + leaky -> conv3 F3 k2 s2 (B, F3, 5, 5, 4)
-      -> ln2 + leaky -> flatten channels-last (B, 100*F3) -> Dense 128 -> LayerNorm -> tanh (B, 128).
-    Widths F1/F2/F3: (32, 16, 8) from scratch, (64, 64, 32) pretrained."""
+    WEIGHTS_FORMAT = "suction-serl-voxnet-v1"
 
     def __init__(self, widths=(32, 16, 8), frozen: bool = False, grid=VOXEL_SHAPE, amp: bool | None = None,
                  channels_last: bool = True, kind: str | None = None, freeze_trunk: bool = False):
@@ -501,16 +462,16 @@ class VoxNet(_Encoder):
             raise ValueError("voxnet: freeze_trunk freezes a pretrained trunk; a scratch VoxNet must train its convs")
         f1, f2, f3 = widths
         self.widths, self.grid, self.frozen = tuple(widths), tuple(grid), frozen
-        self.all_convs_frozen = freeze_trunk  # all of conv1..ln2 frozen (not in the paper, which trains conv3 on)
-        self.conv1 = nn.Conv3d(1, f1, 5, 2)
-        self.ln0 = ChannelLayerNorm(f1)
-        self.conv2 = nn.Conv3d(f1, f2, 3, 1)
-        self.ln1 = ChannelLayerNorm(f2)
-        self.conv3 = nn.Conv3d(f2, f3, 2, 2)
-        self.ln2 = ChannelLayerNorm(f3)
-        d = [(((g - 5) // 2 + 1 - 2) // 2 - 2) // 2 + 1 for g in grid]  # 50,50,40 -> 5,5,4
-        self.flat_dim = f3 * d[0] * d[1] * d[2]
-        self.head = Bottleneck(self.flat_dim)
+        self.all_convs_frozen = freeze_trunk
+        self.conv1 = fast.Conv3dStride2(1, f1, 5)                # 1. Conv3D F1, k5, stride 2
+        self.ln0 = fast.ChannelLayerNorm(f1)                     # 2. LayerNorm (+ leaky-ReLU)
+        self.conv2 = nn.Conv3d(f1, f2, 3, 1)                     # 3. Conv3D F2, k3, stride 1
+        self.ln1 = fast.ChannelLayerNorm(f2)                     # 6. LayerNorm (+ leaky-ReLU)
+        self.conv3 = nn.Conv3d(f2, f3, 2, 2)                     # 7. Conv3D F3, k2, stride 2
+        self.ln2 = fast.ChannelLayerNorm(f3)                     # 8. LayerNorm (+ leaky-ReLU)
+        cells = [conv_out(conv_out(conv_out(g, 5, 2), 3) // 2, 2, 2) for g in grid]  # (50, 50, 40) -> (5, 5, 4)
+        self.flat_dim = f3 * cells[0] * cells[1] * cells[2]      # 9. flatten: 800 (scratch), 3200 (pretrained)
+        self.head = Bottleneck(self.flat_dim)                    # 10. Dense 128 -> LayerNorm -> tanh
         for m in (self.conv1, self.conv2, self.conv3):
             nn.init.xavier_normal_(m.weight)
             nn.init.zeros_(m.bias)
@@ -519,52 +480,43 @@ class VoxNet(_Encoder):
             self.freeze("conv1", "ln0", "conv2", *(("ln1", "conv3", "ln2") if freeze_trunk else ()))
         self.out_dim = BOTTLENECK
 
-    def trunk(self, x: torch.Tensor) -> torch.Tensor:
-        """(B, 50, 50, 40) uint8 -> (B, 100*F3) flattened conv features (before the Dense head)."""
-        return self._trainable_convs(self._frozen_convs(x))
+    def _forward(self, voxel):                                   # reference §6 table, rows 1-10
+        x = self._conv1_to_pool(voxel)                           # rows 1-5: (B, 50, 50, 40) -> (B, F2, 10, 10, 8)
+        x = self._conv3_to_flatten(x)                            # rows 6-9: -> (B, 100*F3)
+        return self.head(x)                                      # row 10: -> (B, 128)
 
-    def _frozen_convs(self, x: torch.Tensor) -> torch.Tensor:
-        """(B, 50, 50, 40) uint8 -> conv1, ln0, conv2, max-pool (B, F2, 10, 10, 8); no grad when pretrained."""
-        _check_shape(self.kind, x, self.grid, "voxel")
-        with torch.no_grad() if self.frozen else contextlib.nullcontext():
-            if _bf16_autocast_on(x.device):  # conv1 over 2x2x2 blocks (faster in bf16; same sums)
-                x = conv_s2_space_to_depth(x, self.conv1)                # (B, F1, 23, 23, 18)
-            else:
-                x = self.conv1(x.unsqueeze(1).float().contiguous(memory_format=self.memory_format))
-            x = F.leaky_relu(self.ln0(x), LEAKY_SLOPE)               # (B, F1, 23, 23, 18)
-            return F.max_pool3d(self.conv2(x), 2)                     # (B, F2, 21, 21, 16) -> (B, F2, 10, 10, 8)
+    def _conv1_to_pool(self, voxel: torch.Tensor) -> torch.Tensor:
+        """Rows 1-5: conv1, LayerNorm, leaky-ReLU, conv2, max-pool; frozen (no grad) when pretrained."""
+        _check_shape(self.kind, voxel, self.grid, "voxel")
+        with torch.no_grad() if self.frozen else contextlib.nullcontext():  # 5. stop_gradient (pretrained only)
+            x = voxel.unsqueeze(1)                               # (B, 1, 50, 50, 40) uint8 0/1
+            x = self.conv1(x)                                    # 1. -> (B, F1, 23, 23, 18)
+            x = F.leaky_relu(self.ln0(x), LEAKY_SLOPE)           # 2.
+            x = self.conv2(x)                                    # 3. -> (B, F2, 21, 21, 16)
+            return F.max_pool3d(x, 2)                            # 4. MaxPool 2x2x2, stride 2 -> (B, F2, 10, 10, 8)
 
-    def _trainable_convs(self, x: torch.Tensor) -> torch.Tensor:
-        """max-pool output -> ln1, conv3, ln2 -> (B, 100*F3) (frozen too with freeze_trunk)."""
-        x = F.leaky_relu(self.ln1(x), LEAKY_SLOPE)
-        x = F.leaky_relu(self.ln2(self.conv3(x)), LEAKY_SLOPE)        # (B, F3, 5, 5, 4)
-        return x.movedim(1, -1).flatten(1)                            # (B, 5*5*4*F3), channels-last order
+    def _conv3_to_flatten(self, x: torch.Tensor) -> torch.Tensor:
+        """Rows 6-9: LayerNorm, leaky-ReLU, conv3, LayerNorm, leaky-ReLU, flatten (frozen too with freeze_trunk)."""
+        x = F.leaky_relu(self.ln1(x), LEAKY_SLOPE)               # 6.
+        x = self.conv3(x)                                        # 7. -> (B, F3, 5, 5, 4)
+        x = F.leaky_relu(self.ln2(x), LEAKY_SLOPE)               # 8.
+        return x.movedim(1, -1).flatten(1)                       # 9. channels-last order (Flax) -> (B, 100*F3)
 
-    def _forward(self, x):
-        return self.head(self.trunk(x))                               # (B, 128)
-
-    # the cacheable split (pretrained only): all convs frozen -> trunk | Dense head; else the paper's stop-gradient
-    # point -> conv1..max-pool (B, F2, 10, 10, 8) | ln1, conv3, ln2, Dense head (what trains)
-    @property
-    def trunk_frozen(self) -> bool:
-        return self.frozen
-
-    def _trunk(self, x):
+    # The cacheable split (pretrained only): with freeze_trunk everything before the Dense head; else the paper's
+    # stop_gradient point, the max-pool output (B, F2, 10, 10, 8), cached in bf16 under bf16 autocast (exact).
+    def _trunk(self, voxel):
         if self.all_convs_frozen:
-            return self.trunk(x)
-        t = self._frozen_convs(x)  # float32 (autocast pools in fp32) but, under bf16 autocast, max-pooled bf16 conv
-        return t.to(torch.bfloat16) if _bf16_autocast_on(x.device) else t  # outputs: bf16 holds them exactly (½ cache)
+            return self._conv3_to_flatten(self._conv1_to_pool(voxel))
+        return fast.to_cache_dtype(self._conv1_to_pool(voxel))
 
     def _head(self, t):
         if self.all_convs_frozen:
             return self.head(t)
-        # ln1 gets the float32 pool output in the full path: the same values, layout and dtype here give the same bits
-        return self.head(self._trainable_convs(t.float().contiguous(memory_format=self.memory_format)))
+        return self.head(self._conv3_to_flatten(fast.from_cache(t, self.memory_format)))
 
-    # --- weights
     def load_npz(self, path: str) -> None:
-        """Load the reference's c-11.npz (TF VoxNet, DHWIO kernels): conv1-3 (first F out channels), BN beta/gamma of
-        conv1/conv2 -> ln0/ln1 bias/weight. The BN running statistics and everything else are ignored."""
+        """Load the reference's c-11.npz (TF VoxNet, DHWIO kernels): conv1-3 (the first F out channels), the BN
+        beta/gamma of conv1/conv2 -> ln0/ln1 bias/weight. The BN running statistics and everything else are ignored."""
         if not os.path.isfile(path):
             raise FileNotFoundError(f"{self.kind}: pretrained weights file not found: {path}")
         z = np.load(path)
@@ -591,15 +543,6 @@ class VoxNet(_Encoder):
     def _header(self) -> dict:
         return {"widths": list(self.widths), "grid": list(self.grid)}
 
-    def load_pt(self, path: str, load_head: bool = False) -> dict:
-        """Load our own .pt (format suction-serl-voxnet-v1). Conv and LayerNorm layers always; the Dense head only when
-        load_head (default off: like the reference, the policy's bottleneck starts fresh). Returns the file's meta."""
-        return self._read_pt(path, "suction-serl-voxnet-v1", self._header(), load_head)
-
-    def save_pt(self, path: str, meta: dict | None = None) -> None:
-        """Write the encoder's state_dict in our .pt format, atomically."""
-        self._write_pt(path, "suction-serl-voxnet-v1", self._header(), meta)
-
 
 # ---------------------------------------------------------------------------------------------- PointNet
 class PointNetEncoder(_Encoder):
@@ -608,7 +551,7 @@ class PointNetEncoder(_Encoder):
     voxel (B, 50, 50, 40) uint8 -> up to `max_points` occupied voxels per grid, chosen deterministically (the first
     max_points occupied ones in a fixed, seeded order of the voxel positions, i.e. a uniform sample that is the same
     for the same grid) -> coordinates centred and divided by half the largest grid side (isotropic, in [-1, 1])
-    (B, P, 3) -> shared per-point MLP 3->64->128->256 (ReLU; no per-point norm, it doubled the cost here) ->
+    (B, P, 3) -> shared per-point MLP 3->64->128->256 (ReLU, no per-point norm: docs/SPEED.md) ->
     max-pool over the valid points (B, 256; an empty grid gives zeros) -> Dense 128 -> LayerNorm -> tanh."""
 
     def __init__(self, max_points: int = 512, hidden=(64, 128, 256), grid=VOXEL_SHAPE, amp: bool | None = None):
@@ -688,8 +631,7 @@ def random_shift_3d(x: torch.Tensor, pad: int = 3, generator: torch.Generator | 
     """DrQ random shift extended to voxel grids (paper Sec. IV-D): zero-pad by `pad`, crop back at a random integer
     3-D offset, per sample. x: (B, X, Y, Z). With return_shift also the content displacement (B, 3) in voxels, each in
     [-pad, pad]: out[b, i, j, k] = x[b, i - dx, j - dy, k - dz] (0 outside).
-    Batched: the padded grid's unfold views hold every crop; one advanced index picks each sample's (3x faster
-    than three gathers here)."""
+    Batched: the padded grid's unfold views hold every crop; one advanced index picks each sample's."""
     if x.dim() != 4:
         raise ValueError(f"random_shift_3d: expected (B, X, Y, Z), got {tuple(x.shape)}")
     b, nx, ny, nz = x.shape
@@ -709,7 +651,7 @@ def random_shift_cells(x: torch.Tensor, pad: int = 1, generator: torch.Generator
     feature vector (empty space gives a constant non-zero one), while an edge cell's neighbour is a plausible
     continuation of the scene (box surface or air). With return_shift also the displacement
     (B, 3) in cells: out[b, :, i, j, k] = x[b, :, clamp(i - dx), clamp(j - dy), clamp(k - dz)]. One gather over the
-    flattened cells (4x faster here than one gather per axis: 24 vs 100 ms for 128x64x10x10x8)."""
+    flattened cells."""
     if x.dim() != 5:
         raise ValueError(f"random_shift_cells: expected (B, C, X, Y, Z), got {tuple(x.shape)}")
     b, c, nx, ny, nz = x.shape
@@ -721,35 +663,21 @@ def random_shift_cells(x: torch.Tensor, pad: int = 1, generator: torch.Generator
     return (out, d) if return_shift else out
 
 
-# ---------------------------------------------------------------------------------------------- factory
 def make_encoder(kind: str, *, pretrained: str | None = None, allow_random: bool = False, **kw) -> nn.Module:
     """Build an encoder by name: one of ENCODER_KINDS.
 
     pretrained: weights path (ResNet18: torchvision .pth; ResNet10: our .pt; voxnet-pretrained: c-11-layout .npz or
     our .pt; depth-pretrained: our .pt). Without it: ResNet18 looks in torch hub's cache, ResNet10 in
     weights/resnet10.pt and ~/.serl/, voxnet-pretrained uses the shipped weights/voxnet_sim.pt, depth-pretrained
-    weights/depth_sim.pt. If nothing is found: FileNotFoundError, unless
-    allow_random=True (a warning, then random weights). kw go to the encoder class (pooling=, amp=, ...)."""
+    weights/depth_sim.pt. If nothing is found: FileNotFoundError, unless allow_random=True (a warning, then random
+    weights). kw go to the encoder class (pooling=, amp=, channels_last=, widths=, freeze_trunk=, ...)."""
     if kind not in ENCODER_KINDS:
         raise ValueError(f"unknown encoder kind {kind!r}; choose from {', '.join(ENCODER_KINDS)}")
     if pretrained is not None and kind in ("depth", "voxnet", "pointnet"):
         raise ValueError(f"{kind}: takes no pretrained weights (trained from scratch); got pretrained={pretrained!r}"
                          f"{' - did you mean voxnet-pretrained?' if kind == 'voxnet' else ''}")
     if kind in ("resnet18", "resnet10"):
-        enc = ResNetEncoder(kind, **kw)
-        path = _find_resnet_weights(kind, pretrained)
-        if path is not None:
-            enc.load_weights(path)
-        elif allow_random:
-            _warn_once(kind, f"{kind}: no pretrained weights found, using RANDOM frozen weights (allow_random=True; fine when a checkpoint restores them)")
-        elif kind == "resnet18":
-            raise FileNotFoundError(f"resnet18: ImageNet weights not found; download {RESNET18_URL} into "
-                                    f"{os.path.join(torch.hub.get_dir(), 'checkpoints')}/ (or pass pretrained=PATH, or allow_random=True)")
-        else:
-            raise FileNotFoundError(f"resnet10: weights not found; put a suction-serl-resnet10-v1 .pt (torchvision "
-                                    f"key layout, GroupNorm) at {os.path.join(WEIGHTS_DIR, RESNET10_FILE)} (or pass "
-                                    f"pretrained=PATH, or allow_random=True)")
-        return enc
+        return _load_resnet(ResNetEncoder(kind, **kw), pretrained, allow_random)
     if kind == "depth":
         return DepthEncoder(**kw)
     if kind == "depth-pretrained":
@@ -757,10 +685,32 @@ def make_encoder(kind: str, *, pretrained: str | None = None, allow_random: bool
                                 "depth", "convs")
     if kind == "pointnet":
         return PointNetEncoder(**kw)
+    kw = {"widths": VOXNET_WIDTHS[kind], **kw}
     if kind == "voxnet":
-        return VoxNet(kw.pop("widths", VOXNET_WIDTHS["voxnet"]), frozen=False, **kw)
-    return _load_pretrained(VoxNet(kw.pop("widths", VOXNET_WIDTHS["voxnet-pretrained"]), frozen=True, **kw), pretrained,
-                            VOXNET_SIM_WEIGHTS, allow_random, "voxnet", "conv1/conv2")
+        return VoxNet(frozen=False, **kw)
+    return _load_pretrained(VoxNet(frozen=True, **kw), pretrained, VOXNET_SIM_WEIGHTS, allow_random, "voxnet",
+                            "conv1/conv2")
+
+
+def _load_resnet(enc: ResNetEncoder, pretrained: str | None, allow_random: bool) -> ResNetEncoder:
+    """ImageNet weights for a ResNet: the given file, else the default place; missing -> FileNotFoundError saying
+    where to put them, unless allow_random (a warning, random frozen weights)."""
+    kind = enc.kind
+    path = _find_resnet_weights(kind, pretrained)
+    if path is not None:
+        enc.load_weights(path)
+    elif allow_random:
+        _warn_once(kind, f"{kind}: no pretrained weights found, using RANDOM frozen weights (allow_random=True; "
+                         f"fine when a checkpoint restores them)")
+    elif kind == "resnet18":
+        raise FileNotFoundError(f"resnet18: ImageNet weights not found; download {RESNET18_URL} into "
+                                f"{os.path.join(torch.hub.get_dir(), 'checkpoints')}/ (or pass pretrained=PATH, or "
+                                f"allow_random=True)")
+    else:
+        raise FileNotFoundError(f"resnet10: weights not found; put a suction-serl-resnet10-v1 .pt (torchvision "
+                                f"key layout, GroupNorm) at {os.path.join(WEIGHTS_DIR, RESNET10_FILE)} (or pass "
+                                f"pretrained=PATH, or allow_random=True)")
+    return enc
 
 
 def _load_pretrained(enc, pretrained: str | None, default: str, allow_random: bool, command: str, frozen: str):

@@ -64,3 +64,110 @@ def autocast_context(device: str | torch.device, enabled: bool = True):
     if enabled and bf16_supported(device):
         return torch.autocast(device_type=device.type, dtype=torch.bfloat16)
     return contextlib.nullcontext()
+
+
+# ---- encoders' speed tricks
+# Each is called as what it computes (a stride-2 conv is a conv, a LayerNorm a LayerNorm) and is tested equal to the
+# plain torch op in test_all.py (test_enc_fast_*); what each one saves is in docs/SPEED.md.
+def bf16_autocast_on(device: torch.device) -> bool:
+    """True inside a bf16 autocast region for `device`: where the encoders take their bf16 paths."""
+    return torch.is_autocast_enabled(device.type) and torch.get_autocast_dtype(device.type) == torch.bfloat16
+
+
+def channels_last_format(dims: int, on: bool = True) -> torch.memory_format:
+    """The conv layout: channels_last (2-D convs) / channels_last_3d (3-D convs) when on, else torch's default.
+    A memory layout only: the values are the same; oneDNN's convs run faster channels-last."""
+    if not on:
+        return torch.contiguous_format
+    return torch.channels_last if dims == 2 else torch.channels_last_3d
+
+
+def _conv_stride2_by_space_to_depth(x: torch.Tensor, conv: torch.nn.Module, divisor: float) -> torch.Tensor:
+    """conv(x / divisor) in bf16 for a 1-channel, stride-2, VALID conv (nn.Conv2d / nn.Conv3d) of x (B, *S) (no
+    channel axis, any dtype): the equal stride-1 conv over the 2x2(x2) blocks of x folded into 4 (8) channels. The
+    same sums: the kernel is zero-padded to an even size and split like the input, w'[o, r, p] = w[o, 2p + r];
+    1 / divisor multiplies the weight, not x (uint8 depth stays exact in bf16). Why: oneDNN's bf16 kernels are slow
+    on 1 input channel. Returns (B, O, *S_out) bf16, channels-last; conv.weight keeps its shape and gets its grad."""
+    nd = x.dim() - 1                                                     # 2 (image) or 3 (voxel grid)
+    b, size = x.shape[0], x.shape[1:]
+    x = torch.nn.functional.pad(x, [p for n in reversed(size) for p in (0, n % 2)])  # even sizes (pads meet 0 taps)
+    half = [n // 2 for n in x.shape[1:]]
+    # (B, S1, S2[, S3]) -> (B, S1/2, 2, S2/2, 2, ...) -> block offsets last: they become the channels (channels-last)
+    x = x.reshape(b, *[d for h in half for d in (h, 2)])
+    x = x.permute(0, *range(1, 2 * nd, 2), *range(2, 2 * nd + 1, 2)).reshape(b, *half, 2 ** nd)
+    x = x.to(torch.bfloat16).movedim(-1, 1)                              # (B, 2^nd, *S/2), channels-last memory
+    w = conv.weight * (1.0 / divisor)                                    # (O, 1, k, k[, k])
+    k = w.shape[2:]
+    w = torch.nn.functional.pad(w, [p for n in reversed(k) for p in (0, n % 2)])  # (O, 1, k', ...): k' even
+    kh = [n // 2 for n in w.shape[2:]]
+    w = w.reshape(w.shape[0], *[d for h in kh for d in (h, 2)])          # (O, k'/2, 2, k'/2, 2, ...)
+    w = w.permute(0, *range(2, 2 * nd + 1, 2), *range(1, 2 * nd, 2)).reshape(w.shape[0], 2 ** nd, *kh)
+    w = w.to(torch.bfloat16).contiguous(memory_format=channels_last_format(nd))
+    conv_nd = torch.nn.functional.conv2d if nd == 2 else torch.nn.functional.conv3d
+    return conv_nd(x, w, None if conv.bias is None else conv.bias.to(torch.bfloat16))
+
+
+class _Stride2OneChannelConv:
+    """forward(x) = conv(x.float() / input_divisor) for x (B, 1, *S) of any dtype (raw uint8 sensor values), where
+    the conv has 1 input channel, stride 2 and no padding. Under bf16 autocast it runs as the space-to-depth conv
+    above (the same sums in bf16), else as the plain conv. Parameters and state_dict keys are the conv's own."""
+
+    def _check_one_channel(self, input_divisor: float) -> None:
+        if self.in_channels != 1 or self.padding not in ((0, 0), (0, 0, 0)):
+            raise ValueError(f"{type(self).__name__}: 1 input channel and no padding only (the space-to-depth path)")
+        self.input_divisor = input_divisor
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        if bf16_autocast_on(x.device):
+            return _conv_stride2_by_space_to_depth(x.squeeze(1), self, self.input_divisor)
+        x = x.float()
+        if self.input_divisor != 1.0:
+            x = x.div(self.input_divisor)
+        return super().forward(x)
+
+    def extra_repr(self) -> str:
+        return super().extra_repr() + f", input_divisor={self.input_divisor}"
+
+
+class Conv2dStride2(_Stride2OneChannelConv, torch.nn.Conv2d):
+    """nn.Conv2d(1, out_channels, kernel_size, stride=2) of x / input_divisor; x (B, 1, H, W) of any dtype."""
+
+    def __init__(self, in_channels: int, out_channels: int, kernel_size: int, input_divisor: float = 1.0,
+                 bias: bool = True):
+        super().__init__(in_channels, out_channels, kernel_size, 2, bias=bias)
+        self._check_one_channel(input_divisor)
+
+
+class Conv3dStride2(_Stride2OneChannelConv, torch.nn.Conv3d):
+    """nn.Conv3d(1, out_channels, kernel_size, stride=2) of x / input_divisor; x (B, 1, D, H, W) of any dtype."""
+
+    def __init__(self, in_channels: int, out_channels: int, kernel_size: int, input_divisor: float = 1.0,
+                 bias: bool = True):
+        super().__init__(in_channels, out_channels, kernel_size, 2, bias=bias)
+        self._check_one_channel(input_divisor)
+
+
+class ChannelLayerNorm(torch.nn.LayerNorm):
+    """LayerNorm over the channel axis of (B, C, ...) (Flax's LayerNorm on a channels-last tensor), in and out
+    (B, C, ...). A bf16 input (under autocast) is normalised in bf16 (the kernel accumulates in fp32) and stays bf16
+    for the next activation and conv, where autocast would cast the largest activation to fp32 and back."""
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        if x.dtype == torch.bfloat16:
+            with torch.autocast(x.device.type, enabled=False):
+                return torch.nn.functional.layer_norm(x.movedim(1, -1), self.normalized_shape,
+                                                      self.weight.to(x.dtype), self.bias.to(x.dtype),
+                                                      self.eps).movedim(-1, 1)
+        return super().forward(x.movedim(1, -1)).movedim(-1, 1)
+
+
+def to_cache_dtype(t: torch.Tensor) -> torch.Tensor:
+    """A frozen trunk's output as the feature cache stores it: inside bf16 autocast, bf16 (t holds bf16 values there,
+    e.g. autocast max-pools bf16 conv outputs in fp32, so the cast is exact and halves the bytes); else t as is."""
+    return t.to(torch.bfloat16) if bf16_autocast_on(t.device) else t
+
+
+def from_cache(t: torch.Tensor, memory_format: torch.memory_format) -> torch.Tensor:
+    """A cached trunk output (bf16 or float32) back as the float32 tensor, in the conv layout, that the full forward
+    passes on at that point: the same values, dtype and layout, so the rest of the forward gives the same bits."""
+    return t.float().contiguous(memory_format=memory_format)

@@ -1,15 +1,16 @@
 """pretrain.py — pretraining of the encoders that the paper freezes or fine-tunes: a VoxNet (or the depth CNN) trained
 as a classifier, then its convolutions kept.
 
-    python pretrain.py voxnet --source sim --out weights/voxnet_sim.pt     # sim grids, labelled by what is under the cup
-    python pretrain.py voxnet --source modelnet --data ModelNet10/          # the paper's ModelNet10 (.off folders)
-    python pretrain.py depth --out weights/depth_sim.pt                     # the depth CNN on sim depth images
-    python pretrain.py info                                                 # parameter counts of every encoder
+    python pretrain.py voxnet --source sim --out weights/voxnet_sim.pt   # sim grids, labelled by what is under the cup
+    python pretrain.py voxnet --source modelnet --root ModelNet10/        # the paper's ModelNet10 (.off folders)
+    python pretrain.py depth --out weights/depth_sim.pt                   # the depth CNN on sim depth images
+    python pretrain.py info                                               # parameter counts of every encoder
 
 Owns: the classifier head and its training loop (`Classifier`, `train_classifier`, DrQ-shift augmentation), the data
 (ModelNet .off meshes voxelized with open3d, or sim views from env.BoxPickEnv labelled by `under_cup_label` from the
 simulator's ground truth) and the CLI. The encoders themselves live in encoders.py; the shipped weights' commands and
-numbers are in docs/RESULTS.md.
+numbers are in docs/RESULTS.md (the shipped files were made when this CLI was `python encoders.py pretrain-voxnet |
+pretrain-depth`, the command their meta records).
 """
 from __future__ import annotations
 
@@ -38,7 +39,7 @@ from fast import pick_device
 from files import atomic_write
 
 
-# ---------------------------------------------------------------------------------------------- VoxNet pretraining
+# ---------------------------------------------------------------------------------------------- the classifier
 # What differs between the two pretrainable encoders: the obs key, the batch's rank (N + one observation), the DrQ
 # shift and its pad (the policy's own augmentation), and the shipped weights file.
 PRETRAIN = {"voxnet": dict(key="voxel", ndim=4, what="(N, X, Y, Z) grids", shift=random_shift_3d, pad=3,
@@ -81,7 +82,6 @@ def train_classifier(x: np.ndarray, labels: np.ndarray, classes: list[str], *, e
     balanced: cross-entropy weighted by inverse class frequency (the sim's classes are far from balanced).
     A fixed, seeded split keeps val_frac of the samples out for history["val_acc"] (and, at the end, the confusion
     matrix history["val_confusion"] and the mean per-class recall history["val_balanced_acc"])."""
-    from tqdm import tqdm
     if len(x) != len(labels) or len(x) == 0:
         raise ValueError(f"train_classifier: {len(x)} observations but {len(labels)} labels")
     dev = pick_device(device)
@@ -99,7 +99,8 @@ def train_classifier(x: np.ndarray, labels: np.ndarray, classes: list[str], *, e
     if x_all.dim() != spec["ndim"] or encoder == "depth" and x_all.shape[-1] != 1:
         raise ValueError(f"train_classifier: {encoder} takes {spec['what']}, got {tuple(x_all.shape)}")
     if rot90 and (encoder != "voxnet" or x_all.shape[1] != x_all.shape[2]):
-        raise ValueError(f"train_classifier: rot90 needs voxel grids with a square X/Y, got {encoder} {tuple(x_all.shape[1:])}")
+        raise ValueError(f"train_classifier: rot90 needs voxel grids with a square X/Y, got {encoder} "
+                         f"{tuple(x_all.shape[1:])}")
     shift_pad = spec["pad"] if shift_pad is None else shift_pad
     shift = spec["shift"]
     model = Classifier(len(classes), encoder, widths, tuple(x_all.shape[1:]), amp=amp).to(dev)
@@ -107,7 +108,8 @@ def train_classifier(x: np.ndarray, labels: np.ndarray, classes: list[str], *, e
     counts = torch.bincount(y_all[tr_idx], minlength=len(classes)).float()
     weight = (counts.sum() / (len(classes) * counts.clamp(min=1))).clamp(max=10.0).to(dev) if balanced else None
     sched = torch.optim.lr_scheduler.CosineAnnealingLR(opt, T_max=max(1, epochs * math.ceil(len(tr_idx) / batch)))
-    hist = {"loss": [], "train_acc": [], "val_acc": [], "classes": list(classes), "n_train": len(tr_idx), "n_val": n_val}
+    hist = {"loss": [], "train_acc": [], "val_acc": [], "classes": list(classes), "n_train": len(tr_idx),
+            "n_val": n_val}
     bar = tqdm(range(epochs), desc=f"pretrain-{encoder}", disable=not progress)
     for _ in bar:
         model.train()
@@ -134,7 +136,8 @@ def train_classifier(x: np.ndarray, labels: np.ndarray, classes: list[str], *, e
             seen += len(idx)
         hist["loss"].append(tot / max(seen, 1))
         hist["train_acc"].append(correct / max(seen, 1))
-        hist["val_acc"].append(evaluate_classifier(model, x_all[val_idx], y_all[val_idx], batch, dev) if n_val else float("nan"))
+        hist["val_acc"].append(evaluate_classifier(model, x_all[val_idx], y_all[val_idx], batch, dev)
+                               if n_val else float("nan"))
         bar.set_postfix(loss=f"{hist['loss'][-1]:.3f}", val_acc=f"{hist['val_acc'][-1]:.3f}")
     if n_val:
         cm = confusion_matrix(model, x_all[val_idx], y_all[val_idx], len(classes), batch, dev)
@@ -190,7 +193,6 @@ def voxelize_mesh(path: str, grid=VOXEL_SHAPE, margin: int = 3) -> np.ndarray:
 def load_modelnet_folder(root: str, split: str = "train", grid=VOXEL_SHAPE, max_per_class: int | None = None,
                          progress: bool = True) -> tuple[np.ndarray, np.ndarray, list[str]]:
     """A ModelNet-layout folder (root/<class>/<split>/*.off) -> grids (N, X, Y, Z) uint8, labels (N,), class names."""
-    from tqdm import tqdm
     if not os.path.isdir(root):
         raise FileNotFoundError(f"ModelNet folder not found: {root}")
     classes = sorted(c for c in os.listdir(root) if os.path.isdir(os.path.join(root, c, split)))
@@ -221,7 +223,7 @@ def under_cup_label(priv: dict, tie_w: float = sim.TIE_W, seal_angle_deg: float 
     The categories are env.py's seal-failure names (seal_check), judged from geometry instead of a grip attempt."""
     from scipy.spatial.transform import Rotation
     box = priv["box"]
-    r = float(priv.get("cup_radius", 0.015))
+    r = float(priv["cup_radius"])
     rb = Rotation.from_quat(priv["box_quat"])
     sx, sy, sz = box.size
     origin = rb.inv().apply(np.asarray(priv["tool_pos"]) - np.asarray(priv["box_pos"]))   # lip centre, box frame
@@ -245,7 +247,8 @@ def under_cup_label(priv: dict, tie_w: float = sim.TIE_W, seal_angle_deg: float 
             return "zip_tie"
     if box.dent > 0 and (abs(u) < sx / 6 + r or abs(v) < sy / 6 + r):
         return "dent"
-    if math.degrees(math.acos(min(1.0, -float(axis[2])))) > seal_angle_deg + sim.SEAL_ANGLE_SOFT_DEG * (1 - box.rigidity):
+    tilt_deg = math.degrees(math.acos(min(1.0, -float(axis[2]))))            # cup axis vs the top's normal
+    if tilt_deg > seal_angle_deg + sim.SEAL_ANGLE_SOFT_DEG * (1 - box.rigidity):
         return "tilt"
     return "flat"
 
@@ -268,8 +271,6 @@ def generate_sim_views(samples: int, seed: int = 0, boxes: str = "seen", margin:
     e = BoxPickEnv(obs=(key,), boxes=boxes, seed=seed)
     rng = np.random.default_rng(seed)
     specs = load_boxes(boxes)
-    tie_w = sim.TIE_W
-    seal_angle = sim.SEAL_ANGLE_DEG
     grids = np.zeros((samples, *e.observation_space[key].shape), dtype=np.uint8)
     labels = np.zeros(samples, dtype=np.int64)
     names, offsets = [], np.zeros((samples, 6), dtype=np.float32)
@@ -283,7 +284,7 @@ def generate_sim_views(samples: int, seed: int = 0, boxes: str = "seen", margin:
             obs, _ = e.reset(seed=seed + i, options={"box_index": bi, "start_offset": off.tolist()})
             priv = e.unwrapped.privileged()
             grids[i] = obs[key]
-            labels[i] = UNDER_CUP_CLASSES.index(under_cup_label(priv, tie_w, seal_angle))
+            labels[i] = UNDER_CUP_CLASSES.index(under_cup_label(priv))
             names.append(priv["box"].name)
             offsets[i] = off
     finally:
@@ -302,11 +303,13 @@ class PretrainConfig:
                                                          "cup) | modelnet (voxnet only: a ModelNet-layout "
                                                          "folder of .off meshes)"})
     out: str = field(default="", metadata={"help": "weights file to write (default: weights/voxnet_sim.pt, "
-                                                   "suction-serl-voxnet-v1, or weights/depth_sim.pt, suction-serl-depth-v1)"})
+                                                   "suction-serl-voxnet-v1, or weights/depth_sim.pt, "
+                                                   "suction-serl-depth-v1)"})
     root: str = field(default="", metadata={"help": "modelnet: the folder <root>/<class>/train/*.off"})
     max_per_class: int = field(default=0, metadata={"help": "modelnet: at most this many meshes per class (0 = all)"})
     samples: int = field(default=3000, metadata={"help": "sim: number of observations to generate"})
-    data: str = field(default="", metadata={"help": "sim: .npz cache of generated observations (read if it exists, else written)"})
+    data: str = field(default="", metadata={"help": "sim: .npz cache of generated observations (read if it exists, "
+                                                    "else written)"})
     boxes: str = field(default="seen", metadata={"help": "sim: box set (env.load_boxes argument)"})
     epochs: int = field(default=15, metadata={"help": "training epochs"})
     batch: int = field(default=32, metadata={"help": "batch size"})
@@ -346,8 +349,8 @@ def pretrain(cfg: PretrainConfig, encoder: str = "voxnet") -> dict:
                 z = np.load(cfg.data)
                 x, labels, cached_classes = z["grids"], z["labels"], list(z["classes"])
             except Exception as err:  # a damaged or foreign cache: one line, naming it
-                raise ValueError(f"{name}: {cfg.data} is not a readable observation cache ({type(err).__name__}: {err}); "
-                                 f"delete it to regenerate") from None
+                raise ValueError(f"{name}: {cfg.data} is not a readable observation cache "
+                                 f"({type(err).__name__}: {err}); delete it to regenerate") from None
             extra = {"env_sha1": str(z["env_sha1"])} if "env_sha1" in z.files else {}
             if cached_classes != classes:
                 raise ValueError(f"{cfg.data}: classes {cached_classes} differ from {classes}")
@@ -360,12 +363,14 @@ def pretrain(cfg: PretrainConfig, encoder: str = "voxnet") -> dict:
                     f, grids=x, labels=labels, classes=np.array(classes), box=np.array(extra["box"]),
                     offsets=extra["offsets"], env_sha1=np.array(extra["env_sha1"])))
     else:
-        raise ValueError(f"{name}: --source must be sim{' or modelnet' if encoder == 'voxnet' else ''}, got {cfg.source!r}")
+        raise ValueError(f"{name}: --source must be sim{' or modelnet' if encoder == 'voxnet' else ''}, "
+                         f"got {cfg.source!r}")
     t_data = time.time() - t0
     counts = {c: int((labels == i).sum()) for i, c in enumerate(classes)}
     print(f"{name}: {len(x)} observations ({key}) in {t_data:.0f} s, classes {counts}", flush=True)
     enc, hist = train_classifier(x, labels, classes, encoder=encoder, epochs=cfg.epochs, batch=cfg.batch, lr=cfg.lr,
-                                 val_frac=cfg.val_frac, seed=cfg.seed, rot90=cfg.source == "sim" and encoder == "voxnet")
+                                 val_frac=cfg.val_frac, seed=cfg.seed,
+                                 rot90=cfg.source == "sim" and encoder == "voxnet")
     majority = max(counts.values()) / max(len(labels), 1)
     cm = np.array(hist.get("val_confusion", np.zeros((len(classes),) * 2)))
     per_class = {c: (float(cm[i, i] / cm[i].sum()) if cm[i].sum() else None) for i, c in enumerate(classes)}

@@ -451,7 +451,8 @@ def test_enc_random_shift_cells_moves_feature_cell_and_replicates_edges():
         shape = [1, 1, 1, 1, 1]
         shape[axis] = n
         ramp = torch.arange(float(n)).view(shape).expand(b, 2, 10, 10, 8)
-        y, d = encoders.random_shift_cells(ramp, pad=1, generator=torch.Generator().manual_seed(axis), return_shift=True)
+        y, d = encoders.random_shift_cells(ramp, pad=1, generator=torch.Generator().manual_seed(axis),
+                                           return_shift=True)
         for yi, di in zip(y, d[:, axis - 2].tolist()):
             want = (torch.arange(n) - di).clamp(0, n - 1).float()
             assert torch.equal(yi.movedim(axis - 1, -1)[0, 0, 0], want)
@@ -548,44 +549,118 @@ def test_enc_bf16_autocast_close_to_fp32_and_returns_fp32():
         enc = _enc_make(kind, amp=False).eval()
         inp = x if kind == "voxnet" else torch.randint(0, 256, (2, 2, 128, 128, 1), dtype=torch.uint8)
         ref = enc(inp)
-        enc._amp = True
+        enc.amp = True
         with torch.no_grad():
             y = enc(inp)
         assert y.dtype == torch.float32 and (y - ref).abs().max() < 0.1 and not torch.equal(y, ref)
 
 
 
-def test_enc_space_to_depth_first_conv_equals_plain_conv():
-    """The bf16 path computes the 1-channel stride-2 first conv (VoxNet k5 3-D, depth CNN k3 2-D) over 2x2(x2) blocks:
-    the same sums as the plain conv, also on odd sizes, and the same weight gradient."""
+def test_enc_fast_conv_stride2_equals_the_plain_conv():
+    """fast.Conv3dStride2 (VoxNet's conv1, k5) and fast.Conv2dStride2 (the depth CNN's first conv, k3, of depth / 255)
+    are the plain stride-2 conv of x / input_divisor: exactly in fp32 (the same op), and under bf16 autocast, where
+    they run over 2x2(x2) blocks, within 2 % of the output's largest magnitude (a few bf16 ulps), also on odd sizes,
+    with the weight gradient within 2 % of the plain one's largest."""
     torch = _enc_setup()
-    import encoders
-    cases = [(torch.nn.Conv3d(1, 8, 5, 2), (50, 50, 40), 1.0), (torch.nn.Conv3d(1, 8, 5, 2), (21, 18, 15), 1.0),
-             (torch.nn.Conv2d(1, 8, 3, 2), (128, 128), 1 / 255), (torch.nn.Conv2d(1, 8, 3, 2), (33, 30), 1 / 255)]
-    for conv, size, scale in cases:
+    import fast
+    cases = [(fast.Conv3dStride2, torch.nn.Conv3d, 5, (50, 50, 40), 1.0),
+             (fast.Conv3dStride2, torch.nn.Conv3d, 5, (21, 18, 15), 1.0),
+             (fast.Conv2dStride2, torch.nn.Conv2d, 3, (128, 128), 255.0),
+             (fast.Conv2dStride2, torch.nn.Conv2d, 3, (33, 30), 255.0)]
+    for fast_conv, plain_conv, k, size, divisor in cases:
+        conv, plain = fast_conv(1, 8, k, input_divisor=divisor), plain_conv(1, 8, k, 2)
         with torch.no_grad():
             conv.bias.normal_()
-        x = (torch.rand(3, *size) < 0.1).to(torch.uint8) * (255 if scale != 1.0 else 1)
-        ref = conv(x.unsqueeze(1).float() * scale)                  # fp32, plain layout
+        plain.load_state_dict(conv.state_dict())                     # the same parameters under the same keys
+        assert conv.stride == plain.stride and conv.padding == plain.padding
+        x = (torch.rand(3, 1, *size) < 0.1).to(torch.uint8) * (255 if divisor != 1.0 else 1)
+        ref = plain(x.float() / divisor)                             # fp32, plain layout
+        assert torch.equal(conv(x), plain(x.float().div(divisor)))
         with torch.autocast("cpu", torch.bfloat16):
-            y = encoders.conv_s2_space_to_depth(x, conv, scale)
+            y = conv(x)
         assert y.shape == ref.shape and y.dtype == torch.bfloat16
         assert (y.float() - ref).abs().max() < 0.02 * ref.abs().max()   # a few bf16 ulps
         g = torch.randn_like(ref)
-        conv.zero_grad(); (ref * g).sum().backward(); g_ref = conv.weight.grad.clone()
-        conv.zero_grad()
+        (ref * g).sum().backward()
         with torch.autocast("cpu", torch.bfloat16):
-            (encoders.conv_s2_space_to_depth(x, conv, scale).float() * g).sum().backward()
-        assert (conv.weight.grad - g_ref).abs().max() < 0.02 * g_ref.abs().max()
+            (conv(x).float() * g).sum().backward()
+        assert (conv.weight.grad - plain.weight.grad).abs().max() < 0.02 * plain.weight.grad.abs().max()
+    with pytest.raises(ValueError, match="1 input channel"):
+        fast.Conv2dStride2(3, 8, 3)
+
+
+def test_enc_fast_channel_layer_norm_equals_layer_norm():
+    """fast.ChannelLayerNorm is LayerNorm over the channel axis of (B, C, ...): exactly in fp32; a bf16 input stays
+    bf16, within 2 % of the largest output magnitude of the fp32 LayerNorm of the same (bf16-rounded) input."""
+    torch = _enc_setup()
+    import fast
+    ln = fast.ChannelLayerNorm(6)
+    with torch.no_grad():
+        ln.weight.normal_()
+        ln.bias.normal_()
+    x = torch.randn(2, 6, 5, 4, 3) * 3 + 1
+    plain = torch.nn.functional.layer_norm(x.movedim(1, -1), (6,), ln.weight, ln.bias, ln.eps).movedim(-1, 1)
+    assert torch.equal(ln(x), plain)
+    xb = x.to(torch.bfloat16)
+    ref = torch.nn.functional.layer_norm(xb.float().movedim(1, -1), (6,), ln.weight, ln.bias, ln.eps).movedim(-1, 1)
+    with torch.autocast("cpu", torch.bfloat16):
+        y = ln(xb)
+    assert y.dtype == torch.bfloat16 and y.shape == x.shape
+    assert (y.float() - ref).abs().max() < 0.02 * ref.abs().max()
+
+
+def test_enc_fast_trunk_cache_dtype_and_layout_are_exact(monkeypatch):
+    """fast.to_cache_dtype stores a float32 tensor of bf16 values as bf16 inside bf16 autocast only, exactly;
+    fast.from_cache gives back the float32 tensor in the conv layout; and with them a bf16 encoder's
+    forward_from_trunk(encode_trunk(x)) equals forward(x) bit for bit (VoxNet at its stop-gradient point, the depth
+    CNN after its SLE readout)."""
+    torch = _enc_setup()
+    import fast
+    t = torch.randn(4, 8, 10, 10, 8).to(torch.bfloat16).float()  # as autocast max-pools bf16 conv outputs: fp32
+    assert fast.to_cache_dtype(t) is t and not fast.bf16_autocast_on(t.device)
+    with torch.autocast("cpu", torch.bfloat16):
+        assert fast.bf16_autocast_on(t.device)
+        c = fast.to_cache_dtype(t)
+    assert c.dtype == torch.bfloat16 and torch.equal(c.float(), t)
+    fmt = fast.channels_last_format(3)
+    back = fast.from_cache(c, fmt)
+    assert back.dtype == torch.float32 and torch.equal(back, t) and back.is_contiguous(memory_format=fmt)
+    assert fast.channels_last_format(2) == torch.channels_last and fmt == torch.channels_last_3d
+    assert fast.channels_last_format(3, on=False) == torch.contiguous_format
+    import encoders
+    monkeypatch.setattr(fast, "_CPU_BF16", True)                   # the bf16 path even where bf16 is emulated
+    for enc, tail, hi in ((encoders.VoxNet((8, 8, 4), frozen=True, amp=True), (50, 50, 40), 2),
+                          (encoders.DepthEncoder(num_cameras=1, frozen=True, amp=True), (1, 128, 128, 1), 256)):
+        x = torch.randint(0, hi, (2, *tail), dtype=torch.uint8)
+        with torch.no_grad():
+            y = enc.eval()(x)
+            trunk = enc.encode_trunk(x)
+            assert trunk.dtype == torch.bfloat16, enc.kind
+            assert torch.equal(enc.forward_from_trunk(trunk), y), enc.kind
+
+
+def test_enc_state_dict_keys_are_the_shipped_files_keys():
+    """The layers keep their names: the shipped weights' state_dicts have exactly the encoders' keys and shapes."""
+    torch = _enc_setup()
+    import encoders
+    for kind, path in (("voxnet-pretrained", encoders.VOXNET_SIM_WEIGHTS),
+                       ("depth-pretrained", encoders.DEPTH_SIM_WEIGHTS)):
+        shipped = torch.load(path, weights_only=True)["state_dict"]
+        own = encoders.make_encoder(kind).state_dict()
+        assert list(own) == list(shipped), kind
+        assert all(own[k].shape == shipped[k].shape for k in own), kind
 
 
 def test_enc_voxnet_npz_and_pt_weights_load(tmp_path):
     torch = _enc_setup()
     import encoders
     rng = np.random.default_rng(0)
-    z = {"voxnet/conv1/conv3d/kernel:0": rng.normal(size=(5, 5, 5, 1, 64)), "voxnet/conv1/conv3d/bias:0": rng.normal(size=64),
-         "voxnet/conv2/conv3d/kernel:0": rng.normal(size=(3, 3, 3, 64, 64)), "voxnet/conv2/conv3d/bias:0": rng.normal(size=64),
-         "voxnet/conv3/conv3d/kernel:0": rng.normal(size=(2, 2, 2, 64, 128)), "voxnet/conv3/conv3d/bias:0": rng.normal(size=128)}
+    z = {"voxnet/conv1/conv3d/kernel:0": rng.normal(size=(5, 5, 5, 1, 64)),
+         "voxnet/conv1/conv3d/bias:0": rng.normal(size=64),
+         "voxnet/conv2/conv3d/kernel:0": rng.normal(size=(3, 3, 3, 64, 64)),
+         "voxnet/conv2/conv3d/bias:0": rng.normal(size=64),
+         "voxnet/conv3/conv3d/kernel:0": rng.normal(size=(2, 2, 2, 64, 128)),
+         "voxnet/conv3/conv3d/bias:0": rng.normal(size=128)}
     for i in (1, 2, 3):
         for k in ("beta", "gamma", "moving_mean", "moving_variance"):
             z[f"voxnet/conv{i}/batch_normalization/{k}:0"] = rng.normal(size=64 if i < 3 else 128)
@@ -619,15 +694,18 @@ def test_enc_shipped_voxnet_weights_are_the_default():
     obj = torch.load(encoders.VOXNET_SIM_WEIGHTS, weights_only=True)
     assert obj["format"] == "suction-serl-voxnet-v1" and obj["widths"] == [64, 64, 32]
     meta = obj["meta"]
-    assert meta["command"].startswith("python encoders.py pretrain-voxnet") and meta["val_acc"] > meta["majority_baseline"]
+    # the command that made the shipped file, under its name then (pretraining is `python pretrain.py voxnet` now)
+    assert meta["command"].startswith("python encoders.py pretrain-voxnet")
+    assert meta["val_acc"] > meta["majority_baseline"]
     enc = encoders.make_encoder("voxnet-pretrained")              # no path: the shipped file
     assert torch.equal(enc.conv2.weight, obj["state_dict"]["conv2.weight"])
     assert torch.equal(enc.ln1.bias, obj["state_dict"]["ln1.bias"])
 
 
 def test_enc_depth_pretraining_learns_and_the_frozen_depth_cnn_caches_exactly(tmp_path):
-    """pretrain-depth's classifier learns a toy split; its weights load into depth-pretrained (convs + SLE, the
-    Dense head fresh), where only the head trains and the replay buffers' trunk cache gives the full encoder's output."""
+    """`pretrain.py depth`'s classifier learns a toy split; its weights load into depth-pretrained (convs + SLE, the
+    Dense head fresh), where only the head trains and the replay buffers' trunk cache gives the full encoder's
+    output."""
     torch = _enc_setup()
     import agents
     import encoders
@@ -686,7 +764,9 @@ def test_enc_shipped_depth_weights_are_the_default():
     obj = torch.load(encoders.DEPTH_SIM_WEIGHTS, weights_only=True)
     assert obj["format"] == "suction-serl-depth-v1" and (obj["num_cameras"], obj["image_size"]) == (2, 128)
     meta = obj["meta"]
-    assert meta["command"].startswith("python encoders.py pretrain-depth") and meta["val_acc"] > meta["majority_baseline"]
+    # the command that made the shipped file, under its name then (pretraining is `python pretrain.py depth` now)
+    assert meta["command"].startswith("python encoders.py pretrain-depth")
+    assert meta["val_acc"] > meta["majority_baseline"]
     enc = encoders.make_encoder("depth-pretrained")                # no path: the shipped file
     assert torch.equal(enc.convs[0].weight, obj["state_dict"]["convs.0.weight"])
     assert torch.equal(enc.pool[0].kernel, obj["state_dict"]["pool.0.kernel"])
@@ -729,7 +809,8 @@ def test_enc_modelnet_pretraining_runs_and_loss_falls(tmp_path):
             rot = Rotation.from_euler("z", 15 * i, degrees=True).as_matrix()
             _write_off(tmp_path / cls / "train" / f"{cls}_{i}.off", (v * (1 + 0.2 * i)) @ rot.T, f)
     grids, labels, classes = pretrain.load_modelnet_folder(str(tmp_path), progress=False)
-    assert grids.shape == (12, 50, 50, 40) and classes == ["cube", "tetrahedron"] and labels.tolist() == [0] * 6 + [1] * 6
+    assert grids.shape == (12, 50, 50, 40) and classes == ["cube", "tetrahedron"]
+    assert labels.tolist() == [0] * 6 + [1] * 6
     assert (grids.reshape(12, -1).sum(1) > 100).all()
     enc, hist = pretrain.train_classifier(grids, labels, classes, widths=(8, 8, 4), epochs=6, batch=6,
                                           lr=3e-3, val_frac=0.0, seed=0, progress=False)
@@ -751,14 +832,30 @@ def test_enc_under_cup_label_geometry():
         return pretrain.under_cup_label(priv)
     assert label(0.0, 0.0) == "flat" and label(0.14, 0.0) == "edge" and label(0.0, -0.09) == "edge"
     assert label(0.16, 0.0) == "off" and label(0.0, 0.2) == "off"
-    holed = SimpleNamespace(size=(0.30, 0.20, 0.10), hole=(0.05, 0.0, 0.02, 0.02), zip_ties=[], dent=0.0, tilt=0.0, rigidity=1.0)
-    assert label(0.05, 0.0, holed) == "hole" and label(0.074, 0.0, holed) == "hole" and label(0.09, 0.0, holed) == "flat"
+    holed = SimpleNamespace(size=(0.30, 0.20, 0.10), hole=(0.05, 0.0, 0.02, 0.02), zip_ties=[], dent=0.0, tilt=0.0,
+                            rigidity=1.0)
+    assert label(0.05, 0.0, holed) == "hole" and label(0.074, 0.0, holed) == "hole"
+    assert label(0.09, 0.0, holed) == "flat"
     tied = SimpleNamespace(size=(0.30, 0.20, 0.10), hole=None, zip_ties=[(0.03, 0.0)], dent=0.0, tilt=0.0, rigidity=1.0)
-    assert label(0.0, 0.03, tied) == "zip_tie" and label(0.0, 0.045, tied) == "zip_tie" and label(0.0, 0.05, tied) == "flat"
+    assert label(0.0, 0.03, tied) == "zip_tie" and label(0.0, 0.045, tied) == "zip_tie"
+    assert label(0.0, 0.05, tied) == "flat"
     dented = SimpleNamespace(size=(0.30, 0.30, 0.10), hole=None, zip_ties=[], dent=0.01, tilt=0.0, rigidity=1.0)
     assert label(0.0, 0.0, dented) == "dent" and label(0.10, 0.10, dented) == "flat"
     assert label(0.0, 0.0, tool_rot=Rotation.from_euler("y", 15, degrees=True) * down) == "tilt"
     assert label(0.0, 0.0, tool_rot=Rotation.from_euler("y", 8, degrees=True) * down) == "flat"
+
+def test_enc_pretrain_cli_info_and_one_line_errors(capsys):
+    """`python pretrain.py info` prints one line per encoder kind; a bad flag value ends in one line naming it."""
+    _enc_setup()
+    import encoders
+    import pretrain
+    pretrain.main(["info"])
+    rows = capsys.readouterr().out.splitlines()
+    assert [r.split()[0] for r in rows] == list(encoders.ENCODER_KINDS) and all("trainable" in r for r in rows)
+    with pytest.raises(SystemExit, match=r"pretrain.py: pretrain.py depth: --source must be sim, got 'modelnet'"):
+        pretrain.main(["depth", "--source", "modelnet"])
+    with pytest.raises(SystemExit, match="--root"):
+        pretrain.main(["voxnet", "--source", "modelnet"])
 # ==== end encoders ====
 
 # ==== agents ====
