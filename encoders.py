@@ -551,7 +551,7 @@ class PointNetEncoder(_Encoder):
     voxel (B, 50, 50, 40) uint8 -> up to `max_points` occupied voxels per grid, chosen deterministically (the first
     max_points occupied ones in a fixed, seeded order of the voxel positions, i.e. a uniform sample that is the same
     for the same grid) -> coordinates centred and divided by half the largest grid side (isotropic, in [-1, 1])
-    (B, P, 3) -> shared per-point MLP 3->64->128->256 (ReLU, no per-point norm: docs/SPEED.md) ->
+    (B, P, 3) -> shared per-point MLP 3->64->128->256 (ReLU; no per-point norm, for speed) ->
     max-pool over the valid points (B, 256; an empty grid gives zeros) -> Dense 128 -> LayerNorm -> tanh."""
 
     def __init__(self, max_points: int = 512, hidden=(64, 128, 256), grid=VOXEL_SHAPE, amp: bool | None = None):

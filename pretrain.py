@@ -42,10 +42,10 @@ from files import atomic_write
 # ---------------------------------------------------------------------------------------------- the classifier
 # What differs between the two pretrainable encoders: the obs key, the batch's rank (N + one observation), the DrQ
 # shift and its pad (the policy's own augmentation), and the shipped weights file.
-PRETRAIN = {"voxnet": dict(key="voxel", ndim=4, what="(N, X, Y, Z) grids", shift=random_shift_3d, pad=3,
-                           out=VOXNET_SIM_WEIGHTS),
-            "depth": dict(key="depth", ndim=5, what="(N, cameras, H, W, 1) depth images", shift=random_shift_2d, pad=4,
-                          out=DEPTH_SIM_WEIGHTS)}
+PRETRAIN = {"voxnet": {"key": "voxel", "ndim": 4, "what": "(N, X, Y, Z) grids", "shift": random_shift_3d, "pad": 3,
+                       "out": VOXNET_SIM_WEIGHTS},
+            "depth": {"key": "depth", "ndim": 5, "what": "(N, cameras, H, W, 1) depth images",
+                      "shift": random_shift_2d, "pad": 4, "out": DEPTH_SIM_WEIGHTS}}
 
 
 class Classifier(nn.Module):
@@ -394,7 +394,7 @@ def main(argv=None) -> None:
     top = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     top.add_argument("command", choices=["voxnet", "depth", "info"], help="voxnet, depth: pretrain that encoder "
                      "(see `pretrain.py voxnet --help`); info: print each encoder's parameter counts")
-    args, rest = top.parse_known_args(argv[:1])
+    args, _ = top.parse_known_args(argv[:1])
     if args.command == "info":
         for kind in ENCODER_KINDS:
             with warnings.catch_warnings():
