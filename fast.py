@@ -53,7 +53,7 @@ def bf16_supported(device: str | torch.device) -> bool:
                 flags = set(next((ln for ln in f if ln.startswith("flags")), "").split())
             _CPU_BF16 = bool(flags & {"amx_bf16", "avx512_bf16"})
         except OSError:  # not Linux: trust oneDNN
-            _CPU_BF16 = bool(getattr(torch.ops.mkldnn, "_is_mkldnn_bf16_supported", lambda: False)())
+            _CPU_BF16 = bool(torch.ops.mkldnn._is_mkldnn_bf16_supported())
     return _CPU_BF16
 
 
