@@ -4,7 +4,23 @@ Each section registers row functions with @section; `python bench.py` runs all, 
 Rows are (what, value, unit, goal/note). Numbers are wall-clock on this machine; nothing here is a test.
 """
 import argparse
+import dataclasses
+import queue as queue_mod
 import time
+import warnings
+
+import gymnasium as gym
+import numpy as np
+import torch
+import torch.multiprocessing as tmp
+
+import actors
+import agents
+import encoders
+import env
+import fast
+import replay
+import sim
 
 SECTIONS = {}  # name -> list of row-producing functions
 
@@ -58,7 +74,6 @@ def _env_best_mean(fn, n=20, batches=5):
 
 def _env_stepper(e, seed=0):
     """A step function with small random actions that resets when an episode ends (reset cost excluded)."""
-    import numpy as np
     rng = np.random.default_rng(seed)
     e.reset(seed=seed)
     state = {"n": 0}
@@ -75,8 +90,6 @@ def _env_stepper(e, seed=0):
 
 @section("env")
 def env_rows():
-    import env
-    import sim
     rows = []
 
     def row(what, wc, note=""):
@@ -120,7 +133,6 @@ ENC_INPUTS = {"resnet18": (128, 128, 3), "resnet10": (128, 128, 3), "depth": (2,
 
 
 def _enc_input(kind, b):
-    import torch
     g = torch.Generator().manual_seed(0)
     shape = (b, *ENC_INPUTS[kind])
     if kind in ("voxnet", "voxnet-pretrained", "pointnet"):       # a box surface a few cm below the cup, ~2% occupied
@@ -137,9 +149,6 @@ def _enc_input(kind, b):
 def encoder_rows():
     """Per encoder: params, B=1 forward (eval, no_grad) and B=128 forward+backward (train), in fp32 contiguous,
     fp32 channels_last, bf16 autocast + channels_last. Fastest of a few repetitions (2 shared cores)."""
-    import warnings
-    import torch
-    import encoders
     torch.manual_seed(0)
     threads = 1  # 1 thread for every row: with 2 threads on the 2 shared cores, B=128 times swung 3x between runs
     prev_threads = torch.get_num_threads()
@@ -155,7 +164,8 @@ def encoder_rows():
                 enc = encoders.make_encoder(kind, allow_random=True, **kw)
             if name == variants[0][0]:
                 tr, fr = encoders.param_counts(enc)
-                rows.append((f"{kind} params trainable / frozen", f"{tr:,} / {fr:,}", "", f"obs `{enc.obs_key}` -> {enc.out_dim}"))
+                rows.append((f"{kind} params trainable / frozen", f"{tr:,} / {fr:,}", "",
+                             f"obs `{enc.obs_key}` -> {enc.out_dim}"))
             x1, xb = _enc_input(kind, 1), _enc_input(kind, ENC_BATCH)
             enc.eval()
             torch.set_num_threads(1)                    # actor processes run 1 thread (env-scout §4)
@@ -170,11 +180,14 @@ def encoder_rows():
             tb = best_time(step, n=2, warmup=1)
             rows.append((f"{kind} {name} fwd B=1 (1 thread)", t1 * 1e3, "ms", "actor step"))
             rows.append((f"{kind} {name} fwd+bwd B={ENC_BATCH} ({threads} thread)", tb * 1e3, "ms",
-                         "reference style.md (2 threads): 637 fp32 -> 443 cl -> 342 bf16+cl" if kind == "voxnet" else ""))
+                         "reference style.md (2 threads): 637 fp32 -> 443 cl -> 342 bf16+cl"
+                         if kind == "voxnet" else ""))
     torch.set_num_threads(1)
     xv, xd = _enc_input("voxnet", ENC_BATCH), _enc_input("depth", ENC_BATCH)
-    rows.append((f"random_shift_3d B={ENC_BATCH} (50x50x40 uint8)", best_time(lambda: encoders.random_shift_3d(xv), n=5, warmup=1) * 1e3, "ms", "pad 3, zeros"))
-    rows.append((f"random_shift_2d B={ENC_BATCH} (2x128x128x1 uint8)", best_time(lambda: encoders.random_shift_2d(xd), n=5, warmup=1) * 1e3, "ms", "pad 4, replicate"))
+    rows.append((f"random_shift_3d B={ENC_BATCH} (50x50x40 uint8)",
+                 best_time(lambda: encoders.random_shift_3d(xv), n=5, warmup=1) * 1e3, "ms", "pad 3, zeros"))
+    rows.append((f"random_shift_2d B={ENC_BATCH} (2x128x128x1 uint8)",
+                 best_time(lambda: encoders.random_shift_2d(xd), n=5, warmup=1) * 1e3, "ms", "pad 4, replicate"))
     torch.set_num_threads(prev_threads)
     return rows
 # ==== end encoders ====
@@ -184,8 +197,6 @@ def encoder_rows():
 
 def _ln_filled(agents, shapes, n=600, seed=0):
     """A replay buffer of n random transitions (voxels ~5 % occupied) with episodes of 50."""
-    import replay
-    import numpy as np
     rng = np.random.default_rng(seed)
     buf = replay.ReplayBuffer(shapes, n + n // 50 + 2, seed)
 
@@ -215,11 +226,6 @@ def learner_rows():
     1 critic+actor+temperature update, each on a fresh batch sampled from the replay buffer (sampling, bit-unpacking
     and augmentation included). Fastest of a few repetitions; then this project's SAC vs stable-baselines3's SAC
     with the same nets/batch/E=2 side by side; then bytes per stored transition."""
-    import warnings
-    import numpy as np
-    import torch
-    import agents
-    import replay
     rows = []
     torch.set_num_threads(1)  # 1 thread: on 2 shared cores, 2 OpenMP threads per process oversubscribe and collapse
     threads = torch.get_num_threads()
@@ -231,7 +237,8 @@ def learner_rows():
              ("DrQ voxel scratch (B=32, UTD 2; CPU protocol)", "voxel", "voxnet", 32, 2),
              ("RLPD voxel pretrained, conv3 trains on the cached max-pool, no aug. (B=128, UTD 8)", "voxel",
               "voxnet-pretrained", 128, 2),
-             ("RLPD voxel, all convs frozen, cached trunk, no aug. (B=128, UTD 8)", "voxel", "voxnet-pretrained", 128, 5),
+             ("RLPD voxel, all convs frozen, cached trunk, no aug. (B=128, UTD 8)", "voxel", "voxnet-pretrained",
+              128, 5),
              ("RLPD depth, sim-pretrained CNN, all convs frozen, cached trunk, no aug. (B=128, UTD 8)", "depth",
               "depth-pretrained", 128, 5)]
     for name, obs, enc, batch, n in cases:
@@ -239,8 +246,9 @@ def learner_rows():
         cached = "cached" in name
         with warnings.catch_warnings():
             warnings.simplefilter("ignore")
-            ag = agents.SACAgent(agents.AgentConfig(obs_keys=keys, encoder=enc, batch_size=batch, allow_random=True,
-                                                    freeze_encoder="all convs frozen" in name, augment=not cached), "cpu")
+            acfg = agents.AgentConfig(obs_keys=keys, encoder=enc, batch_size=batch, allow_random=True,
+                                      freeze_encoder="all convs frozen" in name, augment=not cached)
+            ag = agents.SACAgent(acfg, "cpu")
         buf = _ln_filled(agents, LN_SHAPES[obs], 300 if obs != "state" else 2100)
         if cached:  # the cache fills the first time each slot is sampled: fill it before timing (the steady state)
             assert replay.attach_trunk_cache(ag, buf)
@@ -253,7 +261,8 @@ def learner_rows():
         note = (f"{threads} thread, incl. sampling" + (f"; {buf.bytes_per_transition():,.0f} B/slot with the cache"
                                                        if cached else " + augmentation"))
         rows.append((f"{name}: critic updates/s", 1.0 / t_c, "1/s", note))
-        rows.append((f"{name}: learner steps/s", 1.0 / t_step, "1/s", f"= 1 / ({utd - 1}*{1e3 * t_c:.0f} + {1e3 * t_f:.0f} ms)"))
+        rows.append((f"{name}: learner steps/s", 1.0 / t_step, "1/s",
+                     f"= 1 / ({utd - 1}*{1e3 * t_c:.0f} + {1e3 * t_f:.0f} ms)"))
     rows += _ln_sb3_rows()
     for obs, shapes in LN_SHAPES.items():
         b = replay.ReplayBuffer(shapes, 4).bytes_per_transition()
@@ -266,10 +275,6 @@ def learner_rows():
 
 def _ln_sb3_rows(batch=256, n=30):
     """Same nets (256x256), batch, E=2 critics, UTD 1 (one critic + actor + temperature update per call)."""
-    import numpy as np
-    import gymnasium as gym
-    import agents
-    import replay
     rows = []
     cfgs = [("ours, E=2, plain MLP (= SB3 nets)", dict(layer_norm=False, dropout=0.0)),
             ("ours, E=2, LayerNorm + dropout (reference nets)", dict())]
@@ -298,7 +303,8 @@ def _ln_sb3_rows(batch=256, n=30):
     model.set_logger(configure(None, []))
     rng = np.random.default_rng(0)
     for _ in range(2100):
-        model.replay_buffer.add(rng.normal(size=(1, 27)).astype(np.float32), rng.normal(size=(1, 27)).astype(np.float32),
+        model.replay_buffer.add(rng.normal(size=(1, 27)).astype(np.float32),
+                                rng.normal(size=(1, 27)).astype(np.float32),
                                 rng.uniform(-1, 1, (1, 7)).astype(np.float32), np.zeros(1, np.float32),
                                 np.zeros(1, bool), [{}])
     t_sb3 = best_time(lambda: model.train(gradient_steps=10, batch_size=batch), 3) / 10
@@ -307,7 +313,6 @@ def _ln_sb3_rows(batch=256, n=30):
     for name, t in t_ours.items():
         rows.append((f"this project's SAC update, {name}", 1.0 / t, "1/s", f"{t_sb3 / t:.2f}x SB3 (goal 2x)"))
     # the floor under both: an update's hidden-layer matmuls (B x 256 x 256, forward and backward) cannot go away
-    import torch
     x, w = torch.randn(batch, 256), torch.randn(256, 256)
     g = best_time(lambda: [x @ w for _ in range(100)], 3) / 100
     rows.append((f"one {batch}x256x256 fp32 matmul", 1e3 * g, "ms",
@@ -320,12 +325,6 @@ def _ln_sb3_rows(batch=256, n=30):
 def _as_actor_rate(agent, env_kw, busy: bool, steps: int, random_steps: int = 0):
     """(median env steps/s, learner steps, step overruns) of the actor process while this process idles or runs
     learner updates of `agent` (its own config: batch, UTD) on what the actor sends."""
-    import queue as queue_mod
-    import dataclasses
-    import numpy as np
-    import torch.multiprocessing as tmp
-    import actors
-    import replay
     ctx = tmp.get_context("spawn")
     q, stop, lock, version = ctx.Queue(maxsize=256), ctx.Event(), ctx.Lock(), ctx.Value("i", 0)
     shared = actors.shared_policy_weights(agent)
@@ -364,25 +363,21 @@ def async_rows():
     the env alone vs the actor process (with uniform random actions = no inference, and with B=1 DrQ-voxel
     inference) while the learner idles or runs the CPU protocol (B=32, UTD 2). Paced at 10 Hz like the robot
     (realtime=True): the actor's rate while the learner runs the paper's learner (B=128, UTD 8)."""
-    import time as _t
-    import numpy as np
-    import torch
-    import agents
-    import env as envmod
     torch.set_num_threads(1)
     n = 400
     env_kw = dict(backend="pybullet", obs=("state", "voxel"), boxes="seen", seed=0)
-    e = envmod.BoxPickEnv(**env_kw)
+    e = env.BoxPickEnv(**env_kw)
     obs, _ = e.reset(seed=0, options={"box_index": 0})
     rng = np.random.default_rng(0)
-    t0 = _t.perf_counter()
+    t0 = time.perf_counter()
     for i in range(n):
         obs, _, term, trunc, _ = e.step(rng.uniform(-1, 1, 7).astype(np.float32))
         if term or trunc:
             obs, _ = e.reset(seed=i)
-    env_rate = n / (_t.perf_counter() - t0)
+    env_rate = n / (time.perf_counter() - t0)
     e.close()
-    cpu = agents.SACAgent(agents.AgentConfig(obs_keys=("state", "voxel"), encoder="voxnet", batch_size=32, utd=2), "cpu")
+    cpu = agents.SACAgent(agents.AgentConfig(obs_keys=("state", "voxel"), encoder="voxnet", batch_size=32, utd=2),
+                          "cpu")
     t_act = best_time(lambda: cpu.act(obs), 30)
     rnd, _, _ = _as_actor_rate(cpu, env_kw, True, n, random_steps=n)
     idle, _, _ = _as_actor_rate(cpu, env_kw, False, n)
@@ -407,7 +402,6 @@ def main():
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--only", default="", help="comma-separated sections to run (default: all): " + ", ".join(SECTIONS))
     args = ap.parse_args()
-    import fast
     fast.reuse_freed_memory()  # as train.py does
     names = [s for s in args.only.split(",") if s] or list(SECTIONS)
     unknown = [s for s in names if s not in SECTIONS]

@@ -16,15 +16,15 @@ import os
 import zipfile
 
 import numpy as np
+from tqdm import tqdm
 
+from backend import ACTION_DIM, HZ
 from files import atomic_write, atomic_write_json
 
-HZ = 10                                   # policy steps per second (paper Sec. V: 100 steps = 10 s)
 SUCCESS_REWARD = 50.0                     # an episode succeeded when its last reward > 50 (reference §12)
 TE_WEIGHTS = (0.5, 0.3, 0.2, 0.1)         # temporal-ensemble weights, newest first (paper Eq. 4); sum 1.1
 MOTION_DIMS = 6                           # smoothness uses the 6 motion dims, not suction (reference §11)
 DEMO_FORMAT = "suction-serl-demos-v1"     # the `format` entry of every demo file
-ACTION_DIM = 7
 
 
 # ---------------------------------------------------------------------------------------------- metrics
@@ -186,7 +186,6 @@ def evaluate(policy, env, episodes: int = 30, seed: int = 0, temporal_ensemble: 
     it = range(episodes)
     bar = None
     if progress:
-        from tqdm import tqdm
         bar = tqdm(it, desc="evaluate", unit="ep", leave=False)
         it = bar
     for i in it:

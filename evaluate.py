@@ -16,16 +16,20 @@ smoothness d = mean over the 6 motion dims of the L2 norm of the action differen
 """
 from __future__ import annotations
 
-import argparse
-import csv
 import os
-import sys
-from dataclasses import dataclass, field, fields
+from dataclasses import dataclass
+from typing import Literal
 
 import numpy as np
 
+import cli
+import env as env_mod
 import episodes
+from backend import HZ
+from behavior_tree import BehaviorTree, ScriptedExpert
+from cli import doc
 from files import atomic_path, atomic_write
+from logger import plot_curves
 
 CONTACT_FORCE_N = -3.0   # force z below this = contact (reference §10), used to pick the plot's middle moment
 
@@ -33,51 +37,32 @@ CONTACT_FORCE_N = -3.0   # force z below this = contact (reference §10), used t
 @dataclass
 class Args:
     """Command line of evaluate.py (every default here)."""
-    policy: str = field(default="", metadata=dict(help="bt | bt-retry | expert | RUN_DIR_OR_CHECKPOINT"))
-    boxes: str = field(default="seen", metadata=dict(help="seen | unseen | FILE.json"))
-    episodes: int = field(default=30, metadata=dict(help="episodes (paper: 30)"))
-    seed: int = field(default=0, metadata=dict(help="episode i uses env seed seed + i"))
-    temporal_ensemble: bool = field(default=False, metadata=dict(
-        help="temporal ensembling, weights 0.5/0.3/0.2/0.1 (Eq. 4)"))
-    json: str = field(default="", metadata=dict(help="write the results (and per-episode rows) to this JSON file"))
-    video: str = field(default="", metadata=dict(help="write an mp4: wrist view beside a third-person view"))
-    video_episodes: int = field(default=3, metadata=dict(help="episodes in the video"))
-    plot: str = field(default="", metadata=dict(help="write a Fig.3-like PNG: voxel grid + depth images at 3 moments"))
-    plot_episode: int = field(default=0, metadata=dict(help="which episode of the protocol --plot shows"))
-    curves: str = field(default="", metadata=dict(help="RUN_DIR: plot its progress.csv as PNG"))
-    curves_out: str = field(default="", metadata=dict(help="output PNG of --curves (default RUN_DIR/curves.png)"))
-    table: list = field(default_factory=list, metadata=dict(
-        help="policies/runs to evaluate on seen and unseen; prints a markdown table", nargs="+"))
-    no_progress: bool = field(default=False, metadata=dict(help="no progress bar"))
-    backend: str = field(default="pybullet", metadata=dict(help="pybullet | real (then give --env-kw)"))
-    env_kw: str = field(default="", metadata=dict(help="JSON object of extra BoxPickEnv / backend kwargs, e.g. "
-                                                       "'{\"robot_ip\": \"192.168.1.10\"}'"))
-
-
-class _OneLineParser(argparse.ArgumentParser):
-    def error(self, message):
-        die(message)
+    policy: str = doc("", "bt | bt-retry | expert | RUN_DIR_OR_CHECKPOINT", "policy")
+    table: tuple[str, ...] = doc((), "policies/runs to evaluate on seen and unseen; prints a markdown table", "policy")
+    temporal_ensemble: bool = doc(False, "temporal ensembling, weights 0.5/0.3/0.2/0.1 (Eq. 4)", "policy")
+    boxes: str = doc("seen", "seen | unseen | FILE.json", "protocol")
+    episodes: int = doc(30, "episodes (paper: 30)", "protocol")
+    seed: int = doc(0, "episode i uses env seed seed + i", "protocol")
+    backend: Literal["pybullet", "real"] = doc("pybullet", "pybullet | real (then give --env-kw)", "env")
+    env_kw: str = doc("", "JSON object of extra BoxPickEnv / backend kwargs, e.g. '{\"robot_ip\": \"192.168.1.10\"}'",
+                      "env")
+    json: str = doc("", "write the results (and per-episode rows) to this JSON file", "outputs")
+    video: str = doc("", "write an mp4: wrist view beside a third-person view", "outputs")
+    video_episodes: int = doc(3, "episodes in the video", "outputs")
+    plot: str = doc("", "write a Fig.3-like PNG: voxel grid + depth images at 3 moments", "outputs")
+    plot_episode: int = doc(0, "which episode of the protocol --plot shows", "outputs")
+    curves: str = doc("", "RUN_DIR: plot its progress.csv as PNG (logger.plot_curves)", "outputs")
+    curves_out: str = doc("", "output PNG of --curves (default RUN_DIR/curves.png)", "outputs")
+    progress: bool = doc(True, "progress bar", "outputs")
 
 
 def parse_args(argv=None) -> Args:
-    ap = _OneLineParser(description=__doc__.splitlines()[0], formatter_class=argparse.RawDescriptionHelpFormatter,
-                        epilog="\n".join(__doc__.splitlines()[1:]))
-    for f in fields(Args):
-        name, h = "--" + f.name.replace("_", "-"), f.metadata["help"]
-        if f.type in (bool, "bool"):
-            ap.add_argument(name, action="store_true", help=h)
-        elif "nargs" in f.metadata:
-            ap.add_argument(name, nargs=f.metadata["nargs"], default=[], help=h)
-        else:
-            typ = {"int": int, "str": str}[f.type] if isinstance(f.type, str) else f.type
-            dflt = f" (default {f.default})" if f.default != "" else ""
-            ap.add_argument(name, type=typ, default=f.default, help=h + dflt)
-    return Args(**vars(ap.parse_args(argv)))
+    return cli.parse(Args, argv, "evaluate.py", __doc__.split("\n\n")[0], "\n".join(__doc__.splitlines()[1:]),
+                     ("policy", "protocol", "env", "outputs"))
 
 
 def die(msg: str, code: int = 2):
-    print(f"evaluate.py: {msg}", file=sys.stderr)
-    sys.exit(code)
+    cli.die("evaluate.py", msg, code)
 
 
 # ------------------------------------------------------------------------------------------- policies
@@ -95,7 +80,6 @@ class KeyFilter:
 
 
 def _check_boxes(spec: str):
-    import env as env_mod
     try:
         return env_mod.load_boxes(spec)
     except (ValueError, FileNotFoundError, KeyError, TypeError) as e:
@@ -119,32 +103,18 @@ def policy_obs_keys(spec: str):
     return tuple(keys), pol
 
 
-def env_extra(args: Args) -> dict:
-    """--backend / --env-kw as BoxPickEnv kwargs (one clear line on bad JSON)."""
-    if args.backend not in ("pybullet", "real"):
-        die(f"--backend '{args.backend}': choose pybullet or real")
-    import env as env_mod
-    try:
-        return dict(backend=args.backend, **env_mod.parse_env_kw(args.env_kw))
-    except ValueError as e:
-        die(str(e))
-
-
 def make_env(boxes: str, keys, args: Args, render_mode=None):
-    import env as env_mod
+    """env.make_env from --backend / --env-kw (bad JSON, unreachable or missing hardware: one line)."""
     try:
-        return env_mod.BoxPickEnv(obs=tuple(dict.fromkeys(keys)), boxes=boxes, render_mode=render_mode,
-                                  **env_extra(args))
-    except (ConnectionError, ImportError, RuntimeError) as e:  # unreachable / missing hardware: one line
+        return env_mod.make_env(args.backend, keys, boxes, env_kw=args.env_kw, render_mode=render_mode)
+    except (ValueError, ConnectionError, ImportError, RuntimeError) as e:
         die(str(e))
 
 
 def build_policy(spec: str, loaded, env, seed: int, keys):
     if spec in ("bt", "bt-retry"):  # bt: the public code's latch; bt-retry: paper III-A, re-attempt on a lost grip
-        from behavior_tree import BehaviorTree
         pol = BehaviorTree(seed, retry_lost_grip=spec == "bt-retry")
     elif spec == "expert":
-        from behavior_tree import ScriptedExpert
         pol = ScriptedExpert(env, seed)
     else:
         pol = loaded
@@ -158,7 +128,7 @@ def run_eval(spec: str, boxes: str, args: Args, loaded=None, keys=None) -> dict:
     try:
         pol = build_policy(spec, loaded, e, args.seed, keys)
         res = episodes.evaluate(pol, e, episodes=args.episodes, seed=args.seed,
-                                temporal_ensemble=args.temporal_ensemble, progress=not args.no_progress)
+                                temporal_ensemble=args.temporal_ensemble, progress=args.progress)
     finally:
         e.close()
     res.update(policy=spec, boxes=boxes, seed=args.seed, temporal_ensemble=args.temporal_ensemble)
@@ -247,7 +217,7 @@ def write_video(spec: str, boxes: str, args: Args, out: str):
     w = max(f.shape[1] for f in frames) // 2 * 2          # even sizes for libx264 / yuv420p
     frames = [f[:h, :w] for f in frames]
     with atomic_path(out, suffix=".tmp.mp4") as tmp:
-        imageio.mimwrite(tmp, frames, fps=episodes.HZ, macro_block_size=1)
+        imageio.mimwrite(tmp, frames, fps=HZ, macro_block_size=1)
     print(f"video: {len(frames)} frames -> {out}")
 
 
@@ -283,7 +253,7 @@ def plot_fig3(spec: str, boxes: str, args: Args, out: str):
         ax.scatter(ix * 2, iy * 2, iz * 2, c=iz, cmap="viridis_r", s=2, marker="s")
         ax.set_xlim(0, 100); ax.set_ylim(0, 100); ax.set_zlim(80, 0)
         ax.set_xlabel("x [mm]"); ax.set_ylabel("y [mm]"); ax.set_zlabel("approach [mm]")
-        ax.set_title(f"{name}, t = {t / episodes.HZ:.1f} s\nvoxel grid: {len(ix)} of 50x50x40 occupied", fontsize=10)
+        ax.set_title(f"{name}, t = {t / HZ:.1f} s\nvoxel grid: {len(ix)} of 50x50x40 occupied", fontsize=10)
         for cam in range(2):
             a2 = fig.add_subplot(3, 3, 4 + 3 * cam + c)
             a2.imshow(ep["obs"]["depth"][t, cam, :, :, 0], cmap="gray", vmin=0, vmax=255)
@@ -296,51 +266,6 @@ def plot_fig3(spec: str, boxes: str, args: Args, out: str):
     print(f"plot: {out}")
 
 
-def plot_curves(run_dir: str, out: str):
-    """progress.csv of a training run -> one subplot per numeric column against the step column."""
-    import matplotlib
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-    path = os.path.join(run_dir, "progress.csv") if os.path.isdir(run_dir) else run_dir
-    if not os.path.exists(path):
-        die(f"--curves '{run_dir}': no progress.csv there")
-    with open(path, newline="") as f:
-        rows = list(csv.DictReader(f))
-    if not rows:
-        die(f"--curves '{run_dir}': {path} has no rows")
-
-    def num(v):
-        try:
-            return float(v)
-        except (TypeError, ValueError):
-            return np.nan
-
-    cols = {k: np.array([num(r.get(k)) for r in rows]) for k in rows[0]}
-    cols = {k: v for k, v in cols.items() if np.isfinite(v).any()}
-    xk = next((k for k in ("env_steps", "env_step", "step", "steps", "global_step") if k in cols), None)
-    x = cols.pop(xk) if xk else np.arange(len(rows))
-    first = ("eval_success_rate", "eval_return_mean", "success_rate_20", "return", "success", "critic_loss",
-             "actor_loss", "q", "alpha", "entropy", "eval_time_mean", "ep_steps", "sps")   # most telling first
-    ys = ([k for k in first if k in cols] + [k for k in cols if k not in first and k not in ("episode", "wall_s")])[:12]
-    if not ys:
-        die(f"--curves '{run_dir}': {path} has no numeric columns")
-    n = len(ys)
-    nc = min(3, n)
-    nr = (n + nc - 1) // nc
-    fig, axs = plt.subplots(nr, nc, figsize=(4.5 * nc, 3.2 * nr), squeeze=False)
-    for ax, k in zip(axs.flat, ys):
-        m = np.isfinite(cols[k])
-        ax.plot(x[m], cols[k][m], lw=1.2, marker="o" if m.sum() < 40 else None, ms=3)
-        ax.set_title(k); ax.set_xlabel(xk or "row"); ax.grid(alpha=0.3)
-    for ax in list(axs.flat)[n:]:
-        ax.axis("off")
-    fig.suptitle(f"training progress: {os.path.normpath(run_dir)} ({os.path.basename(path)})")
-    fig.tight_layout()
-    _save_fig(fig, out)
-    plt.close(fig)
-    print(f"curves: {out}")
-
-
 # ----------------------------------------------------------------------------------------------- main
 def main(argv=None):
     args = parse_args(argv)
@@ -349,8 +274,12 @@ def main(argv=None):
     if not (args.policy or args.table or args.curves):
         die("nothing to do: give --policy, --table or --curves")
     if args.curves:
-        plot_curves(args.curves, args.curves_out or os.path.join(
-            args.curves if os.path.isdir(args.curves) else os.path.dirname(args.curves), "curves.png"))
+        out = args.curves_out or os.path.join(
+            args.curves if os.path.isdir(args.curves) else os.path.dirname(args.curves), "curves.png")
+        try:
+            print(f"curves: {plot_curves(args.curves, out)}")
+        except (FileNotFoundError, ValueError) as e:
+            die(f"--curves '{args.curves}': {e}")
     if args.table:
         for b in ("seen", "unseen"):
             _check_boxes(b)
@@ -359,7 +288,8 @@ def main(argv=None):
             keys, loaded = policy_obs_keys(spec)
             seen = run_eval(spec, "seen", args, loaded, keys)
             unseen = run_eval(spec, "unseen", args, loaded, keys)
-            label = {"bt": "BT", "bt-retry": "BT (retry lost grip)", "expert": "scripted expert"}.get(spec, os.path.basename(os.path.normpath(spec)))
+            label = {"bt": "BT", "bt-retry": "BT (retry lost grip)", "expert": "scripted expert"}.get(
+                spec, os.path.basename(os.path.normpath(spec)))
             results.append((label + (" + TE" if args.temporal_ensemble else ""), seen, unseen))
             print_result(seen)
             print_result(unseen)

@@ -21,61 +21,50 @@ for 0.5 s after the last non-zero reading (zero action otherwise).
 """
 from __future__ import annotations
 
-import argparse
 import math
-import sys
 import threading
 import time
-from dataclasses import dataclass, field, fields
+from dataclasses import dataclass
+from typing import Literal
 
 import numpy as np
 from scipy.spatial.transform import Rotation as R
 
+import cli
+import env as env_mod
 import episodes
+from backend import ACTION_DIM
+from behavior_tree import ScriptedExpert
+from cli import doc
 
 DEADZONE = 0.15                                   # SpaceMouse dead-zone (reference §13)
 SPACEMOUSE_AXIS_SIGN = np.array([-1, -1, 1, -1, -1, 1], dtype=np.float64)   # inversion (reference §13)
 BUTTON_HOLD_STEPS = 3                             # a button press acts for 3 steps (reference §13)
 INTERVENTION_HOLD_S = 0.5                         # an intervention stays active 0.5 s after the last input
-ACTION_SCALE_ROT = 0.1 / 4                        # MRP per unit rotation action (env contract)
 
 
 @dataclass
 class Args:
     """Command line of teleop.py (every default here)."""
-    device: str = field(default="scripted", metadata=dict(help="keyboard | spacemouse | scripted"))
-    episodes: int = field(default=20, metadata=dict(
-        help="episodes to run (or successes to reach with --until-successes)"))
-    obs: str = field(default="voxel", metadata=dict(
-        help="comma-separated obs keys besides state: voxel, depth, rgb, state"))
-    boxes: str = field(default="seen", metadata=dict(help="seen | unseen | FILE.json"))
-    seed: int = field(default=0, metadata=dict(help="episode i uses env seed seed + i"))
-    out: str = field(default="demos/demos.npz", metadata=dict(help="output .npz"))
-    keep_failures: bool = field(default=False, metadata=dict(help="also keep failed episodes"))
-    until_successes: bool = field(default=False, metadata=dict(
-        help="run until --episodes successful episodes (at most 3x as many tries)"))
-    backend: str = field(default="pybullet", metadata=dict(help="pybullet | real"))
-    env_kw: str = field(default="{}", metadata=dict(
-        help="extra BoxPickEnv keyword arguments as JSON (real robot: IPs, serials)"))
+    device: Literal["keyboard", "spacemouse", "scripted"] = doc("scripted", "who drives the arm", "demos")
+    episodes: int = doc(20, "episodes to run (or successes to reach with --until-successes)", "demos")
+    obs: str = doc("voxel", "comma-separated obs keys besides state: voxel, depth, rgb, state", "env")
+    boxes: str = doc("seen", "seen | unseen | FILE.json", "env")
+    seed: int = doc(0, "episode i uses env seed seed + i", "demos")
+    out: str = doc("demos/demos.npz", "output .npz", "demos")
+    keep_failures: bool = doc(False, "also keep failed episodes", "demos")
+    until_successes: bool = doc(False, "run until --episodes successful episodes (at most 3x as many tries)", "demos")
+    backend: Literal["pybullet", "real"] = doc("pybullet", "pybullet | real", "env")
+    env_kw: str = doc("{}", "extra BoxPickEnv keyword arguments as JSON (real robot: IPs, serials)", "env")
 
 
 def parse_args(argv=None) -> Args:
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0],
-                                 formatter_class=argparse.RawDescriptionHelpFormatter,
-                                 epilog="\n".join(__doc__.splitlines()[1:]))
-    for f in fields(Args):
-        name = "--" + f.name.replace("_", "-")
-        if f.type in (bool, "bool"):
-            ap.add_argument(name, action="store_true", help=f.metadata["help"])
-        else:
-            typ = {"int": int, "str": str}.get(f.type, f.type) if isinstance(f.type, str) else f.type
-            ap.add_argument(name, type=typ, default=f.default, help=f.metadata["help"] + f" (default {f.default})")
-    return Args(**vars(ap.parse_args(argv)))
+    return cli.parse(Args, argv, "teleop.py", __doc__.split("\n\n")[0], "\n".join(__doc__.splitlines()[1:]),
+                     ("demos", "env"))
 
 
 def die(msg: str, code: int = 2):
-    print(f"teleop.py: {msg}", file=sys.stderr)
-    sys.exit(code)
+    cli.die("teleop.py", msg, code)
 
 
 # ------------------------------------------------------------------------------------------- keyboard
@@ -100,7 +89,7 @@ class KeyboardTeleop:
         p = self.p
         ev = p.getKeyboardEvents()
         down = {k for k, s in ev.items() if s & (p.KEY_IS_DOWN | p.KEY_WAS_TRIGGERED)}
-        a = np.zeros(7, dtype=np.float32)
+        a = np.zeros(ACTION_DIM, dtype=np.float32)
         for k, (i, s) in self.axes.items():
             if k in down:
                 a[i] += s
@@ -175,7 +164,7 @@ class SpaceMouseTeleop:
     def act(self, obs) -> np.ndarray:
         with self.lock:
             s = self.latest
-        a = np.zeros(7, dtype=np.float32)
+        a = np.zeros(ACTION_DIM, dtype=np.float32)
         if s is not None:
             tcp, start_q = self._poses()
             base = spacemouse_to_base([s.x, s.y, s.z, s.roll, s.pitch, s.yaw], tcp[:2])
@@ -202,8 +191,6 @@ class SpaceMouseTeleop:
 # --------------------------------------------------------------------------------------------- main
 def main(argv=None):
     args = parse_args(argv)
-    if args.device not in ("keyboard", "spacemouse", "scripted"):
-        die(f"--device '{args.device}': choose keyboard, spacemouse or scripted")
     if args.episodes < 1:
         die(f"--episodes {args.episodes}: must be >= 1")
     keys = ["state"] + [k for k in args.obs.split(",") if k and k != "state"]
@@ -212,7 +199,6 @@ def main(argv=None):
         die(f"--obs: unknown observation key(s) {bad}; choose from state, voxel, depth, rgb")
     if args.device == "scripted" and args.backend != "pybullet":
         die("--device scripted needs the pybullet backend (it reads the sim's box geometry)")
-    import env as env_mod
     try:
         env_kw = env_mod.parse_env_kw(args.env_kw)
     except ValueError as e:
@@ -223,10 +209,9 @@ def main(argv=None):
         die(f"--boxes '{args.boxes}': {e}")
     if args.device != "scripted" and args.backend == "pybullet":
         env_kw.setdefault("realtime", True)  # a human needs the sim at 10 Hz wall clock, as on the robot (a metronome)
-    e = env_mod.BoxPickEnv(backend=args.backend, obs=tuple(keys), boxes=args.boxes,
-                           render_mode="human" if args.device == "keyboard" else None, seed=args.seed, **env_kw)
+    e = env_mod.make_env(args.backend, keys, args.boxes, args.seed, env_kw,
+                         render_mode="human" if args.device == "keyboard" else None)
     if args.device == "scripted":
-        from behavior_tree import ScriptedExpert
         device = ScriptedExpert(e, seed=args.seed)
     elif args.device == "keyboard":
         device = KeyboardTeleop(e)

@@ -1206,19 +1206,27 @@ def test_agents_bc_std_floor_fits_rare_suction_decision():
 
 def test_agents_bc_and_sac_state_defaults_and_paper_recipe():
     _ag_setup()
+    import dataclasses
     import train
     cfg, _ = train.parse_config(["--agent", "bc", "--obs", "state"])
     assert (cfg.steps, cfg.batch_size, cfg.state_mask, cfg.bc_min_std) == (2000, 2048, "gripper_force_pos", 0.1)
     acfg = train.agent_config(cfg)
     assert (acfg.layer_norm, acfg.dropout, acfg.squash, acfg.bc_min_std) == (False, 0.0, False, 0.1)
-    cfg, _ = train.parse_config(["--agent", "bc", "--obs", "state", "--preset", "paper"])
+    cfg, _ = train.parse_config(["--agent", "bc", "--obs", "state", "--recipe", "paper"])
     assert (cfg.steps, cfg.batch_size, cfg.state_mask, cfg.bc_min_std) == (5000, 2048, "all", 1e-5)
     cfg, _ = train.parse_config(["--agent", "bc", "--obs", "state", "--steps", "300", "--state-mask", "all"])
     assert (cfg.steps, cfg.state_mask) == (300, "all")                      # explicit flags win
     cfg, _ = train.parse_config(["--agent", "sac", "--obs", "state"])     # SAC on state: its CPU protocol
     assert (cfg.steps, cfg.batch_size, cfg.utd, cfg.updates_per_step, cfg.bc_weight) == (5000, 128, 4, 1.0, 4.0)
-    cfg, _ = train.parse_config([])                                          # the DrQ-voxel default is untouched
+    cfg, _ = train.parse_config(["--recipe", "drq-voxel"])                  # the previous default is untouched
     assert (cfg.agent, cfg.steps, cfg.batch_size, cfg.utd, cfg.state_mask) == ("drq", 1000, 32, 2, "all")
+    cfg, _ = train.parse_config([])                           # the default: the frozen depth CNN, 2000 env steps
+    acfg = train.agent_config(cfg)
+    assert (cfg.recipe, acfg.obs_keys, acfg.encoder, acfg.freeze_encoder, acfg.augment) == \
+        ("cpu", ("state", "depth"), "depth-pretrained", True, False)
+    assert (cfg.steps, cfg.eval_every, cfg.batch_size, cfg.utd, cfg.updates_per_step) == (2000, 500, 128, 4, 1.0)
+    assert dataclasses.asdict(cfg) == dataclasses.asdict(train.parse_config(["--recipe", "frozen-depth", "--steps",
+                                                                             "2000"])[0]) | {"recipe": "cpu"}
     cfg, _ = train.parse_config(["--freeze-encoder"])                        # frozen VoxNet: the SAC-state recipe
     acfg = train.agent_config(cfg)
     assert (acfg.encoder, acfg.freeze_encoder, acfg.augment, cfg.batch_size, cfg.utd, cfg.steps) == \
@@ -1280,24 +1288,212 @@ def test_agents_load_policy_roundtrip_and_errors(tmp_path):
 def test_agents_train_cli_help_and_bad_values(capsys, tmp_path, monkeypatch):
     _ag_setup()
     import train
-    with pytest.raises(SystemExit):
-        train.main(["--obs", "lidar"])
-    assert "invalid choice: 'lidar'" in capsys.readouterr().err
-    cfg, given = train.parse_config(["--preset", "paper", "--agent", "sac", "--obs", "state", "--utd", "4"])
-    assert (cfg.batch_size, cfg.utd, cfg.steps) == (2048, 4, 20_000) and given == {"preset", "agent", "obs", "utd"}
-    assert "critic ensemble size" in train.build_parser().format_help()
+    for argv, says in ((["--obs", "lidar"], "invalid choice: 'lidar'"), (["--utd", "two"], "invalid int value"),
+                       (["--no-such-flag"], "unrecognized arguments"), (["--state-mask", "x"], "invalid choice"),
+                       (["--preset", "paper"], "--preset is now --recipe")):
+        with pytest.raises(SystemExit) as ex:
+            train.main(argv)
+        err = capsys.readouterr().err
+        assert ex.value.code == 2 and says in err and err.startswith("train.py: error: ") and err.count("\n") == 1, err
+    cfg, given = train.parse_config(["--recipe", "paper", "--agent", "sac", "--obs", "state", "--utd", "4"])
+    assert (cfg.batch_size, cfg.utd, cfg.steps) == (2048, 4, 20_000) and given == {"recipe", "agent", "obs", "utd"}
+    help_text = train.build_parser().format_help()
+    assert "critic ensemble size" in help_text and "frozen-depth" in help_text
+    sections = [help_text.index(f"\n{g}:\n") for g in ("env", "agent", "encoder", "protocol", "logging")]
+    assert sections == sorted(sections)                                  # --help grouped, in this order
+    assert help_text.index("--utd") > sections[1] and help_text.index("--freeze-encoder") > sections[2]
     with pytest.raises(SystemExit, match="train.py: .*no config.json"):
         train.main(["--resume", "/nonexistent/run"])
     # --resume takes the run's config: runtime flags may change, anything else is one clear line
     import dataclasses
     import json
-    (tmp_path / "config.json").write_text(json.dumps(dataclasses.asdict(train.TrainConfig(lr=1e-3, threads=1))))
+    old_run = dict(dataclasses.asdict(train.TrainConfig(lr=1e-3, threads=1)), preset="cpu")  # written before recipes
+    del old_run["recipe"]
+    (tmp_path / "config.json").write_text(json.dumps(old_run))
     monkeypatch.setattr(train, "train", lambda c: c)
     got = train.main(["--resume", str(tmp_path), "--threads", "2", "--steps", "7"])
     assert (got.threads, got.steps, got.lr, got.resume) == (2, 7, 1e-3, str(tmp_path))
     with pytest.raises(SystemExit, match="only --steps, --threads, --device, --progress may be given with it, "
                                          "not --lr, --trunk-shift"):
         train.main(["--resume", str(tmp_path), "--lr", "0.1", "--trunk-shift", "1"])
+
+
+# train.parse_config(argv) at commit 725a150 (before the recipes table: --preset and the implicit preset dicts),
+# captured field by field: _OLD_DEFAULT is `python train.py`, each case the fields that differed from it
+_OLD_DEFAULT = dict(agent="drq", obs="voxel", encoder="auto", pretrained=None, allow_random_weights=False,
+                    symmetry=False, state_mask="all", demos=None, n_demos=20, boxes="seen", eval_boxes="seen",
+                    backend="pybullet", env_kw="", steps=1000, seed=1, ensemble=10, subsample=2, hidden=(256, 256),
+                    layer_norm=True, dropout=0.1, discount=0.99, tau=0.005, init_temperature=0.01,
+                    target_entropy=-7.0, backup_entropy=True, lr=0.0003, utd=2, batch_size=32, augment=True,
+                    bf16=None, trunk_shift=0, freeze_encoder=False, demo_sampling="symmetric", buffer_capacity=100000,
+                    training_starts=300, random_steps=0, updates_per_step=0.5, bc_warmstart=500,
+                    bc_feature_dropout=0.5, critic_warmup=0, bc_nll_weight=0.01, bc_weight=4.0, bc_min_std=0.1,
+                    eval_every=250, eval_episodes=10, final_eval_episodes=30, checkpoint_every=250, run_name=None,
+                    runs_dir="runs", resume=None, device="auto", threads=0, progress=True, async_=False,
+                    weights_every=10, plot=None, plot_out=None, baseline=None)
+_OLD_CONFIGS = [  # (old argv, dict of the fields that differed, [argv giving it now; None = the old argv])
+    ([],
+     dict(),
+     [["--recipe", "drq-voxel"]]),
+    (["--preset", "paper"],
+     dict(steps=20000, utd=8, batch_size=128, training_starts=500, updates_per_step=1.0, bc_warmstart=0,
+          bc_feature_dropout=0.0, bc_weight=0.0, eval_every=2000, checkpoint_every=1000),
+     [["--recipe", "paper"]]),
+    (["--preset", "paper", "--agent", "sac", "--obs", "state"],
+     dict(agent="sac", obs="state", steps=20000, utd=8, batch_size=2048, training_starts=500, updates_per_step=1.0,
+          bc_warmstart=0, bc_feature_dropout=0.0, bc_weight=0.0, eval_every=2000, checkpoint_every=1000),
+     [["--recipe", "paper", "--agent", "sac", "--obs", "state"]]),
+    (["--preset", "paper", "--agent", "bc", "--obs", "state"],
+     dict(agent="bc", obs="state", steps=5000, utd=8, batch_size=2048, training_starts=500, updates_per_step=1.0,
+          bc_warmstart=0, bc_feature_dropout=0.0, bc_weight=0.0, bc_min_std=1e-05, eval_every=1000,
+          checkpoint_every=1000),
+     [["--recipe", "bc-paper"], ["--recipe", "paper", "--agent", "bc", "--obs", "state"]]),
+    (["--agent", "sac", "--obs", "state"],
+     dict(agent="sac", obs="state", steps=5000, utd=4, batch_size=128, updates_per_step=1.0, eval_every=500),
+     [["--recipe", "sac-state"], None]),
+    (["--agent", "bc", "--obs", "state"],
+     dict(agent="bc", obs="state", state_mask="gripper_force_pos", steps=2000, batch_size=2048, eval_every=500,
+          checkpoint_every=500),
+     [["--recipe", "bc"], None]),
+    (["--agent", "bc"],
+     dict(agent="bc", state_mask="gripper_force_pos", steps=2000, batch_size=2048, eval_every=500,
+          checkpoint_every=500),
+     [["--recipe", "bc", "--obs", "voxel"], None]),
+    (["--freeze-encoder"],
+     dict(encoder="voxnet-pretrained", steps=10000, utd=4, batch_size=128, augment=False, freeze_encoder=True,
+          updates_per_step=1.0, eval_every=500),
+     [["--recipe", "frozen-voxel"], None]),
+    (["--freeze-encoder", "--obs", "depth"],
+     dict(obs="depth", encoder="depth-pretrained", steps=10000, utd=4, batch_size=128, augment=False,
+          freeze_encoder=True, updates_per_step=1.0, eval_every=500),
+     [["--recipe", "frozen-depth"], None]),
+    (["--freeze-encoder", "--obs", "voxel", "--steps", "5000"],
+     dict(encoder="voxnet-pretrained", steps=5000, utd=4, batch_size=128, augment=False, freeze_encoder=True,
+          updates_per_step=1.0, eval_every=500),
+     [["--recipe", "frozen-voxel", "--steps", "5000"], None]),
+    (["--obs", "rgb"],
+     dict(obs="rgb"),
+     [["--recipe", "drq-voxel", "--obs", "rgb"], None]),
+    (["--obs", "depth", "--encoder", "depth"],
+     dict(obs="depth", encoder="depth"),
+     [None]),
+    (["--preset", "paper", "--agent", "sac", "--obs", "state", "--utd", "4"],
+     dict(agent="sac", obs="state", steps=20000, utd=4, batch_size=2048, training_starts=500, updates_per_step=1.0,
+          bc_warmstart=0, bc_feature_dropout=0.0, bc_weight=0.0, eval_every=2000, checkpoint_every=1000),
+     [["--recipe", "paper", "--agent", "sac", "--obs", "state", "--utd", "4"]]),
+    (["--preset", "paper", "--obs", "voxel", "--encoder", "voxnet-pretrained"],
+     dict(encoder="voxnet-pretrained", steps=20000, utd=8, batch_size=128, training_starts=500, updates_per_step=1.0,
+          bc_warmstart=0, bc_feature_dropout=0.0, bc_weight=0.0, eval_every=2000, checkpoint_every=1000),
+     [["--recipe", "paper", "--obs", "voxel", "--encoder", "voxnet-pretrained"]]),
+    (["--freeze-encoder", "--obs", "depth", "--symmetry", "--seed", "2"],
+     dict(obs="depth", encoder="depth-pretrained", symmetry=True, steps=10000, seed=2, utd=4, batch_size=128,
+          augment=False, freeze_encoder=True, updates_per_step=1.0, eval_every=500),
+     [None]),
+    (["--agent", "drq", "--obs", "voxel", "--trunk-shift", "1", "--encoder", "voxnet-pretrained", "--no-augment"],
+     dict(encoder="voxnet-pretrained", augment=False, trunk_shift=1),
+     [None]),
+    (["--preset", "cpu", "--agent", "sac", "--obs", "state"],
+     dict(agent="sac", obs="state", steps=5000, utd=4, batch_size=128, updates_per_step=1.0, eval_every=500),
+     [["--recipe", "sac-state"]]),
+    (["--preset", "paper", "--freeze-encoder", "--obs", "depth"],
+     dict(obs="depth", steps=20000, utd=8, batch_size=128, freeze_encoder=True, training_starts=500,
+          updates_per_step=1.0, bc_warmstart=0, bc_feature_dropout=0.0, bc_weight=0.0, eval_every=2000,
+          checkpoint_every=1000),
+     [["--recipe", "paper", "--freeze-encoder", "--obs", "depth"]]),
+    (["--agent", "sac", "--obs", "voxel"],
+     dict(agent="sac"),
+     [None]),
+    (["--agent", "sac", "--obs", "state", "--batch-size", "64", "--hidden", "64", "64"],
+     dict(agent="sac", obs="state", steps=5000, hidden=(64, 64), utd=4, batch_size=64, updates_per_step=1.0,
+          eval_every=500),
+     [None, ["--recipe", "sac-state", "--batch-size", "64", "--hidden", "64", "64"]]),
+]
+
+
+def test_train_recipes_give_the_old_presets_configs_field_by_field():
+    """Every command of the preset era, given its recipe (or as it was: the implied recipe), gives the same
+    TrainConfig, field by field. One exception, said here: `--recipe paper` with agent sac/drq keeps the paper's
+    bc_min_std 1e-5 where --preset paper left the CPU protocol's 0.1; only BCAgent reads that field (its paper
+    recipe, bc-paper, sets 1e-5 as before)."""
+    import dataclasses
+    import train
+    for old_argv, differs, new_argvs in _OLD_CONFIGS:
+        for argv in new_argvs:
+            want = dict(_OLD_DEFAULT, **differs)
+            cfg, _ = train.parse_config(old_argv if argv is None else argv)
+            got = {k: v for k, v in dataclasses.asdict(cfg).items() if k != "recipe"}
+            if cfg.recipe == "paper" and cfg.agent != "bc":
+                assert (got.pop("bc_min_std"), want.pop("bc_min_std")) == (1e-5, 0.1), old_argv
+            assert got == want, (old_argv, argv, {k: (want.get(k), v) for k, v in got.items() if want.get(k) != v})
+    assert {n for _, _, argvs in _OLD_CONFIGS for a in argvs if a for n in a[1:2]} >= set(train.RECIPES) - {"cpu"}
+
+
+def test_cli_one_dataclass_gives_flags_groups_and_one_line_errors(capsys):
+    import dataclasses
+    from typing import Literal
+    import cli
+
+    @dataclasses.dataclass
+    class Args:
+        mode: Literal["a", "b"] = cli.doc("a", "which mode", "first")
+        widths: tuple[int, ...] = cli.doc((4, 4), "layer widths", "second")
+        plain: tuple = cli.doc((1.5,), "a bare tuple: the default's element type", "second")
+        verbose: bool = cli.doc(True, "say more", "first")
+        limit: float | None = cli.doc(None, "an optional number", "second")
+        async_: bool = cli.doc(False, "a keyword as a name", flag="--async")
+        name: str = cli.doc("x", "one of a few", choices=("x", "y"))
+
+    assert cli.parse(Args, []) == Args()
+    got = cli.parse(Args, ["--mode", "b", "--widths", "8", "16", "--plain", "2", "--no-verbose", "--limit", "0.5",
+                           "--async", "--name", "y"])
+    assert got == Args("b", (8, 16), (2.0,), False, 0.5, True, "y")
+    p = cli.build_parser(Args, "prog.py", groups=("second", "first"))
+    assert cli.given(p, ["--limit", "2"]) == {"limit": 2.0}                     # only what was given
+    text = p.format_help()
+    assert text.index("\nsecond:\n") < text.index("\nfirst:\n") < text.index("\noptions:\n  --async")
+    assert "say more (default: True)" in text and "usage: prog.py [FLAGS]" in text
+    for argv in (["--mode", "c"], ["--widths", "x"], ["--nope"], ["--name", "z"], ["--limit"]):
+        with pytest.raises(SystemExit) as ex:
+            cli.parse(Args, argv, prog="prog.py")
+        err = capsys.readouterr().err
+        assert ex.value.code == 2 and err.startswith("prog.py: error: ") and err.count("\n") == 1, (argv, err)
+
+
+def test_train_progress_bar_plans_the_whole_run():
+    """The bar's total covers demos, warm start, steps, periodic and final evaluations; a run that reached its last
+    step has done all of it but the final evaluation."""
+    import train
+    cfg = train.config_for("drq-voxel", steps=1000, eval_every=250, eval_episodes=10, final_eval_episodes=30)
+    plan = train.planned_work(cfg)
+    assert plan == dict(demo=20, warm=500, step=1000, eval_step=100 * (10 * (3 + 1) + 30))
+    end = dict(step=1000, warm=True)
+    assert train.planned_work(cfg, end) == dict(plan, eval_step=100 * 10 * 4)
+    assert train.planned_work(cfg, dict(step=500, warm=True))["eval_step"] == 100 * 10 * 3   # evaluated at 250, 500
+    bc = train.config_for("bc")
+    assert train.planned_work(bc)["warm"] == 0 and train.planned_work(bc)["step"] == 2000
+    costs = train.work_costs(train.config_for("cpu"))
+    assert costs["step"] > costs["eval_step"] > 0 and train.work_costs(cfg)["step"] > 2 * costs["step"]
+
+
+def test_logger_plots_train_and_other_progress_files(tmp_path):
+    import logger
+    run = tmp_path / "run"
+    run.mkdir()
+    log = logger.Logger(str(run))
+    for i in range(1, 6):
+        log.log({"step": 10 * i, "episode": i, "kind": "train", "return": -i, "success": i % 2,
+                 "success_rate_20": 0.1 * i, "critic_loss": 1.0 / i})
+    log.log({"step": 50, "kind": "final_eval", "eval_success_rate": 0.5, "eval_return_mean": 3.0})
+    log.close()
+    rows = logger.read_progress(str(run))
+    assert [r["kind"] for r in rows] == ["train"] * 5 + ["final_eval"] and rows[-1]["return"] == ""
+    out = logger.plot_curves(str(run), str(tmp_path / "c.png"), baseline=0.8)
+    assert (tmp_path / "c.png").stat().st_size > 1000 and out == str(tmp_path / "c.png")
+    (tmp_path / "empty.csv").write_text("step,x\n")
+    with pytest.raises(ValueError, match="no rows"):
+        logger.plot_curves(str(tmp_path / "empty.csv"), str(tmp_path / "e.png"))
+    with pytest.raises(FileNotFoundError, match="no progress.csv"):
+        logger.plot_curves(str(tmp_path / "nowhere"), str(tmp_path / "e.png"))
 
 
 def test_agents_drq_voxel_smoke_checkpoint_resume_evaluate(tmp_path, monkeypatch):
@@ -1307,10 +1503,10 @@ def test_agents_drq_voxel_smoke_checkpoint_resume_evaluate(tmp_path, monkeypatch
     torch, agents = _ag_setup()
     pytest.importorskip("pybullet")
     import train
-    cfg = train.TrainConfig(agent="drq", obs="voxel", steps=120, batch_size=8, utd=2, hidden=(32, 32), ensemble=2,
-                            n_demos=2, eval_every=0, final_eval_episodes=1, training_starts=20, bc_warmstart=5,
-                            critic_warmup=2, checkpoint_every=40, runs_dir=str(tmp_path), run_name="smoke",
-                            progress=False, threads=1, demos=str(tmp_path / "demos.npz"))
+    cfg = train.config_for("drq-voxel", agent="drq", obs="voxel", steps=120, batch_size=8, utd=2, hidden=(32, 32),
+                           ensemble=2, n_demos=2, eval_every=0, final_eval_episodes=1, training_starts=20,
+                           bc_warmstart=5, critic_warmup=2, checkpoint_every=40, runs_dir=str(tmp_path),
+                           run_name="smoke", progress=False, threads=1, demos=str(tmp_path / "demos.npz"))
     train.record_demos(cfg, cfg.demos)
     real_act, calls = agents.SACAgent.act, {"n": 0}
 
@@ -1336,6 +1532,7 @@ def test_agents_drq_voxel_smoke_checkpoint_resume_evaluate(tmp_path, monkeypatch
     assert 0.0 <= out["success_rate"] <= 1.0 and (run / "eval.json").exists()
     rows = (run / "progress.csv").read_text().splitlines()
     assert rows[0].startswith("step,episode,kind") and any(",final_eval," in r for r in rows)
+    assert train.main(["--plot", str(run), "--baseline", "0.8"]) is None and (run / "curve.png").stat().st_size > 1000
     pol = agents.load_policy(str(run))
     import env as envmod
     e = envmod.BoxPickEnv(backend="pybullet", obs=("state", "voxel"), boxes="seen", seed=0)

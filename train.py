@@ -1,206 +1,238 @@
-"""train.py — training script: SAC / RLPD-style DrQ / BC on state, RGB, depth or voxel observations of the sim.
+"""train.py — the training script: SAC / RLPD-style DrQ / BC on state, RGB, depth or voxel observations, and the
+named recipes (`--recipe NAME`) it runs.
 
-`python train.py` runs the CPU default (DrQ on voxels, short protocol, ends with an evaluation);
-`python train.py --preset paper ...` the paper's protocol (UTD 8, batch 128, 20k env steps). `--help` lists every field.
-Run dir layout (runs/<name>/): config.json, checkpoint.pt (networks, optimizers, temperature, step, RNG states;
-atomic), online.npz + demo.npz (replay buffers, atomic), policy.pt (small: encoder + actor, what load_policy needs),
-progress.csv, eval.json, TensorBoard events. `--resume RUN_DIR [--steps N]` continues a killed run.
-Owns the loop only; algorithms and buffers live in agents.py, rollouts/metrics in episodes.py.
+    python train.py                                  # the `cpu` recipe: frozen sim-pretrained depth CNN, 2000 steps
+    python train.py --recipe paper --obs depth --encoder depth   # the paper's protocol (UTD 8, batch 128, 20k steps)
+    python train.py --resume RUN_DIR [--steps N]     # continue a stopped run
+    python train.py --plot RUN_DIR                   # its learning curve (logger.plot_curves)
+
+A run's config = TrainConfig's defaults (the paper's protocol, agents.LearnerConfig's reference values), then the
+recipe's overrides (RECIPES), then the flags given. Run dir (runs/<name>/): config.json, checkpoint.pt (networks,
+optimizers, temperature, step, RNG states; atomic), online.npz + demo.npz (replay buffers), policy.pt (encoder +
+actor: what agents.load_policy needs), progress.csv + TensorBoard events (logger.py), eval.json.
+Owns the loop and the recipes only: the algorithms live in agents.py, buffers in replay.py, the env in env.py,
+rollouts and metrics in episodes.py.
 """
 from __future__ import annotations
 
-import argparse
-import csv
 import dataclasses
+import hashlib
 import json
 import os
+import queue as queue_mod
 import random
+import shutil
+import sys
 import time
-import types
-import typing
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, fields
 from typing import Literal
 
 import numpy as np
 import torch
+import torch.multiprocessing as tmp
+from tqdm import tqdm
 
+import actors
 import agents
+import backend
+import behavior_tree
+import cli
+import env as envmod
+import episodes
 import fast
-from files import atomic_torch_save, atomic_write, atomic_write_json
+import replay
+from cli import doc
+from files import atomic_torch_save, atomic_write_json
+from logger import Logger, plot_curves
 
 OBS_ENCODER = {"state": "none", "rgb": "resnet18", "depth": "depth", "voxel": "voxnet"}  # --encoder auto
 
 
-def F(default, help: str, **kw):
-    """A dataclass field whose doc string becomes its --help line."""
-    if isinstance(default, (list, dict)):
-        return field(default_factory=lambda: default, metadata={"help": help, **kw})
-    return field(default=default, metadata={"help": help, **kw})
+# --------------------------------------------------------------------------------------------- recipes
+@dataclass(frozen=True)
+class Recipe:
+    """A named set of TrainConfig values: what it is, the docs section it comes from, the values it sets, and the
+    values it sets for one agent only (`--agent` given with the recipe)."""
+    description: str
+    source: str
+    overrides: dict
+    by_agent: dict = field(default_factory=dict)
+
+
+# The CPU protocol (the previous default): batch 32, UTD 2, half a learner step per env step, BC warm start and
+# TD3+BC term (not in the paper), 1000 env steps. The other CPU recipes start from it.
+CPU_PROTOCOL = dict(utd=2, batch_size=32, updates_per_step=0.5, training_starts=300, bc_warmstart=500,
+                    bc_feature_dropout=0.5, bc_weight=4.0, bc_min_std=0.1, steps=1000, eval_every=250,
+                    checkpoint_every=250)
+# SAC on state (env steps cost ~2 ms, the learner sets the pace): batch 128, UTD 4, one learner step per env step
+SAC_STATE = dict(CPU_PROTOCOL, agent="sac", obs="state", steps=5000, batch_size=128, utd=4, updates_per_step=1.0,
+                 eval_every=500)
+# Frozen pretrained encoder, no augmentation: the replay buffers cache the frozen part's output, so a learner step
+# costs about what SAC on state costs, and SAC_STATE's learner fits
+FROZEN = dict(SAC_STATE, agent="drq", freeze_encoder=True, augment=False, steps=10_000)
+# BC on the scripted demos (steps = gradient steps): std floor 0.1, state = gripper, force, pos (with the full state
+# the net keys on the demos' action history, its own past outputs); the reference's recipe is bc-paper
+BC = dict(CPU_PROTOCOL, agent="bc", obs="state", steps=2000, batch_size=2048, state_mask="gripper_force_pos",
+          bc_min_std=0.1, eval_every=500, eval_episodes=10, checkpoint_every=500)
+PAPER_BC = dict(steps=5000, batch_size=2048, state_mask="all", bc_min_std=1e-5,
+                eval_every=1000, eval_episodes=10, checkpoint_every=1000)
+
+RECIPES = {
+    "cpu": Recipe("frozen sim-pretrained depth CNN (RLPD, trunk cache), 2000 env steps: the default",
+                  "docs/RESULTS.md, Depth against voxels, both frozen",
+                  dict(FROZEN, obs="depth", encoder="depth-pretrained", steps=2000, eval_every=500)),
+    "drq-voxel": Recipe("DrQ on voxels from scratch, the CPU protocol (batch 32, UTD 2), 1000 env steps",
+                        "docs/RESULTS.md, The drq-voxel recipe and the shipped DrQ-voxel policy", CPU_PROTOCOL),
+    "paper": Recipe("the paper's protocol: UTD 8, batch 128 (SAC: 2048), 20k env steps, no warm start",
+                    "README, The paper's policies as commands", {},
+                    by_agent={"sac": dict(batch_size=2048), "bc": PAPER_BC}),
+    "sac-state": Recipe("SAC on the 27-D state, batch 128, UTD 4, 5000 env steps",
+                        "docs/RESULTS.md, Baselines (2) BC and (3) SAC", SAC_STATE),
+    "frozen-voxel": Recipe("frozen pretrained VoxNet (RLPD, trunk cache), 10k env steps",
+                           "docs/RESULTS.md, RL that improves on the demos",
+                           dict(FROZEN, obs="voxel", encoder="voxnet-pretrained")),
+    "frozen-depth": Recipe("frozen sim-pretrained depth CNN (RLPD, trunk cache), 10k env steps",
+                           "docs/RESULTS.md, Depth against voxels, both frozen",
+                           dict(FROZEN, obs="depth", encoder="depth-pretrained")),
+    "bc": Recipe("BC on the demos: 2000 gradient steps, batch 2048, gripper/force/pos state, std floor 0.1",
+                 "docs/RESULTS.md, Baselines (2) BC and (3) SAC", BC),
+    "bc-paper": Recipe("the reference's BC: full state, std floor 1e-5, 5000 gradient steps, batch 2048",
+                       "docs/RESULTS.md, Baselines (2) BC and (3) SAC", dict(PAPER_BC, agent="bc", obs="state")),
+}
+
+
+def implied_recipe(given: dict) -> str:
+    """The recipe when --recipe is not given (the rules of the presets before the recipes table, so that those
+    commands give the same run): --agent bc -> bc; --agent sac --obs state -> sac-state; --freeze-encoder with
+    --obs voxel (or no --obs) / depth -> frozen-voxel / frozen-depth; any other --agent, --obs or --encoder ->
+    drq-voxel (the CPU protocol for any observation); none of these -> cpu. A recipe implied by these flags sets
+    the protocol only: --agent and --obs stay as given or TrainConfig's defaults (--agent bc alone: BC on voxels,
+    as before; --recipe bc: on the state)."""
+    agent, obs = given.get("agent"), given.get("obs")
+    if agent == "bc":
+        return "bc"
+    if agent == "sac" and obs == "state":
+        return "sac-state"
+    if given.get("freeze_encoder") and obs in (None, "voxel", "depth"):
+        return "frozen-depth" if obs == "depth" else "frozen-voxel"
+    if {"agent", "obs", "encoder"} & set(given):
+        return "drq-voxel"
+    return "cpu"
+
+
+def recipe_values(name: str, agent: str | None = None) -> dict:
+    """The TrainConfig values recipe `name` sets (with its by_agent values for `agent`)."""
+    r = RECIPES[name]
+    return {**r.overrides, **r.by_agent.get(agent or r.overrides.get("agent", "drq"), {})}
+
+
+def recipes_help() -> str:
+    return "recipes (--recipe NAME; flags given explicitly win):\n" + "\n".join(
+        f"  {n:13s}{r.description}\n  {'':13s}({r.source})" for n, r in RECIPES.items())
+
+
+# --------------------------------------------------------------------------------------------- the config
+GROUPS = ("env", "agent", "encoder", "protocol", "logging")
 
 
 @dataclass
-class TrainConfig:
-    """Every knob of a training run. Defaults = the CPU protocol (README agents section); --preset paper sets the
-    paper's values for the fields you do not give explicitly."""
-    agent: Literal["sac", "drq", "bc"] = F("drq", "algorithm: sac (state), drq (RLPD + DrQ augmentation, any obs), bc")
-    obs: Literal["state", "rgb", "depth", "voxel"] = F("voxel", "observation besides the 27-D state")
+class TrainConfig(agents.LearnerConfig):
+    """Every knob of a training run. The learner's fields come from agents.LearnerConfig; the defaults are the
+    paper's protocol, which a recipe (RECIPES, `--recipe`, default `cpu`) adjusts."""
+    agent: Literal["sac", "drq", "bc"] = doc("drq", "algorithm: sac (state), drq (RLPD + DrQ augmentation, any obs), "
+                                                    "bc (behaviour cloning on the demos)", "agent")
+    obs: Literal["state", "rgb", "depth", "voxel"] = doc("voxel", "observation besides the 27-D state", "env")
     encoder: Literal["auto", "none", "resnet18", "resnet10", "depth", "depth-pretrained", "voxnet", "voxnet-pretrained",
-                     "pointnet"] = F(
-        "auto", "encoder (auto: state->none, rgb->resnet18, depth->depth, voxel->voxnet)")
-    pretrained: str | None = F(None, "encoder weights file (ResNet ImageNet .pth / VoxNet .pt or .npz / depth .pt)")
-    allow_random_weights: bool = F(False, "go on with random encoder weights when no pretrained file is found")
-    symmetry: bool = F(False, "4-fold z-rotation symmetry wrapper (paper Sec. IV-E, the 'sym.' policies)")
-    state_mask: Literal["all", "none", "gripper", "no_force_torque", "gripper_force_pos"] = F(
-        "all", "which of the 27 state dims the nets see (agent bc: gripper_force_pos, see BC_DEFAULTS)")
-    preset: Literal["cpu", "paper"] = F("cpu", "cpu: the short protocol that fits a 2-core CPU; paper: UTD 8, batch 128, 20k steps")
-    demos: str | None = F(None, "demo .npz (contract format); default demos/<obs>_20.npz, recorded with the scripted expert if missing")
-    n_demos: int = F(20, "successful scripted-expert demos to record when the demo file is missing")
-    boxes: str = F("seen", "box set for training (seen | unseen | JSON path)")
-    eval_boxes: str = F("seen", "box set for the periodic and final evaluation")
-    backend: Literal["pybullet", "real"] = F("pybullet", "pybullet (the sim) | real (UR5e + EPick + 2 D405s: needs --env-kw "
-                                             "and --demos; no in-run evaluation, use evaluate.py --backend real)")
-    env_kw: str = F("", "JSON object of extra BoxPickEnv / backend kwargs, e.g. "
-                        "'{\"robot_ip\": \"192.168.1.10\", \"camera_serials\": [\"...\", \"...\"]}'")
-    steps: int = F(1000, "env steps (agent bc: gradient steps)")
-    seed: int = F(1, "seed of networks, env starts and sampling")
-    # --- agent (reference voxel-serl.md §9) ---
-    ensemble: int = F(10, "critic ensemble size")
-    subsample: int = F(2, "target = min over this many ensemble members (without replacement)")
-    hidden: tuple[int, ...] = F((256, 256), "actor and critic MLP widths")
-    layer_norm: bool = F(True, "LayerNorm in actor and critic MLPs")
-    dropout: float = F(0.1, "dropout in actor and critic MLPs")
-    discount: float = F(0.99, "discount")
-    tau: float = F(0.005, "Polyak rate of the target critic")
-    init_temperature: float = F(0.01, "initial SAC temperature (softplus-parameterised)")
-    target_entropy: float = F(-7.0, "target entropy")
-    backup_entropy: bool = F(True, "subtract discount*mask*alpha*logp in the TD target")
-    lr: float = F(3e-4, "Adam lr for actor, critic(+encoder) and temperature (the reference ran 3e-3)")
-    utd: int = F(2, "critic updates per learner step (utd-1 critic-only + 1 critic+actor+temperature)")
-    batch_size: int = F(32, "batch size (half from demos with symmetric sampling)")
-    augment: bool = F(True, "DrQ random shifts (2-D pad 4, 3-D pad 3)")
-    bf16: bool | None = F(None, "bf16 autocast in conv encoders (default: encoders.py's auto choice)")
-    trunk_shift: int = F(0, "voxnet-pretrained with --no-augment: random-shift the cached max-pool features by up to N "
-                            "cells (1 cell = 4 voxels), augmentation that keeps the trunk cache (not in the paper)")
-    freeze_encoder: bool = F(False, "voxnet-pretrained with ALL its convs frozen (the paper trains conv3 on; not in the "
-                             "paper); without augmentation each stored observation's frozen-prefix output is computed once "
-                             "and cached (also the ResNets, and voxnet-pretrained up to its max-pool without this flag), "
-                             "here ~30x cheaper learner steps. --obs voxel: also sets "
-                             "FROZEN_DEFAULTS (voxnet-pretrained, no augmentation, batch 128, UTD 4, 10k steps); "
-                             "--obs depth: the same with depth-pretrained (sim-pretrained depth CNN, convs + SLE frozen)")
-    # --- data ---
-    demo_sampling: Literal["symmetric", "shared"] = F("symmetric", "symmetric: 50/50 demo/online batches (paper, RLPD); shared: demos in the online FIFO (public code)")
-    buffer_capacity: int = F(100_000, "online replay capacity in observations (shared mode: the reference used 10000)")
-    training_starts: int = F(300, "learning starts when the buffers hold this many transitions (demos count)")
-    random_steps: int = F(0, "uniform random actions for the first N env steps")
-    updates_per_step: float = F(0.5, "learner steps per env step (each = utd critic updates + 1 actor update)")
-    bc_warmstart: int = F(500, "actor maximum-likelihood steps on the demos before RL (0 = off; not in the paper)")
-    bc_feature_dropout: float = F(0.5, "warm start: zero the encoder features of this share of samples (modality dropout; not in the paper)")
-    critic_warmup: int = F(0, "critic-only learner steps on the demos before RL (0 = off; not in the paper)")
-    bc_nll_weight: float = F(0.01, "warm start: weight of the NLL next to the MSE of tanh(mean) (fits the exploration std; not in the paper)")
-    bc_weight: float = F(4.0, "TD3+BC-style actor term on the demo half of each batch (0 = off; not in the paper)")
-    bc_min_std: float = F(0.1, "agent bc: std floor inside -log pi(a_demo) (the reference: 1e-5, = --preset paper)")
-    # --- logging / eval / checkpoints ---
-    eval_every: int = F(250, "evaluate every N env steps (0 = only at the end)")
-    eval_episodes: int = F(10, "episodes per periodic evaluation")
-    final_eval_episodes: int = F(30, "episodes of the final evaluation (the paper: 30)")
-    checkpoint_every: int = F(250, "checkpoint every N env steps")
-    run_name: str | None = F(None, "run dir name under runs_dir (default: <agent>-<obs>-<encoder>[-sym]-s<seed>)")
-    runs_dir: str = F("runs", "where run dirs go")
-    resume: str | None = F(None, "continue the run in this dir (its config; --steps may raise the budget; --threads, "
-                                 "--device and --progress may change too)")
-    device: str = F("auto", "auto (CUDA if available) | cpu | cuda")
-    threads: int = F(0, "torch CPU threads (0 = half the cores, at least 1: on 2 shared cores 2 threads oversubscribe)")
-    progress: bool = F(True, "tqdm progress bar")
-    async_: bool = F(False, "actor and learner in two processes (torch.multiprocessing)", flag="--async")
-    weights_every: int = F(10, "async: learner steps between weight pushes to the actor")
-    plot: str | None = F(None, "only plot this run dir's progress.csv (learning curve PNG) and exit")
-    plot_out: str | None = F(None, "PNG path for --plot (default RUN_DIR/curve.png)")
-    baseline: float | None = F(None, "--plot: draw this success rate (e.g. the behaviour tree's) as a line")
+                     "pointnet"] = doc("auto", "encoder (auto: state->none, rgb->resnet18, depth->depth, "
+                                               "voxel->voxnet)", "encoder")
+    allow_random_weights: bool = doc(False, "go on with random encoder weights when no pretrained file is found",
+                                     "encoder")
+    symmetry: bool = doc(False, "4-fold z-rotation symmetry wrapper (paper Sec. IV-E, the 'sym.' policies)", "env")
+    recipe: str | None = doc(None, "named recipe whose values replace the defaults (explicit flags still win); "
+                                   "default: implied by --agent/--obs/--encoder/--freeze-encoder (implied_recipe), "
+                                   "else cpu", "protocol", choices=tuple(RECIPES))
+    demos: str | None = doc(None, "demo .npz (contract format); default demos/<obs>_<n_demos>.npz, recorded with the "
+                                  "scripted expert if missing", "protocol")
+    n_demos: int = doc(20, "successful scripted-expert demos to record when the demo file is missing", "protocol")
+    boxes: str = doc("seen", "box set for training (seen | unseen | JSON path)", "env")
+    eval_boxes: str = doc("seen", "box set for the periodic and final evaluation", "env")
+    backend: Literal["pybullet", "real"] = doc("pybullet", "pybullet (the sim) | real (UR5e + EPick + 2 D405s: needs "
+                                                           "--env-kw and --demos; no in-run evaluation, use "
+                                                           "evaluate.py --backend real)", "env")
+    env_kw: str = doc("", "JSON object of extra BoxPickEnv / backend kwargs, e.g. "
+                          "'{\"robot_ip\": \"192.168.1.10\", \"camera_serials\": [\"...\", \"...\"]}'", "env")
+    steps: int = doc(20_000, "env steps (agent bc: gradient steps)", "protocol")
+    seed: int = doc(1, "seed of networks, env starts and sampling", "protocol")
+    demo_sampling: Literal["symmetric", "shared"] = doc(
+        "symmetric", "symmetric: 50/50 demo/online batches (paper, RLPD); shared: demos in the online FIFO "
+                     "(public code)", "protocol")
+    buffer_capacity: int = doc(100_000, "online replay capacity in observations (shared mode: the reference used "
+                                        "10000)", "protocol")
+    training_starts: int = doc(500, "learning starts when the buffers hold this many transitions (demos count)",
+                               "protocol")
+    random_steps: int = doc(0, "uniform random actions for the first N env steps", "protocol")
+    updates_per_step: float = doc(1.0, "learner steps per env step (each = utd critic updates + 1 actor update)",
+                                  "protocol")
+    bc_warmstart: int = doc(0, "actor maximum-likelihood steps on the demos before RL (0 = off; not in the paper)",
+                            "protocol")
+    critic_warmup: int = doc(0, "critic-only learner steps on the demos before RL (0 = off; not in the paper)",
+                             "protocol")
+    eval_every: int = doc(2000, "evaluate every N env steps (0 = only at the end)", "protocol")
+    eval_episodes: int = doc(10, "episodes per periodic evaluation", "protocol")
+    final_eval_episodes: int = doc(30, "episodes of the final evaluation (the paper: 30)", "protocol")
+    checkpoint_every: int = doc(1000, "checkpoint every N env steps", "logging")
+    run_name: str | None = doc(None, "run dir name under runs_dir (default: <agent>-<obs>-<encoder>[-sym]-s<seed>)",
+                               "logging")
+    runs_dir: str = doc("runs", "where run dirs go", "logging")
+    resume: str | None = doc(None, "continue the run in this dir (its config; --steps may raise the budget; "
+                                   "--threads, --device and --progress may change too)", "logging")
+    device: str = doc("auto", "auto (CUDA if available) | cpu | cuda", "logging")
+    threads: int = doc(0, "torch CPU threads (0 = half the cores, at least 1: on 2 shared cores 2 threads "
+                          "oversubscribe)", "logging")
+    progress: bool = doc(True, "tqdm progress bar", "logging")
+    async_: bool = doc(False, "actor and learner in two processes (torch.multiprocessing)", "logging", flag="--async")
+    weights_every: int = doc(10, "async: learner steps between weight pushes to the actor", "logging")
+    plot: str | None = doc(None, "only plot this run dir's progress.csv (learning curve PNG) and exit", "logging")
+    plot_out: str | None = doc(None, "PNG path for --plot (default RUN_DIR/curve.png)", "logging")
+    baseline: float | None = doc(None, "--plot: draw this success rate (e.g. the behaviour tree's) as a line",
+                                 "logging")
 
 
-PAPER_PRESET = dict(utd=8, batch_size=128, steps=20_000, eval_every=2000, eval_episodes=10, training_starts=500,
-                    bc_warmstart=0, critic_warmup=0, bc_weight=0.0, bc_feature_dropout=0.0, checkpoint_every=1000, updates_per_step=1.0)
-# --agent bc (steps = gradient steps). The reference (voxel-serl.md §9, bc_noimg): batch 2048, full 27-D state, std floor
-# 1e-5, the checkpoint of step 5000 evaluated = PAPER_BC. That recipe gives 0-20 % on the 20 scripted-expert demos here
-# (README agents: BC); BC_DEFAULTS is what works on them: std floor 0.1 (else the std absorbs the rare suction decision),
-# state = gripper, force, pos (the 320 deterministic demo steps let the net key on the action history and velocities,
-# its own past outputs: "copycat"), 2000 steps (5 seeds x 30 episodes: 60-100 % at step 5000, 77-100 % at 2000).
-BC_DEFAULTS = dict(steps=2000, batch_size=2048, state_mask="gripper_force_pos", bc_min_std=0.1, eval_every=500,
-                   eval_episodes=10, checkpoint_every=500)
-PAPER_BC = dict(steps=5000, batch_size=2048, state_mask="all", bc_min_std=1e-5, eval_every=1000, eval_episodes=10,
-                checkpoint_every=1000)
-# --agent sac --obs state, CPU protocol (env steps cost ~2 ms here, so the learner sets the pace): the shared CPU defaults
-# (batch 32, UTD 2, 0.5 learner steps per env step, 1000 steps) plus batch 128, UTD 4, one learner step per env step,
-# 5000 env steps (~10 min on one core): 93-97 % seen in 2 seeds, training episodes succeeding from ~2k steps on, no
-# collapse to 9k steps (README agents: Baselines). --preset paper keeps the reference's UTD 8 / batch 2048 / 20k.
-SAC_STATE_DEFAULTS = dict(steps=5000, batch_size=128, utd=4, updates_per_step=1.0, eval_every=500)
-# --freeze-encoder (voxel, CPU protocol; not in the paper): pretrained VoxNet with every conv frozen, no augmentation, so
-# the replay buffers cache the trunk output and a learner step costs ~0.15 s instead of ~4.7 s: the SAC-on-state recipe
-# fits (batch 128, UTD 4, one learner step per env step), for 10k env steps (~35 min on one core; at 5k, 73-97 % over
-# 3 seeds, at 10k 87-93 % on the test seeds). README agents: "RL that improves on the demos".
-# The encoder per obs: voxnet-pretrained, or for --obs depth (not in the paper) the same recipe on the sim-pretrained
-# depth CNN (weights/depth_sim.pt, convs + SLE readout frozen and cached, the Dense bottleneck trains). README agents:
-# "Depth against voxels, both frozen".
-FROZEN_DEFAULTS = dict(augment=False, **{**SAC_STATE_DEFAULTS, "steps": 10_000})
-FROZEN_ENCODER = {"voxel": "voxnet-pretrained", "depth": "depth-pretrained"}
+def build_parser() -> cli.OneLineParser:
+    """train.py's flags, one per TrainConfig field; the defaults --help shows are TrainConfig's (the paper's)."""
+    description = (__doc__.split("\n\n")[0] + "\n\nEach flag's (default: ...) is TrainConfig's, the paper's "
+                   "protocol;\nthe recipe (--recipe, default cpu; listed at the end) replaces some of them.")
+    return cli.build_parser(TrainConfig, "train.py", description, recipes_help(), GROUPS,
+                            choices={"state_mask": agents.STATE_MASKS}, usage="train.py [--recipe NAME] [FLAGS]")
 
 
-# --------------------------------------------------------------------------------------------- dataclass -> argparse
-def _flag(f) -> str:
-    return f.metadata.get("flag", "--" + f.name.rstrip("_").replace("_", "-"))
-
-
-def build_parser(cls=TrainConfig) -> argparse.ArgumentParser:
-    """One --flag per dataclass field; help = the field's doc; Literal -> choices; bool -> --x/--no-x."""
-    p = argparse.ArgumentParser(prog="train.py", description=(cls.__doc__ or "").split("\n")[0],
-                                argument_default=argparse.SUPPRESS)
-    hints = typing.get_type_hints(cls)
-    for f in dataclasses.fields(cls):
-        t = hints[f.name]
-        default = f.default if f.default is not dataclasses.MISSING else f.default_factory()
-        kw = dict(dest=f.name, help=f"{f.metadata.get('help', '')} (default: {default})")
-        args = typing.get_args(t)
-        if typing.get_origin(t) in (typing.Union, types.UnionType):  # X | None
-            t = next(a for a in args if a is not type(None))
-            args = typing.get_args(t)
-        if t is bool:
-            kw["action"] = argparse.BooleanOptionalAction
-        elif typing.get_origin(t) is Literal:
-            kw.update(choices=list(args), type=type(args[0]))
-        elif typing.get_origin(t) is tuple:
-            kw.update(nargs="+", type=args[0])
-        else:
-            kw["type"] = t
-        p.add_argument(_flag(f), **kw)
-    return p
+def config_for(recipe: str, **values) -> TrainConfig:
+    """TrainConfig of recipe `recipe` (with its by_agent values for values["agent"]) with `values` on top."""
+    return TrainConfig(**{**recipe_values(recipe, values.get("agent")), **values}, recipe=recipe)
 
 
 def parse_config(argv=None) -> tuple[TrainConfig, set]:
-    ns = vars(build_parser().parse_args(argv))
-    cfg = TrainConfig()
-    preset = ns.get("preset", cfg.preset)
-    if preset == "paper":
-        cfg = dataclasses.replace(cfg, **PAPER_PRESET)
-        if ns.get("agent", cfg.agent) == "sac":
-            cfg = dataclasses.replace(cfg, batch_size=2048)  # reference SAC-on-state batch
-    agent, obs = ns.get("agent", cfg.agent), ns.get("obs", cfg.obs)
-    if agent == "bc":  # BC's own defaults (flags given explicitly still win below)
-        cfg = dataclasses.replace(cfg, **(PAPER_BC if preset == "paper" else BC_DEFAULTS))
-    elif agent == "sac" and obs == "state" and preset == "cpu":
-        cfg = dataclasses.replace(cfg, **SAC_STATE_DEFAULTS)
-    elif ns.get("freeze_encoder") and obs in FROZEN_ENCODER and preset == "cpu":
-        cfg = dataclasses.replace(cfg, encoder=FROZEN_ENCODER[obs], **FROZEN_DEFAULTS)
-    for k, v in ns.items():
-        if isinstance(v, list):
-            v = tuple(v)
-        setattr(cfg, k, v)
+    """argv -> (config, the names of the fields given as flags)."""
+    if argv is None:
+        argv = sys.argv[1:]
+    if "--preset" in argv:
+        cli.die("train.py", "--preset is now --recipe (--recipe paper; python train.py --help lists the recipes)")
+    given = cli.given(build_parser(), argv)
+    if given.get("recipe"):
+        cfg = config_for(**given)
+    else:
+        name = implied_recipe(given)
+        values = recipe_values(name, given.get("agent"))
+        if name != "cpu":  # implied by the flags: the protocol only, --agent / --obs stay as before the recipes
+            values = {k: v for k, v in values.items() if k not in ("agent", "obs")}
+        cfg = TrainConfig(**{**values, **given}, recipe=name)
     extra_env_kwargs(cfg)  # a bad --env-kw is one line now, not after minutes of setup
     if cfg.backend == "real":
         if not cfg.demos and not cfg.resume:
             raise SystemExit("train.py: --backend real needs --demos (record them with teleop.py --device spacemouse "
                              "--backend real); the scripted expert is sim-only")
         cfg.eval_every, cfg.final_eval_episodes = 0, 0  # one robot: evaluate afterwards with evaluate.py --backend real
-    return cfg, set(ns)
+    return cfg, set(given)
 
 
 # --------------------------------------------------------------------------------------------- setup helpers
@@ -213,29 +245,30 @@ def encoder_kind(cfg: TrainConfig) -> str:
 
 
 def agent_config(cfg: TrainConfig) -> agents.AgentConfig:
+    """The agent's config: the learner's fields as given, but BC without LayerNorm, dropout or tanh squashing (the
+    reference's bc_noimg) and augmentation only for drq."""
     enc = encoder_kind(cfg)
     if cfg.obs == "state" and enc != "none":
         raise ValueError(f"--obs state takes no encoder (got --encoder {enc})")
     if cfg.obs != "state" and enc == "none":
         raise ValueError(f"--obs {cfg.obs} needs an encoder")
-    return agents.AgentConfig(
-        obs_keys=obs_keys(cfg), encoder=enc, pretrained=cfg.pretrained, allow_random=cfg.allow_random_weights,
-        state_mask=cfg.state_mask, hidden=tuple(cfg.hidden), ensemble=cfg.ensemble, subsample=cfg.subsample,
-        layer_norm=cfg.layer_norm if cfg.agent != "bc" else False, dropout=cfg.dropout if cfg.agent != "bc" else 0.0,
-        discount=cfg.discount, tau=cfg.tau, init_temperature=cfg.init_temperature, target_entropy=cfg.target_entropy,
-        backup_entropy=cfg.backup_entropy, lr=cfg.lr, utd=cfg.utd, batch_size=cfg.batch_size,
-        augment=cfg.augment and cfg.agent == "drq", bf16=cfg.bf16, trunk_shift=cfg.trunk_shift, freeze_encoder=cfg.freeze_encoder, squash=cfg.agent != "bc", bc_weight=cfg.bc_weight,
-        bc_feature_dropout=cfg.bc_feature_dropout, bc_nll_weight=cfg.bc_nll_weight, bc_min_std=cfg.bc_min_std)
+    learner = {f.name: getattr(cfg, f.name) for f in fields(agents.LearnerConfig)}
+    learner.update(hidden=tuple(cfg.hidden), augment=cfg.augment and cfg.agent == "drq")
+    if cfg.agent == "bc":
+        learner.update(layer_norm=False, dropout=0.0)
+    return agents.AgentConfig(**learner, obs_keys=obs_keys(cfg), encoder=enc, allow_random=cfg.allow_random_weights,
+                              squash=cfg.agent != "bc")
 
 
-def make_env(cfg: TrainConfig, boxes: str, seed: int):
-    import env as envmod  # library module (ENV helper); imported here so agents-only tools stay light
-    e = envmod.BoxPickEnv(**env_kwargs(cfg, boxes, seed))
-    return agents.SymmetryWrapper(e, seed=seed) if cfg.symmetry else e
+def make_env(cfg: TrainConfig, boxes: str, seed: int, symmetry: bool | None = None):
+    """env.make_env for this run, in the symmetry wrapper with --symmetry (symmetry=False: never)."""
+    e = envmod.make_env(cfg.backend, obs_keys(cfg), boxes, seed, cfg.env_kw)
+    return agents.SymmetryWrapper(e, seed=seed) if (cfg.symmetry if symmetry is None else symmetry) else e
 
 
 def default_run_name(cfg: TrainConfig) -> str:
-    return f"{cfg.agent}-{cfg.obs}-{encoder_kind(cfg)}{'-frozen' if cfg.freeze_encoder else ''}{f'-shift{cfg.trunk_shift}' if cfg.trunk_shift else ''}{'-sym' if cfg.symmetry else ''}-s{cfg.seed}"
+    return (f"{cfg.agent}-{cfg.obs}-{encoder_kind(cfg)}{'-frozen' if cfg.freeze_encoder else ''}"
+            f"{f'-shift{cfg.trunk_shift}' if cfg.trunk_shift else ''}{'-sym' if cfg.symmetry else ''}-s{cfg.seed}")
 
 
 def default_demo_path(cfg: TrainConfig) -> str:
@@ -244,21 +277,18 @@ def default_demo_path(cfg: TrainConfig) -> str:
     name = f"{cfg.obs}_{cfg.n_demos}"
     kw = extra_env_kwargs(cfg)
     if kw:
-        import hashlib
         name += "_" + hashlib.sha1(json.dumps(kw, sort_keys=True).encode()).hexdigest()[:8]
     return os.path.join("demos", name + ".npz")
 
 
-def record_demos(cfg: TrainConfig, path: str) -> str:
+def record_demos(cfg: TrainConfig, path: str, progress: RunProgress | None = None) -> str:
     """n_demos successful scripted-expert episodes (privileged, sim only) with state + this run's obs key."""
-    import behavior_tree
-    import episodes
-    from tqdm import tqdm
-    raw = make_env(dataclasses.replace(cfg, symmetry=False), cfg.boxes, cfg.seed + 12345)
+    raw = make_env(cfg, cfg.boxes, cfg.seed + 12345, symmetry=False)
     expert = behavior_tree.ScriptedExpert(raw, seed=cfg.seed)
     n_boxes = raw.unwrapped.n_boxes
     eps, tries = [], 0
-    bar = tqdm(total=cfg.n_demos, desc=f"recording demos -> {path}", disable=not cfg.progress)
+    if progress is not None:
+        progress.phase(f"recording demos -> {path}")
     while len(eps) < cfg.n_demos:
         if tries > 5 * cfg.n_demos:
             raise RuntimeError(f"scripted expert succeeded only {len(eps)}/{tries} times; demos not recorded")
@@ -266,8 +296,8 @@ def record_demos(cfg: TrainConfig, path: str) -> str:
         tries += 1
         if ep["success"]:
             eps.append(ep)
-            bar.update(1)
-    bar.close()
+            if progress is not None:
+                progress.add("demo")
     raw.close()
     episodes.save_demos(path, eps, {"boxes": cfg.boxes, "seed": cfg.seed,
                                     "env": {"obs": list(obs_keys(cfg)), **extra_env_kwargs(cfg)},
@@ -304,32 +334,97 @@ def set_rng_states(s: dict):
     torch.set_rng_state(s["torch"])
 
 
-class Logger:
-    """progress.csv (one row per event, fixed columns) + TensorBoard scalars."""
-    FIELDS = ["step", "episode", "kind", "return", "success", "success_rate_20", "ep_steps", "sps", "updates",
-              "critic_loss", "actor_loss", "q", "alpha", "entropy", "eval_success_rate", "eval_return_mean",
-              "eval_time_mean", "wall_s"]
+def extra_env_kwargs(cfg: TrainConfig) -> dict:
+    """--env-kw parsed (env.parse_env_kw), or one clear line."""
+    try:
+        return envmod.parse_env_kw(cfg.env_kw)
+    except ValueError as e:
+        raise SystemExit(f"train.py: {e}") from None
 
-    def __init__(self, run_dir: str):
-        from torch.utils.tensorboard import SummaryWriter
-        self.path = os.path.join(run_dir, "progress.csv")
-        new = not os.path.exists(self.path)
-        self.f = open(self.path, "a", newline="")
-        self.w = csv.DictWriter(self.f, self.FIELDS, extrasaction="ignore")
-        if new:
-            self.w.writeheader()
-        self.tb = SummaryWriter(run_dir)
 
-    def log(self, row: dict):
-        self.w.writerow(row)
-        self.f.flush()
-        for k, v in row.items():
-            if k not in ("step", "kind", "episode") and isinstance(v, (int, float)) and v == v:
-                self.tb.add_scalar(f"{row.get('kind', 'train')}/{k}", v, row["step"])
+# --------------------------------------------------------------------------------------------- one progress bar
+# The bar's unit is an estimated millisecond of one core, so that one bar's ETA covers the whole run. The costs
+# are rough (bench.py, 1 thread); only their ratios matter, tqdm's measured rate sets the pace.
+ENV_STEP_MS = {"state": 3.0, "rgb": 12.0, "depth": 15.0, "voxel": 10.0}  # env step + B=1 policy inference
+CRITIC_UPDATE_MS = {"state": 30.0, "frozen": 42.0, "cached": 170.0, "conv": 2500.0}  # at batch 128
+EXPERT_EPISODE_STEPS = 40  # a scripted-expert demo's length, about
+WORK_STEP = ("demo", "warm", "step", "eval_step")
+
+
+def work_costs(cfg: TrainConfig) -> dict:
+    """Estimated ms of one core per unit of work: a demo episode, a warm-start step, a training step (env step +
+    its learner steps; agent bc: a gradient step) and an evaluation env step."""
+    acfg = agent_config(cfg)
+    if acfg.encoder == "none":
+        kind = "state"
+    elif acfg.augment or acfg.encoder not in ("depth-pretrained", "voxnet-pretrained", "resnet18", "resnet10"):
+        kind = "conv"
+    else:
+        kind = "frozen" if acfg.freeze_encoder or acfg.encoder.startswith("resnet") else "cached"
+    update = CRITIC_UPDATE_MS[kind] * cfg.batch_size / 128
+    env_step = ENV_STEP_MS[cfg.obs]
+    step = update if cfg.agent == "bc" else env_step + cfg.updates_per_step * cfg.utd * update
+    return dict(demo=EXPERT_EPISODE_STEPS * env_step, warm=update, step=step, eval_step=env_step)
+
+
+def planned_work(cfg: TrainConfig, state: dict | None = None) -> dict:
+    """{unit: count} of the whole run (state: what a resumed run has done already, counted the same way)."""
+    n_evals = (cfg.steps - 1) // cfg.eval_every if cfg.eval_every else 0
+    warm = 0 if cfg.agent == "bc" else cfg.bc_warmstart + cfg.critic_warmup
+    plan = dict(demo=cfg.n_demos if not cfg.demos else 0, warm=warm, step=cfg.steps,
+                eval_step=backend.MAX_STEPS * (cfg.eval_episodes * (n_evals + bool(warm and cfg.eval_every))
+                                               + cfg.final_eval_episodes))
+    if state is None:
+        return plan
+    done_evals = min(state["step"], cfg.steps - 1) // cfg.eval_every if cfg.eval_every else 0
+    return dict(demo=plan["demo"], warm=warm if state["warm"] else 0, step=state["step"],
+                eval_step=backend.MAX_STEPS * cfg.eval_episodes * (done_evals + bool(state["warm"] and cfg.eval_every)))
+
+
+BAR_FORMAT = "{desc}: {percentage:3.0f}%|{bar}| {elapsed}<{remaining}{postfix}"  # no counts: the unit is estimated
+
+
+class RunProgress:
+    """The run's one tqdm bar: demo recording, warm start, training steps, periodic and final evaluations, in
+    estimated ms (work_costs), so its ETA is the whole run's. `add(unit, n)` counts work done."""
+
+    def __init__(self, cfg: TrainConfig, run_dir: str, state: dict | None = None):
+        self.cost = work_costs(cfg)
+        total = sum(self.cost[k] * n for k, n in planned_work(cfg).items())
+        done = sum(self.cost[k] * n for k, n in planned_work(cfg, state).items()) if state else 0.0
+        self.name = os.path.basename(run_dir)
+        self.bar = tqdm(total=total, initial=min(done, total), desc=self.name, disable=not cfg.progress,
+                        dynamic_ncols=True, bar_format=BAR_FORMAT)
+
+    def phase(self, what: str):
+        self.bar.set_description(f"{self.name}: {what}")
+
+    def add(self, unit: str, n: float = 1):
+        self.bar.update(self.cost[unit] * n)
+
+    def evaluation(self, episodes_n: int):
+        """A `record` hook for episodes.evaluate that counts its env steps; call .done() after it (each episode
+        counts MAX_STEPS steps, the planned budget, however long it ran)."""
+        return _EvalTicker(self, episodes_n)
+
+    def write(self, text: str):
+        self.bar.write(text)
 
     def close(self):
-        self.f.close()
-        self.tb.close()
+        self.bar.close()
+
+
+class _EvalTicker:
+    def __init__(self, progress: RunProgress, n: int):
+        self.progress, self.budget, self.steps = progress, n * backend.MAX_STEPS, 0
+
+    def __call__(self, episode, t, obs, action, reward, info):
+        if t > 0 and self.steps < self.budget:
+            self.steps += 1
+            self.progress.add("eval_step")
+
+    def done(self):
+        self.progress.add("eval_step", self.budget - self.steps)
 
 
 # --------------------------------------------------------------------------------------------- checkpoints
@@ -346,22 +441,23 @@ def save_checkpoint(run_dir: str, cfg: TrainConfig, agent, online, demo, state: 
 
 
 def load_config(run_dir: str) -> TrainConfig:
+    """A run dir's config.json as a TrainConfig (keys of older versions, such as "preset", are dropped)."""
     path = os.path.join(run_dir, "config.json")
     if not os.path.exists(path):
         raise FileNotFoundError(f"{run_dir}: not a run dir (no config.json)")
     d = json.load(open(path))
-    names = {f.name for f in dataclasses.fields(TrainConfig)}
+    names = {f.name for f in fields(TrainConfig)}
     d = {k: tuple(v) if isinstance(v, list) else v for k, v in d.items() if k in names}
     return TrainConfig(**d)
 
 
 # --------------------------------------------------------------------------------------------- training
 def setup(cfg: TrainConfig):
-    """-> run_dir, agent, online buffer, demo buffer (or None), sampler, resume state dict."""
-    import replay
+    """-> run_dir, agent, online buffer, demo buffer (or None), sampler, resume state dict, progress bar."""
     torch.set_num_threads(cfg.threads or max(1, (os.cpu_count() or 2) // 2))
     device = None if cfg.device == "auto" else cfg.device
     run_dir = cfg.resume or os.path.join(cfg.runs_dir, cfg.run_name or default_run_name(cfg))
+    print(f"train.py: {'resuming' if cfg.resume else 'recipe ' + str(cfg.recipe) + ','} run dir {run_dir}", flush=True)
     os.makedirs(run_dir, exist_ok=True)
     seed_everything(cfg.seed)
     acfg = agent_config(cfg)
@@ -375,19 +471,22 @@ def setup(cfg: TrainConfig):
         set_rng_states(ck["rng"])
         for k in state:
             state[k] = ck.get(k, state[k])
+        progress = RunProgress(cfg, run_dir, state)
         online = replay.ReplayBuffer.load(os.path.join(run_dir, "online.npz"))
         online.end_episode()  # the env restarts with a fresh episode
         demo_path = os.path.join(run_dir, "demo.npz")
         demo = replay.ReplayBuffer.load(demo_path) if os.path.exists(demo_path) else None
     else:
         atomic_write_json(os.path.join(run_dir, "config.json"), dataclasses.asdict(cfg))
-        import episodes
+        progress = RunProgress(cfg, run_dir)
         path = cfg.demos or default_demo_path(cfg)
         if not os.path.exists(path):
             if cfg.demos:
                 raise FileNotFoundError(f"{path}: demo file not found")
-            print(f"train.py: {path} not found, recording {cfg.n_demos} demos with the scripted expert", flush=True)
-            record_demos(cfg, path)
+            progress.write(f"train.py: {path} not found, recording {cfg.n_demos} demos with the scripted expert")
+            record_demos(cfg, path, progress)
+        else:
+            progress.add("demo", cfg.n_demos)
         d = episodes.load_demos(path)
         sym_seed = cfg.seed + 31337 if cfg.symmetry else None
         shapes = {k: d["obs"][k].shape[1:] for k in keys if k in d["obs"]}
@@ -400,71 +499,87 @@ def setup(cfg: TrainConfig):
     mode = "symmetric" if demo is not None else "shared"
     sampler = replay.Sampler(online, demo, cfg.batch_size, mode, agent.device)
     if replay.attach_trunk_cache(agent, online, demo):
-        print(f"train.py: {acfg.encoder} starts with frozen layers and its input is not augmented: each stored "
-              f"observation's output of them is computed once and cached"
-              + (f" (--trunk-shift {acfg.trunk_shift} shifts the cached features)" if acfg.trunk_shift else ""), flush=True)
-    return run_dir, agent, online, demo, sampler, state
+        progress.write(f"train.py: {acfg.encoder} starts with frozen layers and its input is not augmented: each "
+                       f"stored observation's output of them is computed once and cached"
+                       + (f" (--trunk-shift {acfg.trunk_shift} shifts the cached features)" if acfg.trunk_shift
+                          else ""))
+    return run_dir, agent, online, demo, sampler, state, progress
 
 
-def warm_start(cfg, agent, demo, logger, state) -> bool:
+def warm_start(cfg, agent, demo, logger, state, progress: RunProgress) -> bool:
     """Optional, not in the paper: actor (+ encoder) max-likelihood on the demos, then critic-only steps on the
     demos (so the first actor updates see a critic that has seen the demos' returns). -> True if it ran."""
-    import replay
-    from tqdm import tqdm
     if state["warm"] or cfg.agent == "bc" or demo is None or not (cfg.bc_warmstart or cfg.critic_warmup):
         return False
     dsam = replay.Sampler(demo, None, cfg.batch_size, "shared", agent.device)
-    bar = tqdm(total=cfg.bc_warmstart + cfg.critic_warmup, desc="warm start (BC, then critic)", disable=not cfg.progress)
+    progress.phase("warm start (BC, then critic)")
     loss = float("nan")
     for i in range(cfg.bc_warmstart):
         loss = agent.bc_pretrain_step(dsam.sample())
-        bar.update(1)
+        progress.add("warm")
         if i % 50 == 0:
-            bar.set_postfix(bc_nll=f"{loss:.2f}")
+            progress.bar.set_postfix(bc_nll=f"{loss:.2f}")
     m = {}
     for i in range(cfg.critic_warmup):
         _, m = agent._critic_step(dsam.sample())
-        bar.update(1)
-    bar.close()
+        progress.add("warm")
     logger.log({"step": 0, "kind": "warmstart", "actor_loss": loss, "updates": agent.updates,
                 **{k: float(v) for k, v in m.items()}})
     state["warm"] = True
     return True
 
 
-def evaluate_agent(cfg, agent, n: int, progress: bool) -> dict:
-    import episodes
+def evaluate_agent(cfg, agent, n: int, progress: RunProgress | None = None) -> dict:
+    """cfg.eval_episodes-style evaluation on the eval boxes (seeds 10000+, not the test seeds)."""
     ev = make_env(cfg, cfg.eval_boxes, cfg.seed + 999)
+    ticker = progress.evaluation(n) if progress is not None else None
     try:
-        return episodes.evaluate(AgentPolicy(agent), ev, episodes=n, seed=10_000, progress=progress)
+        return episodes.evaluate(AgentPolicy(agent), ev, episodes=n, seed=10_000, progress=False, record=ticker)
     finally:
         ev.close()
+        if ticker is not None:
+            ticker.done()
+
+
+def log_eval(logger, kind: str, step: int, ev: dict, agent, t_start: float):
+    logger.log({"step": step, "kind": kind, "eval_success_rate": ev["success_rate"],
+                "eval_return_mean": ev["return_mean"], "eval_time_mean": ev["time_mean"], "updates": agent.updates,
+                "wall_s": time.time() - t_start})
+
+
+def log_episode(cfg, logger, progress, state, agent, ep_ret: float, ep_len: int, success: bool, sps: float,
+                t_start: float, metrics: dict):
+    """End of a training episode: the last-20 success and return windows, a 'train' row, the bar's postfix."""
+    state["episode"] += 1
+    state["successes"] = (state["successes"] + [success])[-20:]
+    state["returns"] = (state["returns"] + [ep_ret])[-20:]
+    logger.log({"step": state["step"], "episode": state["episode"], "kind": "train", "return": ep_ret,
+                "success": int(success), "success_rate_20": float(np.mean(state["successes"])), "ep_steps": ep_len,
+                "sps": sps, "updates": agent.updates, "wall_s": time.time() - t_start, **metrics})
+    progress.bar.set_postfix(success=f"{np.mean(state['successes']):.2f}", ret=f"{np.mean(state['returns']):.1f}",
+                             sps=f"{sps:.1f}", upd=agent.updates)
 
 
 def train(cfg: TrainConfig) -> dict:
-    import backend
-    from tqdm import tqdm
-    run_dir, agent, online, demo, sampler, state = setup(cfg)
+    run_dir, agent, online, demo, sampler, state, progress = setup(cfg)
     logger = Logger(run_dir)
     t_start = time.time() - state["wall_s"]
     if cfg.agent == "bc":
-        return train_bc(cfg, run_dir, agent, online, demo, sampler, state, logger)
-    env = make_env(cfg, cfg.boxes, cfg.seed)  # before the warm start: unreachable hardware fails in seconds, not minutes
-    if warm_start(cfg, agent, demo, logger, state):
+        return train_bc(cfg, run_dir, agent, online, demo, sampler, state, logger, progress)
+    env = make_env(cfg, cfg.boxes, cfg.seed)  # before the warm start: unreachable hardware fails in seconds
+    if warm_start(cfg, agent, demo, logger, state, progress):
         save_checkpoint(run_dir, cfg, agent, online, demo, state)
-        import shutil
         shutil.copyfile(os.path.join(run_dir, "policy.pt"), os.path.join(run_dir, "policy_warmstart.pt"))
         if cfg.eval_every:
-            ev = evaluate_agent(cfg, agent, cfg.eval_episodes, False)
-            logger.log({"step": 0, "kind": "eval", "eval_success_rate": ev["success_rate"],
-                        "eval_return_mean": ev["return_mean"], "eval_time_mean": ev["time_mean"],
-                        "updates": agent.updates, "wall_s": time.time() - t_start})
-            print(f"after warm start: eval success {ev['success_rate']:.2f} return {ev['return_mean']:.1f}", flush=True)
+            progress.phase("evaluation after the warm start")
+            ev = evaluate_agent(cfg, agent, cfg.eval_episodes, progress)
+            log_eval(logger, "eval", 0, ev, agent, t_start)
+            progress.write(f"after warm start: eval success {ev['success_rate']:.2f} return {ev['return_mean']:.1f}")
     rng = np.random.default_rng(cfg.seed + state["step"])
-    obs, _ = env.reset(seed=cfg.seed * 100_000 + state["episode"], options={"box_index": state["episode"] % env.unwrapped.n_boxes})
+    obs, _ = env.reset(seed=cfg.seed * 100_000 + state["episode"],
+                       options={"box_index": state["episode"] % env.unwrapped.n_boxes})
     ep_ret, ep_len, m = 0.0, 0, {}
-    bar = tqdm(total=cfg.steps, initial=state["step"], desc=os.path.basename(run_dir), disable=not cfg.progress,
-               dynamic_ncols=True)
+    progress.phase("training")
     t_sps, s_sps, sps = time.time(), state["step"], 0.0
     interrupted = False
     try:
@@ -479,167 +594,157 @@ def train(cfg: TrainConfig) -> dict:
             ep_ret += float(r)
             ep_len += 1
             state["step"] += 1
-            bar.update(1)
             if sampler.ready(cfg.training_starts):
                 state["updates_owed"] += cfg.updates_per_step
                 while state["updates_owed"] >= 1.0:
                     m = agent.update([sampler.sample() for _ in range(cfg.utd)])
                     state["updates_owed"] -= 1.0
+            progress.add("step")
             if term or trunc:
-                state["episode"] += 1
-                state["successes"] = (state["successes"] + [bool(info.get("success", False))])[-20:]
-                state["returns"] = (state["returns"] + [ep_ret])[-20:]
                 now = time.time()
                 sps = (state["step"] - s_sps) / max(now - t_sps, 1e-9)
                 t_sps, s_sps = now, state["step"]
-                logger.log({"step": state["step"], "episode": state["episode"], "kind": "train", "return": ep_ret,
-                            "success": int(bool(info.get("success", False))),
-                            "success_rate_20": float(np.mean(state["successes"])), "ep_steps": ep_len, "sps": sps,
-                            "updates": agent.updates, "wall_s": now - t_start, **m})
-                bar.set_postfix(success=f"{np.mean(state['successes']):.2f}", ret=f"{np.mean(state['returns']):.1f}",
-                                sps=f"{sps:.1f}", upd=agent.updates)
+                log_episode(cfg, logger, progress, state, agent, ep_ret, ep_len, bool(info.get("success", False)),
+                            sps, t_start, m)
                 ep_ret, ep_len = 0.0, 0
                 obs, _ = env.reset(seed=cfg.seed * 100_000 + state["episode"],
                                    options={"box_index": state["episode"] % env.unwrapped.n_boxes})
-            if cfg.eval_every and state["step"] % cfg.eval_every == 0 and state["step"] < cfg.steps:
-                periodic_eval(cfg, run_dir, agent, state, logger, t_start, bar)
-            if state["step"] % cfg.checkpoint_every == 0:
-                state["wall_s"] = time.time() - t_start
-                save_checkpoint(run_dir, cfg, agent, online, demo, state)
+            after_step(cfg, run_dir, agent, online, demo, state, logger, t_start, progress)
     except KeyboardInterrupt:
         interrupted = True
     finally:
-        bar.close()
         env.close()
-    return save_and_finish(cfg, run_dir, agent, online, demo, state, logger, t_start, interrupted)
+    return save_and_finish(cfg, run_dir, agent, online, demo, state, logger, t_start, interrupted, progress)
 
 
-def periodic_eval(cfg, run_dir, agent, state, logger, t_start, bar):
+def after_step(cfg, run_dir, agent, online, demo, state, logger, t_start, progress):
+    """Every step of train / train_bc: the periodic evaluation and checkpoint when they are due."""
+    if cfg.eval_every and state["step"] % cfg.eval_every == 0 and state["step"] < cfg.steps:
+        periodic_eval(cfg, run_dir, agent, state, logger, t_start, progress)
+    if state["step"] % cfg.checkpoint_every == 0:
+        state["wall_s"] = time.time() - t_start
+        save_checkpoint(run_dir, cfg, agent, online, demo, state)
+
+
+def periodic_eval(cfg, run_dir, agent, state, logger, t_start, progress):
     """Evaluation during training (cfg.eval_episodes, seeds 10000+, not the test seeds): logged as an 'eval' row;
     the best one so far (ties: the later) is kept as policy_best.pt."""
-    ev = evaluate_agent(cfg, agent, cfg.eval_episodes, False)
-    logger.log({"step": state["step"], "kind": "eval", "eval_success_rate": ev["success_rate"],
-                "eval_return_mean": ev["return_mean"], "eval_time_mean": ev["time_mean"],
-                "updates": agent.updates, "wall_s": time.time() - t_start})
-    bar.write(f"step {state['step']}: eval success {ev['success_rate']:.2f} return {ev['return_mean']:.1f}")
+    progress.phase(f"evaluation at step {state['step']}")
+    ev = evaluate_agent(cfg, agent, cfg.eval_episodes, progress)
+    progress.phase("training")
+    log_eval(logger, "eval", state["step"], ev, agent, t_start)
+    progress.write(f"step {state['step']}: eval success {ev['success_rate']:.2f} return {ev['return_mean']:.1f}")
     if ev["success_rate"] >= state.get("best_eval", -1.0):
         state["best_eval"] = ev["success_rate"]
         atomic_torch_save(agents.policy_payload(cfg.agent, agent, cfg.symmetry, {"step": state["step"]}),
-                                 os.path.join(run_dir, "policy_best.pt"))
+                          os.path.join(run_dir, "policy_best.pt"))
 
 
-def train_bc(cfg, run_dir, agent, online, demo, sampler, state, logger):
+def train_bc(cfg, run_dir, agent, online, demo, sampler, state, logger, progress):
     """BC: cfg.steps gradient steps of BCAgent on batches of the demos (no env steps; 'step' counts gradient
     steps), evaluated every cfg.eval_every steps like the RL runs, then the final evaluation."""
-    from tqdm import tqdm
     t_start = time.time() - state["wall_s"]
-    bar = tqdm(total=cfg.steps, initial=state["step"], desc=os.path.basename(run_dir), disable=not cfg.progress)
+    progress.phase("training")
     interrupted = False
     try:
         while state["step"] < cfg.steps:
             m = agent.update([sampler.sample()])
             state["step"] += 1
-            bar.update(1)
+            progress.add("step")
             if state["step"] % 100 == 0:
-                bar.set_postfix(loss=f"{m['bc_loss']:.2f}", suction=f"{m['suction_on_mean']:.2f}")
-                logger.log({"step": state["step"], "kind": "train", "actor_loss": m["bc_loss"], "updates": agent.updates,
-                            "wall_s": time.time() - t_start})
-            if cfg.eval_every and state["step"] % cfg.eval_every == 0 and state["step"] < cfg.steps:
-                periodic_eval(cfg, run_dir, agent, state, logger, t_start, bar)
-            if state["step"] % cfg.checkpoint_every == 0:
-                state["wall_s"] = time.time() - t_start
-                save_checkpoint(run_dir, cfg, agent, online, demo, state)
+                progress.bar.set_postfix(loss=f"{m['bc_loss']:.2f}", suction=f"{m['suction_on_mean']:.2f}")
+                logger.log({"step": state["step"], "kind": "train", "actor_loss": m["bc_loss"],
+                            "updates": agent.updates, "wall_s": time.time() - t_start})
+            after_step(cfg, run_dir, agent, online, demo, state, logger, t_start, progress)
     except KeyboardInterrupt:
         interrupted = True
-    finally:
-        bar.close()
-    return save_and_finish(cfg, run_dir, agent, online, demo, state, logger, t_start, interrupted)
+    return save_and_finish(cfg, run_dir, agent, online, demo, state, logger, t_start, interrupted, progress)
 
 
-def save_and_finish(cfg, run_dir, agent, online, demo, state, logger, t_start, interrupted: bool) -> dict:
+def save_and_finish(cfg, run_dir, agent, online, demo, state, logger, t_start, interrupted: bool,
+                    progress: RunProgress) -> dict:
     """Last checkpoint; on Ctrl-C say how to resume and exit 130, else the final evaluation."""
     state["wall_s"] = time.time() - t_start
     save_checkpoint(run_dir, cfg, agent, online, demo, state)
     if interrupted:
+        progress.close()
         logger.close()
         print(f"train.py: interrupted at step {state['step']}; saved {run_dir}/checkpoint.pt "
               f"(continue with: python train.py --resume {run_dir})", flush=True)
         raise SystemExit(130)
-    return finish(cfg, run_dir, agent, state, logger, t_start)
+    return finish(cfg, run_dir, agent, state, logger, t_start, progress)
 
 
-def finish(cfg, run_dir, agent, state, logger, t_start) -> dict:
-    import episodes
+def evaluate_command(cfg: TrainConfig, run_dir: str) -> str:
+    """The command that evaluates a run with the paper's protocol."""
+    if cfg.backend == "real":
+        return f"python evaluate.py --policy {run_dir} --backend real --env-kw '...'"
+    return f"python evaluate.py --policy {run_dir} --boxes unseen"
+
+
+def finish(cfg, run_dir, agent, state, logger, t_start, progress: RunProgress) -> dict:
     if cfg.final_eval_episodes <= 0:
+        progress.close()
         logger.close()
-        print(f"done: {state['step']} steps, no final evaluation; run: python evaluate.py --policy {run_dir}"
-              + (" --backend real --env-kw '...'" if cfg.backend == "real" else ""), flush=True)
+        print(f"done: {state['step']} steps, no final evaluation; evaluate it with: {evaluate_command(cfg, run_dir)}",
+              flush=True)
         return dict(run_dir=run_dir, step=state["step"], updates=agent.updates, wall_s=time.time() - t_start)
-    ev = evaluate_agent(cfg, agent, cfg.final_eval_episodes, cfg.progress)
-    logger.log({"step": state["step"], "kind": "final_eval", "eval_success_rate": ev["success_rate"],
-                "eval_return_mean": ev["return_mean"], "eval_time_mean": ev["time_mean"], "updates": agent.updates,
-                "wall_s": time.time() - t_start})
+    progress.phase("final evaluation")
+    ev = evaluate_agent(cfg, agent, cfg.final_eval_episodes, progress)
+    progress.close()
+    log_eval(logger, "final_eval", state["step"], ev, agent, t_start)
     logger.close()
     out = {k: v for k, v in ev.items() if k != "rows"}
     out.update(run_dir=run_dir, step=state["step"], updates=agent.updates, wall_s=time.time() - t_start)
     episodes.write_json(os.path.join(run_dir, "eval.json"), dict(out, rows=ev["rows"]))
     print(f"final evaluation ({cfg.final_eval_episodes} episodes, boxes {cfg.eval_boxes}): success "
           f"{100 * ev['success_rate']:.1f} %, return {ev['return_mean']:.1f} +- {ev['return_std']:.1f}, "
-          f"time {ev['time_mean']:.2f} +- {ev['time_std']:.2f} s  [{run_dir}]", flush=True)
+          f"time {ev['time_mean']:.2f} +- {ev['time_std']:.2f} s  [{run_dir}]\n"
+          f"evaluate it on the test seeds with: {evaluate_command(cfg, run_dir)}", flush=True)
     return out
 
 
-def extra_env_kwargs(cfg: TrainConfig) -> dict:
-    """--env-kw parsed (env.parse_env_kw), or one clear line."""
-    import env as envmod
-    try:
-        return envmod.parse_env_kw(cfg.env_kw)
-    except ValueError as e:
-        raise SystemExit(f"train.py: {e}") from None
-
-
-def env_kwargs(cfg: TrainConfig, boxes: str, seed: int) -> dict:
-    return dict(backend=cfg.backend, obs=obs_keys(cfg), boxes=boxes, seed=seed, **extra_env_kwargs(cfg))
+def actor_messages(q, wait: bool):
+    """What the actor process has sent so far, in order; with `wait`, the first one may take up to 0.5 s (when
+    there is nothing to learn from yet)."""
+    while True:
+        try:
+            msg = q.get(timeout=0.5) if wait else q.get_nowait()
+        except queue_mod.Empty:
+            return
+        wait = False
+        yield msg
 
 
 def train_async(cfg: TrainConfig) -> dict:
     """Actor process (env + policy, 1 thread) and learner (this process): transitions flow through a queue, the
     encoder + actor weights go back through shared memory every `weights_every` learner steps. The learner runs as
     fast as it can (one learner step = utd critic updates + 1 actor update), as in the reference's agentlace split."""
-    import queue as queue_mod
-    import torch.multiprocessing as tmp
-    import actors
-    from tqdm import tqdm
-    run_dir, agent, online, demo, sampler, state = setup(cfg)
+    run_dir, agent, online, demo, sampler, state, progress = setup(cfg)
     if cfg.agent == "bc":
         raise ValueError("--async needs an RL agent (sac or drq); bc trains offline")
     if not cfg.threads:
         torch.set_num_threads(max(1, (os.cpu_count() or 2) // 2))  # the actor process has its own core
     logger = Logger(run_dir)
     t_start = time.time() - state["wall_s"]
-    if warm_start(cfg, agent, demo, logger, state):
+    if warm_start(cfg, agent, demo, logger, state, progress):
         save_checkpoint(run_dir, cfg, agent, online, demo, state)
     ctx = tmp.get_context("spawn")
     q, stop, lock = ctx.Queue(maxsize=256), ctx.Event(), ctx.Lock()
     version = ctx.Value("i", 0)
     shared = actors.shared_policy_weights(agent)
+    env_kw = dict(backend=cfg.backend, obs=obs_keys(cfg), boxes=cfg.boxes, seed=cfg.seed, **extra_env_kwargs(cfg))
     actor = ctx.Process(target=actors.run_actor, daemon=True,
-                        args=(env_kwargs(cfg, cfg.boxes, cfg.seed), cfg.symmetry, dataclasses.asdict(agent.cfg), shared,
+                        args=(env_kw, cfg.symmetry, dataclasses.asdict(agent.cfg), shared,
                               version, lock, q, stop, cfg.seed, state["episode"], cfg.steps - state["step"],
                               max(0, cfg.random_steps - state["step"])))
     actor.start()
-    bar = tqdm(total=cfg.steps, initial=state["step"], desc=os.path.basename(run_dir) + " [async]",
-               disable=not cfg.progress, dynamic_ncols=True)
+    progress.phase("training [async]")
     ep_ret, ep_len, m, actor_sps, learner_steps, overruns = 0.0, 0, {}, float("nan"), 0, 0
     interrupted, actor_done = False, False
     try:
         while state["step"] < cfg.steps and not actor_done:
-            got = 0
-            while True:  # drain what the actor sent; block briefly only when there is nothing to learn from yet
-                try:
-                    msg = q.get(timeout=0.5) if (got == 0 and not sampler.ready(cfg.training_starts)) else q.get_nowait()
-                except queue_mod.Empty:
-                    break
+            for msg in actor_messages(q, wait=not sampler.ready(cfg.training_starts)):
                 if msg[0] == "done":
                     actor_done = True
                     break
@@ -647,23 +752,15 @@ def train_async(cfg: TrainConfig) -> dict:
                     actor_sps = msg[1]
                     if msg[2] > overruns:  # a paced backend (the robot) missed its 10 Hz beat
                         overruns = msg[2]
-                        tqdm.write(f"train.py: the actor missed its 10 Hz step period {overruns} time(s) so far")
+                        progress.write(f"train.py: the actor missed its 10 Hz step period {overruns} time(s) so far")
                     continue
                 r, summ = actors.store_actor_transition(online, msg)
-                got += 1
                 state["step"] += 1
                 ep_ret, ep_len = ep_ret + r, ep_len + 1
-                bar.update(1)
+                progress.add("step")
                 if summ is not None:
-                    state["episode"] += 1
-                    state["successes"] = (state["successes"] + [summ["success"]])[-20:]
-                    state["returns"] = (state["returns"] + [ep_ret])[-20:]
-                    logger.log({"step": state["step"], "episode": state["episode"], "kind": "train", "return": ep_ret,
-                                "success": int(summ["success"]), "success_rate_20": float(np.mean(state["successes"])),
-                                "ep_steps": ep_len, "sps": actor_sps, "updates": agent.updates,
-                                "wall_s": time.time() - t_start, **m})
-                    bar.set_postfix(success=f"{np.mean(state['successes']):.2f}",
-                                    ret=f"{np.mean(state['returns']):.1f}", sps=f"{actor_sps:.1f}", upd=agent.updates)
+                    log_episode(cfg, logger, progress, state, agent, ep_ret, ep_len, summ["success"], actor_sps,
+                                t_start, m)
                     ep_ret, ep_len = 0.0, 0
                 if state["step"] % cfg.checkpoint_every == 0:
                     state["wall_s"] = time.time() - t_start
@@ -677,7 +774,6 @@ def train_async(cfg: TrainConfig) -> dict:
         interrupted = True
     finally:
         stop.set()
-        bar.close()
         try:  # let the actor exit cleanly: drain so its last put() does not block
             while actor.is_alive():
                 try:
@@ -688,44 +784,10 @@ def train_async(cfg: TrainConfig) -> dict:
         except KeyboardInterrupt:
             actor.terminate()
     online.end_episode()
-    return save_and_finish(cfg, run_dir, agent, online, demo, state, logger, t_start, interrupted)
+    return save_and_finish(cfg, run_dir, agent, online, demo, state, logger, t_start, interrupted, progress)
 
 
-def plot_curve(run_dir: str, out: str | None = None, baseline: float | None = None) -> str:
-    """Learning curve of a run: training success (last 20 episodes) and evaluation success vs env steps, and the
-    training return; warm-start / final evaluations marked. -> PNG path."""
-    import matplotlib
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-    path = os.path.join(run_dir, "progress.csv")
-    if not os.path.exists(path):
-        raise FileNotFoundError(f"{run_dir}: no progress.csv")
-    rows = list(csv.DictReader(open(path, newline="")))
-    num = lambda r, k: float(r[k]) if r.get(k) not in (None, "") else float("nan")
-    tr = [r for r in rows if r["kind"] == "train"]
-    ev = [r for r in rows if r["kind"] in ("eval", "final_eval")]
-    fig, (a1, a2) = plt.subplots(1, 2, figsize=(11, 3.8))
-    a1.plot([num(r, "step") for r in tr], [num(r, "success_rate_20") for r in tr], label="train (last 20 episodes)")
-    a1.plot([num(r, "step") for r in ev], [num(r, "eval_success_rate") for r in ev], "o-", label="evaluation (deterministic)")
-    fin = [r for r in ev if r["kind"] == "final_eval"]
-    if fin:
-        a1.plot([num(fin[-1], "step")], [num(fin[-1], "eval_success_rate")], "r*", ms=14, label="final evaluation")
-    if baseline is not None:
-        a1.axhline(baseline, color="k", ls="--", label=f"behaviour tree ({100 * baseline:.1f} %)")
-    a1.set(xlabel="env steps", ylabel="success rate", ylim=(-0.02, 1.02), title=os.path.basename(run_dir.rstrip("/")))
-    a1.legend(fontsize=8)
-    a2.plot([num(r, "step") for r in tr], [num(r, "return") for r in tr], ".", ms=3, label="train episode return")
-    a2.plot([num(r, "step") for r in ev], [num(r, "eval_return_mean") for r in ev], "o-", label="evaluation mean return")
-    a2.set(xlabel="env steps", ylabel="return")
-    a2.legend(fontsize=8)
-    fig.tight_layout()
-    out = out or os.path.join(run_dir, "curve.png")
-    atomic_write(out, lambda f: fig.savefig(f, format="png", dpi=110))
-    plt.close(fig)
-    return out
-
-
-RESUME_OVERRIDES = ("steps", "threads", "device", "progress")  # --resume RUN_DIR takes these flags; the rest is the run's
+RESUME_OVERRIDES = ("steps", "threads", "device", "progress")  # --resume RUN_DIR takes these; the rest is the run's
 
 
 def main(argv=None):
@@ -733,12 +795,12 @@ def main(argv=None):
     fast.reuse_freed_memory()  # measured: the conv encoders' updates are ~1.4x faster on CPU (encoders.py)
     try:
         if cfg.plot:
-            print(plot_curve(cfg.plot, cfg.plot_out, cfg.baseline))
+            print(plot_curves(cfg.plot, cfg.plot_out or os.path.join(cfg.plot, "curve.png"), cfg.baseline))
             return None
         if cfg.resume:  # the run's own config; what does not change the experiment may be given anew
             other = sorted(given - set(RESUME_OVERRIDES) - {"resume"})
             if other:
-                flag = {f.name: _flag(f) for f in dataclasses.fields(TrainConfig)}
+                flag = {f.name: cli.flag(f) for f in fields(TrainConfig)}
                 raise ValueError(f"--resume continues the run with its own config; only "
                                  f"{', '.join(flag[k] for k in RESUME_OVERRIDES)} may be given with it, not "
                                  f"{', '.join(flag[k] for k in other)}")

@@ -1,0 +1,126 @@
+"""logger.py — a training run's log: progress.csv (one row per event) + TensorBoard scalars, and its learning curve.
+
+`Logger(run_dir).log(row)` appends a row (train episode, evaluation, warm start, final evaluation: the `kind`
+column) and writes every numeric value as the TensorBoard scalar `<kind>/<name>`. `plot_curves(path)` draws any
+progress.csv: success and return first (training rows as lines, evaluations as dots, the final evaluation as a
+star), then the other numeric columns. `python train.py --plot RUN_DIR` and `python evaluate.py --curves RUN_DIR`
+both call it. Imports nothing of the project but files.py.
+"""
+from __future__ import annotations
+
+import csv
+import os
+
+import numpy as np
+
+from files import atomic_write
+
+
+class Logger:
+    """progress.csv (one row per event, fixed columns) + TensorBoard scalars."""
+    FIELDS = ["step", "episode", "kind", "return", "success", "success_rate_20", "ep_steps", "sps", "updates",
+              "critic_loss", "actor_loss", "q", "alpha", "entropy", "eval_success_rate", "eval_return_mean",
+              "eval_time_mean", "wall_s"]
+
+    def __init__(self, run_dir: str):
+        from torch.utils.tensorboard import SummaryWriter  # tensorboard's import takes seconds: only when logging
+        self.path = os.path.join(run_dir, "progress.csv")
+        new = not os.path.exists(self.path)
+        self.f = open(self.path, "a", newline="")
+        self.w = csv.DictWriter(self.f, self.FIELDS, extrasaction="ignore")
+        if new:
+            self.w.writeheader()
+        self.tb = SummaryWriter(run_dir)
+
+    def log(self, row: dict):
+        self.w.writerow(row)
+        self.f.flush()
+        for k, v in row.items():
+            if k not in ("step", "kind", "episode") and isinstance(v, (int, float)) and v == v:
+                self.tb.add_scalar(f"{row.get('kind', 'train')}/{k}", v, row["step"])
+
+    def close(self):
+        self.f.close()
+        self.tb.close()
+
+
+# --------------------------------------------------------------------------------------------- learning curve
+X_COLUMNS = ("step", "env_steps", "env_step", "steps", "global_step")     # the x axis: the first of these present
+PANELS = {  # panel title -> its columns (label, matplotlib style); the columns of neither panel get one each
+    "success rate": [("success_rate_20", "train (last 20 episodes)", "-"), ("success", "success", "-"),
+                     ("eval_success_rate", "evaluation (deterministic)", "o-")],
+    "return": [("return", "train episode return", "."), ("episode_return", "episode return", "-"),
+               ("eval_return_mean", "evaluation mean return", "o-")],
+}
+OTHER_FIRST = ("critic_loss", "actor_loss", "q", "alpha", "entropy", "eval_time_mean", "ep_steps", "sps")
+NOT_PLOTTED = ("episode", "wall_s", "updates")
+MAX_PANELS = 12
+
+
+def _num(v) -> float:
+    try:
+        return float(v)
+    except (TypeError, ValueError):
+        return float("nan")
+
+
+def read_progress(path: str) -> list[dict]:
+    """The rows of a progress.csv (path: the file or its run dir); FileNotFoundError / ValueError in one line."""
+    csv_path = os.path.join(path, "progress.csv") if os.path.isdir(path) else path
+    if not os.path.exists(csv_path):
+        raise FileNotFoundError(f"{path}: no progress.csv")
+    with open(csv_path, newline="") as f:
+        rows = list(csv.DictReader(f))
+    if not rows:
+        raise ValueError(f"{csv_path}: no rows")
+    return rows
+
+
+def plot_curves(path: str, out: str, baseline: float | None = None) -> str:
+    """progress.csv (of a run dir, or the file) -> PNG `out`: success rate and return against the step, then one
+    panel per other numeric column (at most MAX_PANELS). `baseline`: a success rate drawn as a dashed line (e.g.
+    the behaviour tree's). Each column is drawn on the rows where it has a value. -> out."""
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    rows = read_progress(path)
+    cols = {k: np.array([_num(r.get(k)) for r in rows]) for k in rows[0]}
+    cols = {k: v for k, v in cols.items() if np.isfinite(v).any()}
+    xk = next((k for k in X_COLUMNS if k in cols), None)
+    x = cols.pop(xk) if xk else np.arange(len(rows), dtype=float)
+    panels = {t: [c for c in cs if c[0] in cols] for t, cs in PANELS.items()}
+    panels = {t: cs for t, cs in panels.items() if cs}
+    in_panels = {c[0] for cs in panels.values() for c in cs}
+    rest = [k for k in OTHER_FIRST if k in cols] + [k for k in cols if k not in OTHER_FIRST]
+    for k in rest:
+        if k not in in_panels and k not in NOT_PLOTTED and len(panels) < MAX_PANELS:
+            panels[k] = [(k, None, "-")]
+    if not panels:
+        raise ValueError(f"{path}: progress.csv has no numeric columns")
+    nc = min(3, len(panels))
+    nr = (len(panels) + nc - 1) // nc
+    fig, axs = plt.subplots(nr, nc, figsize=(4.5 * nc, 3.4 * nr), squeeze=False)
+    final = np.array([r.get("kind") == "final_eval" for r in rows])
+    for ax, (title, cs) in zip(axs.flat, panels.items()):
+        for k, label, style in cs:
+            m = np.isfinite(cols[k])
+            ax.plot(x[m], cols[k][m], style, lw=1.2, ms=3 if style == "." else 4, label=label)
+        if title == "success rate":
+            m = final & np.isfinite(cols.get("eval_success_rate", np.full(len(rows), np.nan)))
+            if m.any():
+                ax.plot(x[m][-1:], cols["eval_success_rate"][m][-1:], "r*", ms=14, label="final evaluation")
+            if baseline is not None:
+                ax.axhline(baseline, color="k", ls="--", label=f"baseline ({100 * baseline:.1f} %)")
+            ax.set_ylim(-0.02, 1.02)
+        if any(label for _, label, _ in cs) or (title == "success rate" and baseline is not None):
+            ax.legend(fontsize=8)
+        ax.set_title(title)
+        ax.set_xlabel(xk or "row")
+        ax.grid(alpha=0.3)
+    for ax in list(axs.flat)[len(panels):]:
+        ax.axis("off")
+    fig.suptitle(f"training progress: {os.path.normpath(path)}")
+    fig.tight_layout()
+    atomic_write(out, lambda f: fig.savefig(f, format="png", dpi=110))
+    plt.close(fig)
+    return out
