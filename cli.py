@@ -50,7 +50,8 @@ def default_of(f: dataclasses.Field):
 
 def _argument(f: dataclasses.Field, t) -> dict:
     """add_argument kwargs for a field of type t."""
-    kw = dict(dest=f.name, help=f"{f.metadata.get('help', '')} (default: {default_of(f)})")
+    d = default_of(f)
+    kw = dict(dest=f.name, help=f.metadata.get("help", "") + ("" if d in ("", ()) else f" (default: {d})"))
     if typing.get_origin(t) in (typing.Union, types.UnionType):              # X | None -> X
         t = next(a for a in typing.get_args(t) if a is not type(None))
     args = typing.get_args(t)
@@ -59,7 +60,6 @@ def _argument(f: dataclasses.Field, t) -> dict:
     elif typing.get_origin(t) is Literal:
         kw.update(choices=list(args), type=type(args[0]))
     elif t in (tuple, list) or typing.get_origin(t) in (tuple, list):      # element type: hint, else the default's
-        d = default_of(f)
         kw.update(nargs="+", type=args[0] if args else type(d[0]) if d else str)
     else:
         kw["type"] = t

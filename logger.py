@@ -1,10 +1,13 @@
-"""logger.py — a training run's log: progress.csv (one row per event) + TensorBoard scalars, and its learning curve.
+"""logger.py — what a training run shows and writes as it goes: progress.csv (one row per event) + TensorBoard
+scalars, the run's one progress bar, and the learning curve.
 
 `Logger(run_dir).log(row)` appends a row (train episode, evaluation, warm start, final evaluation: the `kind`
 column) and writes every numeric value as the TensorBoard scalar `<kind>/<name>`. `plot_curves(path)` draws any
 progress.csv: success and return first (training rows as lines, evaluations as dots, the final evaluation as a
 star), then the other numeric columns. `python train.py --plot RUN_DIR` and `python evaluate.py --curves RUN_DIR`
-both call it. Imports nothing of the project but files.py.
+both call it. `RunProgress` is one tqdm bar over a whole run, its unit the caller's estimate of the work (train.py:
+estimated ms of demos, warm start, steps and evaluations), so that its ETA is the whole run's.
+Imports nothing of the project but files.py.
 """
 from __future__ import annotations
 
@@ -12,6 +15,7 @@ import csv
 import os
 
 import numpy as np
+from tqdm import tqdm
 
 from files import atomic_write
 
@@ -42,6 +46,54 @@ class Logger:
     def close(self):
         self.f.close()
         self.tb.close()
+
+
+# --------------------------------------------------------------------------------------------- progress bar
+BAR_FORMAT = "{desc}: {percentage:3.0f}%|{bar}| {elapsed}<{remaining}{postfix}"  # no counts: the unit is estimated
+
+
+class RunProgress:
+    """One tqdm bar for a run made of kinds of work (`costs`: {unit: estimated cost of one}); `total` and `done`
+    in the same cost. `add(unit, n)` counts n units done; `phase` names what runs now; `evaluation(n)` gives a
+    `record` hook for episodes.evaluate that counts each env step (an episode counts `episode_steps`, its budget,
+    however long it ran: call .done() after the evaluation)."""
+
+    def __init__(self, costs: dict, total: float, done: float, name: str, enabled: bool = True,
+                 episode_steps: int = 100):
+        self.cost, self.name, self.episode_steps = costs, name, episode_steps
+        self.bar = tqdm(total=total, initial=min(done, total), desc=name, disable=not enabled, dynamic_ncols=True,
+                        bar_format=BAR_FORMAT)
+
+    def phase(self, what: str):
+        self.bar.set_description_str(f"{self.name}: {what}")
+        self.bar.set_postfix_str("")
+
+    def add(self, unit: str, n: float = 1):
+        self.bar.update(self.cost[unit] * n)
+
+    def evaluation(self, n_episodes: int, unit: str = "eval_step") -> _EvalSteps:
+        return _EvalSteps(self, unit, n_episodes * self.episode_steps)
+
+    def write(self, text: str):
+        self.bar.write(text)
+
+    def close(self):
+        self.bar.close()
+
+
+class _EvalSteps:
+    """episodes.evaluate's `record` hook: one `unit` per env step, then .done() counts the rest of the budget."""
+
+    def __init__(self, progress: RunProgress, unit: str, budget: int):
+        self.progress, self.unit, self.budget, self.steps = progress, unit, budget, 0
+
+    def __call__(self, episode, t, obs, action, reward, info):
+        if t > 0 and self.steps < self.budget:
+            self.steps += 1
+            self.progress.add(self.unit)
+
+    def done(self):
+        self.progress.add(self.unit, self.budget - self.steps)
 
 
 # --------------------------------------------------------------------------------------------- learning curve

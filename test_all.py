@@ -1472,7 +1472,7 @@ def test_train_progress_bar_plans_the_whole_run():
     bc = train.config_for("bc")
     assert train.planned_work(bc)["warm"] == 0 and train.planned_work(bc)["step"] == 2000
     costs = train.work_costs(train.config_for("cpu"))
-    assert costs["step"] > costs["eval_step"] > 0 and train.work_costs(cfg)["step"] > 2 * costs["step"]
+    assert costs["step"] > costs["eval_step"] > 0 and train.work_costs(cfg)["step"] > costs["step"]
 
 
 def test_logger_plots_train_and_other_progress_files(tmp_path):
@@ -1494,6 +1494,17 @@ def test_logger_plots_train_and_other_progress_files(tmp_path):
         logger.plot_curves(str(tmp_path / "empty.csv"), str(tmp_path / "e.png"))
     with pytest.raises(FileNotFoundError, match="no progress.csv"):
         logger.plot_curves(str(tmp_path / "nowhere"), str(tmp_path / "e.png"))
+    # the run's one bar: an evaluation counts its episodes' full budget however long they ran
+    bar = logger.RunProgress({"step": 2.0, "eval_step": 0.5}, total=2.0 * 10 + 0.5 * 3 * 100, done=4.0, name="r",
+                             enabled=True, episode_steps=100)
+    bar.add("step", 8)
+    tick = bar.evaluation(3)
+    for t in range(40):
+        tick(0, t, None, None, None, {})
+    assert bar.bar.n == 4.0 + 16 + 0.5 * 39
+    tick.done()
+    assert bar.bar.n == bar.bar.total
+    bar.close()
 
 
 def test_agents_drq_voxel_smoke_checkpoint_resume_evaluate(tmp_path, monkeypatch):

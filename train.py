@@ -30,7 +30,6 @@ from typing import Literal
 import numpy as np
 import torch
 import torch.multiprocessing as tmp
-from tqdm import tqdm
 
 import actors
 import agents
@@ -43,7 +42,7 @@ import fast
 import replay
 from cli import doc
 from files import atomic_torch_save, atomic_write_json
-from logger import Logger, plot_curves
+from logger import Logger, RunProgress, plot_curves
 
 OBS_ENCODER = {"state": "none", "rgb": "resnet18", "depth": "depth", "voxel": "voxnet"}  # --encoder auto
 
@@ -344,11 +343,12 @@ def extra_env_kwargs(cfg: TrainConfig) -> dict:
 
 # --------------------------------------------------------------------------------------------- one progress bar
 # The bar's unit is an estimated millisecond of one core, so that one bar's ETA covers the whole run. The costs
-# are rough (bench.py, 1 thread); only their ratios matter, tqdm's measured rate sets the pace.
+# are rough (bench.py rows and a `cpu` run, 1 thread on the 2-core machine); only their ratios matter, tqdm's
+# measured rate sets the pace.
 ENV_STEP_MS = {"state": 3.0, "rgb": 12.0, "depth": 15.0, "voxel": 10.0}  # env step + B=1 policy inference
-CRITIC_UPDATE_MS = {"state": 30.0, "frozen": 42.0, "cached": 170.0, "conv": 2500.0}  # at batch 128
+CRITIC_UPDATE_MS = {"state": 50.0, "frozen": 100.0, "cached": 170.0, "conv": 2500.0}  # at batch 128, in a run
+WARM_STEP_SHARE = {"state": 0.15, "frozen": 0.15, "cached": 0.15, "conv": 0.5}  # warm-start step / critic update
 EXPERT_EPISODE_STEPS = 40  # a scripted-expert demo's length, about
-WORK_STEP = ("demo", "warm", "step", "eval_step")
 
 
 def work_costs(cfg: TrainConfig) -> dict:
@@ -364,7 +364,8 @@ def work_costs(cfg: TrainConfig) -> dict:
     update = CRITIC_UPDATE_MS[kind] * cfg.batch_size / 128
     env_step = ENV_STEP_MS[cfg.obs]
     step = update if cfg.agent == "bc" else env_step + cfg.updates_per_step * cfg.utd * update
-    return dict(demo=EXPERT_EPISODE_STEPS * env_step, warm=update, step=step, eval_step=env_step)
+    return dict(demo=EXPERT_EPISODE_STEPS * env_step, warm=WARM_STEP_SHARE[kind] * update, step=step,
+                eval_step=env_step)
 
 
 def planned_work(cfg: TrainConfig, state: dict | None = None) -> dict:
@@ -381,50 +382,13 @@ def planned_work(cfg: TrainConfig, state: dict | None = None) -> dict:
                 eval_step=backend.MAX_STEPS * cfg.eval_episodes * (done_evals + bool(state["warm"] and cfg.eval_every)))
 
 
-BAR_FORMAT = "{desc}: {percentage:3.0f}%|{bar}| {elapsed}<{remaining}{postfix}"  # no counts: the unit is estimated
-
-
-class RunProgress:
-    """The run's one tqdm bar: demo recording, warm start, training steps, periodic and final evaluations, in
-    estimated ms (work_costs), so its ETA is the whole run's. `add(unit, n)` counts work done."""
-
-    def __init__(self, cfg: TrainConfig, run_dir: str, state: dict | None = None):
-        self.cost = work_costs(cfg)
-        total = sum(self.cost[k] * n for k, n in planned_work(cfg).items())
-        done = sum(self.cost[k] * n for k, n in planned_work(cfg, state).items()) if state else 0.0
-        self.name = os.path.basename(run_dir)
-        self.bar = tqdm(total=total, initial=min(done, total), desc=self.name, disable=not cfg.progress,
-                        dynamic_ncols=True, bar_format=BAR_FORMAT)
-
-    def phase(self, what: str):
-        self.bar.set_description(f"{self.name}: {what}")
-
-    def add(self, unit: str, n: float = 1):
-        self.bar.update(self.cost[unit] * n)
-
-    def evaluation(self, episodes_n: int):
-        """A `record` hook for episodes.evaluate that counts its env steps; call .done() after it (each episode
-        counts MAX_STEPS steps, the planned budget, however long it ran)."""
-        return _EvalTicker(self, episodes_n)
-
-    def write(self, text: str):
-        self.bar.write(text)
-
-    def close(self):
-        self.bar.close()
-
-
-class _EvalTicker:
-    def __init__(self, progress: RunProgress, n: int):
-        self.progress, self.budget, self.steps = progress, n * backend.MAX_STEPS, 0
-
-    def __call__(self, episode, t, obs, action, reward, info):
-        if t > 0 and self.steps < self.budget:
-            self.steps += 1
-            self.progress.add("eval_step")
-
-    def done(self):
-        self.progress.add("eval_step", self.budget - self.steps)
+def run_progress(cfg: TrainConfig, run_dir: str, state: dict | None = None) -> RunProgress:
+    """The run's one progress bar (logger.RunProgress) over planned_work, weighted by work_costs; `state`: what a
+    resumed run has done already."""
+    costs = work_costs(cfg)
+    total = sum(costs[k] * n for k, n in planned_work(cfg).items())
+    done = sum(costs[k] * n for k, n in planned_work(cfg, state).items()) if state else 0.0
+    return RunProgress(costs, total, done, os.path.basename(run_dir), cfg.progress, backend.MAX_STEPS)
 
 
 # --------------------------------------------------------------------------------------------- checkpoints
@@ -471,14 +435,14 @@ def setup(cfg: TrainConfig):
         set_rng_states(ck["rng"])
         for k in state:
             state[k] = ck.get(k, state[k])
-        progress = RunProgress(cfg, run_dir, state)
+        progress = run_progress(cfg, run_dir, state)
         online = replay.ReplayBuffer.load(os.path.join(run_dir, "online.npz"))
         online.end_episode()  # the env restarts with a fresh episode
         demo_path = os.path.join(run_dir, "demo.npz")
         demo = replay.ReplayBuffer.load(demo_path) if os.path.exists(demo_path) else None
     else:
         atomic_write_json(os.path.join(run_dir, "config.json"), dataclasses.asdict(cfg))
-        progress = RunProgress(cfg, run_dir)
+        progress = run_progress(cfg, run_dir)
         path = cfg.demos or default_demo_path(cfg)
         if not os.path.exists(path):
             if cfg.demos:
