@@ -61,8 +61,9 @@ class RunProgress:
     def __init__(self, costs: dict, total: float, done: float, name: str, enabled: bool = True,
                  episode_steps: int = 100):
         self.cost, self.name, self.episode_steps = costs, name, episode_steps
+        # smoothing=0: the ETA from the average rate since the start (the phases' rates differ from the estimate)
         self.bar = tqdm(total=total, initial=min(done, total), desc=name, disable=not enabled, dynamic_ncols=True,
-                        bar_format=BAR_FORMAT)
+                        bar_format=BAR_FORMAT, smoothing=0)
 
     def phase(self, what: str):
         self.bar.set_description_str(f"{self.name}: {what}")

@@ -1238,7 +1238,8 @@ def test_agents_bc_and_sac_state_defaults_and_paper_recipe():
     # demos recorded under other sim kwargs (a noisier camera) get their own default file, the same kwargs the same one
     paths = [train.default_demo_path(train.parse_config(a)[0]) for a in
              (["--obs", "depth"], ["--obs", "depth", "--env-kw", '{"camera_noise": 10}'],
-              ["--obs", "depth", "--env-kw", '{ "camera_noise":10 }'], ["--obs", "depth", "--env-kw", '{"camera_noise": 3}'])]
+              ["--obs", "depth", "--env-kw", '{ "camera_noise":10 }'],
+              ["--obs", "depth", "--env-kw", '{"camera_noise": 3}'])]
     assert paths[0] == os.path.join("demos", "depth_20.npz") and paths[1] == paths[2]
     assert len({paths[0], paths[1], paths[3]}) == 3 and paths[1].startswith(os.path.join("demos", "depth_20_"))
 

@@ -186,8 +186,8 @@ class TrainConfig(agents.LearnerConfig):
     resume: str | None = doc(None, "continue the run in this dir (its config; --steps may raise the budget; "
                                    "--threads, --device and --progress may change too)", "logging")
     device: str = doc("auto", "auto (CUDA if available) | cpu | cuda", "logging")
-    threads: int = doc(0, "torch CPU threads (0 = half the cores, at least 1: on 2 shared cores 2 threads "
-                          "oversubscribe)", "logging")
+    threads: int = doc(0, "torch CPU threads (0 = half the cores, at least 1, leaving the other half to the env "
+                          "and other processes)", "logging")
     progress: bool = doc(True, "tqdm progress bar", "logging")
     async_: bool = doc(False, "actor and learner in two processes (torch.multiprocessing)", "logging", flag="--async")
     weights_every: int = doc(10, "async: learner steps between weight pushes to the actor", "logging")
