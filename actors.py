@@ -6,6 +6,7 @@ Owns: the actor loop (`run_actor`), the policy weights shared from the learner (
 """
 from __future__ import annotations
 
+import queue
 import time
 
 import numpy as np
@@ -106,3 +107,15 @@ def run_actor(env_kwargs: dict, symmetry: bool, agent_cfg: dict, shared: dict, v
     finally:
         queue.put(("done",))
         e.close()
+
+
+def actor_messages(q, wait_s: float = 0.0):
+    """What the actor process has sent so far, in order; the first message may take up to `wait_s` seconds (the
+    learner waits when it has nothing to learn from yet)."""
+    while True:
+        try:
+            msg = q.get(timeout=wait_s) if wait_s > 0 else q.get_nowait()
+        except queue.Empty:
+            return
+        wait_s = 0.0
+        yield msg

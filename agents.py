@@ -16,12 +16,11 @@ run without grad inside encoders.py.
 """
 from __future__ import annotations
 
-import copy
 import dataclasses
 import itertools
 import math
 import os
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
 import gymnasium as gym
 import numpy as np
@@ -32,6 +31,7 @@ from torch import nn
 import encoders
 import fast
 from backend import ACTION_DIM
+from cli import doc
 from fast import pick_device
 
 # ---------------------------------------------------------------------------------------------------------------------
@@ -348,37 +348,31 @@ def augment_obs(obs: dict, enabled: bool, trunk_shift: int = 0) -> dict:
 # ---------------------------------------------------------------------------------------------------------------------
 # Configs
 # ---------------------------------------------------------------------------------------------------------------------
-def doc(default, help: str, group: str = "agent", **kw):
-    """A dataclass field with its --help line (`help`) and its --help group; lists/dicts get a default_factory."""
-    meta = {"help": help, "group": group, **kw}
-    if isinstance(default, (list, dict)):
-        return field(default_factory=lambda: copy.deepcopy(default), metadata=meta)
-    return field(default=default, metadata=meta)
-
-
 @dataclass
 class LearnerConfig:
     """What the learner does, shared by AgentConfig and train.TrainConfig (one place for these fields). Defaults are
     the reference's values (voxel-serl.md §9) unless the help says "not in the paper"."""
     pretrained: str | None = doc(None, "encoder weights file (ResNet ImageNet .pth, VoxNet .pt/.npz, depth CNN .pt); "
                                        "default: the shipped file where there is one", "encoder")
-    state_mask: str = doc("all", "which of the 27 state dims the nets see: all | none | gripper | no_force_torque | "
-                                 "gripper_force_pos (not in the paper)")
-    hidden: tuple = doc((256, 256), "actor and critic MLP widths")
-    ensemble: int = doc(10, "critic ensemble size E (REDQ / RLPD)")
+    state_mask: str = doc("all", "which of the 27 state dims the nets see (gripper_force_pos: not in the paper)",
+                          "agent", choices=tuple(STATE_MASKS))
+    hidden: tuple = doc((256, 256), "actor and critic MLP widths", "agent")
+    ensemble: int = doc(10, "critic ensemble size E (REDQ / RLPD)", "agent")
     subsample: int = doc(2, "the TD target takes the min over this many of the E target critics, drawn without "
-                            "replacement at every update")
-    layer_norm: bool = doc(True, "LayerNorm in the actor and critic MLPs (Dense -> Dropout -> LayerNorm -> tanh)")
-    dropout: float = doc(0.1, "dropout rate in the actor and critic MLPs")
-    discount: float = doc(0.99, "discount gamma")
-    tau: float = doc(0.005, "Polyak rate of the target critic: target <- (1 - tau) target + tau critic")
-    init_temperature: float = doc(0.01, "initial SAC temperature alpha (softplus-parameterised, SERL)")
-    target_entropy: float = doc(-7.0, "target entropy of the policy (-|A|)")
-    backup_entropy: bool = doc(True, "subtract discount * mask * alpha * log pi(a'|s') in the TD target (RLPD form)")
-    lr: float = doc(3e-4, "Adam learning rate of actor, critic (+ encoder) and temperature")
+                            "replacement at every update", "agent")
+    layer_norm: bool = doc(True, "LayerNorm in the actor and critic MLPs (Dense -> Dropout -> LayerNorm -> tanh)",
+                           "agent")
+    dropout: float = doc(0.1, "dropout rate in the actor and critic MLPs", "agent")
+    discount: float = doc(0.99, "discount gamma", "agent")
+    tau: float = doc(0.005, "Polyak rate of the target critic: target <- (1 - tau) target + tau critic", "agent")
+    init_temperature: float = doc(0.01, "initial SAC temperature alpha (softplus-parameterised, SERL)", "agent")
+    target_entropy: float = doc(-7.0, "target entropy of the policy (-|A|)", "agent")
+    backup_entropy: bool = doc(True, "subtract discount * mask * alpha * log pi(a'|s') in the TD target (RLPD form)",
+                               "agent")
+    lr: float = doc(3e-4, "Adam learning rate of actor, critic (+ encoder) and temperature", "agent")
     utd: int = doc(8, "update-to-data ratio: critic updates per learner step (utd - 1 critic-only on fresh batches, "
-                      "then one critic + actor + temperature update)")
-    batch_size: int = doc(128, "batch size (half from the demos with symmetric sampling)")
+                      "then one critic + actor + temperature update)", "agent")
+    batch_size: int = doc(128, "batch size (half from the demos with symmetric sampling)", "agent")
     augment: bool = doc(True, "DrQ random shifts of image-like observations (2-D pad 4, 3-D pad 3)", "encoder")
     bf16: bool | None = doc(None, "bf16 autocast in the conv encoders (default: where the hardware runs bf16 "
                                   "natively, fast.bf16_supported)", "encoder")
@@ -388,21 +382,23 @@ class LearnerConfig:
                                       "without augmentation the frozen part's output is cached per stored observation; "
                                       "not in the paper", "encoder")
     bc_feature_dropout: float = doc(0.0, "warm start: zero the encoder features of this share of samples (modality "
-                                         "dropout); not in the paper")
-    bc_nll_weight: float = doc(0.01, "warm start loss = MSE(tanh(mean), a_demo) + this * NLL; not in the paper")
+                                         "dropout); not in the paper", "agent")
+    bc_nll_weight: float = doc(0.01, "warm start loss = MSE(tanh(mean), a_demo) + this * NLL; not in the paper",
+                               "agent")
     bc_weight: float = doc(0.0, "TD3+BC-style actor term on the demo rows of each batch, actor loss += bc_weight * "
-                                "max(mean|Q|, 10) * ||tanh(mean) - a_demo||^2 (0 = off); not in the paper")
-    bc_min_std: float = doc(1e-5, "agent bc: the Gaussian's std floor inside -log pi(a_demo) (the reference: 1e-5)")
+                                "max(mean|Q|, 10) * ||tanh(mean) - a_demo||^2 (0 = off); not in the paper", "agent")
+    bc_min_std: float = doc(1e-5, "agent bc: the Gaussian's std floor inside -log pi(a_demo) (the reference: 1e-5)",
+                            "agent")
 
 
 @dataclass
 class AgentConfig(LearnerConfig):
     """SAC / RLPD / DrQ / BC in one (what a policy file stores): the learner's fields plus what it sees."""
-    obs_keys: tuple = doc(("state",), "observation keys the agent reads (env.OBS_KEYS)")
+    obs_keys: tuple = doc(("state",), "observation keys the agent reads (env.OBS_KEYS)", "agent")
     encoder: str = doc("none", "none | resnet18 | resnet10 | depth | depth-pretrained | voxnet | voxnet-pretrained | "
                                "pointnet (encoders.ENCODER_KINDS)", "encoder")
     allow_random: bool = doc(False, "go on with random encoder weights when no pretrained file is found", "encoder")
-    squash: bool = doc(True, "tanh-squashed policy (SAC); BC uses False (reference bc_noimg)")
+    squash: bool = doc(True, "tanh-squashed policy (SAC); BC uses False (reference bc_noimg)", "agent")
 
     def __post_init__(self):
         # trunk_shift needs the cached max-pool grid: voxnet-pretrained with conv3 training and no input augmentation

@@ -5,7 +5,6 @@ Rows are (what, value, unit, goal/note). Numbers are wall-clock on this machine;
 """
 import argparse
 import dataclasses
-import queue as queue_mod
 import time
 import warnings
 
@@ -335,11 +334,7 @@ def _as_actor_rate(agent, env_kw, busy: bool, steps: int, random_steps: int = 0)
     sam = replay.Sampler(buf, None, agent.cfg.batch_size)
     rates, n_upd, overruns, done = [], 0, 0, False
     while not done:
-        while True:
-            try:
-                msg = q.get(timeout=0.05) if not busy or len(buf) < 16 else q.get_nowait()
-            except queue_mod.Empty:
-                break
+        for msg in actors.actor_messages(q, 0.05 if not busy or len(buf) < 16 else 0.0):
             if msg[0] == "done":
                 done = True
                 break

@@ -15,6 +15,7 @@ Imports nothing of the project (scripts and libraries may all use it).
 from __future__ import annotations
 
 import argparse
+import copy
 import dataclasses
 import sys
 import types
@@ -28,7 +29,7 @@ def doc(default, help: str, group: str | None = None, **kw):
     default_factory."""
     meta = {"help": help, "group": group, **kw}
     if isinstance(default, (list, dict)):
-        return field(default_factory=lambda: default, metadata=meta)
+        return field(default_factory=lambda: copy.deepcopy(default), metadata=meta)
     return field(default=default, metadata=meta)
 
 
@@ -48,10 +49,11 @@ def default_of(f: dataclasses.Field):
     return f.default if f.default is not dataclasses.MISSING else f.default_factory()
 
 
-def _argument(f: dataclasses.Field, t) -> dict:
-    """add_argument kwargs for a field of type t."""
+def _argument(f: dataclasses.Field, t, shown=dataclasses.MISSING) -> dict:
+    """add_argument kwargs for a field of type t; --help shows `shown` as the default where given."""
     d = default_of(f)
-    kw = dict(dest=f.name, help=f.metadata.get("help", "") + ("" if d in ("", ()) else f" (default: {d})"))
+    s = d if shown is dataclasses.MISSING else shown
+    kw = dict(dest=f.name, help=f.metadata.get("help", "") + ("" if s in ("", ()) else f" (default: {s})"))
     if typing.get_origin(t) in (typing.Union, types.UnionType):              # X | None -> X
         t = next(a for a in typing.get_args(t) if a is not type(None))
     args = typing.get_args(t)
@@ -70,11 +72,12 @@ def _argument(f: dataclasses.Field, t) -> dict:
 
 
 def build_parser(cls, prog: str, description: str = "", epilog: str = "", groups: tuple = (),
-                 choices: dict | None = None, usage: str | None = None) -> OneLineParser:
+                 choices: dict | None = None, usage: str | None = None, shown: dict | None = None) -> OneLineParser:
     """One flag per field of `cls`, in --help sections by the fields' `group` (`groups` first, in that order, then
     the others as they appear). Defaults are not set on the parser (argparse.SUPPRESS): parse_args returns only
     the flags given. `choices` {field name: values} adds choices a field's type cannot say. `usage` replaces
-    argparse's list of every flag (default: "PROG [FLAGS]", the flags being in --help)."""
+    argparse's list of every flag (default: "PROG [FLAGS]", the flags being in --help). `shown` {field name:
+    value}: the default --help shows for that field (a script whose defaults come from a recipe)."""
     p = OneLineParser(prog=prog, description=description, epilog=epilog, argument_default=argparse.SUPPRESS,
                       formatter_class=argparse.RawDescriptionHelpFormatter, usage=usage or f"{prog} [FLAGS]")
     hints = typing.get_type_hints(cls)
@@ -83,7 +86,7 @@ def build_parser(cls, prog: str, description: str = "", epilog: str = "", groups
                             if g not in groups]
     sections = {g: p.add_argument_group(g) for g in order}
     for f in fs:
-        kw = _argument(f, hints[f.name])
+        kw = _argument(f, hints[f.name], (shown or {}).get(f.name, dataclasses.MISSING))
         if choices and f.name in choices:
             kw["choices"] = list(choices[f.name])
         sections[f.metadata.get("group") or "options"].add_argument(flag(f), **kw)

@@ -75,7 +75,8 @@ def _clip(x: np.ndarray, lim) -> np.ndarray:
 
 
 def _cap_norm(x: np.ndarray, cap: float) -> np.ndarray:
-    """x scaled down to norm `cap` if longer (direction kept); NaN stays NaN (the caller refuses non-finite wrenches)."""
+    """x scaled down to norm `cap` if longer (direction kept); NaN stays NaN (the caller refuses non-finite
+    wrenches)."""
     n = math.sqrt(float(x @ x))
     return x * (cap / n) if n > cap else x
 

@@ -32,9 +32,31 @@ import numpy as np
 from gymnasium import spaces
 from scipy.spatial.transform import Rotation as R
 
-from backend import (ACTION_DIM, ACTION_SCALE_POS, ACTION_SCALE_ROT, BOX_SETS, CONTROL_HZ, HZ, IMG, MAX_STEPS,
-                     OBS_KEYS, STATE_DIM, STATE_LAYOUT, STATE_SCALE, VOXEL_SHAPE, Backend, BoxSpec, RobotState,
-                     deproject, depth_to_uint8, grip_status, load_boxes, parse_env_kw, pressure_register, voxelize)
+from backend import (
+    ACTION_DIM,
+    ACTION_SCALE_POS,
+    ACTION_SCALE_ROT,
+    BOX_SETS,
+    CONTROL_HZ,
+    HZ,
+    IMG,
+    MAX_STEPS,
+    OBS_KEYS,
+    STATE_DIM,
+    STATE_LAYOUT,
+    STATE_SCALE,
+    VOXEL_SHAPE,
+    Backend,
+    BoxSpec,
+    RobotState,
+    deproject,
+    depth_to_uint8,
+    grip_status,
+    load_boxes,
+    parse_env_kw,
+    pressure_register,
+    voxelize,
+)
 from sim import SimBackend
 
 __all__ = ["BoxPickEnv", "make_env", "reward", "is_success", "BoxSpec", "BOX_SETS", "load_boxes", "parse_env_kw",
@@ -168,7 +190,7 @@ class BoxPickEnv(gym.Env):
             return specs, SimBackend(specs, gui=(render_mode == "human"), camera_noise=camera_noise, **kw)
         if backend == "real":
             try:
-                from real_robot import RealBackend    # here, so that the sim never needs the hardware libraries
+                from real_robot import RealBackend  # here, so that the sim never needs the hardware libraries
             except ImportError as e:
                 raise RuntimeError(f"BoxPickEnv(backend='real'): cannot import real_robot.RealBackend ({e}); "
                                    "install requirements-real.txt on the robot PC") from e

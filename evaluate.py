@@ -251,13 +251,13 @@ def plot_fig3(spec: str, boxes: str, args: Args, out: str):
         vx = ep["obs"]["voxel"][t]
         ix, iy, iz = np.nonzero(vx)                         # (N,) indices of occupied voxels, 2 mm each
         ax.scatter(ix * 2, iy * 2, iz * 2, c=iz, cmap="viridis_r", s=2, marker="s")
-        ax.set_xlim(0, 100); ax.set_ylim(0, 100); ax.set_zlim(80, 0)
-        ax.set_xlabel("x [mm]"); ax.set_ylabel("y [mm]"); ax.set_zlabel("approach [mm]")
+        ax.set(xlim=(0, 100), ylim=(0, 100), zlim=(80, 0), xlabel="x [mm]", ylabel="y [mm]", zlabel="approach [mm]")
         ax.set_title(f"{name}, t = {t / HZ:.1f} s\nvoxel grid: {len(ix)} of 50x50x40 occupied", fontsize=10)
         for cam in range(2):
             a2 = fig.add_subplot(3, 3, 4 + 3 * cam + c)
             a2.imshow(ep["obs"]["depth"][t, cam, :, :, 0], cmap="gray", vmin=0, vmax=255)
-            a2.set_title(f"depth camera {cam + 1}", fontsize=10); a2.axis("off")
+            a2.set_title(f"depth camera {cam + 1}", fontsize=10)
+            a2.axis("off")
     fig.suptitle(f"{spec} on {ep['box']} ({boxes} boxes, episode {i}, seed {args.seed + i}): "
                  f"{'success' if ep['success'] else 'failure'} in {ep['time']:.1f} s\n"
                  "voxel grid 2 mm, tool frame; depth: near = bright, capped at 20 cm, black = invalid")
@@ -296,7 +296,7 @@ def main(argv=None):
         print(f"\n{args.episodes} episodes per set, seed {args.seed}; ± = std over successful episodes\n")
         print(markdown_table(results))
         if args.json:
-            episodes.write_json(args.json, [dict(label=l, seen=s, unseen=u) for l, s, u in results])
+            episodes.write_json(args.json, [dict(label=lab, seen=s, unseen=u) for lab, s, u in results])
     if args.policy:
         _check_boxes(args.boxes)
         keys, loaded = policy_obs_keys(args.policy)

@@ -14,7 +14,6 @@ pretrain-depth`, the command their meta records).
 """
 from __future__ import annotations
 
-import argparse
 import glob
 import hashlib
 import math
@@ -22,7 +21,7 @@ import os
 import sys
 import time
 import warnings
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass
 
 import numpy as np
 import torch
@@ -30,14 +29,25 @@ import torch.nn as nn
 import torch.nn.functional as F
 from tqdm import tqdm
 
+import cli
 import sim
 from backend import VOXEL_SHAPE
-from encoders import (DEPTH_SIM_WEIGHTS, ENCODER_KINDS, VOXNET_SIM_WEIGHTS, VOXNET_WIDTHS, DepthEncoder, VoxNet,
-                      make_encoder, param_counts, random_shift_2d, random_shift_3d)
+from cli import doc
+from encoders import (
+    DEPTH_SIM_WEIGHTS,
+    ENCODER_KINDS,
+    VOXNET_SIM_WEIGHTS,
+    VOXNET_WIDTHS,
+    DepthEncoder,
+    VoxNet,
+    make_encoder,
+    param_counts,
+    random_shift_2d,
+    random_shift_3d,
+)
 from env import BoxPickEnv, load_boxes
 from fast import pick_device
 from files import atomic_write
-
 
 # ---------------------------------------------------------------------------------------------- the classifier
 # What differs between the two pretrainable encoders: the obs key, the batch's rank (N + one observation), the DrQ
@@ -299,32 +309,21 @@ def generate_sim_views(samples: int, seed: int = 0, boxes: str = "seen", margin:
 class PretrainConfig:
     """python pretrain.py voxnet | depth: pretrain the 64/64/32 VoxNet (voxel grids) or the depth CNN
     (the two wrist depth images) as a classifier and write its weights."""
-    source: str = field(default="sim", metadata={"help": "sim (observations from env.py, labels: what lies under the "
-                                                         "cup) | modelnet (voxnet only: a ModelNet-layout "
-                                                         "folder of .off meshes)"})
-    out: str = field(default="", metadata={"help": "weights file to write (default: weights/voxnet_sim.pt, "
-                                                   "suction-serl-voxnet-v1, or weights/depth_sim.pt, "
-                                                   "suction-serl-depth-v1)"})
-    root: str = field(default="", metadata={"help": "modelnet: the folder <root>/<class>/train/*.off"})
-    max_per_class: int = field(default=0, metadata={"help": "modelnet: at most this many meshes per class (0 = all)"})
-    samples: int = field(default=3000, metadata={"help": "sim: number of observations to generate"})
-    data: str = field(default="", metadata={"help": "sim: .npz cache of generated observations (read if it exists, "
-                                                    "else written)"})
-    boxes: str = field(default="seen", metadata={"help": "sim: box set (env.load_boxes argument)"})
-    epochs: int = field(default=15, metadata={"help": "training epochs"})
-    batch: int = field(default=32, metadata={"help": "batch size"})
-    lr: float = field(default=1e-3, metadata={"help": "Adam learning rate (cosine-decayed to 0 over the run)"})
-    val_frac: float = field(default=0.2, metadata={"help": "held-out fraction for the accuracy"})
-    seed: int = field(default=0, metadata={"help": "seed (data generation and training)"})
-    threads: int = field(default=0, metadata={"help": "torch threads (0 = torch's default)"})
-
-
-def _parser_from_dataclass(cls, **kw) -> argparse.ArgumentParser:
-    ap = argparse.ArgumentParser(**kw)
-    for f in cls.__dataclass_fields__.values():
-        ap.add_argument("--" + f.name.replace("_", "-"), type=type(f.default), default=f.default,
-                        help=f"{f.metadata.get('help', '')} (default: {f.default!r})")
-    return ap
+    source: str = doc("sim", "sim (observations from env.py, labels: what lies under the cup) | modelnet (voxnet "
+                             "only: a ModelNet-layout folder of .off meshes)")
+    out: str = doc("", "weights file to write (default: weights/voxnet_sim.pt, suction-serl-voxnet-v1, or "
+                       "weights/depth_sim.pt, suction-serl-depth-v1)")
+    root: str = doc("", "modelnet: the folder <root>/<class>/train/*.off")
+    max_per_class: int = doc(0, "modelnet: at most this many meshes per class (0 = all)")
+    samples: int = doc(3000, "sim: number of observations to generate")
+    data: str = doc("", "sim: .npz cache of generated observations (read if it exists, else written)")
+    boxes: str = doc("seen", "sim: box set (env.load_boxes argument)")
+    epochs: int = doc(15, "training epochs")
+    batch: int = doc(32, "batch size")
+    lr: float = doc(1e-3, "Adam learning rate (cosine-decayed to 0 over the run)")
+    val_frac: float = doc(0.2, "held-out fraction for the accuracy")
+    seed: int = doc(0, "seed (data generation and training)")
+    threads: int = doc(0, "torch threads (0 = torch's default)")
 
 
 def pretrain(cfg: PretrainConfig, encoder: str = "voxnet") -> dict:
@@ -391,7 +390,8 @@ def pretrain(cfg: PretrainConfig, encoder: str = "voxnet") -> dict:
 
 def main(argv=None) -> None:
     argv = sys.argv[1:] if argv is None else argv
-    top = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    top = cli.OneLineParser(prog="pretrain.py", description=__doc__.splitlines()[0],
+                            usage="pretrain.py {voxnet,depth,info} [FLAGS]")
     top.add_argument("command", choices=["voxnet", "depth", "info"], help="voxnet, depth: pretrain that encoder "
                      "(see `pretrain.py voxnet --help`); info: print each encoder's parameter counts")
     args, _ = top.parse_known_args(argv[:1])
@@ -403,8 +403,7 @@ def main(argv=None) -> None:
             tr, fr = param_counts(enc)
             print(f"{kind:18s} obs {enc.obs_key:6s} out {enc.out_dim:4d}  trainable {tr:>10,}  frozen {fr:>11,}")
         return
-    ap = _parser_from_dataclass(PretrainConfig, prog=f"pretrain.py {args.command}", description=PretrainConfig.__doc__)
-    cfg = PretrainConfig(**vars(ap.parse_args(argv[1:])))
+    cfg = cli.parse(PretrainConfig, argv[1:], prog=f"pretrain.py {args.command}", description=PretrainConfig.__doc__)
     try:
         pretrain(cfg, args.command)
     except (ValueError, FileNotFoundError) as e:  # bad input (flag value, cache file, ModelNet folder): one line

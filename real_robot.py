@@ -55,11 +55,21 @@ from typing import Callable, Sequence
 import numpy as np
 from scipy.spatial.transform import Rotation as R
 
-from controller import ControllerConfig, ImpedanceController, RobotState, SuctionLogic
 from backend import ENV_KWARGS, deproject, grip_status, parse_env_kw
+from controller import ControllerConfig, ImpedanceController, RobotState, SuctionLogic
 from files import atomic_write_text
-from hardware import (RTDE_PORT, SCRIPT_PORT, Gripper, HardwareConfig, HardwareUnavailable,
-                      RealSenseCameras, calibrate, default_rtde_factory, make_gripper, probe_tcp)
+from hardware import (
+    RTDE_PORT,
+    SCRIPT_PORT,
+    Gripper,
+    HardwareConfig,
+    HardwareUnavailable,
+    RealSenseCameras,
+    calibrate,
+    default_rtde_factory,
+    make_gripper,
+    probe_tcp,
+)
 
 TASK_FRAME = [0.0] * 6       # forceMode task frame = robot base (voxel-serl.md §4)
 SELECTION = [1] * 6          # all axes compliant (voxel-serl.md §4)
@@ -677,7 +687,8 @@ class RealBackend:
             self._call_c("forceModeStop")
         self._mode_ack = mode
         with self._lock:                         # the stored a[6] is consumed by a grip/release (SuctionLogic)
-            action = self.suction_logic.tick(None, grip_status(int(state.obj_status) & 3, state.pressure_kpa), time.monotonic())
+            status = grip_status(int(state.obj_status) & 3, state.pressure_kpa)  # gOBJ is 2 bits
+            action = self.suction_logic.tick(None, status, time.monotonic())
         if action is not None:
             self._gripper_q.put(action)
 

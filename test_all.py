@@ -7,6 +7,7 @@ import os
 import numpy as np
 import pytest
 
+
 # ==== env ====
 def _env_mod():
     import env
@@ -165,6 +166,7 @@ def test_env_seal_ray_kinds_and_hold_ratio_without_pybullet():
     """Where each ray landed (box frame) and the hold limits of a sealed cup; sim imports without pybullet."""
     import subprocess
     import sys
+
     import sim
     box = sim.BoxSpec("b", (0.2, 0.2, 0.1), hole=(0.05, 0.0, 0.02, 0.02), zip_ties=[(-0.05, 0.0)])
     xy = np.array([[0, 0], [0, -0.05], [0.05, 0], [0.3, 0], [0.0995, 0], [0.1002, 0], [0.05, 0.001], [0, 0.01]])
@@ -231,8 +233,9 @@ def test_env_plus_x_moves_along_start_x_for_any_yaw():
 
 def test_env_mrp_round_trip_and_rotation_action():
     env = _env_mod()
-    import controller
     from scipy.spatial.transform import Rotation as R
+
+    import controller
     rots = R.random(50, random_state=0)
     back = R.from_mrp(env._mrp(rots))
     assert np.allclose((back * rots.inv()).magnitude(), 0, atol=1e-9)
@@ -385,6 +388,7 @@ def test_env_obs_helpers():
 def test_env_kwargs_list_matches_box_pick_env_signature():
     """backend.ENV_KWARGS (what real_robot.py's CLI strips from --env-kw) is exactly BoxPickEnv's own keywords."""
     import inspect
+
     import backend
     env = _env_mod()
     own = set(inspect.signature(env.BoxPickEnv.__init__).parameters) - {"self", "kw"}
@@ -894,10 +898,11 @@ def _write_off(path, verts, faces):
 
 
 def test_enc_modelnet_pretraining_runs_and_loss_falls(tmp_path):
-    torch = _enc_setup()
+    _enc_setup()
+    from scipy.spatial.transform import Rotation
+
     import encoders
     import pretrain
-    from scipy.spatial.transform import Rotation
     cube_v = np.array([[x, y, z] for x in (0, 1) for y in (0, 1) for z in (0, 1)], float)
     cube_f = [(0, 1, 3), (0, 3, 2), (4, 6, 7), (4, 7, 5), (0, 4, 5), (0, 5, 1), (2, 3, 7), (2, 7, 6), (0, 2, 6),
               (0, 6, 4), (1, 5, 7), (1, 7, 3)]
@@ -920,6 +925,7 @@ def test_enc_modelnet_pretraining_runs_and_loss_falls(tmp_path):
 
 def test_enc_under_cup_label_geometry():
     from types import SimpleNamespace
+
     from scipy.spatial.transform import Rotation
     down = Rotation.from_euler("x", 180, degrees=True)          # tool +z pointing down (world z up)
 
@@ -1030,8 +1036,9 @@ def test_agents_batched_ensemble_equals_members():
 # the learner's speed tricks (fast.py), each equal to the plain operation
 def test_agents_fast_dropout_mask_is_dropout_with_that_mask():
     torch, agents = _ag_setup()
-    import fast
     import torch.nn.functional as Fn
+
+    import fast
     x = torch.randn(4, 300, 257)
     p, pq = 0.1, 26 / 256                                                    # p quantised to 1/256
     torch.manual_seed(1)
@@ -1464,7 +1471,7 @@ def test_agents_bc_fits_demo_actions():
         buf.add({"state": s}, np.clip([s[12], -s[13], 0.5, 0, 0, 0, 1.0], -1, 1), 0.0, {"state": s}, False, True)
     sam = replay.Sampler(buf, None, 64)
     for _ in range(400):
-        m = ag.update([sam.sample()])
+        ag.update([sam.sample()])
     s = np.zeros(27, np.float32)
     s[12:14] = [0.4, 0.3]
     assert np.allclose(ag.act({"state": s})[[0, 1, 2, 6]], [0.4, -0.3, 0.5, 1.0], atol=0.15), ag.act({"state": s})
@@ -1513,6 +1520,7 @@ def test_agents_bc_std_floor_fits_rare_suction_decision():
 def test_agents_bc_and_sac_state_defaults_and_paper_recipe():
     _ag_setup()
     import dataclasses
+
     import train
     cfg, _ = train.parse_config(["--agent", "bc", "--obs", "state"])
     assert (cfg.steps, cfg.batch_size, cfg.state_mask, cfg.bc_min_std) == (2000, 2048, "gripper_force_pos", 0.1)
@@ -1723,6 +1731,7 @@ def test_train_recipes_give_the_old_presets_configs_field_by_field():
     bc_min_std 1e-5 where --preset paper left the CPU protocol's 0.1; only BCAgent reads that field (its paper
     recipe, bc-paper, sets 1e-5 as before)."""
     import dataclasses
+
     import train
     for old_argv, differs, new_argvs in _OLD_CONFIGS:
         for argv in new_argvs:
@@ -1738,6 +1747,7 @@ def test_train_recipes_give_the_old_presets_configs_field_by_field():
 def test_cli_one_dataclass_gives_flags_groups_and_one_line_errors(capsys):
     import dataclasses
     from typing import Literal
+
     import cli
 
     @dataclasses.dataclass
@@ -1866,10 +1876,12 @@ def test_agents_async_actor_sends_each_obs_once_and_the_learner_rebuilds_the_epi
     import queue
     import threading
     import types
+
     import torch
+
+    import actors
     import agents
     import env as envmod
-    import actors
     import replay
     torch.set_num_threads(1)
     agent = agents.SACAgent(agents.AgentConfig(obs_keys=("state", "voxel"), encoder="voxnet", batch_size=8, utd=1),
@@ -1973,7 +1985,7 @@ def _bl_fake_demos(tmp_path, keys=("state", "voxel"), n=3):
 
 
 def test_bl_bt_logic_on_hand_made_states():
-    from behavior_tree import BTMemory, bt_action, DOWN, UP, SUCK
+    from behavior_tree import DOWN, SUCK, UP, BTMemory, bt_action
     rng, mem, s = np.random.default_rng(0), BTMemory(), np.zeros(27, np.float32)
     assert np.array_equal(bt_action(s, mem, rng), DOWN)                       # free air: full-speed descent
     s[11] = -2.9
@@ -2119,7 +2131,7 @@ def test_bl_evaluate_same_seed_same_numbers():
 
 def test_bl_expert_grasp_points_avoid_ties_holes_edges():
     import env
-    from behavior_tree import safe_grasp_points, TIE_HALF_WIDTH
+    from behavior_tree import TIE_HALF_WIDTH, safe_grasp_points
     b = env.BoxSpec("t", (0.30, 0.24, 0.16), zip_ties=[(0.03, 0.0), (0.0, 60.0)], hole=(-0.06, -0.05, 0.05, 0.04))
     pts, clear = safe_grasp_points(b, 0.015, 0.004)
     assert len(pts) > 20 and (clear > 0.004).all()
@@ -2131,7 +2143,8 @@ def test_bl_expert_grasp_points_avoid_ties_holes_edges():
 
 
 def test_bl_real_env_bt_and_expert_pick():
-    import env, episodes
+    import env
+    import episodes
     from behavior_tree import BehaviorTree, ScriptedExpert
     e = env.BoxPickEnv(obs=("state",), boxes="seen")
     try:
@@ -2154,12 +2167,13 @@ def test_bl_cli_bad_values_one_line(tmp_path):
     for cmd in (["evaluate.py", "--policy", "bt", "--boxes", "nope"], ["evaluate.py", "--policy", "no_such_run"],
                 ["teleop.py", "--device", "glove"]):
         p = _bl_sp.run([_bl_sys.executable, *cmd], capture_output=True, text=True, timeout=60, cwd=_BL_ROOT)
-        lines = [l for l in p.stderr.splitlines() if l.strip() and not l.startswith(("pybullet build", "argv"))]
+        lines = [ln for ln in p.stderr.splitlines() if ln.strip() and not ln.startswith(("pybullet build", "argv"))]
         assert p.returncode == 2 and len(lines) == 1 and cmd[-1] in lines[0], (cmd, p.stderr)
 
 
 def test_bl_teleop_scripted_records_loadable_demos(tmp_path):
-    import env, episodes
+    import env
+    import episodes
     out = tmp_path / "demo.npz"
     p = _bl_sp.run([_bl_sys.executable, "teleop.py", "--device", "scripted", "--episodes", "2", "--obs", "voxel",
                     "--boxes", "seen", "--seed", "0", "--out", str(out)], capture_output=True, text=True, timeout=120,
@@ -2174,6 +2188,7 @@ def test_bl_teleop_scripted_records_loadable_demos(tmp_path):
 
 def test_bl_teleop_ctrl_c_keeps_finished_episodes(tmp_path):
     import signal
+
     import episodes
     out = tmp_path / "cut.npz"
     p = _bl_sp.Popen([_bl_sys.executable, "teleop.py", "--device", "scripted", "--episodes", "100000", "--obs", "state",
@@ -2216,7 +2231,7 @@ def test_bl_evaluate_cli_outputs(tmp_path):
         assert _bl_os.path.getsize(f) > 1000, f
     p = _bl_sp.run([_bl_sys.executable, "evaluate.py", "--table", "bt", "expert", "--episodes", "1", "--no-progress"],
                    capture_output=True, text=True, timeout=180, cwd=_BL_ROOT)
-    rows = [l for l in p.stdout.splitlines() if l.startswith("| (")]
+    rows = [ln for ln in p.stdout.splitlines() if ln.startswith("| (")]
     assert p.returncode == 0 and len(rows) == 2 and "unseen: Success [%]" in p.stdout, p.stdout + p.stderr
     assert rows[1].count("**") >= 2                                   # the expert's best values are bold
 # ==== end baselines ====
@@ -2231,8 +2246,7 @@ import socket as _real_socket
 import threading as _real_threading
 import time as _real_time
 
-from testing_fakes import (FakeEpickModbus, FakeGripper, FakeRealSense, FakeRTDEControl,  # noqa: E402
-                           FakeRTDEReceive, FakeUrcapServer)
+from testing_fakes import FakeEpickModbus, FakeGripper, FakeRealSense, FakeRTDEControl, FakeRTDEReceive, FakeUrcapServer  # noqa: E402
 
 
 def _real_backend(dry_run=False, config=None, **kw):
@@ -2275,6 +2289,7 @@ def _real_closed_port():
 
 def test_real_controller_sends_the_wrench_the_law_predicts():
     from scipy.spatial.transform import Rotation as R
+
     import controller
     b, recv, ctrl, _, _ = _real_backend()
     try:
@@ -2468,7 +2483,7 @@ def test_real_unreachable_hardware_fails_fast_naming_it(monkeypatch, tmp_path):
         real_robot.RealBackend("127.0.0.1", camera_serials=(), gripper="none", handle_sigint=False)
     assert _real_time.monotonic() - t0 < 3.0
     assert real_robot._cli(["check", "--robot-ip", "127.0.0.1"]) == 1          # the CLI says it in one line
-    import env as _env                                               # the same through the env's backend flag
+    import env as _env  # the same through the env's backend flag
     t0 = _real_time.monotonic()
     with pytest.raises(real_robot.HardwareUnavailable, match=f"127.0.0.1:{port}"):
         _env.BoxPickEnv(backend="real", obs=("state",), robot_ip="127.0.0.1", gripper="none", handle_sigint=False)
@@ -2583,8 +2598,9 @@ def test_real_cameras_frames_from_a_fake_pipeline():
 
 
 def test_real_icp_calibration_recovers_a_small_misalignment(tmp_path):
-    import hardware
     from scipy.spatial.transform import Rotation as R
+
+    import hardware
     rng = np.random.default_rng(0)
 
     def corner(n):                                                   # three orthogonal 4x4 cm faces, fused frame
@@ -2685,8 +2701,9 @@ def _real_tcp(q):
 
 def test_real_ur5e_fk_matches_the_zero_pose_and_the_urdf():
     import pybullet
-    import real_robot
     from scipy.spatial.transform import Rotation as R
+
+    import real_robot
     T0 = real_robot.ur5e_frames(np.zeros(6))[-1]
     # q = 0: arm stretched along -x, flange at (a2 + a3, -(d4 + d6), d1 - d5) = UR5e's zero pose, tool axis along -y
     np.testing.assert_allclose(T0[:3, 3], [-0.8172, -0.2329, 0.0628], atol=1e-12)
@@ -2720,8 +2737,9 @@ def test_real_ur5e_fk_matches_the_zero_pose_and_the_urdf():
 
 
 def test_real_lift_joint_speeds_move_the_tcp_straight_up():
-    import real_robot
     from scipy.spatial.transform import Rotation as R
+
+    import real_robot
     # a generic pose (the reference's reset_Q): one finite-difference step along the DLS joint speeds
     q = np.array([np.pi / 2, -np.pi / 2, np.pi / 2, -np.pi / 2, -np.pi / 2, 0.0])
     qd, dt = real_robot.ur5e_lift_qd(q, 0.25, 1.0), 1e-5
@@ -2850,6 +2868,7 @@ def _real_readme_example_json() -> str:
 
 def test_real_readme_example_config_runs_check_dry_run_and_the_env(monkeypatch, capsys, tmp_path):
     import json
+
     import env as _env
     import hardware
     import real_robot

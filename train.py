@@ -198,11 +198,11 @@ class TrainConfig(agents.LearnerConfig):
 
 
 def build_parser() -> cli.OneLineParser:
-    """train.py's flags, one per TrainConfig field; the defaults --help shows are TrainConfig's (the paper's)."""
-    description = (__doc__.split("\n\n")[0] + "\n\nEach flag's (default: ...) is TrainConfig's, the paper's "
-                   "protocol;\nthe recipe (--recipe, default cpu; listed at the end) replaces some of them.")
+    """train.py's flags, one per TrainConfig field; the defaults --help shows are what `python train.py` runs."""
+    description = (__doc__.split("\n\n")[0] + "\n\nEach flag's (default: ...) is what `python train.py` runs "
+                   "(the cpu recipe);\nanother recipe (--recipe, listed at the end) replaces some of them.")
     return cli.build_parser(TrainConfig, "train.py", description, recipes_help(), GROUPS,
-                            choices={"state_mask": agents.STATE_MASKS}, usage="train.py [--recipe NAME] [FLAGS]")
+                            usage="train.py [--recipe NAME] [FLAGS]", shown=recipe_values("cpu"))
 
 
 def config_for(recipe: str, **values) -> TrainConfig:
@@ -668,18 +668,6 @@ def finish(cfg, run_dir, agent, state, logger, t_start, progress: RunProgress) -
     return out
 
 
-def actor_messages(q, wait: bool):
-    """What the actor process has sent so far, in order; with `wait`, the first one may take up to 0.5 s (when
-    there is nothing to learn from yet)."""
-    while True:
-        try:
-            msg = q.get(timeout=0.5) if wait else q.get_nowait()
-        except queue_mod.Empty:
-            return
-        wait = False
-        yield msg
-
-
 def train_async(cfg: TrainConfig) -> dict:
     """Actor process (env + policy, 1 thread) and learner (this process): transitions flow through a queue, the
     encoder + actor weights go back through shared memory every `weights_every` learner steps. The learner runs as
@@ -708,7 +696,7 @@ def train_async(cfg: TrainConfig) -> dict:
     interrupted, actor_done = False, False
     try:
         while state["step"] < cfg.steps and not actor_done:
-            for msg in actor_messages(q, wait=not sampler.ready(cfg.training_starts)):
+            for msg in actors.actor_messages(q, 0.0 if sampler.ready(cfg.training_starts) else 0.5):
                 if msg[0] == "done":
                     actor_done = True
                     break
