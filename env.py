@@ -2,7 +2,7 @@
 
 Owns: the observation and action spaces, the paper's reward (`reward`, its coefficients named below) and success test
 (`is_success`), the episode logic (start-pose error, safety box, termination), the choice of backend (sim.SimBackend;
-real_robot.RealBackend, imported only when asked for; or any object with the backend.Backend methods) and `make_env`,
+real_robot.RealBackend; or any object with the backend.Backend methods) and `make_env`,
 the scripts' one way to build it. What env and backends share (timing/action/observation constants, the 27-D state
 layout, box sets, sensor helpers) is backend.py's; the names users know are re-exported here (env.BoxSpec,
 env.load_boxes, env.STATE_LAYOUT, ...).
@@ -57,6 +57,7 @@ from backend import (
     pressure_register,
     voxelize,
 )
+from real_robot import RealBackend
 from sim import SimBackend
 
 __all__ = ["BoxPickEnv", "make_env", "reward", "is_success", "BoxSpec", "BOX_SETS", "load_boxes", "parse_env_kw",
@@ -189,12 +190,8 @@ class BoxPickEnv(gym.Env):
             specs = load_boxes(boxes)
             return specs, SimBackend(specs, gui=(render_mode == "human"), camera_noise=camera_noise, **kw)
         if backend == "real":
-            try:
-                from real_robot import RealBackend  # here, so that the sim never needs the hardware libraries
-            except ImportError as e:
-                raise RuntimeError(f"BoxPickEnv(backend='real'): cannot import real_robot.RealBackend ({e}); "
-                                   "install requirements-real.txt on the robot PC") from e
-            return None, RealBackend(obs=obs, **kw)  # opens only the camera streams these obs need
+            return None, RealBackend(obs=obs, **kw)  # opens only the camera streams these obs need; the hardware
+            #                                            libraries are imported there, only when a device is opened
         if all(hasattr(backend, m) for m in BACKEND_METHODS):
             return None, backend
         raise ValueError(f"BoxPickEnv: backend must be 'pybullet', 'real' or an object with the Backend "

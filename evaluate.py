@@ -93,7 +93,7 @@ def policy_obs_keys(spec: str):
     if not os.path.exists(spec):
         die(f"--policy '{spec}': not bt, bt-retry, expert, or an existing run directory / checkpoint file")
     try:
-        import agents
+        import agents  # here: torch is needed only for learned policies (bt and expert evaluate without it)
         pol = agents.load_policy(spec)
     except (ValueError, FileNotFoundError, KeyError) as e:
         die(f"--policy '{spec}': {e}")
