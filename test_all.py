@@ -1534,13 +1534,13 @@ def test_agents_bc_and_sac_state_defaults_and_paper_recipe():
     assert (cfg.steps, cfg.batch_size, cfg.utd, cfg.updates_per_step, cfg.bc_weight) == (5000, 128, 4, 1.0, 4.0)
     cfg, _ = train.parse_config(["--recipe", "drq-voxel"])                  # the previous default is untouched
     assert (cfg.agent, cfg.steps, cfg.batch_size, cfg.utd, cfg.state_mask) == ("drq", 1000, 32, 2, "all")
-    cfg, _ = train.parse_config([])                           # the default: the frozen depth CNN, 2000 env steps
+    cfg, _ = train.parse_config([])                           # the default: the frozen depth CNN, 3000 env steps
     acfg = train.agent_config(cfg)
     assert (cfg.recipe, acfg.obs_keys, acfg.encoder, acfg.freeze_encoder, acfg.augment) == \
         ("cpu", ("state", "depth"), "depth-pretrained", True, False)
-    assert (cfg.steps, cfg.eval_every, cfg.batch_size, cfg.utd, cfg.updates_per_step) == (2000, 500, 128, 4, 1.0)
+    assert (cfg.steps, cfg.eval_every, cfg.batch_size, cfg.utd, cfg.updates_per_step) == (3000, 500, 128, 4, 1.0)
     assert dataclasses.asdict(cfg) == dataclasses.asdict(train.parse_config(["--recipe", "frozen-depth", "--steps",
-                                                                             "2000"])[0]) | {"recipe": "cpu"}
+                                                                             "3000"])[0]) | {"recipe": "cpu"}
     cfg, _ = train.parse_config(["--freeze-encoder"])                        # frozen VoxNet: the SAC-state recipe
     acfg = train.agent_config(cfg)
     assert (acfg.encoder, acfg.freeze_encoder, acfg.augment, cfg.batch_size, cfg.utd, cfg.steps) == \

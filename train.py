@@ -1,7 +1,7 @@
 """train.py — the training script: SAC / RLPD-style DrQ / BC on state, RGB, depth or voxel observations, and the
 named recipes (`--recipe NAME`) it runs.
 
-    python train.py                                  # the `cpu` recipe: frozen sim-pretrained depth CNN, 2000 steps
+    python train.py                                  # the `cpu` recipe: frozen sim-pretrained depth CNN, 3000 steps
     python train.py --recipe paper --obs depth --encoder depth   # the paper's protocol (UTD 8, batch 128, 20k steps)
     python train.py --resume RUN_DIR [--steps N]     # continue a stopped run
     python train.py --plot RUN_DIR                   # its learning curve (logger.plot_curves)
@@ -77,9 +77,9 @@ PAPER_BC = dict(steps=5000, batch_size=2048, state_mask="all", bc_min_std=1e-5,
                 eval_every=1000, eval_episodes=10, checkpoint_every=1000)
 
 RECIPES = {
-    "cpu": Recipe("frozen sim-pretrained depth CNN (RLPD, trunk cache), 2000 env steps: the default",
+    "cpu": Recipe("frozen sim-pretrained depth CNN (RLPD, trunk cache), 3000 env steps: the default",
                   "docs/RESULTS.md, Depth against voxels, both frozen",
-                  dict(FROZEN, obs="depth", encoder="depth-pretrained", steps=2000, eval_every=500)),
+                  dict(FROZEN, obs="depth", encoder="depth-pretrained", steps=3000, eval_every=500)),
     "drq-voxel": Recipe("DrQ on voxels from scratch, the CPU protocol (batch 32, UTD 2), 1000 env steps",
                         "docs/RESULTS.md, The drq-voxel recipe and the shipped DrQ-voxel policy", CPU_PROTOCOL),
     "paper": Recipe("the paper's protocol: UTD 8, batch 128 (SAC: 2048), 20k env steps, no warm start",
