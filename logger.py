@@ -26,7 +26,9 @@ class Logger:
               "critic_loss", "actor_loss", "q", "alpha", "entropy", "eval_success_rate", "eval_return_mean",
               "eval_time_mean", "wall_s"]
 
-    def __init__(self, run_dir: str):
+    def __init__(self, run_dir: str, purge_step: int | None = None):
+        """purge_step: a resumed run's first step after its checkpoint: TensorBoard hides the events of that step and
+        later ones that the stopped run wrote (progress.csv: trim_progress)."""
         from torch.utils.tensorboard import SummaryWriter  # tensorboard's import takes seconds: only when logging
         self.path = os.path.join(run_dir, "progress.csv")
         new = not os.path.exists(self.path)
@@ -34,7 +36,7 @@ class Logger:
         self.w = csv.DictWriter(self.f, self.FIELDS, extrasaction="ignore")
         if new:
             self.w.writeheader()
-        self.tb = SummaryWriter(run_dir)
+        self.tb = SummaryWriter(run_dir, purge_step=purge_step)
 
     def log(self, row: dict):
         self.w.writerow(row)
@@ -46,6 +48,26 @@ class Logger:
     def close(self):
         self.f.close()
         self.tb.close()
+
+
+def trim_progress(run_dir: str, from_step: int) -> int:
+    """Drop the rows of run_dir/progress.csv whose step is >= from_step (a resumed run's: logged after its
+    checkpoint, they would be logged again), atomically. -> how many were dropped (no file: 0)."""
+    path = os.path.join(run_dir, "progress.csv")
+    if not os.path.exists(path):
+        return 0
+    with open(path, newline="") as f:
+        rows = list(csv.reader(f))
+    if not rows:
+        return 0
+    col = rows[0].index("step") if "step" in rows[0] else 0
+    keep = [r for r in rows[1:] if len(r) == len(rows[0]) and _num(r[col]) < from_step]  # a torn line goes too
+
+    def write(f):
+        csv.writer(f).writerows([rows[0]] + keep)
+    if len(keep) < len(rows) - 1:
+        atomic_write(path, write, mode="w")
+    return len(rows) - 1 - len(keep)
 
 
 # --------------------------------------------------------------------------------------------- progress bar

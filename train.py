@@ -15,14 +15,22 @@ rollouts and metrics in episodes.py.
 """
 from __future__ import annotations
 
+import contextlib
 import dataclasses
+import functools
 import hashlib
+import inspect
 import json
+import math
 import os
 import queue as queue_mod
 import random
+import re
+import secrets
 import shutil
+import signal
 import sys
+import threading
 import time
 from dataclasses import dataclass, field, fields
 from typing import Literal
@@ -39,10 +47,12 @@ import cli
 import env as envmod
 import episodes
 import fast
+import real_robot
 import replay
+import sim
 from cli import doc
 from files import atomic_torch_save, atomic_write_json
-from logger import Logger, RunProgress, plot_curves
+from logger import Logger, RunProgress, plot_curves, trim_progress
 
 OBS_ENCODER = {"state": "none", "rgb": "resnet18", "depth": "depth", "voxel": "voxnet"}  # --encoder auto
 
@@ -225,13 +235,96 @@ def parse_config(argv=None) -> tuple[TrainConfig, set]:
         if name != "cpu":  # implied by the flags: the protocol only, --agent / --obs stay as before the recipes
             values = {k: v for k, v in values.items() if k not in ("agent", "obs")}
         cfg = TrainConfig(**{**values, **given}, recipe=name)
-    extra_env_kwargs(cfg)  # a bad --env-kw is one line now, not after minutes of setup
+    try:
+        extra_env_kwargs(cfg)  # a bad --env-kw is one line now, not after minutes of setup
+    except BadConfig as e:
+        cli.die("train.py", str(e))
     if cfg.backend == "real":
         if not cfg.demos and not cfg.resume:
             raise SystemExit("train.py: --backend real needs --demos (record them with teleop.py --device spacemouse "
                              "--backend real); the scripted expert is sim-only")
         cfg.eval_every, cfg.final_eval_episodes = 0, 0  # one robot: evaluate afterwards with evaluate.py --backend real
     return cfg, set(given)
+
+
+# --------------------------------------------------------------------------------------------- input checks
+class BadConfig(ValueError):
+    """A flag value, --env-kw key, box set or run dir that train.py refuses before it writes anything (main: one
+    line, exit 2)."""
+
+
+POSITIVE = ("steps", "batch_size", "utd", "ensemble", "subsample", "n_demos", "checkpoint_every", "eval_episodes",
+            "weights_every")                                                          # integers >= 1
+NON_NEGATIVE = ("eval_every", "final_eval_episodes", "training_starts", "random_steps", "bc_warmstart",
+                "critic_warmup", "threads", "trunk_shift")                            # integers >= 0
+RANGES = {"updates_per_step": (0.0, math.inf, "> 0"), "lr": (0.0, math.inf, "> 0"),  # floats: low < x <= high
+          "discount": (0.0, 1.0, "in (0, 1]"), "tau": (0.0, 1.0, "in (0, 1]")}
+SET_BY_FLAGS = {"backend": "--backend", "obs": "--obs", "boxes": "--boxes", "seed": "--seed"}  # not via --env-kw
+
+
+def env_kw_names(backend_name: str) -> tuple:
+    """The keys --env-kw may hold for a backend: BoxPickEnv's own (backend.ENV_KWARGS, but those train.py's flags
+    set) and the backend's constructor keywords (the sim: sim.SimBackend's; the robot: real_robot.RealBackend's and
+    the RealConfig fields), without the ones the env passes itself."""
+    own = [k for k in backend.ENV_KWARGS if k not in SET_BY_FLAGS]
+    cls, passed = (sim.SimBackend, {"boxes", "gui"}) if backend_name == "pybullet" else (real_robot.RealBackend,
+                                                                                            {"obs"})
+    kinds = (inspect.Parameter.POSITIONAL_OR_KEYWORD, inspect.Parameter.KEYWORD_ONLY)
+    names = [n for n, p in inspect.signature(cls.__init__).parameters.items()
+             if n != "self" and p.kind in kinds and n not in passed]
+    if backend_name != "pybullet":
+        names += [f.name for f in fields(real_robot.RealConfig)]
+    return tuple(sorted(set(own) | set(names)))
+
+
+def check_config(cfg: TrainConfig):
+    """Every value train.py can check before it writes anything: counts and rates, --env-kw (JSON, known keys) and
+    the box sets (--boxes, --eval-boxes: loaded). Bad -> BadConfig naming the flag."""
+    flag = {f.name: cli.flag(f) for f in fields(TrainConfig)}
+    for k in POSITIVE + NON_NEGATIVE:
+        v, low = getattr(cfg, k), 1 if k in POSITIVE else 0
+        if isinstance(v, bool) or not isinstance(v, int) or v < low:
+            raise BadConfig(f"{flag[k]} must be an integer >= {low}, got {v!r}")
+    if cfg.subsample > cfg.ensemble:
+        raise BadConfig(f"--subsample ({cfg.subsample}) must not exceed --ensemble ({cfg.ensemble})")
+    if not cfg.hidden or any(isinstance(h, bool) or not isinstance(h, int) or h < 1 for h in cfg.hidden):
+        raise BadConfig(f"--hidden takes widths >= 1, got {' '.join(map(str, cfg.hidden)) or 'none'}")
+    if cfg.buffer_capacity < 2:
+        raise BadConfig(f"--buffer-capacity must be >= 2 (an observation and its next), got {cfg.buffer_capacity}")
+    for k, (low, high, says) in RANGES.items():
+        v = getattr(cfg, k)
+        if not (isinstance(v, (int, float)) and low < v <= high):
+            raise BadConfig(f"{flag[k]} must be {says}, got {v!r}")
+    for k in ("dropout", "bc_feature_dropout"):
+        v = getattr(cfg, k)
+        if not (isinstance(v, (int, float)) and 0.0 <= v < 1.0):
+            raise BadConfig(f"{flag[k]} must be in [0, 1), got {v!r}")
+    kw = extra_env_kwargs(cfg)
+    taken = sorted(k for k in kw if k in SET_BY_FLAGS)
+    if taken:
+        raise BadConfig(f"--env-kw: {', '.join(taken)} {'is' if len(taken) == 1 else 'are'} set by "
+                        f"{', '.join(SET_BY_FLAGS[k] for k in taken)}, not by --env-kw")
+    valid = env_kw_names(cfg.backend)
+    unknown = sorted(k for k in kw if k not in valid)
+    if unknown:
+        raise BadConfig(f"--env-kw: unknown key(s) {', '.join(unknown)} for the {cfg.backend} backend; valid keys: "
+                        f"{', '.join(valid)}")
+    if cfg.backend == "pybullet":
+        for k in ("boxes", "eval_boxes"):
+            try:
+                backend.load_boxes(getattr(cfg, k))
+            except (ValueError, FileNotFoundError, TypeError) as e:
+                raise BadConfig(f"{flag[k]}: {e}") from None
+
+
+def new_run_dir(cfg: TrainConfig) -> str:
+    """Where a new run goes: runs_dir/run_name (default_run_name when not given). A path that exists and is not an
+    empty dir is refused (BadConfig): a new run never writes into an existing one."""
+    run_dir = os.path.join(cfg.runs_dir, cfg.run_name or default_run_name(cfg))
+    if os.path.exists(run_dir) and not (os.path.isdir(run_dir) and not os.listdir(run_dir)):
+        raise BadConfig(f"{run_dir} exists already (a run dir); continue that run with --resume {run_dir}, or "
+                        f"start a new one under another name with --run-name NAME")
+    return run_dir
 
 
 # --------------------------------------------------------------------------------------------- setup helpers
@@ -270,14 +363,44 @@ def default_run_name(cfg: TrainConfig) -> str:
             f"{f'-shift{cfg.trunk_shift}' if cfg.trunk_shift else ''}{'-sym' if cfg.symmetry else ''}-s{cfg.seed}")
 
 
+def _short_hash(obj) -> str:
+    return hashlib.sha1(json.dumps(obj, sort_keys=True).encode()).hexdigest()[:8]
+
+
+def boxes_key(boxes: str) -> str:
+    """What names a box set in a demo file's name: a set name as it is, a JSON box file "boxes" + 8 hex digits of its
+    parsed boxes (the contents, not the path: an edited file is another set)."""
+    if boxes in backend.BOX_SETS:
+        return boxes
+    return "boxes" + _short_hash([dataclasses.asdict(b) for b in backend.load_boxes(boxes)])
+
+
 def default_demo_path(cfg: TrainConfig) -> str:
-    """demos/<obs>_<n>.npz; a run with --env-kw (say a noisier camera) gets its own file, named by a hash of the
-    parsed kwargs, so that demos recorded in one sim setting are never reused in another."""
+    """demos/<obs>_<n_demos>[_<boxes>][_<kwargs>].npz, keyed by what made the demos: the obs key, their number, the
+    box set (none for "seen": the shipped name; "unseen"; a JSON file: boxes_key) and --env-kw (8 hex digits of the
+    parsed kwargs, say a noisier camera), so that demos recorded for other boxes or another sim setting are never
+    reused. The seed is not in the key: the expert's episodes start from fixed seeds (record_demos), and runs of
+    every seed share the file, as they always have. A file found under this name is checked against its own meta
+    (check_demo_meta)."""
     name = f"{cfg.obs}_{cfg.n_demos}"
+    if cfg.boxes != "seen":
+        name += "_" + boxes_key(cfg.boxes)
     kw = extra_env_kwargs(cfg)
     if kw:
-        name += "_" + hashlib.sha1(json.dumps(kw, sort_keys=True).encode()).hexdigest()[:8]
+        name += "_" + _short_hash(kw)
     return os.path.join("demos", name + ".npz")
+
+
+def check_demo_meta(cfg: TrainConfig, path: str, meta: dict):
+    """A default-named demo file must say it was recorded for this run's boxes and env kwargs (files of versions
+    that named them by the obs key and number only may hold other boxes' demos). Else one ValueError."""
+    want_boxes, want_env = boxes_key(cfg.boxes), extra_env_kwargs(cfg)
+    got_boxes = meta.get("boxes_key", meta.get("boxes"))
+    got_env = {k: v for k, v in (meta.get("env") or {}).items() if k != "obs"}
+    if got_boxes != want_boxes or got_env != want_env:
+        raise ValueError(f"{path} was recorded for boxes {got_boxes!r} and env kwargs {got_env}, not this run's "
+                         f"{want_boxes!r} and {want_env}; move it away (the demos are then recorded again) or give a "
+                         f"demo file with --demos")
 
 
 def record_demos(cfg: TrainConfig, path: str, progress: RunProgress | None = None) -> str:
@@ -298,7 +421,7 @@ def record_demos(cfg: TrainConfig, path: str, progress: RunProgress | None = Non
             if progress is not None:
                 progress.add("demo")
     raw.close()
-    episodes.save_demos(path, eps, {"boxes": cfg.boxes, "seed": cfg.seed,
+    episodes.save_demos(path, eps, {"boxes": cfg.boxes, "boxes_key": boxes_key(cfg.boxes), "seed": cfg.seed,
                                     "env": {"obs": list(obs_keys(cfg)), **extra_env_kwargs(cfg)},
                                     "source": "behavior_tree.ScriptedExpert", "tries": tries})
     return path
@@ -334,11 +457,11 @@ def set_rng_states(s: dict):
 
 
 def extra_env_kwargs(cfg: TrainConfig) -> dict:
-    """--env-kw parsed (env.parse_env_kw), or one clear line."""
+    """--env-kw parsed (env.parse_env_kw); bad JSON -> BadConfig."""
     try:
         return envmod.parse_env_kw(cfg.env_kw)
     except ValueError as e:
-        raise SystemExit(f"train.py: {e}") from None
+        raise BadConfig(str(e)) from None
 
 
 # --------------------------------------------------------------------------------------------- one progress bar
@@ -392,16 +515,56 @@ def run_progress(cfg: TrainConfig, run_dir: str, state: dict | None = None) -> R
 
 
 # --------------------------------------------------------------------------------------------- checkpoints
+CHECKPOINT = "checkpoint.pt"
+CHECKPOINT_PARTS = ("online.npz", "demo.npz", "policy.pt")   # written with checkpoint.pt, as one unit
+_NEXT = re.compile(r"(?P<part>online\.npz|demo\.npz|policy\.pt)\.(?P<commit>s\d+-[0-9a-f]{8})\.next")
+
+
+def _next_path(run_dir: str, part: str, commit: str) -> str:
+    return os.path.join(run_dir, f"{part}.{commit}.next")
+
+
 def save_checkpoint(run_dir: str, cfg: TrainConfig, agent, online, demo, state: dict):
-    """Atomic: buffers first (npz), then checkpoint.pt (its presence means a complete set), then policy.pt."""
-    online.save(os.path.join(run_dir, "online.npz"))
-    if demo is not None:
-        demo.save(os.path.join(run_dir, "demo.npz"))
+    """One unit: the buffers (npz) and policy.pt are first written, each atomically, as <part>.<commit>.next; then
+    checkpoint.pt (networks, optimizers, RNG states, step; naming its commit and parts) atomically replaces the
+    previous one: that rename commits the whole checkpoint; then each .next part is renamed over its part. A crash
+    before the commit leaves the previous checkpoint whole (its parts untouched; resume drops the .next files), one
+    after it leaves renames that resume finishes (recover_checkpoint)."""
+    commit = f"s{state['step']}-{secrets.token_hex(4)}"
     payload = agents.policy_payload(cfg.agent, agent, cfg.symmetry, {"train_config": dataclasses.asdict(cfg)})
+    parts = {"online.npz": online.save}
+    if demo is not None:
+        parts["demo.npz"] = demo.save
+    parts["policy.pt"] = functools.partial(atomic_torch_save, payload)
+    for part, write in parts.items():
+        write(_next_path(run_dir, part, commit))
     ck = {"format": "suction-serl-checkpoint-v1", "config": dataclasses.asdict(cfg), "agent_state": agent.state_dict(),
-          "policy": payload, "rng": rng_states(), **state}
-    atomic_torch_save(ck, os.path.join(run_dir, "checkpoint.pt"))
-    atomic_torch_save(payload, os.path.join(run_dir, "policy.pt"))
+          "policy": payload, "rng": rng_states(), "commit": commit, "parts": list(parts), **state}
+    atomic_torch_save(ck, os.path.join(run_dir, CHECKPOINT))
+    for part in parts:
+        os.replace(_next_path(run_dir, part, commit), os.path.join(run_dir, part))
+
+
+def recover_checkpoint(run_dir: str, ck: dict | None) -> list:
+    """Make the run dir hold checkpoint `ck` (loaded from its checkpoint.pt; None: there is none) whole: finish the
+    renames of its committed parts, delete the .next parts of writes that never committed and the temporary files
+    of interrupted atomic writes. -> what it did (one line each). A checkpoint of the versions before commits
+    (no "commit" key) is taken as it is."""
+    commit = (ck or {}).get("commit")
+    done = []
+    for name in sorted(os.listdir(run_dir)):
+        path, m = os.path.join(run_dir, name), _NEXT.fullmatch(name)
+        if m and m["commit"] == commit:
+            os.replace(path, os.path.join(run_dir, m["part"]))
+            done.append(f"finished writing {m['part']} of the checkpoint at step {ck['step']}")
+        elif m or (name.startswith(".") and name.endswith(".tmp")
+                   and any(name.startswith(f".{p}") for p in CHECKPOINT_PARTS + (CHECKPOINT,))):
+            os.remove(path)
+            done.append(f"dropped {name} (a checkpoint write that did not finish)")
+    missing = [p for p in (ck or {}).get("parts", ()) if not os.path.exists(os.path.join(run_dir, p))]
+    if missing:
+        raise FileNotFoundError(f"{run_dir}: the checkpoint at step {ck['step']} lacks {', '.join(missing)}")
+    return done
 
 
 def load_config(run_dir: str) -> TrainConfig:
@@ -415,51 +578,134 @@ def load_config(run_dir: str) -> TrainConfig:
     return TrainConfig(**d)
 
 
+# --------------------------------------------------------------------------------------------- stop signals
+class Interrupted(KeyboardInterrupt):
+    """Ctrl-C, SIGTERM (timeout, a scheduler, docker stop) or SIGHUP (the terminal closed), so that each saves the
+    run as Ctrl-C always has; exit status 128 + the signal's number (130, 143, 129)."""
+
+    def __init__(self, signum: int):
+        super().__init__(signal.Signals(signum).name)
+        self.signum = signum
+
+
+STOP_SIGNALS = tuple(getattr(signal, n) for n in ("SIGINT", "SIGTERM", "SIGHUP") if hasattr(signal, n))
+_stop = {"depth": 0, "pending": None, "fired": False}   # stop_signals' state: one handler per process
+
+
+def _on_stop_signal(signum, frame):
+    if _stop["fired"]:  # the run is stopping already (saving): let it finish
+        return
+    if _stop["depth"]:  # inside one_step(): stop when it ends
+        _stop["pending"] = signum
+        return
+    _stop["fired"] = True
+    raise Interrupted(signum)
+
+
+@contextlib.contextmanager
+def stop_signals():
+    """While the block runs, SIGINT, SIGTERM and SIGHUP raise Interrupted (a KeyboardInterrupt) in the main thread,
+    at once or, inside one_step(), when that step ends; later signals are ignored while the run saves. A signal
+    ignored when the block starts (nohup's SIGHUP, a background job's SIGINT) stays ignored; the previous handlers
+    come back afterwards. Elsewhere than the main thread it does nothing."""
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+    old = {s: signal.getsignal(s) for s in STOP_SIGNALS}
+    _stop.update(depth=0, pending=None, fired=False)
+    try:
+        for s, h in old.items():
+            if h is not signal.SIG_IGN:
+                signal.signal(s, _on_stop_signal)
+        yield
+    finally:
+        for s, h in old.items():
+            signal.signal(s, h)
+        _stop.update(depth=0, pending=None, fired=False)
+
+
+@contextlib.contextmanager
+def one_step():
+    """A piece of work a stop signal does not cut in two (an env step and its storing, a learner update and its
+    count, a checkpoint): the signal takes effect when the block ends."""
+    _stop["depth"] += 1
+    try:
+        yield
+    finally:
+        _stop["depth"] -= 1
+    if not _stop["depth"] and _stop["pending"] is not None and not _stop["fired"]:
+        signum, _stop["pending"], _stop["fired"] = _stop["pending"], None, True
+        raise Interrupted(signum)
+
+
+def exit_status(interrupt: BaseException) -> int:
+    """128 + the signal's number (Ctrl-C / a bare KeyboardInterrupt: SIGINT, 130)."""
+    return 128 + int(getattr(interrupt, "signum", signal.SIGINT))
+
+
+def interrupt_name(interrupt: BaseException) -> str:
+    return signal.Signals(getattr(interrupt, "signum", signal.SIGINT)).name
+
+
 # --------------------------------------------------------------------------------------------- training
-def setup(cfg: TrainConfig):
-    """-> run_dir, agent, online buffer, demo buffer (or None), sampler, resume state dict, progress bar."""
+def setup(cfg: TrainConfig, train_env: bool = True):
+    """Everything a run needs, checked before anything is written: -> run_dir, agent, online buffer, demo buffer (or
+    None), sampler, resume state dict, progress bar, the training env (None unless `train_env`), and the step from
+    which progress rows and TensorBoard events are dropped (a resumed run's rows past its checkpoint; None: a new
+    run). A new run refuses an existing run dir (new_run_dir), checks the flags (check_config), the encoder weights
+    (the agent), the env (the sim: built, also for BC and --async, which build theirs later) and the demos (loaded,
+    or recorded into demos/) and only then creates its run dir and config.json. A resumed run first makes its
+    checkpoint whole (recover_checkpoint) and drops progress.csv rows past it."""
     torch.set_num_threads(cfg.threads or max(1, (os.cpu_count() or 2) // 2))
     device = None if cfg.device == "auto" else cfg.device
-    run_dir = cfg.resume or os.path.join(cfg.runs_dir, cfg.run_name or default_run_name(cfg))
+    check_config(cfg)
+    run_dir = cfg.resume or new_run_dir(cfg)
     print(f"train.py: {'resuming' if cfg.resume else 'recipe ' + str(cfg.recipe) + ','} run dir {run_dir}", flush=True)
-    os.makedirs(run_dir, exist_ok=True)
     seed_everything(cfg.seed)
     acfg = agent_config(cfg)
     agent = agents.make_agent(cfg.agent, acfg, device, cfg.seed)
     keys = obs_keys(cfg)
     state = {"step": 0, "episode": 0, "updates_owed": 0.0, "successes": [], "returns": [], "wall_s": 0.0, "warm": False}
-    ck_path = os.path.join(run_dir, "checkpoint.pt")
-    if cfg.resume and os.path.exists(ck_path):
-        ck = torch.load(ck_path, map_location=agent.device, weights_only=False)
-        agent.load_state_dict(ck["agent_state"])
-        set_rng_states(ck["rng"])
-        for k in state:
-            state[k] = ck.get(k, state[k])
-        progress = run_progress(cfg, run_dir, state)
-        online = replay.ReplayBuffer.load(os.path.join(run_dir, "online.npz"))
-        online.end_episode()  # the env restarts with a fresh episode
-        demo_path = os.path.join(run_dir, "demo.npz")
-        demo = replay.ReplayBuffer.load(demo_path) if os.path.exists(demo_path) else None
-    else:
-        atomic_write_json(os.path.join(run_dir, "config.json"), dataclasses.asdict(cfg))
-        progress = run_progress(cfg, run_dir)
-        path = cfg.demos or default_demo_path(cfg)
-        if not os.path.exists(path):
-            if cfg.demos:
-                raise FileNotFoundError(f"{path}: demo file not found")
-            progress.write(f"train.py: {path} not found, recording {cfg.n_demos} demos with the scripted expert")
-            record_demos(cfg, path, progress)
-        else:
-            progress.add("demo", cfg.n_demos)
-        d = episodes.load_demos(path)
-        sym_seed = cfg.seed + 31337 if cfg.symmetry else None
-        shapes = {k: d["obs"][k].shape[1:] for k in keys if k in d["obs"]}
-        if cfg.demo_sampling == "shared" and cfg.agent != "bc":
-            online = replay.buffer_from_demos(d, keys, cfg.buffer_capacity, sym_seed, cfg.seed)
-            demo = None
-        else:
-            demo = replay.buffer_from_demos(d, keys, None, sym_seed, cfg.seed + 1)
-            online = replay.ReplayBuffer(shapes, cfg.buffer_capacity if cfg.agent != "bc" else 2, cfg.seed)
+    env = None
+    if train_env or cfg.backend == "pybullet":  # unreachable hardware or a bad env value fails here, in seconds
+        env = make_env(cfg, cfg.boxes, cfg.seed)
+        if not train_env:
+            env.close()
+            env = None
+    try:
+        ck_path = os.path.join(run_dir, CHECKPOINT)
+        ck = torch.load(ck_path, map_location=agent.device, weights_only=False) if (
+            cfg.resume and os.path.exists(ck_path)) else None
+        if cfg.resume:
+            for line in recover_checkpoint(run_dir, ck):
+                print(f"train.py: {line}", flush=True)
+        if ck is not None:
+            agent.load_state_dict(ck["agent_state"])
+            set_rng_states(ck["rng"])
+            for k in state:
+                state[k] = ck.get(k, state[k])
+            progress = run_progress(cfg, run_dir, state)
+            online = replay.ReplayBuffer.load(os.path.join(run_dir, "online.npz"))
+            online.end_episode()  # the env restarts with a fresh episode
+            demo_path = os.path.join(run_dir, "demo.npz")
+            demo = replay.ReplayBuffer.load(demo_path) if os.path.exists(demo_path) else None
+        else:  # a new run (or one stopped before its first checkpoint: it starts again in its dir)
+            progress = run_progress(cfg, run_dir)
+            online, demo = demo_buffers(cfg, keys, progress)
+            if not cfg.resume:
+                os.makedirs(run_dir, exist_ok=True)
+                atomic_write_json(os.path.join(run_dir, "config.json"), dataclasses.asdict(cfg))
+        purge_step = None
+        if cfg.resume:
+            purge_step = state["step"] + 1 if ck is not None else 0
+            dropped = trim_progress(run_dir, purge_step)
+            if dropped:
+                print(f"train.py: dropped {dropped} progress.csv row(s) logged after the checkpoint at step "
+                      f"{state['step'] if ck is not None else '(none)'}", flush=True)
+    except BaseException:
+        if env is not None:
+            env.close()
+        raise
     mode = "symmetric" if demo is not None else "shared"
     sampler = replay.Sampler(online, demo, cfg.batch_size, mode, agent.device)
     if replay.attach_trunk_cache(agent, online, demo):
@@ -467,7 +713,54 @@ def setup(cfg: TrainConfig):
                        f"stored observation's output of them is computed once and cached"
                        + (f" (--trunk-shift {acfg.trunk_shift} shifts the cached features)" if acfg.trunk_shift
                           else ""))
-    return run_dir, agent, online, demo, sampler, state, progress
+    return run_dir, agent, online, demo, sampler, state, progress, env, purge_step
+
+
+def demo_buffers(cfg: TrainConfig, keys: tuple, progress: RunProgress):
+    """A new run's (online buffer, demo buffer or None) from --demos, or the default demo file (recorded with the
+    scripted expert when missing; one found is checked against its meta)."""
+    path = cfg.demos or default_demo_path(cfg)
+    if not os.path.exists(path):
+        if cfg.demos:
+            raise FileNotFoundError(f"{path}: demo file not found")
+        progress.write(f"train.py: {path} not found, recording {cfg.n_demos} demos with the scripted expert")
+        record_demos(cfg, path, progress)
+        d = episodes.load_demos(path)
+    else:
+        d = episodes.load_demos(path)
+        if not cfg.demos:
+            check_demo_meta(cfg, path, d["meta"])
+        progress.add("demo", cfg.n_demos)
+    sym_seed = cfg.seed + 31337 if cfg.symmetry else None
+    shapes = {k: d["obs"][k].shape[1:] for k in keys if k in d["obs"]}
+    if cfg.demo_sampling == "shared" and cfg.agent != "bc":
+        return replay.buffer_from_demos(d, keys, cfg.buffer_capacity, sym_seed, cfg.seed), None
+    demo = replay.buffer_from_demos(d, keys, None, sym_seed, cfg.seed + 1)
+    return replay.ReplayBuffer(shapes, cfg.buffer_capacity if cfg.agent != "bc" else 2, cfg.seed), demo
+
+
+@contextlib.contextmanager
+def discard_unsaved(cfg: TrainConfig, run_dir: str, *closing):
+    """The warm start of a run (before its training loop): a new run that stops there (an error, Ctrl-C, SIGTERM)
+    before its first checkpoint leaves no run dir behind (the demos it recorded stay in demos/); stopped after the
+    warm start's checkpoint, it says how to resume. `closing` (a Logger, an env, the bar) are closed first."""
+    try:
+        yield
+    except BaseException as e:
+        saved = os.path.exists(os.path.join(run_dir, CHECKPOINT))
+        if isinstance(e, KeyboardInterrupt) and saved:
+            for c in closing:
+                if c is not None:
+                    c.close()
+            print(f"train.py: interrupted ({interrupt_name(e)}); {run_dir}/checkpoint.pt holds the run at step 0 "
+                  f"(continue with: python train.py --resume {run_dir})", flush=True)
+            raise SystemExit(exit_status(e)) from None
+        if not cfg.resume and not saved:
+            for c in closing:
+                if c is not None:
+                    c.close()
+            shutil.rmtree(run_dir, ignore_errors=True)
+        raise
 
 
 def warm_start(cfg, agent, demo, logger, state, progress: RunProgress) -> bool:
@@ -525,60 +818,67 @@ def log_episode(cfg, logger, progress, state, agent, ep_ret: float, ep_len: int,
 
 
 def train(cfg: TrainConfig) -> dict:
-    run_dir, agent, online, demo, sampler, state, progress = setup(cfg)
-    logger = Logger(run_dir)
-    t_start = time.time() - state["wall_s"]
-    if cfg.agent == "bc":
-        return train_bc(cfg, run_dir, agent, online, demo, sampler, state, logger, progress)
-    env = make_env(cfg, cfg.boxes, cfg.seed)  # before the warm start: unreachable hardware fails in seconds
-    if warm_start(cfg, agent, demo, logger, state, progress):
-        save_checkpoint(run_dir, cfg, agent, online, demo, state)
-        shutil.copyfile(os.path.join(run_dir, "policy.pt"), os.path.join(run_dir, "policy_warmstart.pt"))
-        if cfg.eval_every:
-            progress.phase("evaluation after the warm start")
-            ev = evaluate_agent(cfg, agent, cfg.eval_episodes, progress)
-            log_eval(logger, "eval", 0, ev, agent, t_start)
-            progress.write(f"after warm start: eval success {ev['success_rate']:.2f} return {ev['return_mean']:.1f}")
-    rng = np.random.default_rng(cfg.seed + state["step"])
-    obs, _ = env.reset(seed=cfg.seed * 100_000 + state["episode"],
-                       options={"box_index": state["episode"] % env.unwrapped.n_boxes})
-    ep_ret, ep_len, m = 0.0, 0, {}
-    progress.phase("training")
-    t_sps, s_sps, sps = time.time(), state["step"], 0.0
-    interrupted = False
-    try:
-        while state["step"] < cfg.steps:
-            if state["step"] < cfg.random_steps:
-                a = rng.uniform(-1, 1, backend.ACTION_DIM).astype(np.float32)
-            else:
-                a = agent.act(obs, deterministic=False)
-            next_obs, r, term, trunc, info = env.step(a)
-            online.add(obs, a, float(r), next_obs, bool(term), bool(trunc))
-            obs = next_obs
-            ep_ret += float(r)
-            ep_len += 1
-            state["step"] += 1
-            if sampler.ready(cfg.training_starts):
-                state["updates_owed"] += cfg.updates_per_step
+    """The training run (agent bc: train_bc). Ctrl-C, SIGTERM and SIGHUP save a checkpoint and print the --resume
+    command (exit status 128 + the signal's number: stop_signals)."""
+    with stop_signals():
+        run_dir, agent, online, demo, sampler, state, progress, env, purge = setup(cfg, train_env=cfg.agent != "bc")
+        logger = Logger(run_dir, purge_step=purge)
+        t_start = time.time() - state["wall_s"]
+        if cfg.agent == "bc":
+            return train_bc(cfg, run_dir, agent, online, demo, sampler, state, logger, progress)
+        with discard_unsaved(cfg, run_dir, logger, env, progress):
+            if warm_start(cfg, agent, demo, logger, state, progress):
+                with one_step():
+                    save_checkpoint(run_dir, cfg, agent, online, demo, state)
+                shutil.copyfile(os.path.join(run_dir, "policy.pt"), os.path.join(run_dir, "policy_warmstart.pt"))
+                if cfg.eval_every:
+                    progress.phase("evaluation after the warm start")
+                    ev = evaluate_agent(cfg, agent, cfg.eval_episodes, progress)
+                    log_eval(logger, "eval", 0, ev, agent, t_start)
+                    progress.write(f"after warm start: eval success {ev['success_rate']:.2f} return "
+                                   f"{ev['return_mean']:.1f}")
+        rng = np.random.default_rng(cfg.seed + state["step"])
+        interrupted = None
+        try:
+            obs, _ = env.reset(seed=cfg.seed * 100_000 + state["episode"],
+                               options={"box_index": state["episode"] % env.unwrapped.n_boxes})
+            ep_ret, ep_len, m = 0.0, 0, {}
+            progress.phase("training")
+            t_sps, s_sps, sps = time.time(), state["step"], 0.0
+            while state["step"] < cfg.steps:
+                with one_step():  # a stop signal waits for the step to be stored and counted
+                    if state["step"] < cfg.random_steps:
+                        a = rng.uniform(-1, 1, backend.ACTION_DIM).astype(np.float32)
+                    else:
+                        a = agent.act(obs, deterministic=False)
+                    next_obs, r, term, trunc, info = env.step(a)
+                    online.add(obs, a, float(r), next_obs, bool(term), bool(trunc))
+                    obs = next_obs
+                    ep_ret += float(r)
+                    ep_len += 1
+                    state["step"] += 1
+                    if sampler.ready(cfg.training_starts):
+                        state["updates_owed"] += cfg.updates_per_step
                 while state["updates_owed"] >= 1.0:
-                    m = agent.update([sampler.sample() for _ in range(cfg.utd)])
-                    state["updates_owed"] -= 1.0
-            progress.add("step")
-            if term or trunc:
-                now = time.time()
-                sps = (state["step"] - s_sps) / max(now - t_sps, 1e-9)
-                t_sps, s_sps = now, state["step"]
-                log_episode(cfg, logger, progress, state, agent, ep_ret, ep_len, bool(info.get("success", False)),
-                            sps, t_start, m)
-                ep_ret, ep_len = 0.0, 0
-                obs, _ = env.reset(seed=cfg.seed * 100_000 + state["episode"],
-                                   options={"box_index": state["episode"] % env.unwrapped.n_boxes})
-            after_step(cfg, run_dir, agent, online, demo, state, logger, t_start, progress)
-    except KeyboardInterrupt:
-        interrupted = True
-    finally:
-        env.close()
-    return save_and_finish(cfg, run_dir, agent, online, demo, state, logger, t_start, interrupted, progress)
+                    with one_step():
+                        m = agent.update([sampler.sample() for _ in range(cfg.utd)])
+                        state["updates_owed"] -= 1.0
+                progress.add("step")
+                if term or trunc:
+                    now = time.time()
+                    sps = (state["step"] - s_sps) / max(now - t_sps, 1e-9)
+                    t_sps, s_sps = now, state["step"]
+                    log_episode(cfg, logger, progress, state, agent, ep_ret, ep_len, bool(info.get("success", False)),
+                                sps, t_start, m)
+                    ep_ret, ep_len = 0.0, 0
+                    obs, _ = env.reset(seed=cfg.seed * 100_000 + state["episode"],
+                                       options={"box_index": state["episode"] % env.unwrapped.n_boxes})
+                after_step(cfg, run_dir, agent, online, demo, state, logger, t_start, progress)
+        except KeyboardInterrupt as e:
+            interrupted = e
+        finally:
+            env.close()
+        return save_and_finish(cfg, run_dir, agent, online, demo, state, logger, t_start, interrupted, progress)
 
 
 def after_step(cfg, run_dir, agent, online, demo, state, logger, t_start, progress):
@@ -587,7 +887,8 @@ def after_step(cfg, run_dir, agent, online, demo, state, logger, t_start, progre
         periodic_eval(cfg, run_dir, agent, state, logger, t_start, progress)
     if state["step"] % cfg.checkpoint_every == 0:
         state["wall_s"] = time.time() - t_start
-        save_checkpoint(run_dir, cfg, agent, online, demo, state)
+        with one_step():
+            save_checkpoint(run_dir, cfg, agent, online, demo, state)
 
 
 def periodic_eval(cfg, run_dir, agent, state, logger, t_start, progress):
@@ -609,33 +910,36 @@ def train_bc(cfg, run_dir, agent, online, demo, sampler, state, logger, progress
     steps), evaluated every cfg.eval_every steps like the RL runs, then the final evaluation."""
     t_start = time.time() - state["wall_s"]
     progress.phase("training")
-    interrupted = False
+    interrupted = None
     try:
         while state["step"] < cfg.steps:
-            m = agent.update([sampler.sample()])
-            state["step"] += 1
+            with one_step():
+                m = agent.update([sampler.sample()])
+                state["step"] += 1
             progress.add("step")
             if state["step"] % 100 == 0:
                 progress.bar.set_postfix(loss=f"{m['bc_loss']:.2f}", suction=f"{m['suction_on_mean']:.2f}")
                 logger.log({"step": state["step"], "kind": "train", "actor_loss": m["bc_loss"],
                             "updates": agent.updates, "wall_s": time.time() - t_start})
             after_step(cfg, run_dir, agent, online, demo, state, logger, t_start, progress)
-    except KeyboardInterrupt:
-        interrupted = True
+    except KeyboardInterrupt as e:
+        interrupted = e
     return save_and_finish(cfg, run_dir, agent, online, demo, state, logger, t_start, interrupted, progress)
 
 
-def save_and_finish(cfg, run_dir, agent, online, demo, state, logger, t_start, interrupted: bool,
+def save_and_finish(cfg, run_dir, agent, online, demo, state, logger, t_start, interrupted: BaseException | None,
                     progress: RunProgress) -> dict:
-    """Last checkpoint; on Ctrl-C say how to resume and exit 130, else the final evaluation."""
+    """Last checkpoint; when interrupted (Ctrl-C, SIGTERM, SIGHUP) say how to resume and exit 128 + the signal's
+    number (130, 143, 129), else the final evaluation."""
     state["wall_s"] = time.time() - t_start
-    save_checkpoint(run_dir, cfg, agent, online, demo, state)
-    if interrupted:
+    with one_step():
+        save_checkpoint(run_dir, cfg, agent, online, demo, state)
+    if interrupted is not None:
         progress.close()
         logger.close()
-        print(f"train.py: interrupted at step {state['step']}; saved {run_dir}/checkpoint.pt "
-              f"(continue with: python train.py --resume {run_dir})", flush=True)
-        raise SystemExit(130)
+        print(f"train.py: interrupted ({interrupt_name(interrupted)}) at step {state['step']}; saved "
+              f"{run_dir}/checkpoint.pt (continue with: python train.py --resume {run_dir})", flush=True)
+        raise SystemExit(exit_status(interrupted))
     return finish(cfg, run_dir, agent, state, logger, t_start, progress)
 
 
@@ -671,72 +975,80 @@ def finish(cfg, run_dir, agent, state, logger, t_start, progress: RunProgress) -
 def train_async(cfg: TrainConfig) -> dict:
     """Actor process (env + policy, 1 thread) and learner (this process): transitions flow through a queue, the
     encoder + actor weights go back through shared memory every `weights_every` learner steps. The learner runs as
-    fast as it can (one learner step = utd critic updates + 1 actor update), as in the reference's agentlace split."""
-    run_dir, agent, online, demo, sampler, state, progress = setup(cfg)
+    fast as it can (one learner step = utd critic updates + 1 actor update), as in the reference's agentlace split.
+    Ctrl-C, SIGTERM and SIGHUP stop the actor and save, as in train."""
     if cfg.agent == "bc":
-        raise ValueError("--async needs an RL agent (sac or drq); bc trains offline")
-    if not cfg.threads:
-        torch.set_num_threads(max(1, (os.cpu_count() or 2) // 2))  # the actor process has its own core
-    logger = Logger(run_dir)
-    t_start = time.time() - state["wall_s"]
-    if warm_start(cfg, agent, demo, logger, state, progress):
-        save_checkpoint(run_dir, cfg, agent, online, demo, state)
-    ctx = tmp.get_context("spawn")
-    q, stop, lock = ctx.Queue(maxsize=256), ctx.Event(), ctx.Lock()
-    version = ctx.Value("i", 0)
-    shared = actors.shared_policy_weights(agent)
-    env_kw = dict(backend=cfg.backend, obs=obs_keys(cfg), boxes=cfg.boxes, seed=cfg.seed, **extra_env_kwargs(cfg))
-    actor = ctx.Process(target=actors.run_actor, daemon=True,
-                        args=(env_kw, cfg.symmetry, dataclasses.asdict(agent.cfg), shared,
-                              version, lock, q, stop, cfg.seed, state["episode"], cfg.steps - state["step"],
-                              max(0, cfg.random_steps - state["step"])))
-    actor.start()
-    progress.phase("training [async]")
-    ep_ret, ep_len, m, actor_sps, learner_steps, overruns = 0.0, 0, {}, float("nan"), 0, 0
-    interrupted, actor_done = False, False
-    try:
-        while state["step"] < cfg.steps and not actor_done:
-            for msg in actors.actor_messages(q, 0.0 if sampler.ready(cfg.training_starts) else 0.5):
-                if msg[0] == "done":
-                    actor_done = True
-                    break
-                if msg[0] == "rate":
-                    actor_sps = msg[1]
-                    if msg[2] > overruns:  # a paced backend (the robot) missed its 10 Hz beat
-                        overruns = msg[2]
-                        progress.write(f"train.py: the actor missed its 10 Hz step period {overruns} time(s) so far")
-                    continue
-                r, summ = actors.store_actor_transition(online, msg)
-                state["step"] += 1
-                ep_ret, ep_len = ep_ret + r, ep_len + 1
-                progress.add("step")
-                if summ is not None:
-                    log_episode(cfg, logger, progress, state, agent, ep_ret, ep_len, summ["success"], actor_sps,
-                                t_start, m)
-                    ep_ret, ep_len = 0.0, 0
-                if state["step"] % cfg.checkpoint_every == 0:
-                    state["wall_s"] = time.time() - t_start
+        raise BadConfig("--async needs an RL agent (sac or drq); bc trains offline")
+    with stop_signals():
+        run_dir, agent, online, demo, sampler, state, progress, _, purge = setup(cfg, train_env=False)
+        if not cfg.threads:
+            torch.set_num_threads(max(1, (os.cpu_count() or 2) // 2))  # the actor process has its own core
+        logger = Logger(run_dir, purge_step=purge)
+        t_start = time.time() - state["wall_s"]
+        with discard_unsaved(cfg, run_dir, logger, progress):
+            if warm_start(cfg, agent, demo, logger, state, progress):
+                with one_step():
                     save_checkpoint(run_dir, cfg, agent, online, demo, state)
-            if sampler.ready(cfg.training_starts):
-                m = agent.update([sampler.sample() for _ in range(cfg.utd)])
-                learner_steps += 1
-                if learner_steps % cfg.weights_every == 0:
-                    actors.push_policy_weights(agent, shared, version, lock)
-    except KeyboardInterrupt:
-        interrupted = True
-    finally:
-        stop.set()
-        try:  # let the actor exit cleanly: drain so its last put() does not block
-            while actor.is_alive():
-                try:
-                    q.get(timeout=0.2)
-                except queue_mod.Empty:
-                    pass
-                actor.join(timeout=0.1)
-        except KeyboardInterrupt:
-            actor.terminate()
-    online.end_episode()
-    return save_and_finish(cfg, run_dir, agent, online, demo, state, logger, t_start, interrupted, progress)
+        ctx = tmp.get_context("spawn")
+        q, stop, lock = ctx.Queue(maxsize=256), ctx.Event(), ctx.Lock()
+        version = ctx.Value("i", 0)
+        shared = actors.shared_policy_weights(agent)
+        env_kw = dict(backend=cfg.backend, obs=obs_keys(cfg), boxes=cfg.boxes, seed=cfg.seed, **extra_env_kwargs(cfg))
+        actor = ctx.Process(target=actors.run_actor, daemon=True,
+                            args=(env_kw, cfg.symmetry, dataclasses.asdict(agent.cfg), shared,
+                                  version, lock, q, stop, cfg.seed, state["episode"], cfg.steps - state["step"],
+                                  max(0, cfg.random_steps - state["step"])))
+        ep_ret, ep_len, m, actor_sps, learner_steps, overruns = 0.0, 0, {}, float("nan"), 0, 0
+        interrupted, actor_done = None, False
+        try:
+            actor.start()
+            progress.phase("training [async]")
+            while state["step"] < cfg.steps and not actor_done:
+                for msg in actors.actor_messages(q, 0.0 if sampler.ready(cfg.training_starts) else 0.5):
+                    if msg[0] == "done":
+                        actor_done = True
+                        break
+                    if msg[0] == "rate":
+                        actor_sps = msg[1]
+                        if msg[2] > overruns:  # a paced backend (the robot) missed its 10 Hz beat
+                            overruns = msg[2]
+                            progress.write(f"train.py: the actor missed its 10 Hz step period {overruns} time(s) so "
+                                           f"far")
+                        continue
+                    with one_step():  # a stop signal waits for the transition to be stored and counted
+                        r, summ = actors.store_actor_transition(online, msg)
+                        state["step"] += 1
+                    ep_ret, ep_len = ep_ret + r, ep_len + 1
+                    progress.add("step")
+                    if summ is not None:
+                        log_episode(cfg, logger, progress, state, agent, ep_ret, ep_len, summ["success"], actor_sps,
+                                    t_start, m)
+                        ep_ret, ep_len = 0.0, 0
+                    if state["step"] % cfg.checkpoint_every == 0:
+                        state["wall_s"] = time.time() - t_start
+                        with one_step():
+                            save_checkpoint(run_dir, cfg, agent, online, demo, state)
+                if sampler.ready(cfg.training_starts):
+                    with one_step():
+                        m = agent.update([sampler.sample() for _ in range(cfg.utd)])
+                    learner_steps += 1
+                    if learner_steps % cfg.weights_every == 0:
+                        actors.push_policy_weights(agent, shared, version, lock)
+        except KeyboardInterrupt as e:
+            interrupted = e
+        finally:
+            stop.set()
+            try:  # let the actor exit cleanly: drain so its last put() does not block
+                while actor.is_alive():
+                    try:
+                        q.get(timeout=0.2)
+                    except queue_mod.Empty:
+                        pass
+                    actor.join(timeout=0.1)
+            except KeyboardInterrupt:
+                actor.terminate()
+        online.end_episode()
+        return save_and_finish(cfg, run_dir, agent, online, demo, state, logger, t_start, interrupted, progress)
 
 
 RESUME_OVERRIDES = ("steps", "threads", "device", "progress")  # --resume RUN_DIR takes these; the rest is the run's
@@ -753,20 +1065,28 @@ def main(argv=None):
             other = sorted(given - set(RESUME_OVERRIDES) - {"resume"})
             if other:
                 flag = {f.name: cli.flag(f) for f in fields(TrainConfig)}
-                raise ValueError(f"--resume continues the run with its own config; only "
-                                 f"{', '.join(flag[k] for k in RESUME_OVERRIDES)} may be given with it, not "
-                                 f"{', '.join(flag[k] for k in other)}")
+                raise BadConfig(f"--resume continues the run with its own config; only "
+                                f"{', '.join(flag[k] for k in RESUME_OVERRIDES)} may be given with it, not "
+                                f"{', '.join(flag[k] for k in other)}")
             keep = {k: getattr(cfg, k) for k in RESUME_OVERRIDES if k in given}
             resume = cfg.resume
             cfg = load_config(resume)
             cfg.resume = resume
             for k, v in keep.items():
                 setattr(cfg, k, v)
+        check_config(cfg)
         if cfg.async_:
             return train_async(cfg)
         return train(cfg)
+    except BadConfig as e:  # a flag, --env-kw key, box set or run dir refused before anything is written
+        cli.die("train.py", str(e))
     except (ValueError, FileNotFoundError, ConnectionError) as e:  # bad input / unreachable hardware: one line
         raise SystemExit(f"train.py: {e}") from None
+    except KeyboardInterrupt as e:  # Ctrl-C / SIGTERM / SIGHUP before the first checkpoint: nothing to resume
+        print(f"train.py: interrupted ({interrupt_name(e)}) before the run saved anything; "
+              + (f"{cfg.resume} is as its last checkpoint left it (python train.py --resume {cfg.resume})"
+                 if cfg.resume else "no run dir was left behind"), file=sys.stderr, flush=True)
+        raise SystemExit(exit_status(e)) from None
 
 
 if __name__ == "__main__":
