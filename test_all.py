@@ -2916,3 +2916,299 @@ def test_real_readme_example_config_runs_check_dry_run_and_the_env(monkeypatch, 
     finally:
         e.close()
 # ==== end real ====
+
+
+# ==== hardening: runs, signals, checkpoints ====
+@pytest.fixture(scope="module")
+def _hd_demos(tmp_path_factory):
+    """Two scripted-expert state demos, recorded once for this section."""
+    pytest.importorskip("pybullet")
+    import train
+    path = str(tmp_path_factory.mktemp("hd_demos") / "state_2.npz")
+    train.record_demos(train.config_for("sac-state", n_demos=2), path)
+    return path
+
+
+def _hd_cfg(tmp_path, demos, **kw):
+    """A tiny SAC-on-state run (a few seconds): no final evaluation, checkpoints every 20 steps."""
+    import torch
+
+    import train
+    torch.set_num_threads(1)
+    values = dict(steps=60, batch_size=8, utd=1, hidden=(16, 16), ensemble=2, training_starts=10, bc_warmstart=0,
+                  eval_every=0, final_eval_episodes=0, checkpoint_every=20, runs_dir=str(tmp_path), run_name="run",
+                  progress=False, threads=1, demos=demos)
+    return train.config_for("sac-state", **{**values, **kw})
+
+
+def _hd_resume(run, **kw):
+    import train
+    cfg = train.load_config(str(run))
+    cfg.resume = str(run)
+    for k, v in kw.items():
+        setattr(cfg, k, v)
+    return cfg
+
+
+def _hd_slots(buf, n=None) -> dict:
+    """A buffer's filled slots (observations, actions, rewards, flags) as plain arrays, the first n slots if given."""
+    n = buf.size if n is None else n
+    out = {f"obs.{k}": v[:n] for k, v in buf.obs.items()}
+    out.update(action=buf.action[:n], reward=buf.reward[:n], terminated=buf.terminated[:n], valid=buf.valid[:n])
+    return out
+
+
+def test_harden_new_run_refuses_an_existing_run_dir_and_checks_inputs_before_writing(tmp_path, capsys, _hd_demos):
+    import train
+    base = ["--recipe", "sac-state", "--runs-dir", str(tmp_path), "--demos", _hd_demos, "--threads", "1"]
+    run = tmp_path / "old"
+    run.mkdir()
+    (run / "config.json").write_text('{"an": "old run"}')
+    (run / "progress.csv").write_text("step\n783\n")
+    for argv in (base + ["--run-name", "old"], base + ["--run-name", "old", "--eval-boxes", "nowhere.json"]):
+        with pytest.raises(SystemExit) as ex:
+            train.main(argv)
+        err = capsys.readouterr().err
+        assert ex.value.code == 2 and err.count("\n") == 1, err
+        if "--eval-boxes" not in argv:
+            assert f"--resume {run}" in err and "--run-name" in err, err
+    assert (run / "config.json").read_text() == '{"an": "old run"}'                 # never rewritten
+    assert sorted(os.listdir(run)) == ["config.json", "progress.csv"]
+    # the default run name (derived from the flags) is refused the same way: running a command twice
+    name = train.default_run_name(train.parse_config(base)[0])
+    (tmp_path / name).mkdir()
+    (tmp_path / name / "checkpoint.pt").write_bytes(b"x")
+    with pytest.raises(SystemExit) as ex:
+        train.main(base)
+    assert ex.value.code == 2 and f"--resume {tmp_path / name}" in capsys.readouterr().err
+    # every input is checked before the run dir exists: a refused start leaves no directory behind
+    (tmp_path / "junk.npz").write_bytes(b"not a demo file")
+    bad_box = tmp_path / "box.json"
+    bad_box.write_text('[{"name": 3}]')
+    cases = [(["--demos", str(tmp_path / "junk.npz")], 1, "not a demo file"),
+             (["--demos", str(tmp_path / "missing.npz")], 1, "not found"),
+             (["--eval-boxes", str(bad_box)], 2, "--eval-boxes: "),
+             (["--boxes", "nowhere"], 2, "--boxes: nowhere"),
+             (["--env-kw", '{"camera_noise": -1}'], 1, "camera_noise"),                  # a bad value: the env says
+             (["--obs", "depth", "--encoder", "depth-pretrained", "--pretrained", str(tmp_path / "no.pt")], 1,
+              "no.pt")]
+    for extra, code, says in cases:
+        new = tmp_path / "runs_new"
+        with pytest.raises(SystemExit) as ex:
+            train.main(base + ["--runs-dir", str(new), "--run-name", "fresh"] + extra)
+        out = capsys.readouterr()
+        msg = out.err + (ex.value.code if isinstance(ex.value.code, str) else "")
+        assert (1 if isinstance(ex.value.code, str) else ex.value.code) == code and says in msg, (extra, msg)
+        assert msg.strip().count("\n") == 0 and not new.exists(), (extra, msg)
+    # an empty dir made beforehand is used
+    (tmp_path / "empty").mkdir()
+    assert train.new_run_dir(train.config_for("sac-state", runs_dir=str(tmp_path), run_name="empty")) == \
+        str(tmp_path / "empty")
+
+
+def test_harden_bad_values_are_one_line_exit_2_before_anything(tmp_path, capsys):
+    import train
+    cases = [(["--batch-size", "0"], "--batch-size must be an integer >= 1, got 0"),
+             (["--steps", "-5"], "--steps must be an integer >= 1, got -5"),
+             (["--checkpoint-every", "0"], "--checkpoint-every must be"), (["--utd", "0"], "--utd must be"),
+             (["--n-demos", "0"], "--n-demos must be"),
+             (["--eval-every", "-1"], "--eval-every must be an integer >= 0"),
+             (["--hidden", "64", "0"], "--hidden takes widths >= 1"), (["--ensemble", "0"], "--ensemble must be"),
+             (["--subsample", "3", "--ensemble", "2"], "--subsample (3) must not exceed --ensemble (2)"),
+             (["--updates-per-step", "0"], "--updates-per-step must be > 0"), (["--discount", "1.5"], "--discount"),
+             (["--buffer-capacity", "1"], "--buffer-capacity must be >= 2"),
+             (["--env-kw", '{"nope": 1}'], "--env-kw: unknown key(s) nope for the pybullet backend; valid keys: "
+                                           "camera_noise, controller_cfg, realtime, render_mode, rot_limit, "
+                                           "start_rot_error, start_xy_error"),
+             (["--env-kw", '{"boxes": "unseen"}'], "--env-kw: boxes is set by --boxes, not by --env-kw"),
+             (["--env-kw", "{"], "--env-kw is not valid JSON"),
+             (["--eval-boxes", str(tmp_path / "none.json")], "--eval-boxes: "),
+             (["--agent", "bc", "--async"], "--async needs an RL agent")]
+    for extra, says in cases:
+        with pytest.raises(SystemExit) as ex:
+            train.main(["--recipe", "sac-state", "--runs-dir", str(tmp_path / "runs")] + extra)
+        err = capsys.readouterr().err
+        assert ex.value.code == 2 and err.startswith("train.py: error: ") and err.count("\n") == 1, (extra, err)
+        assert says in err, (extra, err)
+    assert not (tmp_path / "runs").exists()
+    # the valid keys are the env's own (those no flag sets) and the backend's keywords
+    assert {"camera_noise", "realtime", "rot_limit"} <= set(train.env_kw_names("pybullet"))
+    assert {"robot_ip", "camera_serials", "dry_run", "calibration"} <= set(train.env_kw_names("real"))
+    assert not {"seed", "obs", "boxes", "backend", "gui"} & set(train.env_kw_names("pybullet"))
+    train.check_config(train.config_for("cpu"))                                      # every recipe passes
+    for name in train.RECIPES:
+        train.check_config(train.config_for(name))
+
+
+def test_harden_demo_path_keyed_by_boxes_obs_and_env(tmp_path, monkeypatch):
+    import json
+
+    import episodes
+    import train
+    box = [{"name": "b", "size": [0.2, 0.2, 0.1], "mass": 0.4, "color": [1, 0, 0]}]
+    (tmp_path / "a.json").write_text(json.dumps(box))
+    (tmp_path / "b.json").write_text(json.dumps(box, indent=3))                   # the same boxes, another layout
+    (tmp_path / "c.json").write_text(json.dumps([dict(box[0], mass=0.5)]))
+    path = {}
+    for k, argv in dict(plain=[], unseen=["--boxes", "unseen"], a=["--boxes", str(tmp_path / "a.json")],
+                        b=["--boxes", str(tmp_path / "b.json")], c=["--boxes", str(tmp_path / "c.json")],
+                        kw=["--env-kw", '{"camera_noise": 2}'], voxel=["--obs", "voxel"],
+                        n=["--n-demos", "5"], both=["--boxes", "unseen", "--env-kw", '{"camera_noise": 2}']).items():
+        path[k] = train.default_demo_path(train.parse_config(["--recipe", "sac-state"] + argv)[0])
+    assert path["plain"] == os.path.join("demos", "state_20.npz")                  # the shipped name, seen boxes
+    assert path["unseen"] == os.path.join("demos", "state_20_unseen.npz")
+    assert path["a"] == path["b"] != path["c"] and path["a"].startswith(os.path.join("demos", "state_20_boxes"))
+    assert path["voxel"] == os.path.join("demos", "voxel_20.npz") and path["n"] == os.path.join("demos", "state_5.npz")
+    assert len(set(path.values())) == len(path) - 1                                  # a == b only
+    # a default-named file recorded for other boxes (older versions ignored --boxes) is refused, not reused
+    monkeypatch.chdir(tmp_path)
+    cfg = train.config_for("sac-state", n_demos=1)
+    eps = [dict(obs={"state": np.zeros((2, 27), np.float32)}, actions=np.zeros((1, 7)), rewards=[0.0],
+                terminated=[True], truncated=[False], success=True)]
+    os.makedirs("demos")
+    episodes.save_demos(train.default_demo_path(cfg), eps, {"boxes": "unseen", "env": {"obs": ["state"]}})
+    with pytest.raises(ValueError, match=r"state_1.npz was recorded for boxes 'unseen' .* not this run's 'seen'"):
+        train.demo_buffers(cfg, ("state",), train.run_progress(cfg, "r", None))
+    episodes.save_demos(train.default_demo_path(cfg), eps, {"boxes": "seen", "env": {"obs": ["state"]}})
+    online, demo = train.demo_buffers(cfg, ("state",), train.run_progress(cfg, "r", None))
+    assert len(demo) == 1 and len(online) == 0
+
+
+def _hd_run_expecting_exit(cfg, code):
+    import train
+    with pytest.raises(SystemExit) as ex:
+        train.train(cfg)
+    assert ex.value.code == code
+
+
+def test_harden_sigterm_and_sighup_save_like_ctrl_c_and_restore_handlers(tmp_path, monkeypatch, capsys, _hd_demos):
+    """SIGTERM (plain loop, --async) and SIGHUP (BC) save a checkpoint holding exactly the steps taken, print the
+    --resume command and exit 128 + signum; the handlers in place before come back."""
+    import signal
+
+    import torch
+
+    import actors
+    import agents
+    import replay
+    import train
+
+    def mine(signum, frame):
+        pass
+    old = {s: signal.signal(s, mine) for s in (signal.SIGTERM, signal.SIGHUP)}
+    try:
+        def patch(obj, name, at, sig):
+            real, n = getattr(obj, name), {"calls": 0}
+
+            def wrapped(*a, **kw):
+                n["calls"] += 1
+                if n["calls"] == at:
+                    os.kill(os.getpid(), sig)                 # delivered inside the step: it ends, then the run stops
+                return real(*a, **kw)
+            monkeypatch.setattr(obj, name, wrapped)
+        cases = [("plain", dict(), agents.SACAgent, "act", 31, signal.SIGTERM, 31),
+                 ("bc", dict(agent="bc", obs="state", steps=10_000, batch_size=32), agents.BCAgent, "update", 45,
+                  signal.SIGHUP, 45),
+                 ("async", dict(async_=True, steps=5000, batch_size=8), actors, "store_actor_transition", 25,
+                  signal.SIGTERM, 25)]
+        for name, kw, obj, attr, at, sig, step in cases:
+            cfg = _hd_cfg(tmp_path, _hd_demos, run_name=name, checkpoint_every=1000, **kw)
+            patch(obj, attr, at, sig)
+            with pytest.raises(SystemExit) as ex:
+                (train.train_async if cfg.async_ else train.train)(cfg)
+            monkeypatch.undo()
+            run = tmp_path / name
+            out = capsys.readouterr().out
+            assert ex.value.code == 128 + sig, (name, ex.value.code)
+            assert f"interrupted ({signal.Signals(sig).name}) at step {step}; saved {run}/checkpoint.pt " \
+                   f"(continue with: python train.py --resume {run})" in out, (name, out)
+            ck = torch.load(run / "checkpoint.pt", weights_only=False)
+            assert ck["step"] == step, name
+            if name != "bc":
+                assert len(replay.ReplayBuffer.load(str(run / "online.npz"))) == step, name
+            assert not [f for f in os.listdir(run) if f.endswith(".next")], name
+            assert signal.getsignal(signal.SIGTERM) is mine and signal.getsignal(signal.SIGHUP) is mine
+        # resumed, the plain run goes on from its step
+        out = train.train(_hd_resume(tmp_path / "plain", steps=40))
+        assert out["step"] == 40 and len(replay.ReplayBuffer.load(str(tmp_path / "plain" / "online.npz"))) == 40
+    finally:
+        for s, h in old.items():
+            signal.signal(s, h)
+
+
+class _HdCrash(Exception):
+    """A simulated crash (power cut, kill -9) at one step of a checkpoint write."""
+
+
+def test_harden_checkpoint_crash_at_every_write_step_then_resume_loses_and_duplicates_nothing(tmp_path, monkeypatch,
+                                                                                               _hd_demos):
+    """Crash at each file operation of the checkpoint at step 40 (the parts' writes, the commit, the renames), then
+    resume: the run continues from the last committed checkpoint (20 before the commit, 40 after) with its buffer
+    exactly the uninterrupted run's first transitions, no progress row past it, and ends with exactly `steps`
+    transitions; crashes that fall back to the same checkpoint end the same."""
+    import csv
+
+    import replay
+    import train
+    kw = dict(eval_every=20, eval_episodes=1)
+    ref = train.train(_hd_cfg(tmp_path, _hd_demos, run_name="ref", **kw))
+    ref_buf = replay.ReplayBuffer.load(str(tmp_path / "ref" / "online.npz"))
+    assert ref["step"] == 60 and len(ref_buf) == 60
+    real_save, real_replace = train.save_checkpoint, os.replace
+    finals, k = {}, 0
+    while True:
+        k += 1
+        calls = {"n": 0}
+
+        def replace(a, b):
+            calls["n"] += 1
+            if calls["n"] == k:
+                raise _HdCrash(f"crash at file operation {k}")
+            return real_replace(a, b)
+
+        def save(run_dir, cfg, agent, online, demo, state):
+            if state["step"] != 40:
+                return real_save(run_dir, cfg, agent, online, demo, state)
+            monkeypatch.setattr(os, "replace", replace)
+            try:
+                return real_save(run_dir, cfg, agent, online, demo, state)
+            finally:
+                monkeypatch.setattr(os, "replace", real_replace)
+        monkeypatch.setattr(train, "save_checkpoint", save)
+        name = f"crash{k}"
+        try:
+            train.train(_hd_cfg(tmp_path, _hd_demos, run_name=name, **kw))
+            crashed = False
+        except _HdCrash:
+            crashed = True
+        monkeypatch.setattr(train, "save_checkpoint", real_save)
+        if not crashed:
+            break
+        run = tmp_path / name
+        if k == 1:  # a write torn by kill -9 leaves a temporary file and an uncommitted part: both are dropped
+            (run / ".online.npz.s40-0123abcd.next.x1y2.tmp").write_bytes(b"torn")
+            (run / "online.npz.s40-0badc0de.next").write_bytes(b"never committed")
+        committed = 40 if k > 4 else 20       # 3 parts, then checkpoint.pt's rename commits, then 3 renames
+        cfg = _hd_resume(run)
+        _, _, online, _, _, state, progress, _, purge = train.setup(cfg, train_env=False)
+        progress.close()
+        assert state["step"] == committed and len(online) == committed and purge == committed + 1, k
+        got, want = _hd_slots(online), _hd_slots(ref_buf, online.size)       # = the uninterrupted run's start:
+        v = got["valid"]                                                         # its observations, and the
+        assert all(np.array_equal(got[key], want[key]) for key in want if key.startswith("obs.")), k
+        assert all(np.array_equal(got[key][v], want[key][v]) for key in want), k  # transitions stored by step 20/40
+        assert sorted(f for f in os.listdir(run) if "next" in f or f.endswith(".tmp")) == [], k
+        rows = list(csv.DictReader(open(run / "progress.csv")))
+        assert all(int(r["step"]) <= committed for r in rows), k
+        out = train.train(cfg)
+        assert out["step"] == 60, k
+        final = replay.ReplayBuffer.load(str(run / "online.npz"))
+        assert len(final) == 60, k                                               # nothing lost, nothing twice
+        rows = [(int(r["step"]), r["kind"]) for r in csv.DictReader(open(run / "progress.csv"))]
+        assert len(rows) == len(set(rows)) and rows == sorted(rows), (k, rows)
+        assert (40, "eval") in rows, k
+        finals.setdefault(committed, []).append(_hd_slots(final))
+    assert k == 8                                                                # 7 file operations per checkpoint
+    for group in finals.values():                                               # deterministic from a checkpoint
+        assert all(np.array_equal(g[key], group[0][key]) for g in group[1:] for key in group[0])
+    assert set(finals) == {20, 40}

@@ -690,8 +690,18 @@ def setup(cfg: TrainConfig, train_env: bool = True):
             demo_path = os.path.join(run_dir, "demo.npz")
             demo = replay.ReplayBuffer.load(demo_path) if os.path.exists(demo_path) else None
         else:  # a new run (or one stopped before its first checkpoint: it starts again in its dir)
+            d = found_demos(cfg)
+            missing = [k for k in keys if d is not None and k not in d["obs"]]
+            if missing:
+                raise ValueError(f"{cfg.demos or default_demo_path(cfg)}: the demos lack obs key(s) {missing}; "
+                                 f"they hold {sorted(d['obs'])}")
             progress = run_progress(cfg, run_dir)
-            online, demo = demo_buffers(cfg, keys, progress)
+            try:
+                online, demo = demo_buffers(cfg, keys, progress, d)
+            except BaseException:
+                progress.bar.leave = False  # the error's line, not a bar, is what stays on the screen
+                progress.close()
+                raise
             if not cfg.resume:
                 os.makedirs(run_dir, exist_ok=True)
                 atomic_write_json(os.path.join(run_dir, "config.json"), dataclasses.asdict(cfg))
@@ -716,20 +726,31 @@ def setup(cfg: TrainConfig, train_env: bool = True):
     return run_dir, agent, online, demo, sampler, state, progress, env, purge_step
 
 
-def demo_buffers(cfg: TrainConfig, keys: tuple, progress: RunProgress):
-    """A new run's (online buffer, demo buffer or None) from --demos, or the default demo file (recorded with the
-    scripted expert when missing; one found is checked against its meta)."""
+def found_demos(cfg: TrainConfig) -> dict | None:
+    """The demos of a new run: --demos (it must exist), else the default demo file when there is one (checked
+    against its meta); None: the default file is missing (demo_buffers records it). Bad -> one ValueError."""
     path = cfg.demos or default_demo_path(cfg)
     if not os.path.exists(path):
         if cfg.demos:
             raise FileNotFoundError(f"{path}: demo file not found")
+        return None
+    d = episodes.load_demos(path)
+    if not cfg.demos:
+        check_demo_meta(cfg, path, d["meta"])
+    return d
+
+
+def demo_buffers(cfg: TrainConfig, keys: tuple, progress: RunProgress, d: dict | None = None):
+    """A new run's (online buffer, demo buffer or None) from its demos (`d`: found_demos' answer; None: recorded
+    now with the scripted expert into the default demo file)."""
+    if d is None:
+        d = found_demos(cfg)
+    if d is None:
+        path = default_demo_path(cfg)
         progress.write(f"train.py: {path} not found, recording {cfg.n_demos} demos with the scripted expert")
         record_demos(cfg, path, progress)
         d = episodes.load_demos(path)
     else:
-        d = episodes.load_demos(path)
-        if not cfg.demos:
-            check_demo_meta(cfg, path, d["meta"])
         progress.add("demo", cfg.n_demos)
     sym_seed = cfg.seed + 31337 if cfg.symmetry else None
     shapes = {k: d["obs"][k].shape[1:] for k in keys if k in d["obs"]}
