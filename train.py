@@ -1086,9 +1086,9 @@ def main(argv=None):
             other = sorted(given - set(RESUME_OVERRIDES) - {"resume"})
             if other:
                 flag = {f.name: cli.flag(f) for f in fields(TrainConfig)}
-                raise BadConfig(f"--resume continues the run with its own config; only "
-                                f"{', '.join(flag[k] for k in RESUME_OVERRIDES)} may be given with it, not "
-                                f"{', '.join(flag[k] for k in other)}")
+                raise ValueError(f"--resume continues the run with its own config; only "
+                                 f"{', '.join(flag[k] for k in RESUME_OVERRIDES)} may be given with it, not "
+                                 f"{', '.join(flag[k] for k in other)}")
             keep = {k: getattr(cfg, k) for k in RESUME_OVERRIDES if k in given}
             resume = cfg.resume
             cfg = load_config(resume)
