@@ -3212,3 +3212,44 @@ def test_harden_checkpoint_crash_at_every_write_step_then_resume_loses_and_dupli
     for group in finals.values():                                               # deterministic from a checkpoint
         assert all(np.array_equal(g[key], group[0][key]) for g in group[1:] for key in group[0])
     assert set(finals) == {20, 40}
+
+
+def test_harden_stopped_before_the_first_checkpoint(tmp_path, monkeypatch, capsys, _hd_demos):
+    """Stopped during the warm start, a new run leaves no run dir; during the evaluation after it, its step-0
+    checkpoint and the --resume command; a run dir killed before any checkpoint (config.json and rows only) resumes
+    from the start, its old rows dropped."""
+    import csv
+    import shutil
+
+    import agents
+    import train
+    real_step = agents.SACAgent.bc_pretrain_step
+
+    def interrupted(self, batch):
+        raise train.Interrupted(15)
+    monkeypatch.setattr(agents.SACAgent, "bc_pretrain_step", interrupted)
+    with pytest.raises(KeyboardInterrupt):
+        train.train(_hd_cfg(tmp_path, _hd_demos, run_name="warm", bc_warmstart=5))
+    assert not (tmp_path / "warm").exists()
+    with pytest.raises(SystemExit) as ex:                                            # main says it in one line
+        train.main(["--recipe", "sac-state", "--runs-dir", str(tmp_path), "--run-name", "warm", "--demos", _hd_demos,
+                    "--bc-warmstart", "5", "--threads", "1", "--no-progress"])
+    err = capsys.readouterr().err
+    assert ex.value.code == 143 and "interrupted (SIGTERM) before the run saved anything; no run dir was left" in err
+    assert not (tmp_path / "warm").exists()
+    monkeypatch.setattr(agents.SACAgent, "bc_pretrain_step", real_step)
+    monkeypatch.setattr(train, "evaluate_agent", lambda *a, **k: (_ for _ in ()).throw(KeyboardInterrupt()))
+    with pytest.raises(SystemExit) as ex:
+        train.train(_hd_cfg(tmp_path, _hd_demos, run_name="evals", bc_warmstart=5, eval_every=20,
+                                 eval_episodes=1))
+    run = tmp_path / "evals"
+    assert ex.value.code == 130 and f"--resume {run}" in capsys.readouterr().out
+    monkeypatch.undo()
+    shutil.move(run / "checkpoint.pt", tmp_path / "ck.pt")                           # as if killed before it
+    for f in os.listdir(run):
+        if f not in ("config.json", "progress.csv"):
+            os.remove(run / f)
+    assert [r["kind"] for r in csv.DictReader(open(run / "progress.csv"))] == ["warmstart"]
+    out = train.train(_hd_resume(run))
+    rows = [(r["step"], r["kind"]) for r in csv.DictReader(open(run / "progress.csv"))]
+    assert out["step"] == 60 and rows.count(("0", "warmstart")) == 1 and rows[0] == ("0", "warmstart")

@@ -8,8 +8,10 @@ named recipes (`--recipe NAME`) it runs.
 
 A run's config = TrainConfig's defaults (the paper's protocol, agents.LearnerConfig's reference values), then the
 recipe's overrides (RECIPES), then the flags given. Run dir (runs/<name>/): config.json, checkpoint.pt (networks,
-optimizers, temperature, step, RNG states; atomic), online.npz + demo.npz (replay buffers), policy.pt (encoder +
-actor: what agents.load_policy needs), progress.csv + TensorBoard events (logger.py), eval.json.
+optimizers, temperature, step, RNG states), online.npz + demo.npz (replay buffers) and policy.pt (encoder + actor:
+what agents.load_policy needs), written as one unit (save_checkpoint), progress.csv + TensorBoard events
+(logger.py), eval.json. A new run never writes into an existing run dir, and checks every input before it creates
+its own (setup); Ctrl-C, SIGTERM and SIGHUP save a checkpoint and print the --resume command (stop_signals).
 Owns the loop and the recipes only: the algorithms live in agents.py, buffers in replay.py, the env in env.py,
 rollouts and metrics in episodes.py.
 """
@@ -160,8 +162,9 @@ class TrainConfig(agents.LearnerConfig):
     recipe: str | None = doc(None, "named recipe whose values replace the defaults (explicit flags still win); "
                                    "default: implied by --agent/--obs/--encoder/--freeze-encoder (implied_recipe), "
                                    "else cpu", "protocol", choices=tuple(RECIPES))
-    demos: str | None = doc(None, "demo .npz (contract format); default demos/<obs>_<n_demos>.npz, recorded with the "
-                                  "scripted expert if missing", "protocol")
+    demos: str | None = doc(None, "demo .npz (contract format); default demos/<obs>_<n_demos>[_<boxes>][_<env-kw "
+                                  "hash>].npz (default_demo_path), recorded with the scripted expert if missing",
+                            "protocol")
     n_demos: int = doc(20, "successful scripted-expert demos to record when the demo file is missing", "protocol")
     boxes: str = doc("seen", "box set for training (seen | unseen | JSON path)", "env")
     eval_boxes: str = doc("seen", "box set for the periodic and final evaluation", "env")
