@@ -3072,6 +3072,15 @@ def test_harden_demo_path_keyed_by_boxes_obs_and_env(tmp_path, monkeypatch):
     episodes.save_demos(train.default_demo_path(cfg), eps, {"boxes": "seen", "env": {"obs": ["state"]}})
     online, demo = train.demo_buffers(cfg, ("state",), train.run_progress(cfg, "r", None))
     assert len(demo) == 1 and len(online) == 0
+    # teleop.py's meta (README: `teleop.py --device scripted ... --out demos/voxel_20.npz`) is read the same way
+    teleop_meta = {"boxes": "seen", "env": {"backend": "pybullet", "obs": ["state"], "boxes": "seen",
+                                            "camera_noise": "2"}}
+    episodes.save_demos(train.default_demo_path(cfg), eps, teleop_meta)
+    with pytest.raises(ValueError, match="env kwargs"):
+        train.demo_buffers(cfg, ("state",), train.run_progress(cfg, "r", None))
+    cfg2 = train.config_for("sac-state", n_demos=1, env_kw='{"camera_noise": 2}')
+    os.replace(train.default_demo_path(cfg), train.default_demo_path(cfg2))
+    assert len(train.demo_buffers(cfg2, ("state",), train.run_progress(cfg2, "r", None))[1]) == 1
 
 
 def _hd_run_expecting_exit(cfg, code):

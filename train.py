@@ -397,9 +397,11 @@ def default_demo_path(cfg: TrainConfig) -> str:
 def check_demo_meta(cfg: TrainConfig, path: str, meta: dict):
     """A default-named demo file must say it was recorded for this run's boxes and env kwargs (files of versions
     that named them by the obs key and number only may hold other boxes' demos). Else one ValueError."""
-    want_boxes, want_env = boxes_key(cfg.boxes), extra_env_kwargs(cfg)
+    def extra(env: dict) -> dict:  # teleop.py's meta also names the backend and boxes there, and writes str(value)
+        return {k: str(v) for k, v in env.items() if k not in SET_BY_FLAGS and k != "obs"}
+    want_boxes, want_env = boxes_key(cfg.boxes), extra(extra_env_kwargs(cfg))
     got_boxes = meta.get("boxes_key", meta.get("boxes"))
-    got_env = {k: v for k, v in (meta.get("env") or {}).items() if k != "obs"}
+    got_env = extra(meta.get("env") or {})
     if got_boxes != want_boxes or got_env != want_env:
         raise ValueError(f"{path} was recorded for boxes {got_boxes!r} and env kwargs {got_env}, not this run's "
                          f"{want_boxes!r} and {want_env}; move it away (the demos are then recorded again) or give a "
