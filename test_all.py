@@ -3244,7 +3244,7 @@ def test_harden_stopped_before_the_first_checkpoint(tmp_path, monkeypatch, capsy
         train.main(["--recipe", "sac-state", "--runs-dir", str(tmp_path), "--run-name", "warm", "--demos", _hd_demos,
                     "--bc-warmstart", "5", "--threads", "1", "--no-progress"])
     err = capsys.readouterr().err
-    assert ex.value.code == 143 and "interrupted (SIGTERM) before the run saved anything; no run dir was left" in err
+    assert ex.value.code == 143 and "interrupted (SIGTERM); before the run saved anything; no run dir was left" in err
     assert not (tmp_path / "warm").exists()
     monkeypatch.setattr(agents.SACAgent, "bc_pretrain_step", real_step)
     monkeypatch.setattr(train, "evaluate_agent", lambda *a, **k: (_ for _ in ()).throw(KeyboardInterrupt()))
@@ -3254,11 +3254,17 @@ def test_harden_stopped_before_the_first_checkpoint(tmp_path, monkeypatch, capsy
     run = tmp_path / "evals"
     assert ex.value.code == 130 and f"--resume {run}" in capsys.readouterr().out
     monkeypatch.undo()
+    monkeypatch.setattr(train, "finish", lambda *a, **k: (_ for _ in ()).throw(train.Interrupted(1)))
+    with pytest.raises(SystemExit) as ex:                                            # stopped in the final evaluation
+        train.main(["--resume", str(run), "--steps", "21"])
+    assert ex.value.code == 129 and f"{run} holds its last checkpoint (continue with: python train.py --resume " \
+                                    f"{run})" in capsys.readouterr().err
+    monkeypatch.undo()
     shutil.move(run / "checkpoint.pt", tmp_path / "ck.pt")                           # as if killed before it
     for f in os.listdir(run):
         if f not in ("config.json", "progress.csv"):
             os.remove(run / f)
-    assert [r["kind"] for r in csv.DictReader(open(run / "progress.csv"))] == ["warmstart"]
+    assert [r["kind"] for r in csv.DictReader(open(run / "progress.csv"))][:2] == ["warmstart", "eval"]
     out = train.train(_hd_resume(run))
     rows = [(r["step"], r["kind"]) for r in csv.DictReader(open(run / "progress.csv"))]
     assert out["step"] == 60 and rows.count(("0", "warmstart")) == 1 and rows[0] == ("0", "warmstart")

@@ -1108,10 +1108,13 @@ def main(argv=None):
         cli.die("train.py", str(e))
     except (ValueError, FileNotFoundError, ConnectionError) as e:  # bad input / unreachable hardware: one line
         raise SystemExit(f"train.py: {e}") from None
-    except KeyboardInterrupt as e:  # Ctrl-C / SIGTERM / SIGHUP before the first checkpoint: nothing to resume
-        print(f"train.py: interrupted ({interrupt_name(e)}) before the run saved anything; "
-              + (f"{cfg.resume} is as its last checkpoint left it (python train.py --resume {cfg.resume})"
-                 if cfg.resume else "no run dir was left behind"), file=sys.stderr, flush=True)
+    except KeyboardInterrupt as e:  # Ctrl-C / SIGTERM / SIGHUP outside the training loop (which saves and says so)
+        run_dir = cfg.resume or os.path.join(cfg.runs_dir, cfg.run_name or default_run_name(cfg))
+        if os.path.exists(os.path.join(run_dir, CHECKPOINT)):  # setup of a resume, the final evaluation
+            said = f"{run_dir} holds its last checkpoint (continue with: python train.py --resume {run_dir})"
+        else:  # setup or warm start of a new run: discard_unsaved removed its dir
+            said = "before the run saved anything; no run dir was left behind"
+        print(f"train.py: interrupted ({interrupt_name(e)}); {said}", file=sys.stderr, flush=True)
         raise SystemExit(exit_status(e)) from None
 
 
