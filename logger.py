@@ -5,9 +5,9 @@ scalars, the run's one progress bar, and the learning curve.
 column) and writes every numeric value as the TensorBoard scalar `<kind>/<name>`. `plot_curves(path)` draws any
 progress.csv: success and return first (training rows as lines, evaluations as dots, the final evaluation as a
 star), then the other numeric columns. `python train.py --plot RUN_DIR` and `python evaluate.py --curves RUN_DIR`
-both call it. `RunProgress` is one tqdm bar over a whole run, its unit the caller's estimate of the work (train.py:
-estimated ms of demos, warm start, steps and evaluations), so that its ETA is the whole run's.
-Imports nothing of the project but files.py.
+both call it. `RunProgress` is one tqdm bar over a whole run, its unit an estimate of the work (`run_progress`:
+estimated ms of demos, warm start, steps and evaluations, `work_costs` x `planned_work`), so that its ETA is the
+whole run's. Imports nothing of the project but backend.py's constants and files.py.
 """
 from __future__ import annotations
 
@@ -17,6 +17,7 @@ import os
 import numpy as np
 from tqdm import tqdm
 
+import backend
 from files import atomic_write
 
 
@@ -199,3 +200,53 @@ def plot_curves(path: str, out: str, baseline: float | None = None) -> str:
     atomic_write(out, lambda f: fig.savefig(f, format="png", dpi=110))
     plt.close(fig)
     return out
+
+
+# --------------------------------------------------------------------------------------------- one progress bar
+# The bar's unit is an estimated millisecond of one core, so that one bar's ETA covers the whole run. The costs
+# are rough (bench.py rows and a `cpu` run, 1 thread on the 2-core machine); only their ratios matter, tqdm's
+# measured rate sets the pace.
+ENV_STEP_MS = {"state": 3.0, "rgb": 12.0, "depth": 15.0, "voxel": 10.0}  # env step + B=1 policy inference
+CRITIC_UPDATE_MS = {"state": 50.0, "frozen": 100.0, "cached": 170.0, "conv": 2500.0}  # at batch 128, in a run
+WARM_STEP_SHARE = {"state": 0.15, "frozen": 0.15, "cached": 0.15, "conv": 0.5}  # warm-start step / critic update
+EXPERT_EPISODE_STEPS = 40  # a scripted-expert demo's length, about
+
+
+def work_costs(cfg, acfg) -> dict:
+    """Estimated ms of one core per unit of work of a run (cfg: its train.TrainConfig, acfg: its agents.AgentConfig):
+    a demo episode, a warm-start step, a training step (env step + its learner steps; agent bc: a gradient step) and
+    an evaluation env step."""
+    if acfg.encoder == "none":
+        kind = "state"
+    elif acfg.augment or acfg.encoder not in ("depth-pretrained", "voxnet-pretrained", "resnet18", "resnet10"):
+        kind = "conv"
+    else:
+        kind = "frozen" if acfg.freeze_encoder or acfg.encoder.startswith("resnet") else "cached"
+    update = CRITIC_UPDATE_MS[kind] * cfg.batch_size / 128
+    env_step = ENV_STEP_MS[cfg.obs]
+    step = update if cfg.agent == "bc" else env_step + cfg.updates_per_step * cfg.utd * update
+    return dict(demo=EXPERT_EPISODE_STEPS * env_step, warm=WARM_STEP_SHARE[kind] * update, step=step,
+                eval_step=env_step)
+
+
+def planned_work(cfg, state: dict | None = None) -> dict:
+    """{unit: count} of the whole run (state: what a resumed run has done already, counted the same way)."""
+    n_evals = (cfg.steps - 1) // cfg.eval_every if cfg.eval_every else 0
+    warm = 0 if cfg.agent == "bc" else cfg.bc_warmstart + cfg.critic_warmup
+    plan = dict(demo=cfg.n_demos if not cfg.demos else 0, warm=warm, step=cfg.steps,
+                eval_step=backend.MAX_STEPS * (cfg.eval_episodes * (n_evals + bool(warm and cfg.eval_every))
+                                               + cfg.final_eval_episodes))
+    if state is None:
+        return plan
+    done_evals = min(state["step"], cfg.steps - 1) // cfg.eval_every if cfg.eval_every else 0
+    return dict(demo=plan["demo"], warm=warm if state["warm"] else 0, step=state["step"],
+                eval_step=backend.MAX_STEPS * cfg.eval_episodes * (done_evals + bool(state["warm"] and cfg.eval_every)))
+
+
+def run_progress(cfg, acfg, run_dir: str, state: dict | None = None) -> RunProgress:
+    """The run's one progress bar (logger.RunProgress) over planned_work, weighted by work_costs; `state`: what a
+    resumed run has done already."""
+    costs = work_costs(cfg, acfg)
+    total = sum(costs[k] * n for k, n in planned_work(cfg).items())
+    done = sum(costs[k] * n for k, n in planned_work(cfg, state).items()) if state else 0.0
+    return RunProgress(costs, total, done, os.path.basename(run_dir), cfg.progress, backend.MAX_STEPS)

@@ -1779,17 +1779,20 @@ def test_cli_one_dataclass_gives_flags_groups_and_one_line_errors(capsys):
 def test_train_progress_bar_plans_the_whole_run():
     """The bar's total covers demos, warm start, steps, periodic and final evaluations; a run that reached its last
     step has done all of it but the final evaluation."""
+    import logger
     import train
     cfg = train.config_for("drq-voxel", steps=1000, eval_every=250, eval_episodes=10, final_eval_episodes=30)
-    plan = train.planned_work(cfg)
+    plan = logger.planned_work(cfg)
     assert plan == dict(demo=20, warm=500, step=1000, eval_step=100 * (10 * (3 + 1) + 30))
     end = dict(step=1000, warm=True)
-    assert train.planned_work(cfg, end) == dict(plan, eval_step=100 * 10 * 4)
-    assert train.planned_work(cfg, dict(step=500, warm=True))["eval_step"] == 100 * 10 * 3   # evaluated at 250, 500
+    assert logger.planned_work(cfg, end) == dict(plan, eval_step=100 * 10 * 4)
+    assert logger.planned_work(cfg, dict(step=500, warm=True))["eval_step"] == 100 * 10 * 3   # evaluated at 250, 500
     bc = train.config_for("bc")
-    assert train.planned_work(bc)["warm"] == 0 and train.planned_work(bc)["step"] == 2000
-    costs = train.work_costs(train.config_for("cpu"))
-    assert costs["step"] > costs["eval_step"] > 0 and train.work_costs(cfg)["step"] > costs["step"]
+    assert logger.planned_work(bc)["warm"] == 0 and logger.planned_work(bc)["step"] == 2000
+    cpu = train.config_for("cpu")
+    costs = logger.work_costs(cpu, train.agent_config(cpu))
+    assert costs["step"] > costs["eval_step"] > 0
+    assert logger.work_costs(cfg, train.agent_config(cfg))["step"] > costs["step"]
 
 
 def test_logger_plots_train_and_other_progress_files(tmp_path):
@@ -3044,6 +3047,7 @@ def test_harden_demo_path_keyed_by_boxes_obs_and_env(tmp_path, monkeypatch):
     import json
 
     import episodes
+    import logger
     import train
     box = [{"name": "b", "size": [0.2, 0.2, 0.1], "mass": 0.4, "color": [1, 0, 0]}]
     (tmp_path / "a.json").write_text(json.dumps(box))
@@ -3068,19 +3072,20 @@ def test_harden_demo_path_keyed_by_boxes_obs_and_env(tmp_path, monkeypatch):
     os.makedirs("demos")
     episodes.save_demos(train.default_demo_path(cfg), eps, {"boxes": "unseen", "env": {"obs": ["state"]}})
     with pytest.raises(ValueError, match=r"state_1.npz was recorded for boxes 'unseen' .* not this run's 'seen'"):
-        train.demo_buffers(cfg, ("state",), train.run_progress(cfg, "r", None))
+        train.demo_buffers(cfg, ("state",), logger.run_progress(cfg, train.agent_config(cfg), "r", None))
     episodes.save_demos(train.default_demo_path(cfg), eps, {"boxes": "seen", "env": {"obs": ["state"]}})
-    online, demo = train.demo_buffers(cfg, ("state",), train.run_progress(cfg, "r", None))
+    online, demo = train.demo_buffers(cfg, ("state",), logger.run_progress(cfg, train.agent_config(cfg), "r", None))
     assert len(demo) == 1 and len(online) == 0
     # teleop.py's meta (README: `teleop.py --device scripted ... --out demos/voxel_20.npz`) is read the same way
     teleop_meta = {"boxes": "seen", "env": {"backend": "pybullet", "obs": ["state"], "boxes": "seen",
                                             "camera_noise": "2"}}
     episodes.save_demos(train.default_demo_path(cfg), eps, teleop_meta)
     with pytest.raises(ValueError, match="env kwargs"):
-        train.demo_buffers(cfg, ("state",), train.run_progress(cfg, "r", None))
+        train.demo_buffers(cfg, ("state",), logger.run_progress(cfg, train.agent_config(cfg), "r", None))
     cfg2 = train.config_for("sac-state", n_demos=1, env_kw='{"camera_noise": 2}')
     os.replace(train.default_demo_path(cfg), train.default_demo_path(cfg2))
-    assert len(train.demo_buffers(cfg2, ("state",), train.run_progress(cfg2, "r", None))[1]) == 1
+    bar = logger.run_progress(cfg2, train.agent_config(cfg2), "r", None)
+    assert len(train.demo_buffers(cfg2, ("state",), bar)[1]) == 1
 
 
 def _hd_run_expecting_exit(cfg, code):
@@ -3231,11 +3236,12 @@ def test_harden_stopped_before_the_first_checkpoint(tmp_path, monkeypatch, capsy
     import shutil
 
     import agents
+    import runs
     import train
     real_step = agents.SACAgent.bc_pretrain_step
 
     def interrupted(self, batch):
-        raise train.Interrupted(15)
+        raise runs.Interrupted(15)
     monkeypatch.setattr(agents.SACAgent, "bc_pretrain_step", interrupted)
     with pytest.raises(KeyboardInterrupt):
         train.train(_hd_cfg(tmp_path, _hd_demos, run_name="warm", bc_warmstart=5))
@@ -3254,7 +3260,7 @@ def test_harden_stopped_before_the_first_checkpoint(tmp_path, monkeypatch, capsy
     run = tmp_path / "evals"
     assert ex.value.code == 130 and f"--resume {run}" in capsys.readouterr().out
     monkeypatch.undo()
-    monkeypatch.setattr(train, "finish", lambda *a, **k: (_ for _ in ()).throw(train.Interrupted(1)))
+    monkeypatch.setattr(train, "finish", lambda *a, **k: (_ for _ in ()).throw(runs.Interrupted(1)))
     with pytest.raises(SystemExit) as ex:                                            # stopped in the final evaluation
         train.main(["--resume", str(run), "--steps", "21"])
     assert ex.value.code == 129 and f"{run} holds its last checkpoint (continue with: python train.py --resume " \

@@ -19,22 +19,16 @@ from __future__ import annotations
 
 import contextlib
 import dataclasses
-import functools
 import hashlib
 import inspect
 import json
 import math
 import os
 import queue as queue_mod
-import random
-import re
-import secrets
 import shutil
-import signal
 import sys
-import threading
 import time
-from dataclasses import dataclass, field, fields
+from dataclasses import dataclass, fields
 from typing import Literal
 
 import numpy as np
@@ -54,92 +48,21 @@ import replay
 import sim
 from cli import doc
 from files import atomic_torch_save, atomic_write_json
-from logger import Logger, RunProgress, plot_curves, trim_progress
+from logger import Logger, RunProgress, plot_curves, run_progress, trim_progress
+from recipes import RECIPES, implied_recipe, recipe_values, recipes_help
+from runs import (
+    CHECKPOINT,
+    exit_status,
+    interrupt_name,
+    one_step,
+    recover_checkpoint,
+    save_checkpoint,
+    seed_everything,
+    set_rng_states,
+    stop_signals,
+)
 
 OBS_ENCODER = {"state": "none", "rgb": "resnet18", "depth": "depth", "voxel": "voxnet"}  # --encoder auto
-
-
-# --------------------------------------------------------------------------------------------- recipes
-@dataclass(frozen=True)
-class Recipe:
-    """A named set of TrainConfig values: what it is, the docs section it comes from, the values it sets, and the
-    values it sets for one agent only (`--agent` given with the recipe)."""
-    description: str
-    source: str
-    overrides: dict
-    by_agent: dict = field(default_factory=dict)
-
-
-# The CPU protocol (the previous default): batch 32, UTD 2, half a learner step per env step, BC warm start and
-# TD3+BC term (not in the paper), 1000 env steps. The other CPU recipes start from it.
-CPU_PROTOCOL = dict(utd=2, batch_size=32, updates_per_step=0.5, training_starts=300, bc_warmstart=500,
-                    bc_feature_dropout=0.5, bc_weight=4.0, bc_min_std=0.1, steps=1000, eval_every=250,
-                    checkpoint_every=250)
-# SAC on state (env steps cost ~2 ms, the learner sets the pace): batch 128, UTD 4, one learner step per env step
-SAC_STATE = dict(CPU_PROTOCOL, agent="sac", obs="state", steps=5000, batch_size=128, utd=4, updates_per_step=1.0,
-                 eval_every=500)
-# Frozen pretrained encoder, no augmentation: the replay buffers cache the frozen part's output, so a learner step
-# costs about what SAC on state costs, and SAC_STATE's learner fits
-FROZEN = dict(SAC_STATE, agent="drq", freeze_encoder=True, augment=False, steps=10_000)
-# BC on the scripted demos (steps = gradient steps): std floor 0.1, state = gripper, force, pos (with the full state
-# the net keys on the demos' action history, its own past outputs); the reference's recipe is bc-paper
-BC = dict(CPU_PROTOCOL, agent="bc", obs="state", steps=2000, batch_size=2048, state_mask="gripper_force_pos",
-          bc_min_std=0.1, eval_every=500, eval_episodes=10, checkpoint_every=500)
-PAPER_BC = dict(steps=5000, batch_size=2048, state_mask="all", bc_min_std=1e-5,
-                eval_every=1000, eval_episodes=10, checkpoint_every=1000)
-
-RECIPES = {
-    "cpu": Recipe("frozen sim-pretrained depth CNN (RLPD, trunk cache), 3000 env steps: the default",
-                  "docs/RESULTS.md, Depth against voxels, both frozen",
-                  dict(FROZEN, obs="depth", encoder="depth-pretrained", steps=3000, eval_every=500)),
-    "drq-voxel": Recipe("DrQ on voxels from scratch, the CPU protocol (batch 32, UTD 2), 1000 env steps",
-                        "docs/RESULTS.md, The drq-voxel recipe and the shipped DrQ-voxel policy", CPU_PROTOCOL),
-    "paper": Recipe("the paper's protocol: UTD 8, batch 128 (SAC: 2048), 20k env steps, no warm start",
-                    "README, The paper's policies as commands", {},
-                    by_agent={"sac": dict(batch_size=2048), "bc": PAPER_BC}),
-    "sac-state": Recipe("SAC on the 27-D state, batch 128, UTD 4, 5000 env steps",
-                        "docs/RESULTS.md, Baselines (2) BC and (3) SAC", SAC_STATE),
-    "frozen-voxel": Recipe("frozen pretrained VoxNet (RLPD, trunk cache), 10k env steps",
-                           "docs/RESULTS.md, RL that improves on the demos",
-                           dict(FROZEN, obs="voxel", encoder="voxnet-pretrained")),
-    "frozen-depth": Recipe("frozen sim-pretrained depth CNN (RLPD, trunk cache), 10k env steps",
-                           "docs/RESULTS.md, Depth against voxels, both frozen",
-                           dict(FROZEN, obs="depth", encoder="depth-pretrained")),
-    "bc": Recipe("BC on the demos: 2000 gradient steps, batch 2048, gripper/force/pos state, std floor 0.1",
-                 "docs/RESULTS.md, Baselines (2) BC and (3) SAC", BC),
-    "bc-paper": Recipe("the reference's BC: full state, std floor 1e-5, 5000 gradient steps, batch 2048",
-                       "docs/RESULTS.md, Baselines (2) BC and (3) SAC", dict(PAPER_BC, agent="bc", obs="state")),
-}
-
-
-def implied_recipe(given: dict) -> str:
-    """The recipe when --recipe is not given (the rules of the presets before the recipes table, so that those
-    commands give the same run): --agent bc -> bc; --agent sac --obs state -> sac-state; --freeze-encoder with
-    --obs voxel (or no --obs) / depth -> frozen-voxel / frozen-depth; any other --agent, --obs or --encoder ->
-    drq-voxel (the CPU protocol for any observation); none of these -> cpu. A recipe implied by these flags sets
-    the protocol only: --agent and --obs stay as given or TrainConfig's defaults (--agent bc alone: BC on voxels,
-    as before; --recipe bc: on the state)."""
-    agent, obs = given.get("agent"), given.get("obs")
-    if agent == "bc":
-        return "bc"
-    if agent == "sac" and obs == "state":
-        return "sac-state"
-    if given.get("freeze_encoder") and obs in (None, "voxel", "depth"):
-        return "frozen-depth" if obs == "depth" else "frozen-voxel"
-    if {"agent", "obs", "encoder"} & set(given):
-        return "drq-voxel"
-    return "cpu"
-
-
-def recipe_values(name: str, agent: str | None = None) -> dict:
-    """The TrainConfig values recipe `name` sets (with its by_agent values for `agent`)."""
-    r = RECIPES[name]
-    return {**r.overrides, **r.by_agent.get(agent or r.overrides.get("agent", "drq"), {})}
-
-
-def recipes_help() -> str:
-    return "recipes (--recipe NAME; flags given explicitly win):\n" + "\n".join(
-        f"  {n:13s}{r.description}\n  {'':13s}({r.source})" for n, r in RECIPES.items())
 
 
 # --------------------------------------------------------------------------------------------- the config
@@ -445,131 +368,12 @@ class AgentPolicy:
         return self.agent.act(obs, deterministic=True)
 
 
-def seed_everything(seed: int):
-    random.seed(seed)
-    np.random.seed(seed)
-    torch.manual_seed(seed)
-
-
-def rng_states() -> dict:
-    return {"python": random.getstate(), "numpy": np.random.get_state(), "torch": torch.get_rng_state()}
-
-
-def set_rng_states(s: dict):
-    random.setstate(s["python"])
-    np.random.set_state(s["numpy"])
-    torch.set_rng_state(s["torch"])
-
-
 def extra_env_kwargs(cfg: TrainConfig) -> dict:
     """--env-kw parsed (env.parse_env_kw); bad JSON -> BadConfig."""
     try:
         return envmod.parse_env_kw(cfg.env_kw)
     except ValueError as e:
         raise BadConfig(str(e)) from None
-
-
-# --------------------------------------------------------------------------------------------- one progress bar
-# The bar's unit is an estimated millisecond of one core, so that one bar's ETA covers the whole run. The costs
-# are rough (bench.py rows and a `cpu` run, 1 thread on the 2-core machine); only their ratios matter, tqdm's
-# measured rate sets the pace.
-ENV_STEP_MS = {"state": 3.0, "rgb": 12.0, "depth": 15.0, "voxel": 10.0}  # env step + B=1 policy inference
-CRITIC_UPDATE_MS = {"state": 50.0, "frozen": 100.0, "cached": 170.0, "conv": 2500.0}  # at batch 128, in a run
-WARM_STEP_SHARE = {"state": 0.15, "frozen": 0.15, "cached": 0.15, "conv": 0.5}  # warm-start step / critic update
-EXPERT_EPISODE_STEPS = 40  # a scripted-expert demo's length, about
-
-
-def work_costs(cfg: TrainConfig) -> dict:
-    """Estimated ms of one core per unit of work: a demo episode, a warm-start step, a training step (env step +
-    its learner steps; agent bc: a gradient step) and an evaluation env step."""
-    acfg = agent_config(cfg)
-    if acfg.encoder == "none":
-        kind = "state"
-    elif acfg.augment or acfg.encoder not in ("depth-pretrained", "voxnet-pretrained", "resnet18", "resnet10"):
-        kind = "conv"
-    else:
-        kind = "frozen" if acfg.freeze_encoder or acfg.encoder.startswith("resnet") else "cached"
-    update = CRITIC_UPDATE_MS[kind] * cfg.batch_size / 128
-    env_step = ENV_STEP_MS[cfg.obs]
-    step = update if cfg.agent == "bc" else env_step + cfg.updates_per_step * cfg.utd * update
-    return dict(demo=EXPERT_EPISODE_STEPS * env_step, warm=WARM_STEP_SHARE[kind] * update, step=step,
-                eval_step=env_step)
-
-
-def planned_work(cfg: TrainConfig, state: dict | None = None) -> dict:
-    """{unit: count} of the whole run (state: what a resumed run has done already, counted the same way)."""
-    n_evals = (cfg.steps - 1) // cfg.eval_every if cfg.eval_every else 0
-    warm = 0 if cfg.agent == "bc" else cfg.bc_warmstart + cfg.critic_warmup
-    plan = dict(demo=cfg.n_demos if not cfg.demos else 0, warm=warm, step=cfg.steps,
-                eval_step=backend.MAX_STEPS * (cfg.eval_episodes * (n_evals + bool(warm and cfg.eval_every))
-                                               + cfg.final_eval_episodes))
-    if state is None:
-        return plan
-    done_evals = min(state["step"], cfg.steps - 1) // cfg.eval_every if cfg.eval_every else 0
-    return dict(demo=plan["demo"], warm=warm if state["warm"] else 0, step=state["step"],
-                eval_step=backend.MAX_STEPS * cfg.eval_episodes * (done_evals + bool(state["warm"] and cfg.eval_every)))
-
-
-def run_progress(cfg: TrainConfig, run_dir: str, state: dict | None = None) -> RunProgress:
-    """The run's one progress bar (logger.RunProgress) over planned_work, weighted by work_costs; `state`: what a
-    resumed run has done already."""
-    costs = work_costs(cfg)
-    total = sum(costs[k] * n for k, n in planned_work(cfg).items())
-    done = sum(costs[k] * n for k, n in planned_work(cfg, state).items()) if state else 0.0
-    return RunProgress(costs, total, done, os.path.basename(run_dir), cfg.progress, backend.MAX_STEPS)
-
-
-# --------------------------------------------------------------------------------------------- checkpoints
-CHECKPOINT = "checkpoint.pt"
-CHECKPOINT_PARTS = ("online.npz", "demo.npz", "policy.pt")   # written with checkpoint.pt, as one unit
-_NEXT = re.compile(r"(?P<part>online\.npz|demo\.npz|policy\.pt)\.(?P<commit>s\d+-[0-9a-f]{8})\.next")
-
-
-def _next_path(run_dir: str, part: str, commit: str) -> str:
-    return os.path.join(run_dir, f"{part}.{commit}.next")
-
-
-def save_checkpoint(run_dir: str, cfg: TrainConfig, agent, online, demo, state: dict):
-    """One unit: the buffers (npz) and policy.pt are first written, each atomically, as <part>.<commit>.next; then
-    checkpoint.pt (networks, optimizers, RNG states, step; naming its commit and parts) atomically replaces the
-    previous one: that rename commits the whole checkpoint; then each .next part is renamed over its part. A crash
-    before the commit leaves the previous checkpoint whole (its parts untouched; resume drops the .next files), one
-    after it leaves renames that resume finishes (recover_checkpoint)."""
-    commit = f"s{state['step']}-{secrets.token_hex(4)}"
-    payload = agents.policy_payload(cfg.agent, agent, cfg.symmetry, {"train_config": dataclasses.asdict(cfg)})
-    parts = {"online.npz": online.save}
-    if demo is not None:
-        parts["demo.npz"] = demo.save
-    parts["policy.pt"] = functools.partial(atomic_torch_save, payload)
-    for part, write in parts.items():
-        write(_next_path(run_dir, part, commit))
-    ck = {"format": "suction-serl-checkpoint-v1", "config": dataclasses.asdict(cfg), "agent_state": agent.state_dict(),
-          "policy": payload, "rng": rng_states(), "commit": commit, "parts": list(parts), **state}
-    atomic_torch_save(ck, os.path.join(run_dir, CHECKPOINT))
-    for part in parts:
-        os.replace(_next_path(run_dir, part, commit), os.path.join(run_dir, part))
-
-
-def recover_checkpoint(run_dir: str, ck: dict | None) -> list:
-    """Make the run dir hold checkpoint `ck` (loaded from its checkpoint.pt; None: there is none) whole: finish the
-    renames of its committed parts, delete the .next parts of writes that never committed and the temporary files
-    of interrupted atomic writes. -> what it did (one line each). A checkpoint of the versions before commits
-    (no "commit" key) is taken as it is."""
-    commit = (ck or {}).get("commit")
-    done = []
-    for name in sorted(os.listdir(run_dir)):
-        path, m = os.path.join(run_dir, name), _NEXT.fullmatch(name)
-        if m and m["commit"] == commit:
-            os.replace(path, os.path.join(run_dir, m["part"]))
-            done.append(f"finished writing {m['part']} of the checkpoint at step {ck['step']}")
-        elif m or (name.startswith(".") and name.endswith(".tmp")
-                   and any(name.startswith(f".{p}") for p in CHECKPOINT_PARTS + (CHECKPOINT,))):
-            os.remove(path)
-            done.append(f"dropped {name} (a checkpoint write that did not finish)")
-    missing = [p for p in (ck or {}).get("parts", ()) if not os.path.exists(os.path.join(run_dir, p))]
-    if missing:
-        raise FileNotFoundError(f"{run_dir}: the checkpoint at step {ck['step']} lacks {', '.join(missing)}")
-    return done
 
 
 def load_config(run_dir: str) -> TrainConfig:
@@ -581,75 +385,6 @@ def load_config(run_dir: str) -> TrainConfig:
     names = {f.name for f in fields(TrainConfig)}
     d = {k: tuple(v) if isinstance(v, list) else v for k, v in d.items() if k in names}
     return TrainConfig(**d)
-
-
-# --------------------------------------------------------------------------------------------- stop signals
-class Interrupted(KeyboardInterrupt):
-    """Ctrl-C, SIGTERM (timeout, a scheduler, docker stop) or SIGHUP (the terminal closed), so that each saves the
-    run as Ctrl-C always has; exit status 128 + the signal's number (130, 143, 129)."""
-
-    def __init__(self, signum: int):
-        super().__init__(signal.Signals(signum).name)
-        self.signum = signum
-
-
-STOP_SIGNALS = tuple(getattr(signal, n) for n in ("SIGINT", "SIGTERM", "SIGHUP") if hasattr(signal, n))
-_stop = {"depth": 0, "pending": None, "fired": False}   # stop_signals' state: one handler per process
-
-
-def _on_stop_signal(signum, frame):
-    if _stop["fired"]:  # the run is stopping already (saving): let it finish
-        return
-    if _stop["depth"]:  # inside one_step(): stop when it ends
-        _stop["pending"] = signum
-        return
-    _stop["fired"] = True
-    raise Interrupted(signum)
-
-
-@contextlib.contextmanager
-def stop_signals():
-    """While the block runs, SIGINT, SIGTERM and SIGHUP raise Interrupted (a KeyboardInterrupt) in the main thread,
-    at once or, inside one_step(), when that step ends; later signals are ignored while the run saves. A signal
-    ignored when the block starts (nohup's SIGHUP, a background job's SIGINT) stays ignored; the previous handlers
-    come back afterwards. Elsewhere than the main thread it does nothing."""
-    if threading.current_thread() is not threading.main_thread():
-        yield
-        return
-    old = {s: signal.getsignal(s) for s in STOP_SIGNALS}
-    _stop.update(depth=0, pending=None, fired=False)
-    try:
-        for s, h in old.items():
-            if h is not signal.SIG_IGN:
-                signal.signal(s, _on_stop_signal)
-        yield
-    finally:
-        for s, h in old.items():
-            signal.signal(s, h)
-        _stop.update(depth=0, pending=None, fired=False)
-
-
-@contextlib.contextmanager
-def one_step():
-    """A piece of work a stop signal does not cut in two (an env step and its storing, a learner update and its
-    count, a checkpoint): the signal takes effect when the block ends."""
-    _stop["depth"] += 1
-    try:
-        yield
-    finally:
-        _stop["depth"] -= 1
-    if not _stop["depth"] and _stop["pending"] is not None and not _stop["fired"]:
-        signum, _stop["pending"], _stop["fired"] = _stop["pending"], None, True
-        raise Interrupted(signum)
-
-
-def exit_status(interrupt: BaseException) -> int:
-    """128 + the signal's number (Ctrl-C / a bare KeyboardInterrupt: SIGINT, 130)."""
-    return 128 + int(getattr(interrupt, "signum", signal.SIGINT))
-
-
-def interrupt_name(interrupt: BaseException) -> str:
-    return signal.Signals(getattr(interrupt, "signum", signal.SIGINT)).name
 
 
 # --------------------------------------------------------------------------------------------- training
@@ -689,7 +424,7 @@ def setup(cfg: TrainConfig, train_env: bool = True):
             set_rng_states(ck["rng"])
             for k in state:
                 state[k] = ck.get(k, state[k])
-            progress = run_progress(cfg, run_dir, state)
+            progress = run_progress(cfg, agent_config(cfg), run_dir, state)
             online = replay.ReplayBuffer.load(os.path.join(run_dir, "online.npz"))
             online.end_episode()  # the env restarts with a fresh episode
             demo_path = os.path.join(run_dir, "demo.npz")
@@ -700,7 +435,7 @@ def setup(cfg: TrainConfig, train_env: bool = True):
             if missing:
                 raise ValueError(f"{cfg.demos or default_demo_path(cfg)}: the demos lack obs key(s) {missing}; "
                                  f"they hold {sorted(d['obs'])}")
-            progress = run_progress(cfg, run_dir)
+            progress = run_progress(cfg, agent_config(cfg), run_dir)
             try:
                 online, demo = demo_buffers(cfg, keys, progress, d)
             except BaseException:
