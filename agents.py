@@ -720,6 +720,12 @@ class LoadedPolicy:
         self.sym = Symmetry(0) if symmetry else None
         self.deterministic = True  # the async actor process samples (False); evaluation uses the mode
 
+    def use_bf16(self, on: bool | None) -> "LoadedPolicy":
+        """bf16 autocast in the policy's encoder: False = fp32 (the same numbers on every CPU), True = bf16 where
+        supported, None = the run's config (cfg.bf16; None there: wherever bf16 runs natively)."""
+        encoders.set_amp(self.encoder, self.cfg.bf16 if on is None else on)
+        return self
+
     def load_weights(self, encoder_sd, actor_sd):
         self.encoder.load_state_dict(encoder_sd)
         self.actor.load_state_dict(actor_sd)
@@ -735,8 +741,14 @@ class LoadedPolicy:
         return self.sym.action_to_env(a) if self.sym is not None else a
 
 
-def load_policy(path: str, device=None) -> LoadedPolicy:
-    """Run dir (uses its policy.pt, else checkpoint.pt) or a checkpoint/policy file -> deterministic policy object."""
+POLICY_KEYS = ("agent", "agent_config", "encoder", "actor", "symmetry")   # what a policy payload holds (format aside)
+
+
+def load_policy(path: str, device=None, bf16: bool = False) -> LoadedPolicy:
+    """Run dir (uses its policy.pt, else checkpoint.pt) or a checkpoint/policy file -> deterministic policy object.
+    bf16: False (default) evaluates in fp32, the same numbers on every CPU; True / None: bf16 autocast as asked /
+    as the run's config says (fast.bf16_supported). A file that is not a policy, or one whose payload does not load
+    (an odd dict, keys missing, weights of another shape), is one ValueError naming the file and what is wrong."""
     if os.path.isdir(path):
         for name in ("policy.pt", "checkpoint.pt"):
             if os.path.exists(os.path.join(path, name)):
@@ -753,7 +765,22 @@ def load_policy(path: str, device=None) -> LoadedPolicy:
     if not isinstance(ck, dict):
         raise ValueError(f"{path}: not a suction-serl checkpoint (top level is {type(ck).__name__})")
     pol = ck.get("policy", ck)  # checkpoint.pt nests the policy payload under 'policy'
+    if not isinstance(pol, dict):
+        raise ValueError(f"{path}: not a suction-serl policy ('policy' is a {type(pol).__name__}, not a dict)")
     if pol.get("format") != "suction-serl-policy-v1":
         raise ValueError(f"{path}: not a suction-serl policy (format {pol.get('format')!r})")
-    return LoadedPolicy(pol["agent"], AgentConfig.from_dict(pol["agent_config"]), pol["encoder"], pol["actor"],
-                        bool(pol["symmetry"]), device)
+    missing = [k for k in POLICY_KEYS if k not in pol]
+    if missing:
+        raise ValueError(f"{path}: policy payload lacks {', '.join(map(repr, missing))}")
+    for k, t in (("agent", str), ("agent_config", dict), ("encoder", dict), ("actor", dict)):
+        if not isinstance(pol[k], t):
+            raise ValueError(f"{path}: policy payload's {k!r} is a {type(pol[k]).__name__}, not a {t.__name__}")
+    try:
+        loaded = LoadedPolicy(pol["agent"], AgentConfig.from_dict(pol["agent_config"]), pol["encoder"],
+                              pol["actor"], bool(pol["symmetry"]), device)
+    except (TypeError, ValueError, KeyError, RuntimeError, AttributeError) as e:
+        what = " ".join(str(e).split())   # load_state_dict's report spans lines
+        raise ValueError(f"{path}: policy does not load ({type(e).__name__}: "
+                         f"{what[:300] + ' ...' if len(what) > 300 else what})") from None
+    loaded.use_bf16(bf16)
+    return loaded

@@ -9,6 +9,7 @@ controller.py.
 from __future__ import annotations
 
 import json
+import math
 import os
 from dataclasses import dataclass, field, fields
 
@@ -58,20 +59,44 @@ class BoxSpec:
     tilt: float = 0.0
 
     def __post_init__(self):
-        self.size = tuple(float(s) for s in self.size)
-        self.color = tuple(float(c) for c in self.color)
-        self.zip_ties = [(float(o), float(y)) for o, y in self.zip_ties]
-        self.hole = None if self.hole is None else tuple(float(h) for h in self.hole)
-        if len(self.size) != 3 or min(self.size) <= 0:
-            raise ValueError(f"BoxSpec {self.name!r}: size must be 3 positive numbers, got {self.size}")
-        if len(self.color) != 3:
-            raise ValueError(f"BoxSpec {self.name!r}: color must be (r, g, b), got {self.color}")
-        if self.hole is not None and len(self.hole) != 4:
-            raise ValueError(f"BoxSpec {self.name!r}: hole must be (cx, cy, w, h), got {self.hole}")
+        """Every field checked (finite numbers, the right count, in range): a bad one is one ValueError naming it.
+        The number fields keep the values given; size, color, zip_ties and hole become float tuples."""
+        if not isinstance(self.name, str) or not self.name:
+            raise ValueError(f"BoxSpec: name must be a non-empty string, got {self.name!r}")
+        self.size = self._numbers("size", self.size, 3, "3 numbers (x, y, z) m")
+        self.color = self._numbers("color", self.color, 3, "3 numbers (r, g, b) in 0..1")
+        ties = self.zip_ties
+        if isinstance(ties, (str, bytes, dict)) or not hasattr(ties, "__iter__"):
+            raise ValueError(f"BoxSpec {self.name!r}: zip_ties must be a list of [offset_m, yaw_deg] pairs, "
+                             f"got {ties!r}")
+        self.zip_ties = [self._numbers("zip_ties", t, 2, "a list of [offset_m, yaw_deg] pairs") for t in ties]
+        if self.hole is not None:
+            self.hole = self._numbers("hole", self.hole, 4, "(cx, cy, w, h) m or null")
+        for key in ("mass", "friction", "rigidity", "dent", "tilt"):
+            self._number(key, getattr(self, key))
+        ranges = (("size", min(self.size) > 0, "3 positive numbers"),
+                  ("color", all(0.0 <= c <= 1.0 for c in self.color), "(r, g, b), each in 0..1"),
+                  ("hole", self.hole is None or min(self.hole[2:]) > 0, "(cx, cy, w, h) with w, h > 0"),
+                  ("mass", self.mass > 0, "> 0"), ("friction", self.friction >= 0, ">= 0"),
+                  ("rigidity", 0.0 <= self.rigidity <= 1.0, "in 0..1 (1 rigid .. 0 very soft)"),
+                  ("dent", self.dent >= 0, ">= 0 (a depth, m)"))
+        for key, ok, what in ranges:
+            if not ok:
+                raise ValueError(f"BoxSpec {self.name!r}: {key} must be {what}, got {getattr(self, key)}")
         if self.hole is not None and self.dent > 0:
             raise ValueError(f"BoxSpec {self.name!r}: a box has either a hole or a dent, not both")
-        if not (0.0 <= self.rigidity <= 1.0) or self.mass <= 0:
-            raise ValueError(f"BoxSpec {self.name!r}: need 0 <= rigidity <= 1 and mass > 0")
+
+    def _number(self, key: str, v, what: str = "a finite number", whole=None) -> float:
+        """v as a float if it is a finite real number (not a bool, not a string), else a ValueError naming key."""
+        if isinstance(v, bool) or not isinstance(v, (int, float, np.integer, np.floating)) or not math.isfinite(v):
+            raise ValueError(f"BoxSpec {self.name!r}: {key} must be {what}, got {v if whole is None else whole!r}")
+        return float(v)
+
+    def _numbers(self, key: str, v, n: int, what: str) -> tuple:
+        """v as a tuple of n finite floats, else a ValueError naming key and saying what it must be."""
+        if isinstance(v, (str, bytes, dict)) or not hasattr(v, "__len__") or len(v) != n:
+            raise ValueError(f"BoxSpec {self.name!r}: {key} must be {what}, got {v!r}")
+        return tuple(self._number(key, x, f"{what}, each finite", v) for x in v)
 
 
 def _seen_set():

@@ -64,6 +64,13 @@ VOXNET_SIM_WEIGHTS = os.path.join(WEIGHTS_DIR, "voxnet_sim.pt")  # shipped, made
 DEPTH_SIM_WEIGHTS = os.path.join(WEIGHTS_DIR, "depth_sim.pt")    # shipped, made by `pretrain.py depth --source sim`
 
 
+def set_amp(module: nn.Module, amp: bool | None) -> None:
+    """Set bf16 autocast on every encoder inside `module`: True / False, or None (wherever bf16 runs natively)."""
+    for m in module.modules():
+        if isinstance(m, _Encoder):
+            m.amp = amp
+
+
 def conv_out(n: int, kernel: int, stride: int = 1) -> int:
     """Output length of a VALID (unpadded) conv or pool along one axis of length n."""
     return (n - kernel) // stride + 1
@@ -112,8 +119,9 @@ class _Encoder(nn.Module):
         return self
 
     def amp_enabled(self, device: torch.device) -> bool:
-        """bf16 autocast for a forward on `device`: as asked by `amp`, or (amp None) wherever bf16 runs natively."""
-        return (True if self.amp is None else self.amp) and bf16_supported(device)
+        """bf16 autocast for a forward on `device`: as asked by `amp`, or (amp None) wherever bf16 runs natively;
+        never inside fast.fp32_only()."""
+        return (True if self.amp is None else self.amp) and bf16_supported(device) and not fast.fp32_forced()
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         with autocast_context(x.device, self.amp_enabled(x.device)):

@@ -27,6 +27,8 @@ Deliberate deviations from the reference (each for a reason):
 """
 from __future__ import annotations
 
+import inspect
+
 import gymnasium as gym
 import numpy as np
 from gymnasium import spaces
@@ -38,6 +40,7 @@ from backend import (
     ACTION_SCALE_ROT,
     BOX_SETS,
     CONTROL_HZ,
+    ENV_KWARGS,
     HZ,
     IMG,
     MAX_STEPS,
@@ -93,6 +96,10 @@ START_ROT_ERROR = {"seen": 0.04, "unseen": 0.05}  # MRP, triangular(-r, 0, r) pe
 # extra start-pose error (rotation vector in the nominal start frame, rad) for the unseen box whose start estimate has
 # a large angle error (paper V): 0.25 rad (14 deg) about tool x, beyond the cup's 12 deg seal angle
 START_ANGLE_ERROR = {"yellow_angle_error": (0.25, 0.0, 0.0)}
+RESET_OPTIONS = ("box_index", "start_offset")   # the keys reset(options=...) takes
+MAX_START_OFFSET_M = 1.0      # m, the largest start_offset position component (the UR5e reaches 0.85 m)
+MAX_START_TURN_RAD = 2 * np.pi  # rad, the largest start_offset rotation-vector component (a full turn)
+SCRIPT_KWARGS = ("backend", "obs", "boxes", "seed")  # make_env's own: the scripts' flags set them, --env-kw cannot
 BACKEND_METHODS = ("nominal_start", "reset", "set_target", "suction", "advance", "state", "frames", "info", "close")
 
 
@@ -158,9 +165,13 @@ class BoxPickEnv(gym.Env):
         self.render_mode = render_mode
         self.set_name = boxes if isinstance(boxes, str) and boxes in BOX_SETS else "custom"
         mode = "unseen" if self.set_name == "unseen" else "seen"
+        if rot_limit is not None:   # one number: the same limit about each axis
+            rot_limit = _finite("rot_limit", rot_limit if np.ndim(rot_limit) else [rot_limit] * 3, 3)
         self.rot_limit = np.asarray(rot_limit if rot_limit is not None else ROT_LIMIT[mode], float)
-        self.start_xy_error = START_XY_ERROR[mode] if start_xy_error is None else float(start_xy_error)
-        self.start_rot_error = START_ROT_ERROR[mode] if start_rot_error is None else float(start_rot_error)
+        self.start_xy_error = START_XY_ERROR[mode] if start_xy_error is None else _finite("start_xy_error",
+                                                                                          start_xy_error)
+        self.start_rot_error = START_ROT_ERROR[mode] if start_rot_error is None else _finite("start_rot_error",
+                                                                                             start_rot_error)
         self.boxes, self.backend = self._make_backend(backend, obs, boxes, render_mode, camera_noise, kw)
         self.n_boxes = self.backend.n_boxes
         sp = {}
@@ -249,9 +260,7 @@ class BoxPickEnv(gym.Env):
         """The start pose's offset from box i's nominal start (position (3,), rotation), in the nominal start frame:
         options["start_offset"] [dx, dy, dz, rx, ry, rz] if given, else drawn (voxel-serl §2 "Reset")."""
         if "start_offset" in options:
-            off = np.asarray(options["start_offset"], float)
-            if off.shape != (6,):
-                raise ValueError(f"reset: start_offset must be [dx, dy, dz, rx, ry, rz], got {options['start_offset']}")
+            off = options["start_offset"]   # checked by _reset_options
             return off[:3], R.from_rotvec(off[3:])
         rng = self.np_random
         e = self.start_xy_error
@@ -288,17 +297,45 @@ class BoxPickEnv(gym.Env):
         return -(self.start_rot.inv().apply(np.asarray(st.pos) - self.start_pos))[2]
 
     # ---- gym API -----------------------------------------------------------------------------------------------
-    def reset(self, *, seed=None, options=None):
-        super().reset(seed=seed)
-        options = options or {}
-        if seed is not None:
-            self._episode = 0  # a seeded reset restarts the box cycle, so the same seed gives the same episode
+    def _check_open(self, what: str):
+        if getattr(self, "backend", None) is None:
+            raise RuntimeError(f"BoxPickEnv.{what}: the env is closed (close() was called); make a new one")
+
+    def _reset_options(self, options) -> dict:
+        """reset's options, checked before anything moves (a NaN offset would hang pybullet's IK): "box_index" an
+        integer in range, "start_offset" 6 finite numbers [dx, dy, dz] m (|d| <= MAX_START_OFFSET_M) and
+        [rx, ry, rz] rad (|r| <= MAX_START_TURN_RAD), no other key. Returns them with the offset as a float array."""
+        if options is None:
+            return {}
+        if not isinstance(options, dict):
+            raise ValueError(f"reset: options must be a dict with keys {RESET_OPTIONS}, got {options!r}")
+        unknown = [k for k in options if k not in RESET_OPTIONS]
+        if unknown:
+            raise ValueError(f"reset: unknown option {unknown[0]!r} (options: {', '.join(RESET_OPTIONS)})")
+        out = dict(options)
         if "box_index" in options:
-            i = int(options["box_index"])
+            i = options["box_index"]
+            if isinstance(i, bool) or not isinstance(i, (int, np.integer)):
+                raise ValueError(f"reset: box_index must be an integer, got {i!r}")
             if not 0 <= i < self.n_boxes:
                 raise ValueError(f"reset: box_index {i} out of range 0..{self.n_boxes - 1}")
-        else:
-            i = self._episode % self.n_boxes
+            out["box_index"] = int(i)
+        if "start_offset" in options:
+            off = np.asarray(_finite("start_offset", options["start_offset"], 6, "[dx, dy, dz, rx, ry, rz]",
+                                     lo=None, where="reset"), float)
+            if np.max(np.abs(off[:3])) > MAX_START_OFFSET_M or np.max(np.abs(off[3:])) > MAX_START_TURN_RAD:
+                raise ValueError(f"reset: start_offset must have |dx|, |dy|, |dz| <= {MAX_START_OFFSET_M} m and "
+                                 f"|rx|, |ry|, |rz| <= {MAX_START_TURN_RAD:.2f} rad, got {off.tolist()}")
+            out["start_offset"] = off
+        return out
+
+    def reset(self, *, seed=None, options=None):
+        self._check_open("reset")
+        options = self._reset_options(options)
+        super().reset(seed=seed)
+        if seed is not None:
+            self._episode = 0  # a seeded reset restarts the box cycle, so the same seed gives the same episode
+        i = options["box_index"] if "box_index" in options else self._episode % self.n_boxes
         self._episode += 1
         self.box_index = i
         pos, quat = self.backend.nominal_start(i, self.np_random)
@@ -314,6 +351,7 @@ class BoxPickEnv(gym.Env):
         return self._obs(st), self._info(st, False, False)
 
     def step(self, action):
+        self._check_open("step")
         a = self._clipped_action(action)
         pos, rot = self._target(a, self.backend.state())
         self.backend.set_target(pos, rot.as_quat())
@@ -349,7 +387,46 @@ def make_env(backend="pybullet", obs=("state", "voxel"), boxes="seen", seed=None
     """The scripts' one way to build the env: `env_kw` is --env-kw's JSON text (or a dict) of extra BoxPickEnv /
     backend kwargs; a bad one is one ValueError. Repeated observation keys are dropped (first kept)."""
     extra = parse_env_kw(env_kw) if isinstance(env_kw, str) else dict(env_kw)
+    check_env_kw(extra, backend, set(kw))
     return BoxPickEnv(backend=backend, obs=tuple(dict.fromkeys(obs)), boxes=boxes, seed=seed, **extra, **kw)
+
+
+def env_kw_keys(backend="pybullet") -> tuple:
+    """The keys --env-kw may hold for `backend`: BoxPickEnv's own (backend.ENV_KWARGS, less what the scripts' own
+    flags set: backend, obs, boxes, seed) and, for the sim, SimBackend's (the real backend checks its own)."""
+    own = [k for k in ENV_KWARGS if k not in SCRIPT_KWARGS]
+    if backend in ("pybullet", "sim"):
+        own += [k for k in inspect.signature(SimBackend.__init__).parameters if k not in ("self", "boxes", "gui")]
+    return tuple(dict.fromkeys(own))
+
+
+def check_env_kw(extra: dict, backend="pybullet", taken=()) -> None:
+    """One ValueError for an --env-kw key the env cannot take (listing the valid ones), or one that a script flag
+    already sets (`taken`: make_env's own keywords and the caller's)."""
+    for k in extra:
+        if k in SCRIPT_KWARGS or k in taken:
+            raise ValueError(f"--env-kw: {k!r} is set by the script's own flag, not by --env-kw")
+    if backend in ("pybullet", "sim"):
+        valid = [k for k in env_kw_keys(backend) if k not in taken]
+        unknown = [k for k in extra if k not in valid]
+        if unknown:
+            raise ValueError(f"--env-kw: unknown key {unknown[0]!r} for backend {backend!r} "
+                             f"(valid: {', '.join(valid)})")
+
+
+def _finite(name: str, v, n: int | None = None, what: str = "", lo: float | None = 0.0, where: str = "BoxPickEnv"):
+    """v as a float (n None) or a tuple of n floats, each finite (and >= lo), else one ValueError naming `name`."""
+    vals = [v] if n is None else v
+    try:
+        ok = not isinstance(vals, (str, bytes, dict)) and (n is None or len(vals) == n)
+        vals = [float(x) for x in vals] if ok and not any(isinstance(x, (bool, str, bytes)) for x in vals) else None
+    except (TypeError, ValueError):
+        vals = None
+    if vals is None or not all(np.isfinite(vals)) or (lo is not None and min(vals) < lo):
+        need = (f"{n} " if n is not None else "a ") + ("finite numbers" if n is not None else "finite number")
+        need += f" >= {lo:g}" if lo is not None else ""
+        raise ValueError(f"{where}: {name} must be {what + ': ' if what else ''}{need}, got {v!r}")
+    return vals[0] if n is None else tuple(vals)
 
 
 gym.register(id="SuctionSERL/BoxPick-v0", entry_point="env:BoxPickEnv", max_episode_steps=MAX_STEPS)

@@ -40,6 +40,8 @@ class Args:
     policy: str = doc("", "bt | bt-retry | expert | RUN_DIR_OR_CHECKPOINT", "policy")
     table: tuple[str, ...] = doc((), "policies/runs to evaluate on seen and unseen; prints a markdown table", "policy")
     temporal_ensemble: bool = doc(False, "temporal ensembling, weights 0.5/0.3/0.2/0.1 (Eq. 4)", "policy")
+    bf16: bool = doc(False, "bf16 autocast in learned policies' encoders (default fp32: the same numbers on every CPU;"
+                     " bf16 ones depend on it and are printed with the CPU's name)", "policy")
     boxes: str = doc("seen", "seen | unseen | FILE.json", "protocol")
     episodes: int = doc(30, "episodes (paper: 30)", "protocol")
     seed: int = doc(0, "episode i uses env seed seed + i", "protocol")
@@ -86,15 +88,16 @@ def _check_boxes(spec: str):
         die(f"--boxes '{spec}': {e}")
 
 
-def policy_obs_keys(spec: str):
-    """Observation keys a policy needs; loads agent policies (lazily imports agents). Returns (keys, policy|None)."""
+def policy_obs_keys(spec: str, bf16: bool = False):
+    """Observation keys a policy needs; loads agent policies (lazily imports agents), in fp32 unless bf16. Returns
+    (keys, policy|None)."""
     if spec in ("bt", "bt-retry", "expert"):
         return ("state",), None
     if not os.path.exists(spec):
         die(f"--policy '{spec}': not bt, bt-retry, expert, or an existing run directory / checkpoint file")
     try:
         import agents  # here: torch is needed only for learned policies (bt and expert evaluate without it)
-        pol = agents.load_policy(spec)
+        pol = agents.load_policy(spec, bf16=bf16)
     except (ValueError, FileNotFoundError, KeyError) as e:
         die(f"--policy '{spec}': {e}")
     keys = getattr(pol, "obs_keys", None) or getattr(getattr(pol, "cfg", None), "obs_keys", None)
@@ -123,7 +126,7 @@ def build_policy(spec: str, loaded, env, seed: int, keys):
 
 def run_eval(spec: str, boxes: str, args: Args, loaded=None, keys=None) -> dict:
     if keys is None:
-        keys, loaded = policy_obs_keys(spec)
+        keys, loaded = policy_obs_keys(spec, args.bf16)
     e = make_env(boxes, keys, args)
     try:
         pol = build_policy(spec, loaded, e, args.seed, keys)
@@ -131,8 +134,18 @@ def run_eval(spec: str, boxes: str, args: Args, loaded=None, keys=None) -> dict:
                                 temporal_ensemble=args.temporal_ensemble, progress=args.progress)
     finally:
         e.close()
-    res.update(policy=spec, boxes=boxes, seed=args.seed, temporal_ensemble=args.temporal_ensemble)
+    res.update(policy=spec, boxes=boxes, seed=args.seed, temporal_ensemble=args.temporal_ensemble,
+               precision=precision(loaded, args))
     return res
+
+
+def precision(loaded, args: Args) -> str:
+    """"fp32" (also every non-learned policy), or "bf16 on <CPU>" where a learned policy ran under bf16 autocast:
+    such numbers depend on the CPU (fast.bf16_supported), so they name it."""
+    if loaded is None or not args.bf16:
+        return "fp32"
+    import fast  # here: torch only for learned policies, as agents above
+    return f"bf16 on {fast.cpu_name()}"
 
 
 # ------------------------------------------------------------------------------------------- printing
@@ -156,6 +169,8 @@ def print_result(res: dict):
     if fails:
         print("failures: " + " ".join(fails))
     print("(± = std over successful episodes, as the paper's tables; time = sim seconds)")
+    if res.get("precision", "fp32") != "fp32":
+        print(f"precision: {res['precision']} (these numbers depend on the CPU; fp32 without --bf16)")
 
 
 def markdown_table(results: list[tuple[str, dict, dict]]) -> str:
@@ -195,7 +210,7 @@ def _upscale(img: np.ndarray, h: int) -> np.ndarray:
 def write_video(spec: str, boxes: str, args: Args, out: str):
     """First --video-episodes episodes of the protocol: wrist RGB (left) beside env.render() (right), 10 fps."""
     import imageio.v2 as imageio
-    keys, loaded = policy_obs_keys(spec)
+    keys, loaded = policy_obs_keys(spec, args.bf16)
     e = make_env(boxes, tuple(keys) + ("rgb",), args, render_mode="rgb_array")
     frames = []
 
@@ -232,7 +247,7 @@ def plot_fig3(spec: str, boxes: str, args: Args, out: str):
     import matplotlib
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
-    keys, loaded = policy_obs_keys(spec)
+    keys, loaded = policy_obs_keys(spec, args.bf16)
     e = make_env(boxes, tuple(keys) + ("voxel", "depth"), args)
     try:
         pol = build_policy(spec, loaded, e, args.seed, keys)
@@ -285,7 +300,7 @@ def main(argv=None):
             _check_boxes(b)
         results = []
         for spec in args.table:
-            keys, loaded = policy_obs_keys(spec)
+            keys, loaded = policy_obs_keys(spec, args.bf16)
             seen = run_eval(spec, "seen", args, loaded, keys)
             unseen = run_eval(spec, "unseen", args, loaded, keys)
             label = {"bt": "BT", "bt-retry": "BT (retry lost grip)", "expert": "scripted expert"}.get(
@@ -299,7 +314,7 @@ def main(argv=None):
             episodes.write_json(args.json, [dict(label=lab, seen=s, unseen=u) for lab, s, u in results])
     if args.policy:
         _check_boxes(args.boxes)
-        keys, loaded = policy_obs_keys(args.policy)
+        keys, loaded = policy_obs_keys(args.policy, args.bf16)
         res = run_eval(args.policy, args.boxes, args, loaded, keys)
         print_result(res)
         if args.json:

@@ -1,13 +1,16 @@
 """fast.py — where the code runs and the speed tricks, kept apart so that the paper's path reads plainly.
 
 Owns: the device choice (`pick_device`: CUDA when there, else CPU), bf16 autocast where the hardware runs it
-natively (`bf16_supported`, `autocast_context`), and the speed tricks the encoders and the learner use. Each trick is
-a small named function or module that says what it computes and is tested equal to the plain operation in
-test_all.py; the measurements behind them are in docs/SPEED.md.
+natively (`bf16_supported`, `autocast_context`; `fp32_only` turns it off for evaluation, `cpu_name` says which CPU a
+bf16 number came from), and the speed tricks the encoders and the learner use. Each trick is a small named function
+or module that says what it computes and is tested equal to the plain operation in test_all.py; the measurements
+behind them are in docs/SPEED.md.
 """
 from __future__ import annotations
 
 import contextlib
+import platform
+import threading
 
 import torch
 
@@ -55,6 +58,41 @@ def bf16_supported(device: str | torch.device) -> bool:
         except OSError:  # not Linux: trust oneDNN
             _CPU_BF16 = bool(torch.ops.mkldnn._is_mkldnn_bf16_supported())
     return _CPU_BF16
+
+
+_FP32 = threading.local()   # .on: inside fp32_only() in this thread
+
+
+@contextlib.contextmanager
+def fp32_only():
+    """Inside this block (this thread), every encoder forward runs in fp32 whatever its amp setting: evaluation then
+    gives the same numbers on every CPU (bf16 autocast runs only where the CPU has AVX512-BF16 / AMX, so the same
+    policy scored 86.7 % with it and 80.0 % without on the unseen boxes). Training outside the block is unchanged.
+    Used by evaluate.py's learned policies (agents.load_policy, unless --bf16); train.py's evaluations call it as
+    `with fast.fp32_only(): episodes.evaluate(...)`. Nests; restores the previous state on exit."""
+    prev = getattr(_FP32, "on", False)
+    _FP32.on = True
+    try:
+        yield
+    finally:
+        _FP32.on = prev
+
+
+def fp32_forced() -> bool:
+    """True inside fp32_only() (this thread)."""
+    return getattr(_FP32, "on", False)
+
+
+def cpu_name() -> str:
+    """The CPU's model name (Linux /proc/cpuinfo; else platform.processor()), with whether bf16 runs natively: what
+    any number that depends on bf16 autocast must be reported next to."""
+    name = platform.processor() or "unknown CPU"
+    try:
+        with open("/proc/cpuinfo") as f:
+            name = next((ln.split(":", 1)[1].strip() for ln in f if ln.startswith("model name")), name)
+    except OSError:
+        pass
+    return f"{name} ({'native' if bf16_supported('cpu') else 'no native'} bf16)"
 
 
 def autocast_context(device: str | torch.device, enabled: bool = True):

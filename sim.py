@@ -18,6 +18,8 @@ Deliberate deviations from the robot (each for a reason):
 from __future__ import annotations
 
 import dataclasses
+import functools
+import inspect
 import math
 import os
 import time
@@ -228,7 +230,7 @@ def hold_ratio(force: np.ndarray, torque: np.ndarray, vacuum_n: float) -> float:
 
 
 class SimBackend(Backend):
-    """pybullet backend: one BulletClient per env (DIRECT, or GUI for render_mode="human")."""
+    """pybullet backend: one physics client (`Client`) per env (DIRECT, or GUI for render_mode="human")."""
 
     def __init__(self, boxes: list, gui: bool = False, controller_cfg: ControllerConfig | None = None,
                  camera_noise: float = 1.0, realtime: bool = False):
@@ -244,11 +246,13 @@ class SimBackend(Backend):
         if not (math.isfinite(self.camera_noise) and self.camera_noise >= 0):
             raise ValueError(f"SimBackend: camera_noise must be a finite scale >= 0 (0 = off, 1 = the D405 model), "
                              f"got {camera_noise!r}")
+        if controller_cfg is not None and not isinstance(controller_cfg, ControllerConfig):
+            raise ValueError(f"SimBackend: controller_cfg must be a controller.ControllerConfig (or None), got "
+                             f"{controller_cfg!r}")
         import pybullet as pb
         self.realtime, self.step_overruns, self._beat = bool(realtime), 0, None
-        from pybullet_utils.bullet_client import BulletClient
         self.pb = pb
-        self.p = BulletClient(pb.GUI if gui else pb.DIRECT)
+        self.p = Client(pb.GUI if gui else pb.DIRECT)
         p = self.p
         self.boxes = list(boxes)
         self.n_boxes = len(self.boxes)
@@ -359,7 +363,8 @@ class SimBackend(Backend):
             parts.append(((TIE_HEAD[0] / 2, TIE_HEAD[1] / 2, TIE_HEAD[2] / 2), (hc[0], hc[1], top + TIE_HEAD[2] / 2),
                           tie_col, q))
         if len(parts) > 16:
-            raise ValueError(f"BoxSpec {spec.name!r}: {len(parts)} parts > 16 (pybullet drops compound children)")
+            raise ValueError(f"BoxSpec {spec.name!r}: zip_ties, hole and dent make {len(parts)} parts > 16 (pybullet "
+                             f"drops compound children): fewer zip_ties")
         he = [pt[0] for pt in parts]
         pos = [pt[1] for pt in parts]
         rgba = [pt[2] for pt in parts]
@@ -443,7 +448,10 @@ class SimBackend(Backend):
         return np.array(sol[:6])
 
     def reset(self, pos, quat) -> None:
-        """Release suction, teleport the arm by IK to the (perturbed) start pose, settle under control, zero F/T."""
+        """Release suction, teleport the arm by IK to the (perturbed) start pose, settle under control, zero F/T.
+        A non-finite pose is refused (pybullet's IK never returns on NaN)."""
+        if not (np.all(np.isfinite(pos)) and np.all(np.isfinite(quat))):
+            raise ValueError(f"SimBackend.reset: the start pose must be finite, got pos {list(pos)}, quat {list(quat)}")
         self._beat = None                   # realtime: the first step after a reset starts a new beat
         self._detach()
         self._init_gripper()
@@ -789,6 +797,36 @@ class SimBackend(Backend):
         try:
             self.p.disconnect()
         except Exception:
+            pass
+
+
+class Client:
+    """One pybullet physics client: pybullet's functions with this client's id filled in, like
+    pybullet_utils.bullet_client.BulletClient, but connected without an options string (BulletClient passes
+    options="", and pybullet's C side then prints "argv[0]=" to stdout at every connect)."""
+
+    def __init__(self, mode: int):
+        import pybullet
+        self._pb, self._pid = pybullet, os.getpid()
+        self._id = pybullet.connect(mode)
+        if self._id < 0:
+            raise RuntimeError(f"pybullet: cannot connect (mode {mode})")
+
+    def __getattr__(self, name):
+        attr = getattr(self._pb, name)
+        return functools.partial(attr, physicsClientId=self._id) if inspect.isbuiltin(attr) else attr
+
+    def disconnect(self):
+        if self._id >= 0:
+            self._pb.disconnect(physicsClientId=self._id)
+            self._id = -1
+
+    def __del__(self):
+        if getattr(self, "_pid", None) != os.getpid():   # a forked child leaves its parent's client alone
+            return
+        try:
+            self.disconnect()
+        except Exception:   # the interpreter is shutting down, or the server is already gone
             pass
 
 
