@@ -273,9 +273,12 @@ class BoxPickEnv(gym.Env):
         return dpos, drot
 
     def _clipped_action(self, action) -> np.ndarray:
-        a = np.asarray(action, np.float32)
-        if a.size != ACTION_DIM or not np.all(np.isfinite(a)):
-            raise ValueError(f"step: action must be 7 finite numbers in [-1, 1], got {np.asarray(action).tolist()}")
+        try:
+            a = np.asarray(action, np.float32)
+        except (TypeError, ValueError):   # None, strings, ragged lists
+            a = None
+        if a is None or a.size != ACTION_DIM or not np.all(np.isfinite(a)):
+            raise ValueError(f"step: action must be 7 finite numbers in [-1, 1], got {action!r}")
         return np.clip(a.reshape(ACTION_DIM), -1.0, 1.0)
 
     def _target(self, a: np.ndarray, st: RobotState):

@@ -446,6 +446,390 @@ def test_env_controller_law_and_suction_logic():
 
 # ==== end env ====
 
+# ==== hardening: inputs, fuzz ====
+import json as _hd_json  # noqa: E402
+import subprocess as _hd_sp  # noqa: E402
+import sys as _hd_sys  # noqa: E402
+
+
+def test_harden_reset_options_refused_by_name_before_any_ik(monkeypatch):
+    """Every reset option is checked first: one ValueError naming it, and a NaN start offset never reaches pybullet's
+    IK (it hung there). Valid options give the numbers they gave (np types and lists alike)."""
+    import sim
+    env = _env_mod()
+    e = env.BoxPickEnv(obs=("state",), seed=0)
+    ref, _ = e.reset(seed=0, options={"box_index": 2, "start_offset": [0.01, 0, 0, 0, 0, 0.3]})
+    same, _ = e.reset(seed=0, options={"box_index": np.int64(2), "start_offset": np.array([0.01, 0, 0, 0, 0, 0.3])})
+    assert np.array_equal(ref["state"], same["state"])
+    calls = []
+    monkeypatch.setattr(sim.SimBackend, "_ik", lambda self, *a: calls.append(a))
+    bad = [({"start_offset": [float("nan"), 0, 0, 0, 0, 0]}, "reset: start_offset must be .*finite"),
+           ({"start_offset": [0, 0, 0, 0, float("inf"), 0]}, "start_offset"),
+           ({"start_offset": [0] * 5}, "start_offset"), ({"start_offset": "abcdef"}, "start_offset"),
+           ({"start_offset": [0, 0, 0, True, 0, 0]}, "start_offset"),
+           ({"start_offset": [0, 0, 0, 0, 0, 1e300]}, r"start_offset must have .*6\.28 rad"),
+           ({"start_offset": [2.0, 0, 0, 0, 0, 0]}, r"start_offset must have \|dx\|"),
+           ({"box_index": 1.0}, "box_index must be an integer"), ({"box_index": True}, "box_index must be an integer"),
+           ({"box_index": "1"}, "box_index must be an integer"),
+           ({"box_index": 10}, r"box_index 10 out of range 0\.\.9"),
+           ({"box_index": -1}, "box_index -1 out of range"), ({"boxindex": 0}, "unknown option 'boxindex'"),
+           ([0, 1], "options must be a dict")]
+    for opts, msg in bad:
+        with pytest.raises(ValueError, match=msg):
+            e.reset(seed=0, options=opts)
+    assert calls == []                                   # refused before the scene or the arm moved
+    with pytest.raises(ValueError, match="SimBackend.reset: the start pose must be finite"):
+        sim.SimBackend.reset(e.backend, [np.nan, 0, 0.3], [0, 0, 0, 1])   # the backend's own guard
+    e.close()
+
+
+def test_harden_env_numbers_and_closed_env():
+    """BoxPickEnv's own numbers (a NaN start error would also reach the IK) and step/reset after close()."""
+    env = _env_mod()
+    for kw, msg in ((dict(start_xy_error=float("nan")), "start_xy_error must be a finite number >= 0, got nan"),
+                    (dict(start_rot_error=-0.1), "start_rot_error must be"), (dict(start_xy_error="a"), "start_xy"),
+                    (dict(rot_limit=[0.1, float("inf"), 0.2]), "rot_limit must be 3 finite numbers"),
+                    (dict(rot_limit=[0.1, 0.1]), "rot_limit")):
+        with pytest.raises(ValueError, match=msg):
+            env.BoxPickEnv(obs=("state",), **kw)
+    e = env.BoxPickEnv(obs=("state",), rot_limit=0.1, seed=0)     # one number: the same limit about each axis
+    assert np.array_equal(e.rot_limit, [0.1, 0.1, 0.1])
+    e.reset(seed=0)
+    for bad in (None, "abcdefg", [0.0] * 6, [0, 0, 0, 0, 0, 0, float("nan")], [[0.0], [1.0]]):
+        with pytest.raises(ValueError, match="step: action must be 7 finite numbers"):
+            e.step(bad)
+    e.close()
+    with pytest.raises(RuntimeError, match=r"BoxPickEnv\.step: the env is closed"):
+        e.step(np.zeros(7))
+    with pytest.raises(RuntimeError, match=r"BoxPickEnv\.reset: the env is closed"):
+        e.reset(seed=0)
+    e.close()                                             # closing twice is fine
+
+
+@pytest.mark.parametrize("field,value,msg", [
+    ("mass", float("nan"), "mass must be a finite number, got nan"), ("size", [0.2, float("inf"), 0.1], "size"),
+    ("size", [0.2, "x", 0.1], r"size must be 3 numbers .*each finite, got \[0\.2, 'x', 0\.1\]"),
+    ("size", [0.2, 0.1], "size must be 3 numbers"), ("size", [0.2, -0.1, 0.1], "size must be 3 positive"),
+    ("friction", "high", "friction must be a finite number, got 'high'"), ("friction", -0.1, "friction must be"),
+    ("rigidity", 1.5, r"rigidity must be in 0\.\.1"), ("tilt", float("-inf"), "tilt"), ("dent", True, "dent"),
+    ("color", [2, 0, 0], r"color must be \(r, g, b\), each in 0\.\.1"), ("color", "red", "color"),
+    ("zip_ties", 3, "zip_ties must be a list"), ("zip_ties", [[0.0, None]], "zip_ties"),
+    ("hole", [0, 0, 0.01], "hole must be"), ("hole", [0, 0, 0.0, 0.01], "hole must be"),
+    ("name", 5, "name must be a non-empty string"), ("mass", 0, "mass must be > 0")])
+def test_harden_box_json_field_named(tmp_path, field, value, msg):
+    """A bad box field in a JSON box file (NaN and Infinity are JSON to Python): one ValueError naming the file, the
+    box and the key."""
+    env = _env_mod()
+    box = {"name": "a", "size": [0.2, 0.2, 0.1], field: value}
+    p = tmp_path / "boxes.json"
+    p.write_text(_hd_json.dumps([box]))
+    with pytest.raises(ValueError, match=r"boxes\.json: box 0: .*" + msg):
+        env.load_boxes(str(p))
+    with pytest.raises(ValueError, match=msg):
+        env.BoxSpec(**box)
+
+
+def test_harden_box_valid_fields_unchanged():
+    """Valid specs keep their values: numbers as given, size/color/zip_ties/hole as float tuples."""
+    env = _env_mod()
+    b = env.BoxSpec("a", [1, 2, 3], mass=1, color=[0, 1, 0.5], zip_ties=[[0, 90]], hole=[0, 0, 1, 1], tilt=-80)
+    assert b.size == (1.0, 2.0, 3.0) and b.mass == 1 and isinstance(b.mass, int) and b.color == (0.0, 1.0, 0.5)
+    assert b.zip_ties == [(0.0, 90.0)] and b.hole == (0.0, 0.0, 1.0, 1.0) and b.tilt == -80
+    assert [x.name for x in env.load_boxes("seen")] == [x.name for x in env.BOX_SETS["seen"]]
+
+
+def test_harden_evaluate_env_kw_and_camera_noise_one_line(capsys):
+    """evaluate.py: an unknown --env-kw key lists the valid ones; a key its own flags set, an out-of-range
+    camera_noise, a bad env number, a non-JSON controller_cfg: each one line, exit 2, no traceback."""
+    import evaluate
+    cases = (('{"foo": 1}', "evaluate.py: error: --env-kw: unknown key 'foo' for backend 'pybullet' (valid: rot_limit, "
+                            "start_xy_error, start_rot_error, camera_noise, controller_cfg, realtime)"),
+             ('{"obs": ["state"]}', "evaluate.py: error: --env-kw: 'obs' is set by the script's own flag, not by "
+                                    "--env-kw"),
+             ('{"render_mode": "human"}', "evaluate.py: error: --env-kw: 'render_mode' is set by the script's own"),
+             ('{"camera_noise": -1}', "evaluate.py: error: SimBackend: camera_noise must be a finite scale >= 0"),
+             ('{"camera_noise": "loud"}', "evaluate.py: error: SimBackend: camera_noise must be a finite scale"),
+             ('{"start_xy_error": "NaN"}', "evaluate.py: error: BoxPickEnv: start_xy_error must be a finite number"),
+             ('{"controller_cfg": {}}', "evaluate.py: error: SimBackend: controller_cfg must be a "
+                                        "controller.ControllerConfig"))
+    for kw, want in cases:
+        with pytest.raises(SystemExit) as ex:
+            evaluate.main(["--policy", "bt", "--episodes", "1", "--env-kw", kw])
+        err = capsys.readouterr().err.strip()
+        assert ex.value.code == 2 and err.startswith(want) and len(err.splitlines()) == 1, (kw, err)
+    env = _env_mod()
+    assert set(env.env_kw_keys("pybullet")) == {"render_mode", "rot_limit", "start_xy_error", "start_rot_error",
+                                                "camera_noise", "controller_cfg", "realtime"}
+
+
+def _hd_state_policy(tmp_path, **cfg_kw):
+    torch, agents = _ag_setup()
+    import files
+    ag = agents.SACAgent(agents.AgentConfig(hidden=(16,), ensemble=2, **cfg_kw), "cpu")
+    payload = agents.policy_payload("sac", ag, False)
+    files.atomic_torch_save(payload, str(tmp_path / "policy.pt"))
+    return torch, agents, payload
+
+
+def test_harden_policy_file_odd_dicts_one_value_error(tmp_path, capsys):
+    """agents.load_policy on a policy file holding an odd dict: one ValueError naming the file and what is wrong;
+    evaluate.py prints it as one line."""
+    torch, agents, good = _hd_state_policy(tmp_path)
+    enc = {"net.w": torch.zeros(1)}
+    odd = [({"policy": 3}, "'policy' is a int, not a dict"), ({"format": "x"}, "format 'x'"),
+           ({**good, "actor": None}, "policy payload's 'actor' is a NoneType, not a dict"),
+           ({k: v for k, v in good.items() if k not in ("agent", "actor")}, "policy payload lacks 'agent', 'actor'"),
+           ({**good, "agent_config": [1]}, "'agent_config' is a list, not a dict"),
+           ({**good, "agent_config": {**good["agent_config"], "hidden": "big"}}, "policy does not load"),
+           ({**good, "agent_config": {**good["agent_config"], "state_mask": "nope"}}, "policy does not load"),
+           ({**good, "encoder": enc}, r"policy does not load \(RuntimeError: Error\(s\) in loading state_dict"),
+           ({**good, "actor": {"x": torch.zeros(2)}}, "policy does not load")]
+    for i, (payload, msg) in enumerate(odd):
+        path = tmp_path / f"odd{i}.pt"
+        torch.save(payload, str(path))
+        with pytest.raises(ValueError, match=rf"odd{i}\.pt: .*{msg}") as ex:
+            agents.load_policy(str(path))
+        assert "\n" not in str(ex.value)
+    import evaluate
+    with pytest.raises(SystemExit):
+        evaluate.main(["--policy", str(tmp_path / "odd0.pt"), "--episodes", "1"])
+    err = capsys.readouterr().err.strip()
+    assert err.startswith("evaluate.py: error: --policy") and "odd0.pt" in err and len(err.splitlines()) == 1
+
+
+def test_harden_policy_evaluates_fp32_on_every_cpu(monkeypatch, tmp_path, capsys):
+    """Evaluation gives the same numbers on every CPU: agents.load_policy is fp32 unless asked (bf16=True /
+    evaluate.py --bf16), even where bf16 would run natively (here faked: fast._CPU_BF16 = True); fast.fp32_only()
+    does the same for a training agent (what train.py's evaluations call)."""
+    import fast
+    torch, agents = _ag_setup()
+    path = "policies/drq-voxel.pt"
+    e = _env_mod().BoxPickEnv(obs=("state", "voxel"), seed=0)
+    obs, _ = e.reset(seed=0, options={"box_index": 0})
+    e.close()
+    o = {k: torch.as_tensor(obs[k][None]) for k in ("state", "voxel")}
+    monkeypatch.setattr(fast, "_CPU_BF16", False)          # a CPU without native bf16
+    plain = agents.load_policy(path)
+    want_a, want_f = plain.act(obs), plain.encoder(o)
+    monkeypatch.setattr(fast, "_CPU_BF16", True)           # a CPU with it
+    assert torch.equal(agents.load_policy(path).encoder(o), want_f)
+    assert np.array_equal(agents.load_policy(path).act(obs), want_a)
+    auto = agents.load_policy(path, bf16=None)              # the run's config: bf16 wherever native
+    assert auto.cfg.bf16 is None and not torch.equal(auto.encoder(o), want_f)
+    assert not torch.equal(agents.load_policy(path, bf16=True).encoder(o), want_f)
+    with fast.fp32_only():
+        assert torch.equal(auto.encoder(o), want_f)         # inside the block: fp32 whatever amp says
+        with fast.fp32_only():
+            pass
+        assert fast.fp32_forced()                           # nests
+    assert not fast.fp32_forced() and not torch.equal(auto.encoder(o), want_f)
+    # evaluate.py: fp32 unless --bf16, and a bf16 number names the CPU
+    _hd_state_policy(tmp_path)
+    import evaluate
+    for flags, want in (([], "fp32"), (["--bf16"], "bf16 on ")):
+        evaluate.main(["--policy", str(tmp_path), "--episodes", "1", "--no-progress",
+                       "--json", str(tmp_path / "r.json")] + flags)
+        res = _hd_json.loads((tmp_path / "r.json").read_text())
+        assert res["precision"].startswith(want), res["precision"]
+    out = capsys.readouterr().out
+    assert out.count("precision: bf16 on ") == 1 and "(native bf16)" in out
+
+
+def test_harden_env_creation_prints_nothing_to_stdout():
+    """pybullet's 'argv[0]=' line (its C side, on a connect with an options string) is gone: creating, resetting,
+    stepping and closing envs writes nothing to fd 1."""
+    code = ("import env\nfor k in ('state', 'voxel'):\n    e = env.BoxPickEnv(obs=(k,))\n    e.reset(seed=0)\n"
+            "    e.step([0] * 7)\n    e.close()\n")
+    r = _hd_sp.run([_hd_sys.executable, "-c", code], capture_output=True, text=True, timeout=120,
+                   cwd=os.path.dirname(os.path.abspath(__file__)))
+    assert r.returncode == 0, r.stderr
+    assert r.stdout == "" and "argv[0]=" not in r.stderr
+
+
+# -- the fuzz test: random box JSONs, reset options and actions -> a valid episode or one ValueError naming the field
+_HD_FUZZ_WORKER = r'''
+import json, os, sys, tempfile, traceback
+import numpy as np
+import env
+out = os.fdopen(int(sys.argv[1]), "w")
+tmp = tempfile.mkdtemp()
+for line in sys.stdin:
+    case = json.loads(line)
+    path = os.path.join(tmp, "boxes.json")
+    with open(path, "w") as f:
+        json.dump(case["boxes"], f)
+    res, e = None, None
+    try:
+        e = env.BoxPickEnv(obs=("state",), boxes=path, seed=0)
+        o, _ = e.reset(seed=case["seed"], options=case["options"])
+        ok = bool(np.all(np.isfinite(o["state"])))
+        n = 0
+        for a in case["actions"]:
+            o, r, term, trunc, _ = e.step(a)
+            n += 1
+            ok = ok and bool(np.all(np.isfinite(o["state"]))) and bool(np.isfinite(r))
+            if term or trunc:
+                break
+        res = ["ok", n, ok]
+    except ValueError as x:
+        res = ["ValueError", str(x)]
+    except Exception as x:
+        res = ["other", f"{type(x).__name__}: {x}", traceback.format_exc()]
+    finally:
+        if e is not None:
+            e.close()
+    out.write(json.dumps(res) + "\n")
+    out.flush()
+'''
+
+
+class _HdFuzzWorker:
+    """One python process that runs fuzz cases one by one (env imported once); a case that takes longer than
+    `timeout` s is a hang: the process is killed and the case reported."""
+
+    def __init__(self, timeout=20.0):
+        import queue
+        import threading
+        self.timeout, self.q = timeout, queue.Queue()
+        r, w = os.pipe()              # results on their own pipe: pybullet's C side may print to stdout
+        self.proc = _hd_sp.Popen([_hd_sys.executable, "-c", _HD_FUZZ_WORKER, str(w)], stdin=_hd_sp.PIPE,
+                                 stdout=_hd_sp.DEVNULL, stderr=_hd_sp.DEVNULL, text=True, pass_fds=(w,),
+                                 cwd=os.path.dirname(os.path.abspath(__file__)))
+        os.close(w)
+        self.res = os.fdopen(r)
+        threading.Thread(target=lambda: [self.q.put(ln) for ln in self.res], daemon=True).start()
+
+    def run(self, case):
+        import queue
+        self.proc.stdin.write(_hd_json.dumps(case) + "\n")
+        self.proc.stdin.flush()
+        try:
+            return _hd_json.loads(self.q.get(timeout=self.timeout))
+        except queue.Empty:
+            self.close()
+            return ["hang", f"no answer in {self.timeout} s"]
+
+    def close(self):
+        if self.proc.poll() is None:
+            self.proc.kill()
+            self.proc.wait()
+
+
+def _hd_strategies():
+    """-> strategy of (case, bad): case = {"boxes", "seed", "options", "actions"} as JSON, bad = the names a
+    ValueError may name: the first stage with a bad value (boxes, then options, then actions) decides."""
+    from hypothesis import strategies as st
+    fin = lambda lo, hi: st.floats(lo, hi, allow_nan=False, allow_infinity=False)
+    junk = st.sampled_from([float("nan"), float("inf"), float("-inf"), "x", None, True, [], {}])
+    vec = lambda n, lo, hi: st.lists(fin(lo, hi), min_size=n, max_size=n)
+    good = {"size": vec(3, 0.05, 0.4), "mass": fin(0.05, 3.0), "color": vec(3, 0.0, 1.0), "friction": fin(0.0, 1.5),
+            "rigidity": fin(0.0, 1.0), "dent": fin(0.0, 0.02), "tilt": fin(-30.0, 30.0),
+            "zip_ties": st.lists(st.tuples(fin(-0.05, 0.05), fin(-180.0, 180.0)).map(list), max_size=2),
+            "hole": st.one_of(st.none(), st.tuples(fin(-0.03, 0.03), fin(-0.03, 0.03), fin(0.005, 0.04),
+                                                   fin(0.005, 0.04)).map(list))}
+    bad_of = {"size": st.one_of(junk, vec(2, 0.1, 0.2), vec(3, -1.0, 0.0), st.lists(junk, min_size=3, max_size=3)),
+              "mass": st.one_of(junk, fin(-5.0, 0.0)), "color": st.one_of(junk, vec(3, 1.01, 5.0), vec(4, 0, 1)),
+              "friction": st.one_of(junk, fin(-5.0, -0.01)), "rigidity": st.one_of(junk, fin(1.01, 9.0)),
+              "dent": st.one_of(junk, fin(-1.0, -0.001)), "tilt": junk,
+              "zip_ties": st.one_of(st.sampled_from([3, "x", {}, [[0.0]], [[0.0, None]], [[float("nan"), 0.0]]])),
+              "hole": st.one_of(st.sampled_from([float("nan"), "x", True, [], {}]), vec(3, 0.0, 0.1),
+                                vec(4, -0.1, 0.0)),
+              "name": st.sampled_from(["", 5, None, [], True])}
+
+    @st.composite
+    def box(draw, i):
+        d, bad = {"name": f"box{i}", "size": draw(good["size"])}, set()
+        for k in ("mass", "color", "friction", "rigidity", "zip_ties", "hole", "dent", "tilt"):
+            if draw(st.booleans()):
+                d[k] = draw(good[k])
+        if d.get("hole") is not None and d.get("dent", 0) > 0:
+            del d["dent"]                                   # either a hole or a dent
+        if draw(st.integers(0, 3)) == 0:                     # a quarter of the boxes get a bad field
+            how = draw(st.sampled_from(sorted(bad_of) + ["unknown", "missing"]))
+            if how == "unknown":
+                d[draw(st.sampled_from(["colour", "weight", "Size"]))] = 1.0
+                bad.add(next(k for k in d if k not in good and k != "name"))
+            elif how == "missing":
+                del d["size"]
+                bad.add("size")
+            else:
+                d[how] = draw(bad_of[how])
+                bad.add(how)
+        return d, bad
+
+    @st.composite
+    def case(draw):
+        boxes = [draw(box(i)) for i in range(draw(st.integers(1, 3)))]
+        bad = set().union(*(b for _, b in boxes))
+        n, obad, opts = len(boxes), set(), None
+        kind = draw(st.sampled_from(["none", "good", "good", "bad"]))
+        if kind != "none":
+            opts = {}
+            if draw(st.booleans()):
+                opts["box_index"] = draw(st.integers(0, n - 1))
+            if draw(st.booleans()):
+                opts["start_offset"] = draw(vec(3, -0.02, 0.02)) + draw(vec(3, -0.2, 0.2))
+        if kind == "bad":
+            what = draw(st.sampled_from(["box_index", "start_offset", "unknown", "options"]))
+            if what == "box_index":
+                opts["box_index"] = draw(st.one_of(junk, st.sampled_from([n, -1, 1.5, "0"])))
+            elif what == "start_offset":
+                off = draw(vec(6, -0.02, 0.02))
+                off[draw(st.integers(0, 5))] = draw(junk)
+                opts["start_offset"] = draw(st.one_of(st.just(off), vec(5, 0, 0.01), junk,
+                                                      st.just([5.0, 0, 0, 0, 0, 0])))
+            elif what == "unknown":
+                opts[draw(st.sampled_from(["box", "offset", "seed"]))] = 0
+            else:
+                opts = draw(st.sampled_from([[0], "box_index", 3]))
+            obad = {what}
+        actions, abad = [], set()
+        for _ in range(5):
+            if draw(st.integers(0, 9)) == 0:
+                actions.append(draw(st.one_of(junk, vec(6, -1, 1), st.just([0.0] * 6 + [float("nan")]),
+                                              st.just(["a"] * 7))))
+                abad = {"action"}
+            else:
+                actions.append(draw(vec(7, -1.5, 1.5)))
+        want = bad or obad or abad
+        return {"boxes": [b for b, _ in boxes], "seed": draw(st.integers(0, 2 ** 31 - 1)), "options": opts,
+                "actions": actions}, want
+
+    return case()
+
+
+def test_harden_fuzz_boxes_options_actions():
+    """Property (hypothesis): random box JSONs (1-3 boxes, fields valid or not), reset options and 5 actions give
+    either a valid episode (state obs, finite numbers) or one ValueError naming a field that was bad: never a hang
+    (each case under 20 s, in a worker process that is killed then) nor another exception. FUZZ_EXAMPLES sets the
+    number of cases (CI: 40, a fixed sequence)."""
+    from hypothesis import HealthCheck, given, settings
+    worker = _HdFuzzWorker()
+    seen = {"ok": 0, "ValueError": 0}
+
+    @settings(max_examples=int(os.environ.get("FUZZ_EXAMPLES", "40")), deadline=None, database=None,
+              derandomize=not os.environ.get("FUZZ_RANDOM"), suppress_health_check=list(HealthCheck))
+    @given(_hd_strategies())
+    def prop(cw):
+        case, bad = cw
+        res = worker.run(case)
+        assert res[0] in ("ok", "ValueError"), f"{res}\ncase: {_hd_json.dumps(case)}"
+        seen[res[0]] += 1
+        if bad:
+            assert res[0] == "ValueError", f"expected a ValueError naming one of {sorted(bad)}, got {res}"
+            assert any(b in res[1] for b in bad), f"ValueError does not name {sorted(bad)}: {res[1]}"
+        else:
+            assert res[0] == "ok" and res[2], f"a valid case failed: {res}\ncase: {_hd_json.dumps(case)}"
+
+    try:
+        prop()
+    finally:
+        worker.close()
+    assert seen["ok"] > 3 and seen["ValueError"] > 3, seen        # both outcomes were exercised
+
+
+# ==== end hardening: inputs, fuzz ====
+
 # ==== encoders ====
 import warnings  # noqa: E402
 
