@@ -11,6 +11,8 @@ Episode i starts from env.reset(seed=seed + i, options={"box_index": i % n_boxes
 starts (episodes.evaluate). Success: last reward > 50 (or info["success"]); return = summed reward; time = steps
 / 10 Hz (sim seconds); mean over all episodes, +- std over the successful ones (as the paper's tables);
 smoothness d = mean over the 6 motion dims of the L2 norm of the action differences (Sec. V-D, Table V).
+Learned policies run in fp32, so the numbers are the same on every CPU; --bf16 runs their encoders under bf16 autocast
+(faster where the CPU has AVX512-BF16 / AMX), and the results then name the CPU ("precision").
 --video writes the wrist RGB view beside a third-person view for the first --video-episodes episodes;
 --plot writes the voxel grid and both depth images at three moments of one episode (like the paper's Fig. 3).
 """
