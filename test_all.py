@@ -716,12 +716,14 @@ class _HdFuzzWorker:
 
 
 def _hd_strategies():
-    """-> strategy of (case, bad): case = {"boxes", "seed", "options", "actions"} as JSON, bad = the names a
-    ValueError may name: the first stage with a bad value (boxes, then options, then actions) decides."""
+    """-> strategy of (case, bad, first_bad): case = {"boxes", "seed", "options", "actions"} as JSON, bad = the
+    names a ValueError may name at the env's creation or reset (boxes are checked first, then the options), first_bad
+    = the index of the first bad action (None: all valid)."""
     from hypothesis import strategies as st
     fin = lambda lo, hi: st.floats(lo, hi, allow_nan=False, allow_infinity=False)
     junk = st.sampled_from([float("nan"), float("inf"), float("-inf"), "x", None, True, [], {}])
     vec = lambda n, lo, hi: st.lists(fin(lo, hi), min_size=n, max_size=n)
+    rarely = st.sampled_from([False] * 5 + [True])         # hypothesis shrinks towards the first: valid
     good = {"size": vec(3, 0.05, 0.4), "mass": fin(0.05, 3.0), "color": vec(3, 0.0, 1.0), "friction": fin(0.0, 1.5),
             "rigidity": fin(0.0, 1.0), "dent": fin(0.0, 0.02), "tilt": fin(-30.0, 30.0),
             "zip_ties": st.lists(st.tuples(fin(-0.05, 0.05), fin(-180.0, 180.0)).map(list), max_size=2),
@@ -744,7 +746,7 @@ def _hd_strategies():
                 d[k] = draw(good[k])
         if d.get("hole") is not None and d.get("dent", 0) > 0:
             del d["dent"]                                   # either a hole or a dent
-        if draw(st.integers(0, 3)) == 0:                     # a quarter of the boxes get a bad field
+        if draw(rarely):                                      # some boxes get a bad field
             how = draw(st.sampled_from(sorted(bad_of) + ["unknown", "missing"]))
             if how == "unknown":
                 d[draw(st.sampled_from(["colour", "weight", "Size"]))] = 1.0
@@ -762,7 +764,7 @@ def _hd_strategies():
         boxes = [draw(box(i)) for i in range(draw(st.integers(1, 3)))]
         bad = set().union(*(b for _, b in boxes))
         n, obad, opts = len(boxes), set(), None
-        kind = draw(st.sampled_from(["none", "good", "good", "bad"]))
+        kind = "bad" if draw(rarely) else draw(st.sampled_from(["good", "none"]))
         if kind != "none":
             opts = {}
             if draw(st.booleans()):
@@ -783,39 +785,41 @@ def _hd_strategies():
             else:
                 opts = draw(st.sampled_from([[0], "box_index", 3]))
             obad = {what}
-        actions, abad = [], set()
-        for _ in range(5):
-            if draw(st.integers(0, 9)) == 0:
+        actions, first_bad = [], None
+        for t in range(5):
+            if draw(rarely):
                 actions.append(draw(st.one_of(junk, vec(6, -1, 1), st.just([0.0] * 6 + [float("nan")]),
                                               st.just(["a"] * 7))))
-                abad = {"action"}
+                first_bad = t if first_bad is None else first_bad
             else:
                 actions.append(draw(vec(7, -1.5, 1.5)))
-        want = bad or obad or abad
         return {"boxes": [b for b, _ in boxes], "seed": draw(st.integers(0, 2 ** 31 - 1)), "options": opts,
-                "actions": actions}, want
+                "actions": actions}, bad or obad, first_bad
 
     return case()
 
 
 def test_harden_fuzz_boxes_options_actions():
     """Property (hypothesis): random box JSONs (1-3 boxes, fields valid or not), reset options and 5 actions give
-    either a valid episode (state obs, finite numbers) or one ValueError naming a field that was bad: never a hang
-    (each case under 20 s, in a worker process that is killed then) nor another exception. FUZZ_EXAMPLES sets the
-    number of cases (CI: 40, a fixed sequence)."""
+    either a valid episode (state obs, finite numbers; it may end before a bad action) or one ValueError naming a
+    field that was bad: never a hang (each case under 20 s, in a worker process that is killed then) nor another
+    exception. FUZZ_EXAMPLES sets the number of cases (CI: 60, a fixed sequence; FUZZ_RANDOM=1: a new one each run)."""
     from hypothesis import HealthCheck, given, settings
     worker = _HdFuzzWorker()
     seen = {"ok": 0, "ValueError": 0}
 
-    @settings(max_examples=int(os.environ.get("FUZZ_EXAMPLES", "40")), deadline=None, database=None,
+    @settings(max_examples=int(os.environ.get("FUZZ_EXAMPLES", "60")), deadline=None, database=None,
               derandomize=not os.environ.get("FUZZ_RANDOM"), suppress_health_check=list(HealthCheck))
     @given(_hd_strategies())
     def prop(cw):
-        case, bad = cw
+        case, bad, first_bad = cw
         res = worker.run(case)
         assert res[0] in ("ok", "ValueError"), f"{res}\ncase: {_hd_json.dumps(case)}"
         seen[res[0]] += 1
-        if bad:
+        if not bad and first_bad is not None and res[0] == "ok":
+            assert res[1] <= first_bad and res[2], f"a bad action was taken: {res}\ncase: {_hd_json.dumps(case)}"
+        elif bad or first_bad is not None:
+            bad = bad or {"action"}
             assert res[0] == "ValueError", f"expected a ValueError naming one of {sorted(bad)}, got {res}"
             assert any(b in res[1] for b in bad), f"ValueError does not name {sorted(bad)}: {res[1]}"
         else:
