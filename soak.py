@@ -8,8 +8,10 @@
    policies/rlpd-depth-frozen.pt and policies/drq-voxel.pt, in fp32), on the seen and unseen boxes, a quarter of them
    from a random start_offset; one env per observation kind, made anew every `--recreate-every` episodes (a create /
    close leak shows there). Counted: episodes, steps, successes per policy, exceptions (each caught, its first line
-   kept), RSS each time the envs were closed: growth = at the end - after the first `--recreate-every` episodes
-   (every combination has run by then: allocator, caches and the policies warm).
+   kept), RSS just before and just after each time the envs are closed: growth = RSS at the end - RSS after the
+   first `--recreate-every` episodes, both with the envs open (every combination has run by then: allocator, caches
+   and the policies warm; RSS with the envs closed depends on whether glibc hands freed pages back, so it is only
+   listed).
 2. Train/resume cycles: `python train.py --recipe sac-state --steps S` in a fresh run dir under a temp folder,
    SIGKILLed `--kills` times, each followed by `--resume`: alternately the moment it rewrites its replay buffer
    (inside a checkpoint write: where issue 20 found duplicated transitions) and at a random moment 0.5-6 s after a
@@ -86,7 +88,7 @@ def soak_episodes(n: int, recreate_every: int, seed: int, log) -> dict:
 
     rng = np.random.default_rng(seed)
     stats = {"episodes": 0, "steps": 0, "exceptions": 0, "exception_lines": [], "by_policy": {}, "envs_made": 0,
-             "rss_samples_mb": []}
+             "rss_open_mb": [], "rss_closed_mb": []}
     t0 = time.time()
     for i in range(n):
         kind, spec = COMBOS[i % len(COMBOS)]
@@ -115,19 +117,21 @@ def soak_episodes(n: int, recreate_every: int, seed: int, log) -> dict:
             stats["exception_lines"].append(f"episode {i} {kind}/{spec}: {type(x).__name__}: {x}".splitlines()[0])
             log(traceback.format_exc())
         if recreate_every and (i + 1) % recreate_every == 0:
+            stats["rss_open_mb"].append(round(rss_mb(), 1))      # every env open
             for e in envs.values():
                 e.close()
             envs.clear()
-            stats["rss_samples_mb"].append(round(rss_mb(), 1))   # measured with no env open, each time
+            stats["rss_closed_mb"].append(round(rss_mb(), 1))    # none open (glibc may or may not give pages back)
         if (i + 1) % 50 == 0:
             log(f"soak: {i + 1}/{n} episodes, {stats['exceptions']} exceptions, RSS {rss_mb():.1f} MB, "
                 f"{time.time() - t0:.0f} s")
+    # with every env of the last stretch open (none open when the last stretch just ended: its open sample)
+    stats["rss_end_mb"] = round(rss_mb(), 1) if envs or not stats["rss_open_mb"] else stats["rss_open_mb"][-1]
     for e in envs.values():
         e.close()
     envs.clear()
     stats["envs_made"] = made["count"]
-    stats["rss_end_mb"] = round(rss_mb(), 1)
-    samples = stats["rss_samples_mb"]
+    samples = stats["rss_open_mb"]
     stats["rss_warm_mb"] = samples[0] if samples else float("nan")     # after the first `recreate_every` episodes
     stats["rss_growth_mb"] = round(stats["rss_end_mb"] - stats["rss_warm_mb"], 1)
     stats["wall_s"] = round(time.time() - t0, 1)
