@@ -548,11 +548,12 @@ def warm_start(cfg, agent, demo, logger, state, progress: RunProgress) -> bool:
 
 
 def evaluate_agent(cfg, agent, n: int, progress: RunProgress | None = None) -> dict:
-    """cfg.eval_episodes-style evaluation on the eval boxes (seeds 10000+, not the test seeds)."""
+    """cfg.eval_episodes-style evaluation on the eval boxes (seeds 10000+, not the test seeds), in fp32."""
     ev = make_env(cfg, cfg.eval_boxes, cfg.seed + 999)
     ticker = progress.evaluation(n) if progress is not None else None
     try:
-        return episodes.evaluate(AgentPolicy(agent), ev, episodes=n, seed=10_000, progress=False, record=ticker)
+        with fast.fp32_only():  # evaluation gives the same numbers on every CPU (bf16 stays in training only)
+            return episodes.evaluate(AgentPolicy(agent), ev, episodes=n, seed=10_000, progress=False, record=ticker)
     finally:
         ev.close()
         if ticker is not None:
