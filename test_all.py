@@ -2589,10 +2589,11 @@ def test_bl_teleop_ctrl_c_keeps_finished_episodes(tmp_path):
             p.send_signal(signal.SIGINT)
             break
     # a SIGINT that lands while CPython runs a finalizer (__del__) is printed as "Exception ignored" and lost: once
-    # under a loaded CI, the first Ctrl-C never arrived. A user presses again; so does the test, at most twice more
+    # under a loaded CI, the first Ctrl-C never arrived. A user presses again; so does the test, at most twice more.
+    # On a machine loaded with other jobs an episode and the save can take tens of seconds: a minute for each
     for _ in range(3):
         try:
-            rest = p.communicate(timeout=20)[0]
+            rest = p.communicate(timeout=60)[0]
             break
         except _bl_sp.TimeoutExpired:
             p.send_signal(signal.SIGINT)
