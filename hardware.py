@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import json
 import os
+import re
 import socket
 import threading
 import time
@@ -29,6 +30,7 @@ from files import atomic_write, atomic_write_text
 RTDE_PORT = 30004            # UR RTDE interface (ur_rtde receive + control)
 SCRIPT_PORT = 30003          # UR real-time/script interface, used by RTDEControlInterface to upload its script
 URCAP_PORT = 63352           # Robotiq URCap gripper socket (voxel-serl.md §4)
+URCAP_SETTLE_S = 0.005       # s: after `NAME 5` with no terminator, wait this long for more digits (`NAME 50`)
 ATMOSPHERE_KPA = 100.0       # EPick pressure bytes are absolute kPa, 100 = atmosphere (sim.md §6)
 RGB_CROP = (124, 604)        # columns of the 640x480 image kept -> 480x480 (voxel-serl.md §5)
 REFERENCE_SERIALS = ("218622277164", "218622279756")  # the paper's two wrist D405s (voxel-serl.md §5)
@@ -172,34 +174,70 @@ class UrcapTransport:
         self._buf = b""
         self._lock = threading.Lock()
 
-    def _ask(self, line: str) -> str:
+    def _drain(self) -> None:
+        """Drop bytes a previous request left (a late answer after a timeout), so each answer meets its request."""
+        self._buf = b""
+        self.sock.setblocking(False)
+        try:
+            while self.sock.recv(1024):
+                pass
+        except (BlockingIOError, InterruptedError):
+            pass
+        finally:
+            self.sock.settimeout(self.timeout_s)
+
+    @staticmethod
+    def _complete(buf: bytes, expect: bytes) -> int:
+        """Length of a whole answer at the start of buf (0: not yet). The URCap sends no terminator: `ack`, or
+        `NAME <int>`; an answer that ends in a newline (other firmware, other servers) is whole at the newline."""
+        if b"\n" in buf:
+            return buf.index(b"\n") + 1
+        if expect == b"ack":
+            return 3 if buf.startswith(b"ack") else 0
+        m = re.fullmatch(rb"[A-Z]+ -?\d+", buf)
+        return len(buf) if m else 0
+
+    def _ask(self, line: str, expect: bytes) -> str:
+        """Send one request, read its answer: whole once it parses (a value's digits split over two packets wait
+        URCAP_SETTLE_S for the rest), or at a newline."""
         with self._lock:
             try:
+                self._drain()
                 self.sock.sendall((line + "\n").encode())
                 deadline = time.monotonic() + self.timeout_s
-                while b"\n" not in self._buf:
-                    self.sock.settimeout(max(1e-3, deadline - time.monotonic()))
-                    chunk = self.sock.recv(1024)
+                while True:
+                    n = self._complete(self._buf, expect)
+                    if n and (expect == b"ack" or self._buf.endswith(b"\n") or len(self._buf) >= len(expect) + 4):
+                        break                     # ack, a terminated line, or `NAME ddd` (a byte: 3 digits at most)
+                    self.sock.settimeout(URCAP_SETTLE_S if n else max(1e-3, deadline - time.monotonic()))
+                    try:
+                        chunk = self.sock.recv(1024)
+                    except socket.timeout:
+                        if n:                     # a whole `NAME value` and nothing more followed: done
+                            break
+                        raise
                     if not chunk:
                         raise ConnectionError(f"gripper URCap socket {self.where} closed the connection")
                     self._buf += chunk
             except socket.timeout:
-                self._buf = b""
-                raise TimeoutError(f"gripper at {self.where} did not answer {line!r} "
-                                   f"within {self.timeout_s:g} s") from None
-            answer, self._buf = self._buf.split(b"\n", 1)
+                got, self._buf = self._buf, b""
+                raise TimeoutError(f"gripper at {self.where} did not answer {line!r} within {self.timeout_s:g} s"
+                                   + (f" (got {got!r})" if got else "")) from None
+            finally:
+                self.sock.settimeout(self.timeout_s)
+            answer, self._buf = self._buf[:n], self._buf[n:]
             return answer.decode(errors="replace").strip()
 
     def set(self, **fields: int) -> None:
         line = "SET " + " ".join(f"{k} {int(v)}" for k, v in fields.items())
-        answer = self._ask(line)
+        answer = self._ask(line, b"ack")
         if answer != "ack":
             raise RuntimeError(f"gripper at {self.where} answered {answer!r} to {line!r} (expected 'ack')")
 
     def get(self, *names: str) -> dict:
         out = {}
         for name in names:
-            answer = self._ask(f"GET {name}").split()
+            answer = self._ask(f"GET {name}", name.encode()).split()
             if len(answer) != 2 or answer[0] != name or not answer[1].lstrip("-").isdigit():
                 raise RuntimeError(f"gripper at {self.where} answered {' '.join(answer)!r} to 'GET {name}'")
             out[name] = int(answer[1])

@@ -2920,6 +2920,29 @@ def test_real_urcap_gripper_protocol():
         srv.close()
 
 
+def test_real_urcap_answers_without_terminator_are_read_at_once():
+    """The URCap answers `ack` / `POS 50` with no newline (every public client compares recv() == b"ack"): SET and
+    GET must complete in milliseconds, not at the 1 s timeout; a trailing newline and a value split over two packets
+    are read too, and the answers stay in step with the requests."""
+    import hardware
+    for kw in ({}, {"terminator": b"\n"}, {"split_digits": True}):
+        srv = FakeUrcapServer(**kw)
+        t = hardware.UrcapTransport("127.0.0.1", srv.port, timeout_s=1.0)
+        try:
+            t0 = _real_time.monotonic()
+            t.set(ACT=1)
+            t.set(POS=50, MOD=0)
+            t.set(GTO=1)
+            assert t.get("POS") == {"POS": 50}, kw
+            assert t.get("OBJ", "STA", "PR") == {"OBJ": 2, "STA": 3, "PR": 50}, kw
+            t.set(ATR=1)
+            assert t.get("POS", "OBJ") == {"POS": 100, "OBJ": 3}, kw
+            assert _real_time.monotonic() - t0 < 0.5, (kw, _real_time.monotonic() - t0)   # 11 requests, no timeout
+        finally:
+            t.close()
+            srv.close()
+
+
 def test_real_modbus_gripper_registers():
     import hardware
     assert hardware.epick_unpack_status(hardware.epick_pack_status(

@@ -118,18 +118,24 @@ class FakeGripper:
 
 # --- URCap socket server speaking the Robotiq ASCII protocol ---------------------------------------------------------
 class FakeUrcapServer:
-    def __init__(self, object_present=True):
+    """Robotiq's URCap gripper socket: newline-terminated requests; answers with NO terminator, as the URCap does
+    (`ack`, `POS 50`). terminator=b"\\n" mimics a server that ends its answers with a newline; split_digits sends
+    a GET answer in two packets (`POS 5`, then `0`)."""
+
+    def __init__(self, object_present=True, terminator=b"", split_digits=False):
         self.sock = socket.socket()
         self.sock.bind(("127.0.0.1", 0))
         self.sock.listen(1)
         self.port = self.sock.getsockname()[1]
         self.vars = {"ACT": 0, "GTO": 0, "MOD": 0, "ATR": 0, "STA": 0, "OBJ": 3, "POS": 100, "PR": 0}
         self.object_present, self.mute, self.lines = object_present, False, []
+        self.terminator, self.split_digits = terminator, split_digits
         self.thread = threading.Thread(target=self._serve, daemon=True)
         self.thread.start()
 
     def _serve(self):
         conn, _ = self.sock.accept()
+        conn.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
         buf = b""
         with conn:
             while True:
@@ -149,9 +155,13 @@ class FakeUrcapServer:
                         for k, v in zip(words[1::2], words[2::2]):
                             self.vars["PR" if k == "POS" else k] = int(v)
                         self._update()
-                        conn.sendall(b"ack\n")
+                        conn.sendall(b"ack" + self.terminator)
                     elif words[0] == "GET":
-                        conn.sendall(f"{words[1]} {self.vars[words[1]]}\n".encode())
+                        answer = f"{words[1]} {self.vars[words[1]]}".encode() + self.terminator
+                        if self.split_digits and len(answer) > len(words[1]) + 2:
+                            conn.sendall(answer[:len(words[1]) + 2])          # TCP_NODELAY: two packets
+                            answer = answer[len(words[1]) + 2:]
+                        conn.sendall(answer)
 
     def _update(self):
         v = self.vars
