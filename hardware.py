@@ -121,12 +121,13 @@ def default_rtde_factory(kind: str, ip: str):
 # ---------------------------------------------------------------------------------------------------------------------
 # Gripper: Robotiq EPick, one driver over two transports
 # ---------------------------------------------------------------------------------------------------------------------
-# Action request fields (Modbus output registers from 0x03E8, sim.md §6): byte 0 = rACT bit0 | rMOD bits1-2 |
-# rGTO bit3 | rATR bit4; bytes 1-2 reserved; byte 3 = max vacuum request (abs kPa; URCap "POS"); byte 4 = grip timeout
-# (0.1 s; URCap "SPE"); byte 5 = min vacuum (abs kPa; URCap "FOR"). Status (input registers from 0x07D0): byte 0 =
-# gACT | gMOD<<1 | gGTO<<3 | gSTA<<4 | gOBJ<<6; byte 1 = gVAS (bits 0-1); byte 2 = gFLT; byte 3 = gPR; byte 4 = gPO.
+# Action request fields (Modbus output registers from 0x03E8, written with FC16, sim.md §6): byte 0 = rACT bit0 |
+# rMOD bits1-2 | rGTO bit3 | rATR bit4; bytes 1-2 reserved; byte 3 = max vacuum request (abs kPa; URCap "POS");
+# byte 4 = grip timeout (0.1 s; URCap "SPE"); byte 5 = min vacuum (abs kPa; URCap "FOR"). Status (from 0x07D0, read
+# with FC03 = read holding registers, as Robotiq's manual and the public drivers do; not FC04): byte 0 = gACT |
+# gMOD<<1 | gGTO<<3 | gSTA<<4 | gOBJ<<6; byte 1 = gVAS (bits 0-1); byte 2 = gFLT (bits 0-3); byte 3 = gPR; byte 4 = gPO.
 EPICK_OUT_ADDR = 0x03E8      # first action request (output) register (sim.md §6)
-EPICK_IN_ADDR = 0x07D0       # first status (input) register (sim.md §6)
+EPICK_IN_ADDR = 0x07D0       # first gripper status register, read with FC03 (sim.md §6)
 
 
 def epick_pack_request(f: dict) -> list[int]:
@@ -296,8 +297,8 @@ class ModbusTransport:
         from pymodbus.exceptions import ModbusException
         with self._lock:
             try:
-                rr = self._check(self.client.read_input_registers(EPICK_IN_ADDR, count=3, device_id=self.device_id),
-                                 "the status read")
+                rr = self._check(self.client.read_holding_registers(             # FC03, as the manual says
+                    EPICK_IN_ADDR, count=3, device_id=self.device_id), "the status read")
             except ModbusException as e:
                 raise TimeoutError(f"gripper on {self.where}: status read failed ({e})") from None
         st = epick_unpack_status(rr.registers)

@@ -2977,6 +2977,53 @@ def test_real_modbus_gripper_registers():
     mute.close()
 
 
+def test_real_modbus_status_per_the_manual_register_map_with_fc03():
+    """The fake EPick encodes status from the manual's map (not our unpack) and refuses FC04: each status field set
+    alone to its widest value must read back as itself (a swapped bit, a shifted field or a wrong byte fails), every
+    read is FC03, and the decoded action request is the manual's (rACT/rGTO/rPR/rSP/rFR)."""
+    import hardware
+    srv = FakeEpickModbus()
+    t = hardware.ModbusTransport(f"tcp:127.0.0.1:{srv.port}", timeout_s=0.5)
+    ours = {"gACT": "ACT", "gMOD": "MOD", "gGTO": "GTO", "gSTA": "STA", "gOBJ": "OBJ", "gVAS": "VAS", "gFLT": "FLT",
+            "gPR": "PR", "gPO": "POS"}
+    widest = {"gACT": 1, "gMOD": 3, "gGTO": 1, "gSTA": 3, "gOBJ": 3, "gVAS": 3, "gFLT": 15, "gPR": 255, "gPO": 255}
+    try:
+        patterns = [{k: (v if k == one else 0) for k, v in widest.items()} for one in widest]
+        patterns += [{k: v & 1 for k, v in widest.items()}, {k: v & 2 for k, v in widest.items()},
+                     {"gACT": 1, "gMOD": 1, "gGTO": 1, "gSTA": 3, "gOBJ": 2, "gVAS": 1, "gFLT": 6, "gPR": 50, "gPO": 52}]
+        for p in patterns:
+            srv.status.update(p, kFLT=0)
+            assert t.get(*ours.values()) == {ours[k]: v for k, v in p.items()}, p
+        srv.status.update(gFLT=6, kFLT=9)                            # kFLT (upper nibble) is not gFLT
+        assert t.get("FLT") == {"FLT": 6}
+        assert set(srv.read_fcs) == {3}                              # holding registers, never input registers
+        srv.status.update(dict.fromkeys(widest, 0), gOBJ=3, gPO=100)
+        g = hardware.Gripper(t)
+        g.grip()
+        assert srv.requests[-1] == {"rACT": 1, "rMOD": 0, "rGTO": 1, "rATR": 0, "rPR": 50, "rSP": 20, "rFR": 90}
+        assert g.read() == (-50.0, 2)
+        g.release()
+        assert srv.requests[-1]["rATR"] == 1 and srv.requests[-1]["rACT"] == 1 and g.read() == (0.0, 3)
+        assert t.client.read_input_registers(hardware.EPICK_IN_ADDR, count=3, device_id=9).isError()   # FC04 refused
+    finally:
+        t.close()
+        srv.close()
+
+
+def test_real_pymodbus_pin_and_keyword():
+    """requirements pin pymodbus>=3.10 (the `device_id=` keyword the transport passes; 3.6-3.9 call it `slave=`) and
+    the installed client takes that keyword."""
+    import inspect
+    import re
+
+    from pymodbus.client import ModbusTcpClient
+    for name in ("requirements.txt", "requirements-real.txt"):
+        text = open(_real_os.path.join(_real_os.path.dirname(_real_os.path.abspath(__file__)), name)).read()
+        assert re.search(r"^pymodbus>=3\.1\d", text, re.M), name
+    assert "device_id" in inspect.signature(ModbusTcpClient.read_holding_registers).parameters
+    assert "device_id" in inspect.signature(ModbusTcpClient.write_registers).parameters
+
+
 def test_real_cameras_frames_from_a_fake_pipeline():
     import hardware
     rs = FakeRealSense()

@@ -1,6 +1,6 @@
 """testing_fakes.py — the hardware fakes test_all.py's real-robot tests drive the backend with.
 
-Library-level stand-ins, so that hardware.py and hardware.py run unchanged against them: ur_rtde's
+Library-level stand-ins, so that hardware.py and real_robot.py run unchanged against them: ur_rtde's
 RTDEReceiveInterface / RTDEControlInterface (`FakeRTDEReceive`, `FakeRTDEControl`), a gripper driver
 (`FakeGripper`), a local socket server speaking the Robotiq URCap ASCII protocol (`FakeUrcapServer`), a pymodbus
 server holding the EPick registers (`FakeEpickModbus`) and the parts of pyrealsense2 the cameras use
@@ -12,8 +12,6 @@ import threading
 import time
 
 import numpy as np
-
-import hardware
 
 
 # --- ur_rtde and a gripper driver ------------------------------------------------------------------------------------
@@ -176,8 +174,21 @@ class FakeUrcapServer:
 
 
 # --- pymodbus server holding the EPick registers ---------------------------------------------------------------------
+# Written from Robotiq's EPick manual (Modbus RTU register map), not from hardware.py's pack/unpack functions:
+# action request, written with FC16 from 0x03E8: byte 0 = rACT bit 0, rMOD bits 1-2, rGTO bit 3, rATR bit 4;
+# bytes 1-2 reserved; byte 3 = rPR (max vacuum, abs kPa); byte 4 = rSP (grip timeout, 0.1 s); byte 5 = rFR (min vacuum).
+# Status, read with FC03 (read holding registers) from 0x07D0: byte 0 = gACT bit 0, gMOD bits 1-2, gGTO bit 3,
+# gSTA bits 4-5, gOBJ bits 6-7; byte 1 = gVAS bits 0-1; byte 2 = gFLT (bits 0-3; kFLT in bits 4-7); byte 3 = gPR
+# (echo of rPR); byte 4 = gPO (actual pressure, abs kPa); byte 5 reserved. Two bytes per register, the first byte in
+# the high half. FC04 (read input registers) is refused with ILLEGAL FUNCTION: the drivers read status with FC03.
+EPICK_REQUEST_ADDR = 0x03E8
+EPICK_STATUS_ADDR = 0x07D0
+
+
 class FakeEpickModbus:
-    """EPick on Modbus RTU framing over TCP: output registers 0x03E8.., input registers 0x07D0.. (sim.md §6)."""
+    """EPick on Modbus RTU framing over TCP. `status` holds the manual's status fields (gACT, ..., gPO, kFLT); a write
+    of the action request updates them as the gripper would (`object_present` decides a grip's outcome); a test may
+    set `status` directly. `requests` keeps every decoded action request, `read_fcs` every read's function code."""
 
     def __init__(self, object_present=True):
         from pymodbus.framer import FramerType
@@ -185,12 +196,11 @@ class FakeEpickModbus:
         from pymodbus.simulator import SimData, SimDevice
         from pymodbus.simulator.simutils import DataType
         self.object_present = object_present
-        self.base = hardware.EPICK_OUT_ADDR
-        n = hardware.EPICK_IN_ADDR + 8 - self.base
-        values = [0] * n
-        off = hardware.EPICK_IN_ADDR - self.base
-        values[off:off + 3] = hardware.epick_pack_status({"POS": 100, "OBJ": 3})
-        self.device = SimDevice(9, simdata=[SimData(self.base, values=values, datatype=DataType.REGISTERS)],
+        self.status = {"gACT": 0, "gMOD": 0, "gGTO": 0, "gSTA": 0, "gOBJ": 3, "gVAS": 0, "gFLT": 0, "kFLT": 0,
+                       "gPR": 0, "gPO": 100}
+        self.requests, self.read_fcs = [], []
+        values = [0] * (EPICK_STATUS_ADDR + 3 - EPICK_REQUEST_ADDR)
+        self.device = SimDevice(9, simdata=[SimData(EPICK_REQUEST_ADDR, values=values, datatype=DataType.REGISTERS)],
                                 action=self._action)
         self.loop = asyncio.new_event_loop()
         ready = threading.Event()
@@ -201,21 +211,42 @@ class FakeEpickModbus:
             self.port = self.server.transport.sockets[0].getsockname()[1]
             ready.set()
         self.thread = threading.Thread(target=lambda: (self.loop.run_until_complete(start()), self.loop.run_forever()),
-                                             daemon=True)
+                                       daemon=True)
         self.thread.start()
         assert ready.wait(5)
 
+    def status_registers(self) -> list:
+        s = self.status
+        b = [s["gACT"] | s["gMOD"] << 1 | s["gGTO"] << 3 | s["gSTA"] << 4 | s["gOBJ"] << 6, s["gVAS"],
+             s["kFLT"] << 4 | s["gFLT"], s["gPR"], s["gPO"], 0]
+        return [b[0] << 8 | b[1], b[2] << 8 | b[3], b[4] << 8 | b[5]]
+
+    def _on_request(self, regs):
+        b = [regs[0] >> 8, regs[0] & 0xFF, regs[1] >> 8, regs[1] & 0xFF, regs[2] >> 8, regs[2] & 0xFF]
+        r = {"rACT": b[0] & 1, "rMOD": b[0] >> 1 & 3, "rGTO": b[0] >> 3 & 1, "rATR": b[0] >> 4 & 1,
+             "rPR": b[3], "rSP": b[4], "rFR": b[5]}
+        self.requests.append(r)
+        s = self.status
+        s.update(gACT=r["rACT"], gMOD=r["rMOD"], gGTO=r["rGTO"], gSTA=3 if r["rACT"] else 0, gPR=r["rPR"],
+                 gPO=100, gOBJ=3, gVAS=0)
+        if r["rACT"] and r["rATR"]:
+            s.update(gVAS=3)                                     # active release: back to atmosphere
+        elif r["rACT"] and r["rGTO"]:
+            s.update(gVAS=1, gPO=r["rPR"], gOBJ=2) if self.object_present else s.update(gVAS=1, gPO=98, gOBJ=0)
+
     async def _action(self, fc, start, address, count, regs, values):
-        if fc == 16 and address == self.base:
-            req = hardware.epick_unpack_request(values)
-            st = {"ACT": req["ACT"], "MOD": req["MOD"], "GTO": req["GTO"], "STA": 3 if req["ACT"] else 0,
-                  "PR": req["POS"], "POS": 100, "OBJ": 3, "VAS": 0}
-            if req["ACT"] and req["ATR"]:
-                st.update(VAS=3)
-            elif req["ACT"] and req["GTO"]:
-                st.update(VAS=1, POS=req["POS"], OBJ=2) if self.object_present else st.update(VAS=1, POS=98, OBJ=0)
-            off = hardware.EPICK_IN_ADDR - start
-            regs[off:off + 3] = hardware.epick_pack_status(st)
+        from pymodbus.constants import ExcCodes
+        if fc in (3, 4, 23):
+            self.read_fcs.append(fc)
+        if fc == 4:
+            return ExcCodes.ILLEGAL_FUNCTION
+        if fc == 16 and address == EPICK_REQUEST_ADDR and count == 3:
+            self._on_request(list(values))
+        elif fc == 3 and address == EPICK_STATUS_ADDR:
+            off = EPICK_STATUS_ADDR - start
+            regs[off:off + 3] = self.status_registers()
+        elif fc == 3:
+            return ExcCodes.ILLEGAL_ADDRESS
         return None
 
     def close(self):
