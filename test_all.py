@@ -2990,7 +2990,8 @@ def test_real_modbus_status_per_the_manual_register_map_with_fc03():
     try:
         patterns = [{k: (v if k == one else 0) for k, v in widest.items()} for one in widest]
         patterns += [{k: v & 1 for k, v in widest.items()}, {k: v & 2 for k, v in widest.items()},
-                     {"gACT": 1, "gMOD": 1, "gGTO": 1, "gSTA": 3, "gOBJ": 2, "gVAS": 1, "gFLT": 6, "gPR": 50, "gPO": 52}]
+                     {"gACT": 1, "gMOD": 1, "gGTO": 1, "gSTA": 3, "gOBJ": 2, "gVAS": 1, "gFLT": 6, "gPR": 50,
+                      "gPO": 52}]
         for p in patterns:
             srv.status.update(p, kFLT=0)
             assert t.get(*ours.values()) == {ours[k]: v for k, v in p.items()}, p
