@@ -33,8 +33,10 @@ naming its pip package.
 
 Safety (all on): targets clipped to the workspace box and the orientation limits (voxel-serl.md §2), non-finite
 targets refused and non-finite wrenches never sent, force truncation (controller.py), forceMode failure or RTDE drop
--> truncate + reconnect, the reset's lift by speedJ from the UR5e kinematics near the elbow singularity, and a clean
-stop (forceModeStop, speedStop, suction released, threads joined) on any exception, on Ctrl-C and at exit.
+-> truncate + reconnect, the safety state polled every tick (a protective or emergency stop ends the episode, is said
+in one line, and is never followed by an automatic reconnect or script upload), the reset's lift by speedJ from the
+UR5e kinematics near the elbow singularity, and a clean stop (forceModeStop, speedStop, suction released, threads
+joined) on any exception, on Ctrl-C and at exit.
 """
 from __future__ import annotations
 
@@ -85,6 +87,11 @@ OVERRUN_RESET_TICKS = 4      # a control tick this many periods late (40 ms at 1
 RECONNECT_PAUSE_S = 0.5      # s, between RTDE reconnect attempts
 JOIN_TIMEOUT_S = 5.0         # s, per thread at close
 DRY_RUN_LOG_HZ = 10          # Hz, the dry run's wrench prints
+# UR safety modes (RTDEReceiveInterface.getSafetyMode(); UR's RTDE guide): 1 normal and 2 reduced let the arm move,
+# these stop it (the control script stops; it needs the pendant, then a fresh start, never an automatic re-upload)
+SAFETY_STOPS = {3: "protective stop", 5: "safeguard stop", 6: "system emergency stop", 7: "robot emergency stop",
+                8: "safety violation", 9: "safety fault", 12: "automatic-mode safeguard stop",
+                13: "three-position enabling stop"}
 
 
 # ---------------------------------------------------------------------------------------------------------------------
@@ -315,6 +322,7 @@ class RealBackend:
         self._error: BaseException | None = None
         self._prev_sigint = None
         self.reconnects, self.step_overruns, self.tick_overruns, self._failures = 0, 0, 0, 0
+        self.safety_stop = ""                    # set once by the control thread: what stopped the arm (one line)
         try:
             # 1. reachability first: seconds, one message naming the address (no hang inside a library)
             if rtde_factory is None:
@@ -376,6 +384,11 @@ class RealBackend:
         """Stop force mode, release, move up to safe_z, moveJ/moveL to the box's reset pose, damping + zero F/T, then
         the (perturbed) start pose under impedance control until |v| < settle_vel."""
         self._check()
+        if self.safety_stop:
+            err = HardwareUnavailable(f"{self.safety_stop}; not resetting: clear it on the pendant, then start again "
+                                      f"(the control script is not re-uploaded automatically)")
+            self.close()
+            raise err
         try:
             pos = np.clip(np.asarray(pos, float), self.cfg.pos_low, self.cfg.pos_high)
             quat = np.asarray(quat, float) / np.linalg.norm(quat)
@@ -437,7 +450,7 @@ class RealBackend:
     def advance(self, n_ticks: int) -> bool:
         """Wall clock: return n control ticks after the previous advance returned, i.e. fill the step period like the
         reference's step (the env's own work between steps counts; an overrun is logged and at least one tick
-        passes). True when the episode is truncated (force, forceMode failure, RTDE drop)."""
+        passes). True when the episode is truncated (force, forceMode failure, RTDE drop, a safety stop)."""
         self._check()
         with self._tick_cv:
             goal = self._last_goal + int(n_ticks)
@@ -447,7 +460,7 @@ class RealBackend:
                 goal = self._ticks + 1
             self._last_goal = goal
         self._wait_until(goal)
-        return bool(self._truncated)
+        return bool(self._truncated or self.safety_stop)
 
     def _wait_until(self, goal: int) -> None:
         """Block until the control thread has run tick `goal` (closes the backend on any error or Ctrl-C)."""
@@ -488,7 +501,10 @@ class RealBackend:
     def info(self) -> dict:
         with self._lock:
             seal = self._obj in (1, 2)
-        return {"seal": seal, "seal_fail": "", "grasped": seal}   # the cause of a failed seal is not observable here
+        info = {"seal": seal, "seal_fail": "", "grasped": seal}  # the cause of a failed seal is not observable here
+        if self.safety_stop:
+            info["safety_stop"] = self.safety_stop
+        return info
 
     def close(self) -> None:
         """Clean stop: forceModeStop + speedStop, suction released, threads joined, devices disconnected. Idempotent."""
@@ -592,9 +608,10 @@ class RealBackend:
             self._call_c("forceModeStop")
         except Exception:
             pass
+        with_control = self._rtde_c is not None and not self.safety_stop   # never re-upload after a safety stop
         for attempt in range(1, self.cfg.reconnect_attempts + 1):
             try:
-                for kind in (("receive", "control") if self._rtde_c is not None else ("receive",)):
+                for kind in (("receive", "control") if with_control else ("receive",)):
                     obj = self._rtde_r if kind == "receive" else self._rtde_c
                     if hasattr(obj, "isConnected") and obj.isConnected() and kind == "receive":
                         continue
@@ -626,6 +643,8 @@ class RealBackend:
         deadline = time.monotonic() + timeout_s
         while self._mode_ack != mode:
             self._check()
+            if self.safety_stop and mode != "idle":
+                raise HardwareUnavailable(f"control mode {mode!r} refused: {self.safety_stop}")
             if time.monotonic() > deadline:
                 raise TimeoutError(f"control thread did not switch to {mode!r} within {timeout_s:g} s")
             time.sleep(0.002)
@@ -656,8 +675,29 @@ class RealBackend:
             with self._tick_cv:
                 self._tick_cv.notify_all()
 
+    def _safety(self) -> str:
+        """'' while the arm may move, else what stopped it (RTDEReceiveInterface's safety state, read every tick)."""
+        r = self._rtde_r
+        mode = int(r.getSafetyMode())
+        if mode in SAFETY_STOPS:
+            return f"{SAFETY_STOPS[mode]} (safety mode {mode})"
+        if r.isProtectiveStopped():
+            return f"protective stop (safety mode {mode})"
+        if r.isEmergencyStopped():
+            return f"emergency stop (safety mode {mode})"
+        return ""
+
     def _tick(self) -> None:
         state = self._read_state()
+        if not self.safety_stop:
+            stop = self._safety()
+            if stop:                             # latched: the episode ends, nothing more is sent, no reconnects
+                with self._lock:
+                    self.safety_stop = f"robot {self.cfg.robot_ip}: {stop} at control tick {self._ticks}"
+                    self._truncated = True
+                    self._mode = "idle"
+                self.log(f"[real] {self.safety_stop}: episode ended; clear it on the pendant, then start again "
+                         f"(the control script is not re-uploaded automatically)")
         with self._lock:
             self._state = state
             mode = self._mode
@@ -683,7 +723,7 @@ class RealBackend:
                     raise HardwareUnavailable(f"forceMode keeps failing after {self._failures - 1} reconnects "
                                               f"(protective stop? check the pendant)")
                 self._recover("forceMode returned False")
-        elif self._mode_ack == "force":
+        elif self._mode_ack == "force" and not self.safety_stop:
             self._call_c("forceModeStop")
         self._mode_ack = mode
         with self._lock:                         # the stored a[6] is consumed by a grip/release (SuctionLogic)
@@ -749,6 +789,8 @@ class RealBackend:
             deadline = time.monotonic() + cfg.motion_timeout_s
             try:
                 while self._state.pos[2] < cfg.safe_z:
+                    if self.safety_stop:
+                        raise HardwareUnavailable(f"reset stopped: {self.safety_stop}")
                     if time.monotonic() > deadline:
                         raise TimeoutError(f"reset: TCP did not reach z = {cfg.safe_z} m within "
                                            f"{cfg.motion_timeout_s:g} s ({'speedJ' if use_speedj else 'speedL'} lift)")

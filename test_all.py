@@ -2796,6 +2796,47 @@ def test_real_forcemode_failure_truncates_and_reconnects():
         b.close()
 
 
+def test_real_protective_stop_mid_episode_ends_it_in_one_line_and_never_reuploads():
+    """The receive interface reports a protective stop mid-episode (the fake control script then refuses every
+    command, as the real one does): the backend reports a truncation, so the env's step ends the episode (its
+    force-truncation flag, terminated=True), one log line says so, no forceMode is sent after it,
+    nothing reconnects or re-uploads the control script, and the next reset refuses with the same reason."""
+    import env as _env
+    import real_robot
+    recv = FakeRTDEReceive()
+    ctrl = FakeRTDEControl(recv)
+    made = []
+    logs = []
+    cfg = real_robot.RealConfig(reset_poses=[[0.1, -0.4, 0.05, 3.1, 0.1, 0.0]])
+
+    def factory(kind, ip):
+        made.append(kind)
+        return recv if kind == "receive" else ctrl
+    e = _env.BoxPickEnv(backend="real", obs=("state",), robot_ip="127.0.0.1", config=cfg, camera_serials=(),
+                        gripper_driver=FakeGripper(), rtde_factory=factory, handle_sigint=False, log=logs.append)
+    try:
+        e.reset(seed=0)
+        reads = recv.safety_reads
+        obs, r, term, trunc, info = e.step(np.zeros(7, np.float32))
+        assert not (term or trunc) and recv.safety_reads - reads >= 5   # polled every control tick (10 per step)
+        recv.safety_mode = 3                                          # protective stop (pendant: "PROTECTIVE STOP")
+        obs, r, term, trunc, info = e.step(np.zeros(7, np.float32))
+        assert term and info["force_truncated"] and not info["success"]   # the env's truncation flag ends it
+        assert "protective stop" in e.backend.info()["safety_stop"]
+        said = [m for m in logs if "protective stop" in m]
+        assert len(said) == 1 and "\n" not in said[0] and "not re-uploaded" in said[0], logs
+        n = len([c for c in ctrl.calls if c[0] == "forceMode"])
+        assert e.backend.advance(10) is True
+        assert len([c for c in ctrl.calls if c[0] == "forceMode"]) == n  # nothing sent to a stopped arm
+        assert len([m for m in logs if "protective stop" in m]) == 1    # said once, not every tick
+        with pytest.raises(real_robot.HardwareUnavailable, match="protective stop.*not re-uploaded"):
+            e.reset(seed=1)
+        assert made == ["receive", "control"]                         # no new interface ...
+        assert not {"reconnect", "reuploadScript", "reconnect_control"} & set(ctrl.names())   # ... no re-upload
+    finally:
+        e.close()
+
+
 def test_real_advance_fills_the_step_period():
     b, recv, ctrl, _, logs = _real_backend()
     try:

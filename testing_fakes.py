@@ -23,6 +23,8 @@ class FakeRTDEReceive:
         self.connected, self.fail_after, self.calls = True, None, 0
         self.reconnects = 0
         self.q = [0.0, -1.5, 1.5, -1.5, -1.5, 0.0]                 # joint positions, rad (elbow 1.5: not stretched)
+        self.safety_mode = 1                                         # UR safety mode: 1 normal, 3 protective stop, ...
+        self.safety_reads = 0
 
     def getActualTCPPose(self):
         self.calls += 1
@@ -41,6 +43,24 @@ class FakeRTDEReceive:
 
     def isConnected(self):
         return self.connected
+
+    def getSafetyMode(self):
+        self.safety_reads += 1
+        return self.safety_mode
+
+    def isProtectiveStopped(self):
+        return self.safety_mode == 3
+
+    def isEmergencyStopped(self):
+        return self.safety_mode in (6, 7)
+
+    def getRobotMode(self):
+        return 7                                                     # RUNNING (a protective stop keeps it)
+
+    def stopped(self):
+        """A safety stop (any mode but 1 normal / 2 reduced): the controller holds the arm, the control script has
+        stopped, and every motion command returns False until a human clears it and the script is uploaded again."""
+        return self.safety_mode not in (1, 2)
 
     def reconnect(self):
         self.reconnects += 1
@@ -66,15 +86,22 @@ class FakeRTDEControl:
 
     def forceMode(self, task_frame, selection, wrench, ftype, limits):
         self._rec("forceMode", list(task_frame), list(selection), list(wrench), ftype, list(limits))
+        if self.recv.stopped():
+            return False
         return self.force_mode_results.pop(0) if self.force_mode_results else True
 
     def speedL(self, xd, acc=0.25, t=0.0):
         self._rec("speedL", list(xd), acc)
+        if self.recv.stopped():
+            return False
         if not self.frozen:
             self.recv.pose[2] = max(self.recv.pose[2], 0.1)
+        return True
 
     def speedJ(self, qd, acc=0.5, t=0.0):                           # 2 cm and 10 ms of joint motion per command
         self._rec("speedJ", list(qd), acc, list(self.recv.q))
+        if self.recv.stopped():
+            return False
         if not self.frozen:
             self.recv.q = list(np.asarray(self.recv.q) + 0.01 * np.asarray(qd))
             self.recv.pose[2] += 0.02
@@ -82,12 +109,14 @@ class FakeRTDEControl:
 
     def moveL(self, pose, speed=0.25, acc=1.2, asynchronous=False):
         self._rec("moveL", list(pose), speed, acc)
+        if self.recv.stopped():
+            return False
         self.recv.pose = list(pose)
         return True
 
     def moveJ(self, q, speed=1.05, acc=1.4, asynchronous=False):
         self._rec("moveJ", list(q), speed, acc)
-        return True
+        return not self.recv.stopped()
 
     def __getattr__(self, name):        # forceModeStop, speedStop, zeroFtSensor, forceModeSetDamping, ...
         if name.startswith("_"):
