@@ -34,9 +34,10 @@ naming its pip package.
 Safety (all on): targets clipped to the workspace box and the orientation limits (voxel-serl.md §2), non-finite
 targets refused and non-finite wrenches never sent, force truncation (controller.py), forceMode failure or RTDE drop
 -> truncate + reconnect, the safety state polled every tick (a protective or emergency stop ends the episode, is said
-in one line, and is never followed by an automatic reconnect or script upload), the reset's lift by speedJ from the
-UR5e kinematics near the elbow singularity, and a clean stop (forceModeStop, speedStop, suction released, threads
-joined) on any exception, on Ctrl-C and at exit.
+in one line, and is never followed by an automatic reconnect or script upload), the RTDE watchdog (setWatchdog after
+each connect, kicked every tick: the robot stops the arm itself when the control thread stalls), the reset's lift by
+speedJ from the UR5e kinematics near the elbow singularity, and a clean stop (forceModeStop, speedStop, suction
+released, threads joined) on any exception, on Ctrl-C and at exit.
 """
 from __future__ import annotations
 
@@ -131,6 +132,9 @@ class RealConfig(HardwareConfig):
     settle_timeout_s: float = 5.0              # s, then the episode starts anyway (logged)
     motion_timeout_s: float = 10.0             # s, the lift to safe_z must end within this
     reconnect_attempts: int = 3                # RTDE reconnects before giving up
+    # RTDE watchdog (ur_rtde setWatchdog): the control script stops the arm on its own when the control thread's
+    # kicks (one per tick) arrive less often than this, e.g. Python stalled while force mode was pushing
+    watchdog_min_hz: float = 10.0              # Hz (ur_rtde's default); 10 Hz = stop after 100 ms without a kick
 
     @classmethod
     def from_json(cls, path: str) -> "RealConfig":
@@ -180,6 +184,9 @@ class RealConfig(HardwareConfig):
             if np.any(np.asarray(p[:3]) < low) or np.any(np.asarray(p[:3]) > high):
                 raise ValueError(f"{where}: reset_poses[{i}] position {p[:3]} is outside the safety box {low}..{high}")
         super().validate(where)
+        if not 0 < self.watchdog_min_hz < self.hz:
+            raise ValueError(f"{where}: watchdog_min_hz must be above 0 and below hz = {self.hz:g} (one kick per "
+                             f"control tick), got {self.watchdog_min_hz}")
         if len(self.forcemode_limits) != 6 or min(self.forcemode_limits) <= 0:
             raise ValueError(f"{where}: forcemode_limits must be 6 positive speeds, got {self.forcemode_limits}")
 
@@ -341,6 +348,7 @@ class RealBackend:
             self._rtde_r = rtde_factory("receive", cfg.robot_ip)
             if not self.dry_run:
                 self._rtde_c = rtde_factory("control", cfg.robot_ip)
+                self._arm_watchdog()
                 self._rtde_c.zeroFtSensor()
             self.ctrl = ImpedanceController(controller_config or ControllerConfig())
             self.suction_logic = SuctionLogic()
@@ -622,6 +630,8 @@ class RealBackend:
                             self._rtde_r = obj
                         else:
                             self._rtde_c = obj
+                if with_control:
+                    self._arm_watchdog()                 # a reconnected control interface runs a new script
                 pose = self._rtde_r.getActualTCPPose()
                 self._call_c("forceModeSetDamping", self.cfg.forcemode_damping)
                 with self._lock:
@@ -675,6 +685,12 @@ class RealBackend:
             with self._tick_cv:
                 self._tick_cv.notify_all()
 
+    def _arm_watchdog(self) -> None:
+        """setWatchdog once per control script: it stops the arm when kicks stop (the control thread kicks per tick)."""
+        if self._rtde_c.setWatchdog(self.cfg.watchdog_min_hz) is False:
+            raise HardwareUnavailable(f"robot {self.cfg.robot_ip}: setWatchdog({self.cfg.watchdog_min_hz:g}) refused; "
+                                      f"not running force mode without the RTDE watchdog")
+
     def _safety(self) -> str:
         """'' while the arm may move, else what stopped it (RTDEReceiveInterface's safety state, read every tick)."""
         r = self._rtde_r
@@ -698,6 +714,8 @@ class RealBackend:
                     self._mode = "idle"
                 self.log(f"[real] {self.safety_stop}: episode ended; clear it on the pendant, then start again "
                          f"(the control script is not re-uploaded automatically)")
+        if self._rtde_c is not None and not self.safety_stop:
+            self._rtde_c.kickWatchdog()          # every tick: if this thread stalls, the robot stops the arm
         with self._lock:
             self._state = state
             mode = self._mode

@@ -2837,6 +2837,45 @@ def test_real_protective_stop_mid_episode_ends_it_in_one_line_and_never_reupload
         e.close()
 
 
+def test_real_watchdog_stops_the_arm_when_the_control_thread_freezes():
+    """setWatchdog(watchdog_min_hz) once after connecting, kickWatchdog every control tick; with the control thread
+    frozen mid-episode (a stalled read: GC pause, GIL hog) the fake script, like ur_rtde's, stops the arm within
+    1/min_hz on its own; once the thread runs again the refused forceMode truncates, reconnects and re-arms."""
+    b, recv, ctrl, _, logs = _real_backend()
+    frozen, release = _real_threading.Event(), _real_threading.Event()
+    try:
+        assert [c for c in ctrl.calls if c[0] == "setWatchdog"] == [("setWatchdog", (10.0,))]
+        assert ctrl.names().index("setWatchdog") < ctrl.names().index("zeroFtSensor")   # armed before any motion
+        b._set_mode("force")
+        k0, t0 = ctrl.kicks, b._ticks
+        assert b.advance(20) is False
+        assert ctrl.kicks - k0 >= b._ticks - t0 - 1 >= 19                  # one kick per control tick
+        recv.speed = [0.05, 0.0, -0.05, 0.0, 0.0, 0.0]                     # force mode is pushing the arm
+        read = b._read_state
+
+        def stalled_read(*a, **kw):
+            frozen.set()
+            release.wait(10)
+            return read(*a, **kw)
+        b._read_state = stalled_read
+        assert frozen.wait(2)
+        t_frozen = _real_time.monotonic()
+        assert _real_until(lambda: ctrl.watchdog_tripped, timeout=2.0)
+        assert _real_time.monotonic() - t_frozen < 0.6                     # 100 ms at 10 Hz, plus scheduling
+        assert recv.speed == [0.0] * 6 and "watchdog stop" in ctrl.names()
+        b._read_state = read
+        release.set()
+        assert any(b.advance(5) for _ in range(5))                         # the refused forceMode truncates ...
+        assert "reconnect" in ctrl.names()
+        assert [c[0] for c in ctrl.calls].count("setWatchdog") == 2         # ... and the new script is re-armed
+        n = len([c for c in ctrl.calls if c[0] == "forceMode"])
+        b.advance(5)
+        assert len([c for c in ctrl.calls if c[0] == "forceMode"]) > n and not ctrl.watchdog_tripped   # running again
+    finally:
+        release.set()
+        b.close()
+
+
 def test_real_advance_fills_the_step_period():
     b, recv, ctrl, _, logs = _real_backend()
     try:

@@ -77,6 +77,43 @@ class FakeRTDEControl:
     def __init__(self, recv):
         self.recv, self.calls, self.force_mode_results = recv, [], []
         self.frozen = False                                         # True: speed commands do not move the fake arm
+        self.watchdog_hz, self.last_kick, self.kicks, self.watchdog_tripped = None, 0.0, 0, False
+        self._watch = threading.Event()
+
+    # the RTDE watchdog as ur_rtde's control script runs it: once set, kicks must come at least watchdog_hz times a
+    # second, or the script stops the arm (speed zero) and refuses every command until it is uploaded again
+    def setWatchdog(self, min_frequency=10.0):
+        self._rec("setWatchdog", min_frequency)
+        self.watchdog_hz, self.last_kick = float(min_frequency), time.monotonic()
+        self._watch.set()
+        threading.Thread(target=self._watchdog, daemon=True).start()
+        return True
+
+    def kickWatchdog(self):
+        self.kicks += 1
+        self.last_kick = time.monotonic()
+        return not self.watchdog_tripped
+
+    def _watchdog(self):
+        while self._watch.is_set() and not self.watchdog_tripped:
+            if time.monotonic() - self.last_kick > 1.0 / self.watchdog_hz:
+                self.watchdog_tripped = True
+                self.recv.speed = [0.0] * 6                         # the controller stops the arm
+                self._rec("watchdog stop", time.monotonic() - self.last_kick)
+            time.sleep(0.002)
+
+    def reconnect(self):                                            # uploads the script again: watchdog unset
+        self._rec("reconnect")
+        self._watch.clear()
+        self.watchdog_tripped, self.watchdog_hz = False, None
+        return True
+
+    def disconnect(self):
+        self._rec("disconnect")
+        self._watch.clear()
+
+    def _dead(self):
+        return self.recv.stopped() or self.watchdog_tripped
 
     def _rec(self, name, *args):
         self.calls.append((name, args))
@@ -86,13 +123,13 @@ class FakeRTDEControl:
 
     def forceMode(self, task_frame, selection, wrench, ftype, limits):
         self._rec("forceMode", list(task_frame), list(selection), list(wrench), ftype, list(limits))
-        if self.recv.stopped():
+        if self._dead():
             return False
         return self.force_mode_results.pop(0) if self.force_mode_results else True
 
     def speedL(self, xd, acc=0.25, t=0.0):
         self._rec("speedL", list(xd), acc)
-        if self.recv.stopped():
+        if self._dead():
             return False
         if not self.frozen:
             self.recv.pose[2] = max(self.recv.pose[2], 0.1)
@@ -100,7 +137,7 @@ class FakeRTDEControl:
 
     def speedJ(self, qd, acc=0.5, t=0.0):                           # 2 cm and 10 ms of joint motion per command
         self._rec("speedJ", list(qd), acc, list(self.recv.q))
-        if self.recv.stopped():
+        if self._dead():
             return False
         if not self.frozen:
             self.recv.q = list(np.asarray(self.recv.q) + 0.01 * np.asarray(qd))
@@ -109,14 +146,14 @@ class FakeRTDEControl:
 
     def moveL(self, pose, speed=0.25, acc=1.2, asynchronous=False):
         self._rec("moveL", list(pose), speed, acc)
-        if self.recv.stopped():
+        if self._dead():
             return False
         self.recv.pose = list(pose)
         return True
 
     def moveJ(self, q, speed=1.05, acc=1.4, asynchronous=False):
         self._rec("moveJ", list(q), speed, acc)
-        return not self.recv.stopped()
+        return not self._dead()
 
     def __getattr__(self, name):        # forceModeStop, speedStop, zeroFtSensor, forceModeSetDamping, ...
         if name.startswith("_"):
