@@ -2582,8 +2582,11 @@ def test_bl_teleop_ctrl_c_keeps_finished_episodes(tmp_path):
 
     import episodes
     out = tmp_path / "cut.npz"
+    # the child starts with Ctrl-C's default action, as from a terminal: a shell's background job (CI launched with
+    # `&`, nohup) ignores SIGINT, children inherit that, and Python then never raises KeyboardInterrupt
     p = _bl_sp.Popen([_bl_sys.executable, "teleop.py", "--device", "scripted", "--episodes", "100000", "--obs", "state",
-                      "--out", str(out)], stdout=_bl_sp.PIPE, stderr=_bl_sp.STDOUT, text=True, cwd=_BL_ROOT)
+                      "--out", str(out)], stdout=_bl_sp.PIPE, stderr=_bl_sp.STDOUT, text=True, cwd=_BL_ROOT,
+                     preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
     for line in p.stdout:                                             # interrupt once two episodes are done
         if line.startswith("episode 1 "):
             p.send_signal(signal.SIGINT)
