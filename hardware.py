@@ -5,7 +5,8 @@ fields on top), the fail-fast TCP probe (`probe_tcp`) and the ur_rtde factory (`
 register layout (`epick_pack_*` / `epick_unpack_*`), its two transports (`UrcapTransport`: ASCII over the URCap socket;
 `ModbusTransport`: Modbus RTU) and the driver `Gripper` over either (`make_gripper`), the D405 capture and image
 resizing to 128x128 (`RealSenseCameras`, `depth_to_128`, `rgb_to_128`), the camera -> fused-frame extrinsics and their
-file I/O (`nominal_extrinsics`, `save_calibration`, `load_calibration`) and the ICP fine-calibration (`calibrate`).
+file I/O (`nominal_extrinsics`, `save_calibration`, `load_calibration`), the ICP fine-calibration (`calibrate`) and
+the UR5e's kinematics from its DH table (`ur5e_frames`, `ur5e_jacobian`, `ur5e_lift_qd`: the reset's lift).
 It does not own the control loop, the safety box or the reset motion (real_robot.py), nor observation building
 (env.py). Hardware libraries (ur_rtde, pyrealsense2, pymodbus, pyserial, open3d) are imported lazily, only when a
 driver is built; install them with `pip install -r requirements-real.txt`. Nothing here moves the arm.
@@ -116,6 +117,65 @@ def default_rtde_factory(kind: str, ip: str):
     if kind == "control":
         return _require("rtde_control", "ur-rtde").RTDEControlInterface(ip)
     raise ValueError(f"rtde kind must be 'receive' or 'control', got {kind!r}")
+
+
+# ---------------------------------------------------------------------------------------------------------------------
+# UR5e kinematics: the reset's lift near the elbow singularity (speedJ instead of speedL, voxel-serl.md §2 "Reset")
+# ---------------------------------------------------------------------------------------------------------------------
+# UR's official UR5e DH table (standard DH, theta_i = q_i, no offsets): UR's article "DH parameters for calculations
+# of kinematics and dynamics" via Universal_Robots_ROS2_Description ur5e/default_kinematics.yaml (reference/sim.md §3;
+# ur5e.urdf uses the same). Frame 0 is the controller's base frame, the one getActualTCPPose reports in.
+UR5E_DH_D = (0.1625, 0.0, 0.0, 0.1333, 0.0997, 0.0996)             # m
+UR5E_DH_A = (0.0, -0.425, -0.3922, 0.0, 0.0, 0.0)                  # m
+UR5E_DH_ALPHA = (np.pi / 2, 0.0, 0.0, np.pi / 2, -np.pi / 2, 0.0)  # rad
+SPEEDJ_BELOW_Q2 = 0.5   # rad: lift with speedJ when Q[2] (the elbow; the reference's comment calls it the shoulder)
+                        #   is below this, i.e. the arm is near stretched (voxel-serl.md §2 "Reset")
+LIFT_DLS_DAMPING = 0.02  # m (lambda of the damped least squares below; our choice). Far from singularities the
+                        #   UR5e Jacobian's singular values are ~0.2-1.9, so the lift is the exact inverse within
+                        #   ~1 %; at a singularity |qd| <= up_speed / (2 lambda) = 6.25 rad/s before the joint cap
+
+
+def ur5e_frames(q: Sequence[float]) -> list[np.ndarray]:
+    """[T_0 = I, T_1, .., T_6]: (4, 4) base -> DH frame i at joint positions q (6,) rad; T_6 is the flange (tool0),
+    z along the tool axis. T_i = T_{i-1} Rz(q_i) Tz(d_i) Tx(a_i) Rx(alpha_i)."""
+    out = [np.eye(4)]
+    for th, d, a, al in zip(q, UR5E_DH_D, UR5E_DH_A, UR5E_DH_ALPHA):
+        ct, st, ca, sa = np.cos(th), np.sin(th), np.cos(al), np.sin(al)
+        out.append(out[-1] @ np.array([[ct, -st * ca, st * sa, a * ct],
+                                       [st, ct * ca, -ct * sa, a * st],
+                                       [0.0, sa, ca, d],
+                                       [0.0, 0.0, 0.0, 1.0]]))
+    return out
+
+
+def ur5e_jacobian(q: Sequence[float]) -> np.ndarray:
+    """(6, 6) geometric Jacobian of the flange in the base frame: [v (m/s); w (rad/s)] = J qd. Joint i turns about
+    z of DH frame i-1, so column i = [z_{i-1} x (p_6 - p_{i-1}); z_{i-1}]."""
+    frames = ur5e_frames(q)
+    p6 = frames[-1][:3, 3]
+    J = np.zeros((6, 6))
+    for i, T in enumerate(frames[:6]):
+        J[:3, i] = np.cross(T[:3, 2], p6 - T[:3, 3])
+        J[3:, i] = T[:3, 2]
+    return J
+
+
+def ur5e_lift_qd(q: Sequence[float], speed: float, max_joint_speed: float,
+                 damping: float = LIFT_DLS_DAMPING) -> np.ndarray:
+    """(6,) joint speeds (rad/s) that move the tool straight up at `speed` (m/s) without turning it, from joint
+    positions q: damped least squares qd = J^T (J J^T + lambda^2 I)^-1 [0, 0, speed, 0, 0, 0], then scaled down
+    (direction kept) so that max |qd_i| <= max_joint_speed. With zero angular velocity every point of the tool moves
+    alike, so the flange Jacobian serves whatever TCP is set on the pendant. The resulting TCP z speed is never
+    negative (J J^T (J J^T + lambda^2 I)^-1 is positive semi-definite); at a singularity the unreachable part of
+    the motion is dropped instead of blowing up: where straight up would need more than full reach, the arm stays
+    stretched and the TCP rises on an arc about the shoulder, drifting inwards (at most 11 mm over the lift to
+    z = 0.1 m from the tool-down poses with Q[2] < 0.5 and TCP z in 0..0.1 m, integrated at 100 Hz; orientation
+    < 0.1 deg)."""
+    J = ur5e_jacobian(q)
+    twist = np.array([0.0, 0.0, float(speed), 0.0, 0.0, 0.0])
+    qd = J.T @ np.linalg.solve(J @ J.T + damping ** 2 * np.eye(6), twist)
+    peak = np.max(np.abs(qd))
+    return qd * (max_joint_speed / peak) if peak > max_joint_speed else qd
 
 
 # ---------------------------------------------------------------------------------------------------------------------
