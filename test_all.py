@@ -3240,8 +3240,8 @@ def test_real_config_json_roundtrip(tmp_path):
 # --- reset lift near the elbow singularity: UR5e kinematics and the speedJ fallback -------------------------------
 def _real_tcp(q):
     """Cup-lip TCP of the FK: 0.1 m along the flange's tool axis (ur5e.urdf tcp_joint) -> (pos (3,), rot (3, 3))."""
-    import real_robot
-    T = real_robot.ur5e_frames(q)[-1]
+    import hardware
+    T = hardware.ur5e_frames(q)[-1]
     return T[:3, 3] + 0.1 * T[:3, 2], T[:3, :3]
 
 
@@ -3249,8 +3249,8 @@ def test_real_ur5e_fk_matches_the_zero_pose_and_the_urdf():
     import pybullet
     from scipy.spatial.transform import Rotation as R
 
-    import real_robot
-    T0 = real_robot.ur5e_frames(np.zeros(6))[-1]
+    import hardware
+    T0 = hardware.ur5e_frames(np.zeros(6))[-1]
     # q = 0: arm stretched along -x, flange at (a2 + a3, -(d4 + d6), d1 - d5) = UR5e's zero pose, tool axis along -y
     np.testing.assert_allclose(T0[:3, 3], [-0.8172, -0.2329, 0.0628], atol=1e-12)
     np.testing.assert_allclose(T0[:3, :3], [[1, 0, 0], [0, 0, -1], [0, 1, 0]], atol=1e-12)
@@ -3267,14 +3267,14 @@ def test_real_ur5e_fk_matches_the_zero_pose_and_the_urdf():
                 pybullet.resetJointState(rob, j, qi, physicsClientId=cid)
             link = pybullet.getLinkState(rob, joints["flange_joint"], computeForwardKinematics=True,
                                          physicsClientId=cid)
-            T = real_robot.ur5e_frames(q)[-1]
+            T = hardware.ur5e_frames(q)[-1]
             np.testing.assert_allclose(link[4], T[:3, 3], atol=1e-6)
             np.testing.assert_allclose(R.from_quat(link[5]).as_matrix(), T[:3, :3], atol=1e-6)
             # the geometric Jacobian is the derivative of that FK (central differences)
-            J, h = real_robot.ur5e_jacobian(q), 1e-6
+            J, h = hardware.ur5e_jacobian(q), 1e-6
             for i in range(6):
                 dq = np.eye(6)[i] * h
-                Tp, Tm = real_robot.ur5e_frames(q + dq)[-1], real_robot.ur5e_frames(q - dq)[-1]
+                Tp, Tm = hardware.ur5e_frames(q + dq)[-1], hardware.ur5e_frames(q - dq)[-1]
                 np.testing.assert_allclose((Tp[:3, 3] - Tm[:3, 3]) / (2 * h), J[:3, i], atol=1e-6)
                 np.testing.assert_allclose(R.from_matrix(Tp[:3, :3] @ Tm[:3, :3].T).as_rotvec() / (2 * h), J[3:, i],
                                            atol=1e-6)
@@ -3285,10 +3285,10 @@ def test_real_ur5e_fk_matches_the_zero_pose_and_the_urdf():
 def test_real_lift_joint_speeds_move_the_tcp_straight_up():
     from scipy.spatial.transform import Rotation as R
 
-    import real_robot
+    import hardware
     # a generic pose (the reference's reset_Q): one finite-difference step along the DLS joint speeds
     q = np.array([np.pi / 2, -np.pi / 2, np.pi / 2, -np.pi / 2, -np.pi / 2, 0.0])
-    qd, dt = real_robot.ur5e_lift_qd(q, 0.25, 1.0), 1e-5
+    qd, dt = hardware.ur5e_lift_qd(q, 0.25, 1.0), 1e-5
     (p0, r0), (p1, r1) = _real_tcp(q), _real_tcp(q + dt * qd)
     v, w = (p1 - p0) / dt, R.from_matrix(r1 @ r0.T).as_rotvec() / dt
     assert v[2] == pytest.approx(0.25, rel=0.01)                     # up at the commanded speed (within lambda's 1 %)
@@ -3296,14 +3296,14 @@ def test_real_lift_joint_speeds_move_the_tcp_straight_up():
     # near stretched (elbow 0.15 rad), tool down, 2.6 cm above the table: closed loop at 100 Hz up to z = 0.1 m
     q = np.array([0.3, -0.15, 0.15, -np.pi / 2 + 0.15 - 0.15, -np.pi / 2, 0.0])
     p_start, r_start = _real_tcp(q)
-    assert q[2] < real_robot.SPEEDJ_BELOW_Q2 and p_start[2] < 0.03
+    assert q[2] < hardware.SPEEDJ_BELOW_Q2 and p_start[2] < 0.03
     zs = []
     for _ in range(300):
         p, r = _real_tcp(q)
         zs.append(p[2])
         if p[2] >= 0.1:
             break
-        qd = real_robot.ur5e_lift_qd(q, 0.25, 1.0)
+        qd = hardware.ur5e_lift_qd(q, 0.25, 1.0)
         assert np.max(np.abs(qd)) <= 1.0 + 1e-12                     # the joint cap
         q = q + 0.01 * qd
     assert zs[-1] >= 0.1 and np.all(np.diff(zs) > 0)                 # reached, never down
@@ -3311,13 +3311,14 @@ def test_real_lift_joint_speeds_move_the_tcp_straight_up():
     assert np.degrees(R.from_matrix(r @ r_start.T).magnitude()) < 0.2
     # exactly at the elbow singularity: finite, capped and still up
     q = np.array([0.3, -0.1, 0.0, -np.pi / 2 + 0.1, -np.pi / 2, 0.0])
-    J = real_robot.ur5e_jacobian(q)
+    J = hardware.ur5e_jacobian(q)
     assert np.linalg.svd(J, compute_uv=False)[-1] < 1e-9
-    qd = real_robot.ur5e_lift_qd(q, 0.25, 1.0)
+    qd = hardware.ur5e_lift_qd(q, 0.25, 1.0)
     assert np.all(np.isfinite(qd)) and np.max(np.abs(qd)) <= 1.0 + 1e-12 and (J @ qd)[2] > 0.05
 
 
 def test_real_reset_lifts_with_speedj_near_the_singularity_else_speedl():
+    import hardware
     import real_robot
     b, recv, ctrl, _, _ = _real_backend()
     try:
@@ -3333,7 +3334,7 @@ def test_real_reset_lifts_with_speedj_near_the_singularity_else_speedl():
         calls = [c[1] for c in ctrl.calls if c[0] == "speedJ"]
         for k, (qd, acc, _) in enumerate(calls):                     # from the joints of this or the previous tick
             assert acc == b.cfg.up_joint_acc and max(map(abs, qd)) <= b.cfg.up_max_joint_speed + 1e-12
-            assert any(np.allclose(qd, real_robot.ur5e_lift_qd(c[2], b.cfg.up_speed, b.cfg.up_max_joint_speed))
+            assert any(np.allclose(qd, hardware.ur5e_lift_qd(c[2], b.cfg.up_speed, b.cfg.up_max_joint_speed))
                        for c in calls[max(k - 1, 0):k + 1])
         assert not np.allclose(calls[0][0], calls[-1][0])            # recomputed as the joints move
         n0 = len(ctrl.calls)                                         # elbow bent (1.5 rad): speedL as before
