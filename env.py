@@ -27,6 +27,7 @@ Deliberate deviations from the reference (each for a reason):
 """
 from __future__ import annotations
 
+import dataclasses
 import inspect
 
 import gymnasium as gym
@@ -60,7 +61,7 @@ from backend import (
     pressure_register,
     voxelize,
 )
-from real_robot import RealBackend
+from real_robot import RealBackend, RealConfig
 from sim import SimBackend
 
 __all__ = ["BoxPickEnv", "make_env", "reward", "is_success", "BoxSpec", "BOX_SETS", "load_boxes", "parse_env_kw",
@@ -396,10 +397,15 @@ def make_env(backend="pybullet", obs=("state", "voxel"), boxes="seen", seed=None
 
 def env_kw_keys(backend="pybullet") -> tuple:
     """The keys --env-kw may hold for `backend`: BoxPickEnv's own (backend.ENV_KWARGS, less what the scripts' own
-    flags set: backend, obs, boxes, seed) and, for the sim, SimBackend's (the real backend checks its own)."""
+    flags set: backend, obs, boxes, seed) and the backend's constructor keywords less those the env passes itself
+    (the sim: SimBackend's; the robot: RealBackend's and the RealConfig fields)."""
     own = [k for k in ENV_KWARGS if k not in SCRIPT_KWARGS]
-    if backend in ("pybullet", "sim"):
-        own += [k for k in inspect.signature(SimBackend.__init__).parameters if k not in ("self", "boxes", "gui")]
+    cls, passed = (SimBackend, ("boxes", "gui")) if backend in ("pybullet", "sim") else (RealBackend, ("obs",))
+    kinds = (inspect.Parameter.POSITIONAL_OR_KEYWORD, inspect.Parameter.KEYWORD_ONLY)
+    own += [n for n, p in inspect.signature(cls.__init__).parameters.items()
+            if n != "self" and p.kind in kinds and n not in passed]
+    if cls is RealBackend:
+        own += [f.name for f in dataclasses.fields(RealConfig)]
     return tuple(dict.fromkeys(own))
 
 

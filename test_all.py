@@ -3579,9 +3579,9 @@ def test_harden_bad_values_are_one_line_exit_2_before_anything(tmp_path, capsys)
         assert says in err, (extra, err)
     assert not (tmp_path / "runs").exists()
     # the valid keys are the env's own (those no flag sets) and the backend's keywords
-    assert {"camera_noise", "realtime", "rot_limit"} <= set(train.env_kw_names("pybullet"))
-    assert {"robot_ip", "camera_serials", "dry_run", "calibration"} <= set(train.env_kw_names("real"))
-    assert not {"seed", "obs", "boxes", "backend", "gui"} & set(train.env_kw_names("pybullet"))
+    assert {"camera_noise", "realtime", "rot_limit"} <= set(_env_mod().env_kw_keys("pybullet"))
+    assert {"robot_ip", "camera_serials", "dry_run", "calibration"} <= set(_env_mod().env_kw_keys("real"))
+    assert not {"seed", "obs", "boxes", "backend", "gui"} & set(_env_mod().env_kw_keys("pybullet"))
     train.check_config(train.config_for("cpu"))                                      # every recipe passes
     for name in train.RECIPES:
         train.check_config(train.config_for(name))

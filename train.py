@@ -20,7 +20,6 @@ from __future__ import annotations
 import contextlib
 import dataclasses
 import hashlib
-import inspect
 import json
 import math
 import os
@@ -43,9 +42,7 @@ import cli
 import env as envmod
 import episodes
 import fast
-import real_robot
 import replay
-import sim
 from cli import doc
 from files import atomic_torch_save, atomic_write_json
 from logger import Logger, RunProgress, plot_curves, run_progress, trim_progress
@@ -188,21 +185,6 @@ RANGES = {"updates_per_step": (0.0, math.inf, "> 0"), "lr": (0.0, math.inf, "> 0
 SET_BY_FLAGS = {"backend": "--backend", "obs": "--obs", "boxes": "--boxes", "seed": "--seed"}  # not via --env-kw
 
 
-def env_kw_names(backend_name: str) -> tuple:
-    """The keys --env-kw may hold for a backend: BoxPickEnv's own (backend.ENV_KWARGS, but those train.py's flags
-    set) and the backend's constructor keywords (the sim: sim.SimBackend's; the robot: real_robot.RealBackend's and
-    the RealConfig fields), without the ones the env passes itself."""
-    own = [k for k in backend.ENV_KWARGS if k not in SET_BY_FLAGS]
-    cls, passed = (sim.SimBackend, {"boxes", "gui"}) if backend_name == "pybullet" else (real_robot.RealBackend,
-                                                                                            {"obs"})
-    kinds = (inspect.Parameter.POSITIONAL_OR_KEYWORD, inspect.Parameter.KEYWORD_ONLY)
-    names = [n for n, p in inspect.signature(cls.__init__).parameters.items()
-             if n != "self" and p.kind in kinds and n not in passed]
-    if backend_name != "pybullet":
-        names += [f.name for f in fields(real_robot.RealConfig)]
-    return tuple(sorted(set(own) | set(names)))
-
-
 def check_config(cfg: TrainConfig):
     """Every value train.py can check before it writes anything: counts and rates, --env-kw (JSON, known keys) and
     the box sets (--boxes, --eval-boxes: loaded). Bad -> BadConfig naming the flag."""
@@ -230,7 +212,7 @@ def check_config(cfg: TrainConfig):
     if taken:
         raise BadConfig(f"--env-kw: {', '.join(taken)} {'is' if len(taken) == 1 else 'are'} set by "
                         f"{', '.join(SET_BY_FLAGS[k] for k in taken)}, not by --env-kw")
-    valid = env_kw_names(cfg.backend)
+    valid = sorted(envmod.env_kw_keys(cfg.backend))
     unknown = sorted(k for k in kw if k not in valid)
     if unknown:
         raise BadConfig(f"--env-kw: unknown key(s) {', '.join(unknown)} for the {cfg.backend} backend; valid keys: "
