@@ -182,7 +182,7 @@ NON_NEGATIVE = ("eval_every", "final_eval_episodes", "training_starts", "random_
                 "critic_warmup", "threads", "trunk_shift")                            # integers >= 0
 RANGES = {"updates_per_step": (0.0, math.inf, "> 0"), "lr": (0.0, math.inf, "> 0"),  # floats: low < x <= high
           "discount": (0.0, 1.0, "in (0, 1]"), "tau": (0.0, 1.0, "in (0, 1]")}
-SET_BY_FLAGS = {"backend": "--backend", "obs": "--obs", "boxes": "--boxes", "seed": "--seed"}  # not via --env-kw
+SET_BY_FLAGS = {k: "--" + k for k in envmod.SCRIPT_KWARGS}  # env.make_env's own keywords: not via --env-kw
 
 
 def check_config(cfg: TrainConfig):
