@@ -20,7 +20,7 @@ import socket
 import threading
 import time
 from dataclasses import dataclass
-from typing import Callable, Sequence
+from typing import Sequence
 
 import numpy as np
 from scipy.spatial.transform import Rotation as R
@@ -70,7 +70,10 @@ class HardwareConfig:
     depth_min_m: float = 0.0                   # point-cloud depth: threshold filter range (m)
     depth_max_m: float = 0.25
     temporal: tuple = (0.53, 24.0, 2)          # point-cloud depth: temporal filter alpha, delta, persistence
-    camera_timeout_s: float = 5.0              # no frame for this long -> the camera has stopped
+    camera_timeout_s: float = 5.0              # no (fresh) frame for this long -> the camera has stopped
+    frame_max_age_s: float = 0.2               # s: older frames are dropped and counted, never observed: two control
+                                               #   periods of the 10 Hz policy (backend.HZ)
+    auto_exposure: bool = True                 # the reference streams with auto-exposure on (voxel-serl.md §5)
     fusion_angle_deg: float = 31.0             # nominal extrinsics (nominal_extrinsics); paper time; HEAD 30.5
     fusion_x_distance: float = 0.205           # m; HEAD 0.185
     fusion_y_distance: float = 0.0             # m; HEAD -0.01
@@ -78,6 +81,14 @@ class HardwareConfig:
     # sim mount (env.FUSED_Z_IN_TOOL = -0.085), so env.voxelize's tool-frame box is the reference's fused-frame box
     # z 0.075..0.155 m; measure it on your mount (the voxel box must start just past the lip).
     cup_lip_z_in_fused_m: float = 0.085
+    # the mount as the pendant must have it (refused otherwise): TCP = flange -> cup lip [x, y, z, rx, ry, rz] (m,
+    # rotation vector), the payload (gripper + cameras + cables) and its centre of gravity in the flange frame (m)
+    tcp_offset: tuple = ()                     # () = not stated: the arm is not driven (check says what the robot has)
+    payload_mass_kg: float = -1.0              # < 0 = not stated: the arm is not driven
+    payload_cog_m: tuple = (0.0, 0.0, 0.0)
+    tcp_tolerance_mm: float = 1.0              # getTCPOffset() vs tcp_offset: refuse beyond these
+    tcp_tolerance_deg: float = 1.0
+    force_at_rest_max_n: float = 5.0           # `check` fails above this |F| at rest (payload set, before zeroing)
 
     def validate(self, where: str = "HardwareConfig") -> None:
         """The drivers' checks; one ValueError naming `where`."""
@@ -86,6 +97,11 @@ class HardwareConfig:
         if isinstance(self.camera_serials, str) or not all(isinstance(c, (str, int)) for c in self.camera_serials):
             raise ValueError(f"{where}: camera_serials must be a list of serial strings (camera 1 first), "
                              f"got {self.camera_serials!r}")
+        if self.tcp_offset and (len(self.tcp_offset) != 6 or not np.all(np.isfinite(self.tcp_offset))):
+            raise ValueError(f"{where}: tcp_offset must be 6 finite numbers [x, y, z, rx, ry, rz], got "
+                             f"{self.tcp_offset!r}")
+        if len(self.payload_cog_m) != 3 or not np.all(np.isfinite(self.payload_cog_m)):
+            raise ValueError(f"{where}: payload_cog_m must be 3 finite numbers (m), got {self.payload_cog_m!r}")
 
 
 # ---------------------------------------------------------------------------------------------------------------------
@@ -117,6 +133,53 @@ def default_rtde_factory(kind: str, ip: str):
     if kind == "control":
         return _require("rtde_control", "ur-rtde").RTDEControlInterface(ip)
     raise ValueError(f"rtde kind must be 'receive' or 'control', got {kind!r}")
+
+
+# UR safety modes (RTDEReceiveInterface.getSafetyMode(); UR's RTDE guide): 1 normal and 2 reduced let the arm move,
+# these stop it (the control script stops; it needs the pendant, then a fresh start, never an automatic re-upload)
+SAFETY_STOPS = {3: "protective stop", 5: "safeguard stop", 6: "system emergency stop", 7: "robot emergency stop",
+                8: "safety violation", 9: "safety fault", 12: "automatic-mode safeguard stop",
+                13: "three-position enabling stop"}
+
+
+def preflight(c, r, cfg: HardwareConfig) -> list[tuple[str, bool, str]]:
+    """Before anything moves: safety and robot mode, the TCP (getTCPOffset vs tcp_offset), the payload
+    (setPayload from the config, read back), the force at rest with that payload (before zeroFtSensor), the
+    -> [(name, passed, detail)]; c, r: ur_rtde's control and receive interfaces. real_robot.RealBackend adds the
+    watchdog's row and refuses to run on a wrong TCP, payload or watchdog."""
+    rows = []
+    mode = int(r.getSafetyMode())
+    what = SAFETY_STOPS.get(mode, {1: "normal", 2: "reduced"}.get(mode, "not normal"))
+    rows.append(("safety mode", mode in (1, 2), f"{mode} ({what})"))
+    rmode = int(r.getRobotMode())
+    what = "running" if rmode == 7 else "not running: power on and release the brakes"
+    rows.append(("robot mode", rmode == 7, f"{rmode} ({what})"))
+    tcp = [float(v) for v in c.getTCPOffset()]
+    if not cfg.tcp_offset:
+        rows.append(("TCP offset", False, f"tcp_offset is not stated in the config; the robot's is "
+                                          f"{np.round(tcp, 4).tolist()} (set the pendant's TCP to the cup lip, "
+                                          f"then state it as tcp_offset)"))
+    else:
+        d_mm, d_deg = pose_error(tcp, cfg.tcp_offset)
+        ok = d_mm <= cfg.tcp_tolerance_mm and d_deg <= cfg.tcp_tolerance_deg
+        fix = "" if ok else "; set the pendant's TCP to the cup lip or fix tcp_offset"
+        rows.append(("TCP offset", ok, f"robot {np.round(tcp, 4).tolist()} vs config {list(cfg.tcp_offset)}: "
+                                       f"{d_mm:.2f} mm, {d_deg:.2f} deg (limit {cfg.tcp_tolerance_mm:g} mm, "
+                                       f"{cfg.tcp_tolerance_deg:g} deg){fix}"))
+    if cfg.payload_mass_kg < 0:
+        rows.append(("payload", False, f"payload_mass_kg is not stated in the config (the robot has "
+                                       f"{r.getPayload():.3f} kg); weigh gripper + cameras + cables"))
+    else:
+        ok = c.setPayload(float(cfg.payload_mass_kg), [float(v) for v in cfg.payload_cog_m]) is not False
+        m, cog = float(r.getPayload()), np.asarray(r.getPayloadCog(), float)
+        ok = ok and abs(m - cfg.payload_mass_kg) < 1e-3 and np.allclose(cog, cfg.payload_cog_m, atol=1e-4)
+        rows.append(("payload", ok, f"setPayload({cfg.payload_mass_kg:g} kg, cog {list(cfg.payload_cog_m)} m); "
+                                    f"the robot reads back {m:.3f} kg, cog {np.round(cog, 4).tolist()}"))
+    f = np.asarray(r.getActualTCPForce(), float)
+    fn = float(np.linalg.norm(f[:3]))
+    rows.append(("force at rest", fn <= cfg.force_at_rest_max_n,
+                 f"|F| {fn:.1f} N (limit {cfg.force_at_rest_max_n:g} N; more: wrong payload or TCP, or touching)"))
+    return rows
 
 
 # ---------------------------------------------------------------------------------------------------------------------
@@ -176,6 +239,28 @@ def ur5e_lift_qd(q: Sequence[float], speed: float, max_joint_speed: float,
     qd = J.T @ np.linalg.solve(J @ J.T + damping ** 2 * np.eye(6), twist)
     peak = np.max(np.abs(qd))
     return qd * (max_joint_speed / peak) if peak > max_joint_speed else qd
+
+
+def pose_to_matrix(pose: Sequence[float]) -> np.ndarray:
+    """UR pose [x, y, z, rx, ry, rz] -> (4, 4)."""
+    T = np.eye(4)
+    T[:3, :3] = R.from_rotvec(np.asarray(pose[3:6], float)).as_matrix()
+    T[:3, 3] = pose[:3]
+    return T
+
+
+def tcp_from_q(q: Sequence[float], tcp_offset: Sequence[float]) -> list[float]:
+    """The TCP pose [x, y, z, rx, ry, rz] at joints q: UR5e forward kinematics (ur5e_frames) to the flange,
+    then the TCP offset."""
+    T = ur5e_frames(q)[-1] @ pose_to_matrix(tcp_offset)
+    return [*T[:3, 3], *R.from_matrix(T[:3, :3]).as_rotvec()]
+
+
+def pose_error(a: Sequence[float], b: Sequence[float]) -> tuple[float, float]:
+    """(mm, deg) between two UR poses: position distance, rotation angle of a^-1 b."""
+    d = np.linalg.norm(np.asarray(a[:3], float) - np.asarray(b[:3], float)) * 1e3
+    ang = (R.from_rotvec(np.asarray(a[3:6], float)).inv() * R.from_rotvec(np.asarray(b[3:6], float))).magnitude()
+    return float(d), float(np.degrees(ang))
 
 
 # ---------------------------------------------------------------------------------------------------------------------
@@ -447,13 +532,12 @@ def depth_to_128(depth_m: np.ndarray) -> np.ndarray:
 
 
 def rgb_to_128(bgr: np.ndarray) -> np.ndarray:
-    """(480, 640, 3) BGR uint8 -> (128, 128, 3) RGB uint8: crop columns 124:604, area-average resize, BGR -> RGB."""
-    crop = bgr[:, RGB_CROP[0]:RGB_CROP[1]].astype(np.float32)            # (480, 480, 3)
-    idx = _area_bounds(crop.shape[0], 128)
-    sums = np.add.reduceat(np.add.reduceat(crop, idx, axis=0), idx, axis=1)   # (128, 128, 3)
-    counts = np.diff(np.r_[idx, crop.shape[0]])
-    small = sums / (counts[:, None, None] * counts[None, :, None])
-    return np.round(small[..., ::-1]).astype(np.uint8)
+    """(480, 640, 3) BGR uint8 -> (128, 128, 3) RGB uint8: crop columns 124:604, resize (cv2.resize as the
+    reference does; INTER_AREA, the exact pixel-area average at this 3.75x shrink), BGR -> RGB."""
+    cv2 = _require("cv2", "opencv-python-headless")
+    crop = np.ascontiguousarray(bgr[:, RGB_CROP[0]:RGB_CROP[1]])                # (480, 480, 3)
+    small = cv2.resize(crop, (128, 128), interpolation=cv2.INTER_AREA)         # (128, 128, 3)
+    return np.ascontiguousarray(small[..., ::-1])
 
 
 # ---------------------------------------------------------------------------------------------------------------------
@@ -515,6 +599,9 @@ class _Camera:
         self.rs, self.serial, self.cfg, self.color, self.points = rs, serial, cfg, color, points
         self.conf = rs.config()
         self.conf.enable_device(serial)
+        sensor = self._check_modes(color)
+        if cfg.auto_exposure and sensor.supports(rs.option.enable_auto_exposure):    # as the reference streams
+            sensor.set_option(rs.option.enable_auto_exposure, 1.0)
         self.conf.enable_stream(rs.stream.depth, cfg.width, cfg.height, rs.format.z16, cfg.fps)
         if color:
             self.conf.enable_stream(rs.stream.color, cfg.width, cfg.height, rs.format.bgr8, cfg.fps)
@@ -527,6 +614,8 @@ class _Camera:
         except RuntimeError as e:
             raise HardwareUnavailable(f"camera {serial}: the streams did not start ({e}); is it on a USB 3 port and "
                                       f"not open in another program?") from None
+        self.stale = 0                          # frames older than frame_max_age_s met by get(): dropped, counted
+        self._counted = None
         self.depth_scale = float(profile.get_device().first_depth_sensor().get_depth_scale())
         self.latest: dict | None = None
         self.error: BaseException | None = None
@@ -535,9 +624,41 @@ class _Camera:
         self.thread = threading.Thread(target=self._run, name=f"d405-{serial}", daemon=True)
         self.thread.start()
 
+    def _check_modes(self, color: bool):
+        """The device's own stream list (get_stream_profiles on its sensors; a D405's colour comes from the same
+        stereo module as its depth): a mode it does not list -> one ValueError naming what it has. -> depth sensor."""
+        rs, cfg = self.rs, self.cfg
+        dev = next(d for d in rs.context().query_devices() if d.get_info(rs.camera_info.serial_number) == self.serial)
+        listed = set()
+        for sensor in dev.query_sensors():
+            for p in sensor.get_stream_profiles():
+                if p.is_video_stream_profile():
+                    v = p.as_video_stream_profile()
+                    listed.add((str(p.stream_type()), str(p.format()), v.width(), v.height(), p.fps()))
+        want = [(rs.stream.depth, rs.format.z16)] + ([(rs.stream.color, rs.format.bgr8)] if color else [])
+        name = lambda x: str(x).rsplit(".", 1)[-1]          # noqa: E731  (rs.stream.depth prints stream.depth)
+        for stream, fmt in want:
+            if (str(stream), str(fmt), cfg.width, cfg.height, cfg.fps) in listed:
+                continue
+            rates: dict = {}
+            for s_, f_, w, h, r in listed:
+                if (s_, f_) == (str(stream), str(fmt)):
+                    rates.setdefault((w, h), set()).add(r)
+            modes = ", ".join(f"{w}x{h} at {'/'.join(map(str, sorted(r)))} fps"
+                              for (w, h), r in sorted(rates.items(), reverse=True)) or "none"
+            raise ValueError(f"camera {self.serial}: {name(stream)} {name(fmt)} {cfg.width}x{cfg.height} at "
+                             f"{cfg.fps} fps is not a mode it lists; it has {name(stream)} {name(fmt)}: {modes} "
+                             f"(set width, height, fps)")
+        return dev.first_depth_sensor()
+
     def _grab(self) -> dict:
         fs = self.pipe.wait_for_frames(int(self.cfg.camera_timeout_s * 1000))
-        out = {"t": time.monotonic()}
+        # capture time: the frame's own timestamp when it is on the host clock (global / system time), else arrival
+        age = 0.0
+        if str(fs.get_frame_timestamp_domain()) in (str(self.rs.timestamp_domain.global_time),
+                                                     str(self.rs.timestamp_domain.system_time)):
+            age = max(0.0, time.time() - fs.get_timestamp() / 1e3)
+        out = {"t": time.monotonic() - age}
         if self.points:
             f = fs.get_depth_frame()
             for flt in self.filters:
@@ -547,7 +668,10 @@ class _Camera:
             out["intrinsics"] = (intr.fx, intr.fy, intr.ppx, intr.ppy)
         if self.align is not None:
             fs = self.align.process(fs)
-            out["color"] = np.asanyarray(fs.get_color_frame().get_data()).copy()
+            cf = fs.get_color_frame()
+            out["color"] = np.asanyarray(cf.get_data()).copy()
+            ci = cf.profile.as_video_stream_profile().get_intrinsics()
+            out["color_intrinsics"] = (ci.fx, ci.fy, ci.ppx, ci.ppy, tuple(ci.coeffs))
         out["depth"] = np.asanyarray(fs.get_depth_frame().get_data()).astype(np.float32) * self.depth_scale
         return out
 
@@ -576,17 +700,26 @@ class _Camera:
                 self.latest = frame
                 self._cv.notify_all()
 
-    def get(self) -> dict:
+    def get(self, max_age_s: float | None = None) -> dict:
+        """The latest frame; with max_age_s, only one captured at most that long ago: an older one is dropped and
+        counted (`stale`, once per frame) and the next one awaited, up to camera_timeout_s."""
         deadline = time.monotonic() + self.cfg.camera_timeout_s
         with self._cv:
-            while self.latest is None and self.error is None:
-                if not self._cv.wait(timeout=max(0.0, deadline - time.monotonic())):
-                    break
-            if self.error is not None:
-                raise self.error
-            if self.latest is None or time.monotonic() - self.latest["t"] > self.cfg.camera_timeout_s:
-                raise RuntimeError(f"camera {self.serial}: no frame for {self.cfg.camera_timeout_s:g} s")
-            return self.latest
+            while True:
+                if self.error is not None:
+                    raise self.error
+                f = self.latest
+                if f is not None and (max_age_s is None or time.monotonic() - f["t"] <= max_age_s):
+                    return f
+                if f is not None and f is not self._counted:
+                    self.stale += 1
+                    self._counted = f
+                left = deadline - time.monotonic()
+                if left <= 0:
+                    what = f" ({self.stale} stale frames dropped)" if self.stale else ""
+                    raise RuntimeError(f"camera {self.serial}: no fresh frame for {self.cfg.camera_timeout_s:g} s"
+                                       + what)
+                self._cv.wait(timeout=left)
 
     def close(self) -> None:
         self._stop.set()
@@ -625,6 +758,8 @@ class RealSenseCameras:
         self.fused_to_tool[2, 3] = -self.cfg.cup_lip_z_in_fused_m
         self.cams: list[_Camera] = []
         self.has_rgb = self.has_points = False
+        self.all_color = False                 # colour on every camera (hand-eye calibration), not only camera 1
+        self._stale_before = 0                 # stale frames counted by cameras since closed (reopen)
         if open_now:
             self.open(need_rgb, need_points)
 
@@ -632,19 +767,25 @@ class RealSenseCameras:
         self.close()
         try:
             for i, s in enumerate(self.serials):
-                self.cams.append(_Camera(self.rs, s, self.cfg, color=(i == 0 and need_rgb), points=need_points))
+                self.cams.append(_Camera(self.rs, s, self.cfg, color=(i == 0 or self.all_color) and need_rgb,
+                                         points=need_points))
         except BaseException:
             self.close()
             raise
         self.has_rgb, self.has_points = bool(need_rgb), bool(need_points)
 
-    def raw(self) -> list[dict]:
-        return [c.get() for c in self.cams]
+    @property
+    def stale_frames(self) -> int:
+        """Frames dropped as older than frame_max_age_s (never observed), all cameras, since construction."""
+        return self._stale_before + sum(c.stale for c in self.cams)
+
+    def raw(self, max_age_s: float | None = None) -> list[dict]:
+        return [c.get(max_age_s) for c in self.cams]
 
     def frames(self, need_rgb: bool, need_depth: bool, need_points: bool) -> dict:
         if not self.cams or (need_rgb and not self.has_rgb) or (need_points and not self.has_points):
             self.open(need_rgb or self.has_rgb, need_points or self.has_points)
-        latest = self.raw()
+        latest = self.raw(self.cfg.frame_max_age_s)
         out = {}
         if need_rgb:
             out["rgb"] = rgb_to_128(latest[0]["color"])                                        # (128, 128, 3)
@@ -662,61 +803,5 @@ class RealSenseCameras:
     def close(self) -> None:
         for c in self.cams:
             c.close()
+            self._stale_before += c.stale
         self.cams = []
-
-
-# ---------------------------------------------------------------------------------------------------------------------
-# Extrinsics fine-calibration (ICP)
-# ---------------------------------------------------------------------------------------------------------------------
-def _half_transform(T: np.ndarray) -> np.ndarray:
-    """H with H @ H == T (rigid): rotation by half the angle, translation (R_h + I)^-1 t."""
-    rh = R.from_matrix(T[:3, :3]) ** 0.5
-    H = np.eye(4)
-    H[:3, :3] = rh.as_matrix()
-    H[:3, 3] = np.linalg.solve(H[:3, :3] + np.eye(3), T[:3, 3])
-    return H
-
-
-def calibrate(sample_source: Callable[[], list], out: str, samples: int = 20, initial: np.ndarray | None = None,
-              max_correspondence_m: float = 1e-3, voxel_normal_radius_m: float = 0.005,
-              between: Callable[[int], None] | None = None, log=print) -> np.ndarray:
-    """Fine-tune the two camera -> fused extrinsics with point-to-plane ICP (voxel-serl.md §5 CalibrationTread).
-
-    `sample_source()` returns [(N1, 3), (N2, 3)] raw camera-frame points; `between(i)` runs between samples (move the
-    robot or the scene so the samples differ). Each sample: both clouds into the fused frame with `initial`, normals,
-    pairwise point-to-plane ICP of cloud 1 onto cloud 2 from identity. The corrections are averaged (scipy
-    Rotation.mean, translation mean), split in half between the cameras, saved atomically to `out` (.npy/.json)."""
-    o3d = _require("open3d", "open3d")
-    T0 = nominal_extrinsics() if initial is None else np.asarray(initial, float)
-    rots, trans = [], []
-    for i in range(samples):
-        if between is not None and i:
-            between(i)
-        c1, c2 = sample_source()[:2]
-        pcs = []
-        for T, c in ((T0[0], c1), (T0[1], c2)):
-            fused = transform_points(T, np.asarray(c)).astype(np.float64)                        # (N, 3)
-            pc = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(fused))
-            pc.estimate_normals(o3d.geometry.KDTreeSearchParamHybrid(radius=voxel_normal_radius_m, max_nn=30))
-            pcs.append(pc)
-        reg = o3d.pipelines.registration.registration_icp(
-            pcs[0], pcs[1], max_correspondence_m, np.eye(4),
-            o3d.pipelines.registration.TransformationEstimationPointToPlane())
-        log(f"calibration sample {i + 1}/{samples}: fitness {reg.fitness:.3f}, rmse {reg.inlier_rmse * 1e3:.3f} mm")
-        if reg.fitness <= 0:
-            continue
-        rots.append(np.asarray(reg.transformation)[:3, :3])
-        trans.append(np.asarray(reg.transformation)[:3, 3])
-    if not rots:
-        raise RuntimeError("calibration: ICP found no overlap in any sample; point both cameras at a textured, "
-                           "non-planar object in the voxel box and retry")
-    T = np.eye(4)
-    T[:3, :3] = R.from_matrix(np.stack(rots)).mean().as_matrix()
-    T[:3, 3] = np.mean(trans, axis=0)
-    H = _half_transform(T)                  # H T0[0] c1 ~ H^-1 T0[1] c2  (since H H = T)
-    result = np.stack([H @ T0[0], np.linalg.inv(H) @ T0[1]])
-    save_calibration(out, result)
-    log(f"calibration: {len(rots)} samples, correction {np.degrees(R.from_matrix(T[:3, :3]).magnitude()):.3f} deg, "
-        f"{np.linalg.norm(T[:3, 3]) * 1e3:.3f} mm -> {out}")
-    return result
-

@@ -58,21 +58,25 @@ from typing import Callable, Sequence
 import numpy as np
 from scipy.spatial.transform import Rotation as R
 
-from backend import ENV_KWARGS, deproject, grip_status, parse_env_kw
+from backend import ENV_KWARGS, grip_status, parse_env_kw
+from calibration import run_calibrate
 from controller import ControllerConfig, ImpedanceController, RobotState, SuctionLogic
 from files import atomic_write_text
 from hardware import (
     RTDE_PORT,
+    SAFETY_STOPS,
     SCRIPT_PORT,
     SPEEDJ_BELOW_Q2,
     Gripper,
     HardwareConfig,
     HardwareUnavailable,
     RealSenseCameras,
-    calibrate,
     default_rtde_factory,
     make_gripper,
+    pose_error,
+    preflight,
     probe_tcp,
+    tcp_from_q,
     ur5e_lift_qd,
 )
 
@@ -90,11 +94,7 @@ OVERRUN_RESET_TICKS = 4      # a control tick this many periods late (40 ms at 1
 RECONNECT_PAUSE_S = 0.5      # s, between RTDE reconnect attempts
 JOIN_TIMEOUT_S = 5.0         # s, per thread at close
 DRY_RUN_LOG_HZ = 10          # Hz, the dry run's wrench prints
-# UR safety modes (RTDEReceiveInterface.getSafetyMode(); UR's RTDE guide): 1 normal and 2 reduced let the arm move,
-# these stop it (the control script stops; it needs the pendant, then a fresh start, never an automatic re-upload)
-SAFETY_STOPS = {3: "protective stop", 5: "safeguard stop", 6: "system emergency stop", 7: "robot emergency stop",
-                8: "safety violation", 9: "safety fault", 12: "automatic-mode safeguard stop",
-                13: "three-position enabling stop"}
+
 
 
 # ---------------------------------------------------------------------------------------------------------------------
@@ -137,6 +137,11 @@ class RealConfig(HardwareConfig):
     # RTDE watchdog (ur_rtde setWatchdog): the control script stops the arm on its own when the control thread's
     # kicks (one per tick) arrive less often than this, e.g. Python stalled while force mode was pushing
     watchdog_min_hz: float = 10.0              # Hz (ur_rtde's default); 10 Hz = stop after 100 ms without a kick
+    reset_q_tolerance_mm: float = 5.0          # reset_q's forward kinematics vs reset_poses: refuse beyond these
+    reset_q_tolerance_deg: float = 2.0
+    reset_move_timeout_s: float = 30.0         # s, the asynchronous moveJ / moveL to the reset pose must end within
+    stopl_acc: float = 10.0                    # m/s^2, stopL deceleration when a reset move is interrupted (ur_rtde's)
+    stopj_acc: float = 2.0                     # rad/s^2, stopJ deceleration (ur_rtde's default)
 
     @classmethod
     def from_json(cls, path: str) -> "RealConfig":
@@ -185,6 +190,17 @@ class RealConfig(HardwareConfig):
         for i, p in enumerate(self.reset_poses):
             if np.any(np.asarray(p[:3]) < low) or np.any(np.asarray(p[:3]) > high):
                 raise ValueError(f"{where}: reset_poses[{i}] position {p[:3]} is outside the safety box {low}..{high}")
+        if self.reset_q:
+            if not self.tcp_offset:
+                raise ValueError(f"{where}: reset_q is given but tcp_offset is not: it is needed to check reset_q "
+                                 f"against reset_poses (forward kinematics)")
+            for i, (q, pose) in enumerate(zip(self.reset_q, self.reset_poses)):
+                d_mm, d_deg = pose_error(tcp_from_q(q, self.tcp_offset), pose)
+                if d_mm > self.reset_q_tolerance_mm or d_deg > self.reset_q_tolerance_deg:
+                    raise ValueError(f"{where}: reset_q[{i}] puts the TCP {d_mm:.1f} mm / {d_deg:.1f} deg from "
+                                     f"reset_poses[{i}] (UR5e forward kinematics; limit "
+                                     f"{self.reset_q_tolerance_mm:g} mm / {self.reset_q_tolerance_deg:g} deg): "
+                                     f"read both at the same pose with `check`")
         super().validate(where)
         if not 0 < self.watchdog_min_hz < self.hz:
             raise ValueError(f"{where}: watchdog_min_hz must be above 0 and below hz = {self.hz:g} (one kick per "
@@ -248,7 +264,7 @@ class RealBackend:
                  config: RealConfig | str | None = None, dry_run: bool = False, obs: Sequence[str] | None = None,
                  controller_config: ControllerConfig | None = None, *, rtde_factory=None, realsense=None,
                  gripper_driver=None, log: Callable[[str], None] = print, handle_sigint: bool = True,
-                 **config_fields):
+                 preflight_refuses: bool = True, **config_fields):
         explicit = {name: value for name, value in (("robot_ip", robot_ip), ("gripper", gripper),
                                                     ("gripper_port", gripper_port), ("calibration", calibration))
                     if value is not None}
@@ -273,6 +289,8 @@ class RealBackend:
         self._prev_sigint = None
         self.reconnects, self.step_overruns, self.tick_overruns, self._failures = 0, 0, 0, 0
         self.safety_stop = ""                    # set once by the control thread: what stopped the arm (one line)
+        self.checks: list[tuple[str, bool, str]] = []   # the pre-flight rows (name, passed, detail); `check` prints
+        self._moving: str | None = None          # "moveL" / "moveJ" while an asynchronous reset move runs
         try:
             # 1. reachability first: seconds, one message naming the address (no hang inside a library)
             if rtde_factory is None:
@@ -291,8 +309,13 @@ class RealBackend:
             self._rtde_r = rtde_factory("receive", cfg.robot_ip)
             if not self.dry_run:
                 self._rtde_c = rtde_factory("control", cfg.robot_ip)
-                self._arm_watchdog()
-                self._rtde_c.zeroFtSensor()
+                self.checks = self._preflight()
+                for name, ok, detail in self.checks:
+                    if not ok and name == "watchdog":
+                        raise HardwareUnavailable(detail)
+                    if not ok and name in ("TCP offset", "payload") and preflight_refuses:
+                        raise ValueError(f"robot {cfg.robot_ip}: {name}: {detail}")
+                self._rtde_c.zeroFtSensor()         # after the force-at-rest reading (it would zero it)
             self.ctrl = ImpedanceController(controller_config or ControllerConfig())
             self.suction_logic = SuctionLogic()
             self._f_lp, self._tau_lp, self._raw_ft = np.zeros(3), np.zeros(3), np.zeros(6)
@@ -628,6 +651,17 @@ class RealBackend:
             with self._tick_cv:
                 self._tick_cv.notify_all()
 
+    def _preflight(self) -> list[tuple[str, bool, str]]:
+        """hardware.preflight's rows, then the watchdog's (setWatchdog, kicked every control tick)."""
+        rows = preflight(self._rtde_c, self._rtde_r, self.cfg)
+        try:
+            self._arm_watchdog()
+            rows.append(("watchdog", True, f"setWatchdog({self.cfg.watchdog_min_hz:g} Hz) accepted; kicked every "
+                                           f"control tick"))
+        except HardwareUnavailable as e:
+            rows.append(("watchdog", False, str(e)))
+        return rows
+
     def _arm_watchdog(self) -> None:
         """setWatchdog once per control script: it stops the arm when kicks stop (the control thread kicks per tick)."""
         if self._rtde_c.setWatchdog(self.cfg.watchdog_min_hz) is False:
@@ -724,7 +758,22 @@ class RealBackend:
             except Exception as e:
                 self.log(f"[real] could not release the suction: {e}")
 
+    def _stop_move(self) -> None:
+        """stopL / stopJ the asynchronous reset move if one runs (once, whichever thread comes first)."""
+        with self._lock:
+            kind, self._moving = self._moving, None
+        if kind is not None and self._rtde_c is not None:
+            try:
+                if kind == "moveJ":
+                    self._rtde_c.stopJ(self.cfg.stopj_acc)
+                else:
+                    self._rtde_c.stopL(self.cfg.stopl_acc)
+                self.log(f"[real] reset: {kind} stopped ({'stopJ' if kind == 'moveJ' else 'stopL'})")
+            except Exception as e:
+                self.log(f"[real] {'stopJ' if kind == 'moveJ' else 'stopL'} failed during stop: {e}")
+
     def _stop_robot(self) -> None:
+        self._stop_move()
         with self._lock:
             if self._robot_stopped or self._rtde_c is None:
                 return
@@ -766,13 +815,43 @@ class RealBackend:
                     self._wait_ticks(1)
             finally:
                 c.speedStop()
-        if cfg.reset_q:
-            ok = c.moveJ(list(cfg.reset_q[self._box]), cfg.movej_speed, cfg.movej_acc)
-        else:
-            ok = c.moveL(list(cfg.reset_poses[self._box]), cfg.movel_speed, cfg.movel_acc)
-        if ok is False:
-            raise RuntimeError(f"reset: the move to reset pose {self._box} was refused by the robot "
-                               f"(protective stop? unreachable pose?)")
+        self._reset_move(c)
+
+    def _reset_move(self, c) -> None:
+        """moveJ (reset_q) / moveL (reset_pose) in ur_rtde's asynchronous form, polled every control period until
+        getAsyncOperationProgress reports this operation ended (a negative value other than the one before it
+        started); Ctrl-C, an error, a safety stop or reset_move_timeout_s stop it with stopJ / stopL."""
+        cfg = self.cfg
+        kind = "moveJ" if cfg.reset_q else "moveL"
+        before = c.getAsyncOperationProgress()
+        with self._lock:
+            self._moving = kind
+        try:
+            if kind == "moveJ":
+                ok = c.moveJ(list(cfg.reset_q[self._box]), cfg.movej_speed, cfg.movej_acc, True)
+            else:
+                ok = c.moveL(list(cfg.reset_poses[self._box]), cfg.movel_speed, cfg.movel_acc, True)
+            if ok is False:
+                raise RuntimeError(f"reset: the move to reset pose {self._box} was refused by the robot "
+                                   f"(protective stop? unreachable pose?)")
+            deadline = time.monotonic() + cfg.reset_move_timeout_s
+            while True:
+                p = c.getAsyncOperationProgress()
+                if p < 0 and p != before:
+                    break
+                if self._error is not None or self._stop.is_set():
+                    raise RuntimeError(f"reset: {kind} interrupted ({self._error or 'the backend is stopping'})")
+                if self.safety_stop:
+                    raise HardwareUnavailable(f"reset stopped: {self.safety_stop}")
+                if time.monotonic() > deadline:
+                    raise TimeoutError(f"reset: {kind} to reset pose {self._box} did not end within "
+                                       f"{cfg.reset_move_timeout_s:g} s")
+                time.sleep(1.0 / cfg.hz)
+        except BaseException:
+            self._stop_move()
+            raise
+        with self._lock:
+            self._moving = None
 
 
 # ---------------------------------------------------------------------------------------------------------------------
@@ -783,7 +862,7 @@ def _cli(argv=None) -> int:
     sub = ap.add_subparsers(dest="cmd", required=True)
     for name, helptext in (("check", "reachability + one read-back of arm, gripper and cameras (no motion)"),
                            ("dry-run", "connect, hold the current pose virtually and print the wrenches (no motion)"),
-                           ("calibrate", "ICP fine-calibration of the two camera extrinsics")):
+                           ("calibrate", "camera extrinsics: ICP between the cameras, or --hand-eye")):
         p = sub.add_parser(name, help=helptext)
         p.add_argument("--robot-ip", default=None)
         p.add_argument("--config", default=None, help="RealConfig JSON")
@@ -795,42 +874,57 @@ def _cli(argv=None) -> int:
         if name == "dry-run":
             p.add_argument("--seconds", type=float, default=5.0)
         if name == "calibrate":
-            p.add_argument("--out", required=True, help="file to write (.npy or .json)")
-            p.add_argument("--samples", type=int, default=20)
+            p.add_argument("--out", required=True, help="file to write (.npy or .json; --hand-eye: .json)")
+            p.add_argument("--samples", type=int, default=20, help="ICP samples, or arm poses with --hand-eye")
+            p.add_argument("--hand-eye", action="store_true", help="camera -> flange from a ChArUco board seen at "
+                           "--samples arm poses (cv2.calibrateHandEye), instead of the camera-to-camera ICP")
     a = ap.parse_args(argv)
     try:
         kw = _cli_backend_kwargs(a)
         if a.cmd == "calibrate":
-            cfg = make_config(kw.pop("config", None), **kw)
-            cams = RealSenseCameras(cfg.camera_serials, cfg, need_rgb=False, need_points=True)
-            try:
-                def sample():
-                    return [deproject(f["filtered"], *f["intrinsics"]) for f in cams.raw()]
-                calibrate(sample, a.out, samples=a.samples,
-                          between=lambda i: (print(f"move the object / arm a little ({i})"), time.sleep(1.0)))
-            finally:
-                cams.close()
-            return 0
-        with RealBackend(**kw, dry_run=True,
-                         obs=("state", "rgb", "depth", "voxel") if a.cmd == "check" else ("state",)) as b:
+            return run_calibrate(make_config(kw.pop("config", None), **kw), a.out, a.samples, a.hand_eye)
+        if a.cmd == "check":
+            return _check(kw)
+        with RealBackend(**kw, dry_run=True, obs=("state",)) as b:
             s = b.state()
             print(f"robot {b.cfg.robot_ip}: TCP pose {np.round(pos_quat_to_ur_pose(s.pos, s.quat), 4).tolist()}, "
                   f"force {np.round(s.force, 2).tolist()} N, gripper {s.pressure_kpa:+.0f} kPa, OBJ {s.obj_status}")
-            if a.cmd == "check":
-                if hasattr(b._rtde_r, "getActualQ"):
-                    print(f"joints (for reset_q) {np.round(b._rtde_r.getActualQ(), 4).tolist()}")
-                if b.cameras is not None:
-                    f = b.frames(True, True, True)
-                    print(f"cameras {b.cfg.camera_serials}: rgb {f['rgb'].shape}, valid depth "
-                          f"{[(d > 0).mean().round(3) for d in f['depth_m']]}, points {[len(p) for p in f['points']]}")
-                print("check OK")
-            else:
-                b._set_mode("force")
-                b.advance(int(a.seconds * b.cfg.hz))
+            b._set_mode("force")
+            b.advance(int(a.seconds * b.cfg.hz))
         return 0
     except (HardwareUnavailable, ImportError, ValueError, FileNotFoundError, TimeoutError, RuntimeError) as e:
         print(f"error: {e}", file=sys.stderr)
         return 1
+
+
+def _check(kw: dict) -> int:
+    """`check`: connect (the control script is uploaded, nothing moves), run the pre-flight checks, read the
+    gripper and the cameras once; print one table row per check; 0 when every row passes, else 1."""
+    with RealBackend(**kw, dry_run=False, obs=("state", "rgb", "depth", "voxel"), preflight_refuses=False) as b:
+        s = b.state()
+        rows = [("robot (RTDE)", True, f"{b.cfg.robot_ip}: TCP pose "
+                                       f"{np.round(pos_quat_to_ur_pose(s.pos, s.quat), 4).tolist()}, joints (for "
+                                       f"reset_q) {np.round(b._rtde_r.getActualQ(), 4).tolist()}")]
+        rows += b.checks
+        if b.gripper is not None:
+            rows.append(("gripper", True, f"{b.cfg.gripper}: {s.pressure_kpa:+.0f} kPa, OBJ {s.obj_status}"))
+        if b.cameras is not None:
+            try:
+                f = b.cameras.frames(True, True, True)
+                rows.append(("cameras", True, f"{list(b.cfg.camera_serials)}: {b.cfg.width}x{b.cfg.height} at "
+                                              f"{b.cfg.fps} fps, rgb {f['rgb'].shape}, valid depth "
+                                              f"{[float((d > 0).mean().round(3)) for d in f['depth_m']]}, points "
+                                              f"{[len(p) for p in f['points']]}, stale frames dropped "
+                                              f"{b.cameras.stale_frames}"))
+            except (RuntimeError, HardwareUnavailable) as e:
+                rows.append(("cameras", False, str(e)))
+    width = max(len(r[0]) for r in rows)
+    print(f"{'check':<{width}}  result  detail")
+    for name, ok, detail in rows:
+        print(f"{name:<{width}}  {'pass' if ok else 'FAIL':<6}  {detail}")
+    failed = [name for name, ok, _ in rows if not ok]
+    print("check OK" if not failed else f"check FAILED: {', '.join(failed)}")
+    return 1 if failed else 0
 
 
 def _cli_backend_kwargs(a: argparse.Namespace) -> dict:

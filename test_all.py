@@ -2641,7 +2641,17 @@ import socket as _real_socket
 import threading as _real_threading
 import time as _real_time
 
-from testing_fakes import FakeEpickModbus, FakeGripper, FakeRealSense, FakeRTDEControl, FakeRTDEReceive, FakeUrcapServer  # noqa: E402
+from testing_fakes import (  # noqa: E402
+    FAKE_TCP_OFFSET,
+    FakeEpickModbus,
+    FakeGripper,
+    FakeRealSense,
+    FakeRTDEControl,
+    FakeRTDEReceive,
+    FakeUrcapServer,
+)
+
+_REAL_MOUNT = {"tcp_offset": tuple(FAKE_TCP_OFFSET), "payload_mass_kg": 1.2, "payload_cog_m": (0.0, 0.0, 0.06)}
 
 
 def _real_backend(dry_run=False, config=None, **kw):
@@ -2656,7 +2666,7 @@ def _real_backend(dry_run=False, config=None, **kw):
         return ctrl["c"]
     grip = FakeGripper()
     cfg = config or real_robot.RealConfig(reset_poses=[[0.1, -0.4, 0.05, 3.1, 0.1, 0.0],
-                                                       [0.2, -0.5, 0.06, 3.14, 0.0, 0.0]])
+                                                       [0.2, -0.5, 0.06, 3.14, 0.0, 0.0]], **_REAL_MOUNT)
     kw.setdefault("handle_sigint", False)
     logs = []
     b = real_robot.RealBackend("127.0.0.1", camera_serials=(), config=cfg, dry_run=dry_run, rtde_factory=factory,
@@ -2810,7 +2820,7 @@ def test_real_protective_stop_mid_episode_ends_it_in_one_line_and_never_reupload
     ctrl = FakeRTDEControl(recv)
     made = []
     logs = []
-    cfg = real_robot.RealConfig(reset_poses=[[0.1, -0.4, 0.05, 3.1, 0.1, 0.0]])
+    cfg = real_robot.RealConfig(reset_poses=[[0.1, -0.4, 0.05, 3.1, 0.1, 0.0]], **_REAL_MOUNT)
 
     def factory(kind, ip):
         made.append(kind)
@@ -3146,6 +3156,7 @@ def test_real_cameras_frames_from_a_fake_pipeline():
 def test_real_icp_calibration_recovers_a_small_misalignment(tmp_path):
     from scipy.spatial.transform import Rotation as R
 
+    import calibration
     import hardware
     rng = np.random.default_rng(0)
 
@@ -3161,7 +3172,7 @@ def test_real_icp_calibration_recovers_a_small_misalignment(tmp_path):
     true = np.stack([delta @ T0[0], T0[1]])                          # camera 1 is really mounted slightly off
     src = lambda: [hardware.transform_points(np.linalg.inv(true[i]), corner(4000)) for i in range(2)]
     out = str(tmp_path / "fusion.json")
-    got = hardware.calibrate(src, out, samples=3, initial=T0, log=lambda m: None)
+    got = calibration.icp_calibrate(src, out, samples=3, initial=T0, log=lambda m: None)
     rel = lambda T: np.linalg.inv(T[1]) @ T[0]                       # what matters: camera 1 relative to camera 2
     err = lambda T: (np.degrees(R.from_matrix((rel(T) @ np.linalg.inv(rel(true)))[:3, :3]).magnitude()),
                      np.linalg.norm((rel(T) @ np.linalg.inv(rel(true)))[:3, 3]))
@@ -3180,7 +3191,7 @@ def test_real_env_episode_through_the_backend_flag():
     ctrl = FakeRTDEControl(recv)
     grip = FakeGripper()
     import real_robot
-    cfg = real_robot.RealConfig(reset_poses=[[0.1, -0.4, 0.05, 3.1, 0.1, 0.0]], box_names=["shelf_box"])
+    cfg = real_robot.RealConfig(reset_poses=[[0.1, -0.4, 0.05, 3.1, 0.1, 0.0]], box_names=["shelf_box"], **_REAL_MOUNT)
     rs = FakeRealSense()
     e = _env.BoxPickEnv(backend="real", obs=("state", "rgb", "depth", "voxel"), robot_ip="127.0.0.1", config=cfg,
                         camera_serials=("111", "222"), realsense=rs, gripper_driver=grip,
@@ -3210,7 +3221,7 @@ def test_real_camera_freeze_mid_episode_stops_cleanly():
     b = real_robot.RealBackend("127.0.0.1", camera_serials=("111", "222"), obs=("state", "depth"), realsense=rs,
                                rtde_factory=lambda kind, ip: recv if kind == "receive" else ctrl,
                                gripper_driver=grip, handle_sigint=False, log=lambda m: None,
-                               config=real_robot.RealConfig(camera_timeout_s=0.3))
+                               config=real_robot.RealConfig(camera_timeout_s=0.3, **_REAL_MOUNT))
     assert "filtered" not in b.cameras.raw()[0] and "color" not in b.cameras.raw()[0]   # only what obs needs
     b._set_mode("force")
     b.frames(False, True, False)
@@ -3344,7 +3355,7 @@ def test_real_reset_lifts_with_speedj_near_the_singularity_else_speedl():
         assert "speedJ" not in names and names.index("speedL") < names.index("speedStop") < names.index("moveL")
     finally:
         b.close()
-    cfg = real_robot.RealConfig(reset_poses=[[0.1, -0.4, 0.05, 3.1, 0.1, 0.0]], motion_timeout_s=0.2)
+    cfg = real_robot.RealConfig(reset_poses=[[0.1, -0.4, 0.05, 3.1, 0.1, 0.0]], motion_timeout_s=0.2, **_REAL_MOUNT)
     b, recv, ctrl, _, _ = _real_backend(config=cfg)                  # an arm that does not move: timeout, speedStop
     recv.pose[2], recv.q[2], ctrl.frozen = 0.02, 0.2, True
     with pytest.raises(TimeoutError, match="speedJ lift"):
@@ -3360,7 +3371,8 @@ def test_real_rtde_down_at_construction_reconnects_before_the_first_read():
     recv.connected = False                                           # the receive interface reports a drop at once
     ctrl, logs = FakeRTDEControl(recv), []
     b = real_robot.RealBackend("127.0.0.1", camera_serials=(), gripper_driver=FakeGripper(), log=logs.append,
-                               rtde_factory=lambda kind, ip: recv if kind == "receive" else ctrl, handle_sigint=False)
+                               rtde_factory=lambda kind, ip: recv if kind == "receive" else ctrl, handle_sigint=False,
+                               **_REAL_MOUNT)
     try:
         assert recv.reconnects == 1 and b.reconnects == 1 and not any("failed" in m for m in logs)
         np.testing.assert_allclose(b.state().pos, recv.pose[:3])
@@ -3381,7 +3393,8 @@ def test_real_reads_that_keep_failing_after_reconnects_end_with_one_clear_error(
     ctrl = FakeRTDEControl(recv)
     with pytest.raises(real_robot.HardwareUnavailable, match="keep failing after 3 reconnects"):
         real_robot.RealBackend("127.0.0.1", camera_serials=(), gripper_driver=FakeGripper(), log=lambda m: None,
-                               rtde_factory=lambda kind, ip: recv if kind == "receive" else ctrl, handle_sigint=False)
+                               rtde_factory=lambda kind, ip: recv if kind == "receive" else ctrl, handle_sigint=False,
+                               **_REAL_MOUNT)
     assert recv.reconnects == 3
 
 
@@ -3432,15 +3445,20 @@ def test_real_readme_example_config_runs_check_dry_run_and_the_env(monkeypatch, 
     # the CLI with the exact block; the hardware replaced at the library boundary (sockets, ur_rtde, pyrealsense2)
     rs, seen = FakeRealSense(kw["camera_serials"]), []
     monkeypatch.setattr(real_robot, "probe_tcp", lambda host, port, timeout_s, what: seen.append((host, port)))
-    monkeypatch.setattr(real_robot, "default_rtde_factory",   # a fresh receive interface per run (close disconnects)
-                        lambda kind, ip: FakeRTDEReceive() if kind == "receive"
-                        else pytest.fail("dry run: rtde_control"))
+    made = {}                                                  # a fresh robot per run (close disconnects)
+
+    def factory(kind, ip):
+        if kind == "receive":
+            made["r"] = FakeRTDEReceive()
+            return made["r"]
+        return FakeRTDEControl(made["r"])                      # check uploads the script (nothing moves)
+    monkeypatch.setattr(real_robot, "default_rtde_factory", factory)
     monkeypatch.setattr(real_robot, "make_gripper", lambda c: seen.append((c.gripper, c.gripper_port)) or FakeGripper())
     cams = hardware.RealSenseCameras
     monkeypatch.setattr(real_robot, "RealSenseCameras", lambda serials, c=None, r=None, **k: cams(serials, c, rs, **k))
     assert real_robot._cli(["check", "--env-kw", text]) == 0
     out = capsys.readouterr().out
-    assert "check OK" in out and f"robot {kw['robot_ip']}" in out
+    assert "check OK" in out and f"robot (RTDE)   pass    {kw['robot_ip']}" in out
     assert (kw["robot_ip"], real_robot.RTDE_PORT) in seen and ("urcap", "") in seen
     assert rs.started[:2] == kw["camera_serials"]
     assert real_robot._cli(["dry-run", "--env-kw", text, "--seconds", "0.1"]) == 0
