@@ -478,6 +478,8 @@ class RealBackend:
         info = {"seal": seal, "seal_fail": "", "grasped": seal}  # the cause of a failed seal is not observable here
         if self.safety_stop:
             info["safety_stop"] = self.safety_stop
+        if self.cameras is not None:            # frames older than frame_max_age_s, dropped (never observed)
+            info["stale_frames"] = self.cameras.stale_frames
         return info
 
     def close(self) -> None:

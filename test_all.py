@@ -3418,6 +3418,332 @@ def test_real_non_finite_target_or_wrench_never_reaches_forcemode():
         b.close()
 
 
+# --- the first day on the arm: strict fakes, TCP / payload, interruptible resets, D405 modes, hand-eye, check ---------
+def _real_fake_robot(tcp_offset=None, async_polls=3):
+    """A fake robot (receive + control) with the control interface's TCP and async-move length set."""
+    recv = FakeRTDEReceive()
+    ctrl = FakeRTDEControl(recv, tcp_offset=FAKE_TCP_OFFSET if tcp_offset is None else tcp_offset,
+                           async_polls=async_polls)
+    return recv, ctrl, (lambda kind, ip: recv if kind == "receive" else ctrl)
+
+
+def test_real_strict_fakes_refuse_names_and_arguments_the_libraries_do_not_have():
+    """The fakes take only ur_rtde 1.6.5's / pyrealsense2 2.55's real API (tables from the wheels' bindings): a
+    misspelled method, a keyword the binding does not name, a wrong order or count fails like the real library."""
+    import testing_fakes
+    recv, ctrl, _ = _real_fake_robot()
+    pose = [0.1, -0.4, 0.2, 3.1, 0.0, 0.0]
+    assert ctrl.moveL(pose, 0.1, 0.5, True) is True and ctrl.moveL(pose, speed=0.1, acceleration=0.5) is True
+    with pytest.raises(AttributeError, match="moveLinear"):
+        ctrl.moveLinear(pose)
+    with pytest.raises(AttributeError, match="getActualTcpPose"):
+        recv.getActualTcpPose()                                       # (the real one is getActualTCPPose)
+    with pytest.raises(TypeError, match="incompatible"):
+        ctrl.moveL(pose, 0.1, 0.5, True, 2.0)                         # one argument too many
+    with pytest.raises(TypeError, match="incompatible"):
+        ctrl.moveL(pose, acc=0.5)                                     # the binding's name is `acceleration`
+    with pytest.raises(TypeError, match="incompatible"):
+        ctrl.moveJ(0.5, pose)                                         # q and speed swapped
+    with pytest.raises(TypeError, match="incompatible"):              # forceMode's arguments are positional only
+        ctrl.forceMode(task_frame=[0.0] * 6, selection=[1] * 6, wrench=[0.0] * 6, type=2, limits=[0.1] * 6)
+    with pytest.raises(TypeError, match="incompatible"):              # the type (an int) and the wrench swapped
+        ctrl.forceMode([0.0] * 6, [1] * 6, 2, [0.0] * 6, [0.1] * 6)
+    with pytest.raises(TypeError, match="incompatible"):
+        ctrl.setPayload([0.0, 0.0, 0.06], 1.2)                        # setPayload(mass, cog)
+    assert set(testing_fakes.UR_RTDE_CONTROL_API) >= {"moveL", "moveJ", "stopL", "stopJ", "getTCPOffset", "setPayload",
+                                                      "getAsyncOperationProgress", "setWatchdog", "kickWatchdog"}
+    rs = FakeRealSense()
+    conf = rs.config()
+    conf.enable_stream(rs.stream.depth, 640, 480, rs.format.z16, 15)
+    with pytest.raises(TypeError, match="enable_stream"):
+        conf.enable_stream(rs.stream.depth, 640, 480, 15, rs.format.z16)     # format and frame rate swapped
+    with pytest.raises(TypeError, match="wait_for_frames"):
+        rs.pipeline().wait_for_frames(5.0)                                    # timeout_ms is an int
+    with pytest.raises(AttributeError, match="first_depth_sensors"):
+        rs.context().query_devices()[0].first_depth_sensors()
+
+
+def test_real_preflight_sets_the_payload_and_refuses_a_wrong_tcp_or_missing_mount():
+    import real_robot
+    cfg = real_robot.RealConfig(reset_poses=[[0.1, -0.4, 0.05, 3.1, 0.1, 0.0]], **_REAL_MOUNT)
+    kw = dict(camera_serials=(), gripper_driver=FakeGripper(), handle_sigint=False, log=lambda m: None)
+    recv, ctrl, factory = _real_fake_robot()
+    b = real_robot.RealBackend("127.0.0.1", config=cfg, rtde_factory=factory, **kw)
+    try:
+        names = ctrl.names()
+        assert ("setPayload", (1.2, [0.0, 0.0, 0.06])) in ctrl.calls and recv.payload == 1.2
+        assert names.index("setPayload") < names.index("zeroFtSensor")   # force at rest read with the payload set
+        assert all(ok for _, ok, _ in b.checks) and [r[0] for r in b.checks] == [
+            "safety mode", "robot mode", "TCP offset", "payload", "force at rest", "watchdog"]
+    finally:
+        b.close()
+    for off, what in (([0.0, 0.0, 0.177, 0.0, 0.0, 0.0], "2.00 mm"),              # 2 mm longer cup
+                      ([0.0, 0.0, 0.175, 0.0, np.radians(1.5), 0.0], "1.50 deg")):
+        recv, ctrl, factory = _real_fake_robot(tcp_offset=off)
+        with pytest.raises(ValueError, match="TCP offset") as e:
+            real_robot.RealBackend("127.0.0.1", config=cfg, rtde_factory=factory, **kw)
+        assert what in str(e.value) and "\n" not in str(e.value)
+        assert "forceMode" not in ctrl.names() and "zeroFtSensor" not in ctrl.names()
+    recv, ctrl, factory = _real_fake_robot(tcp_offset=[0.0, 0.0, 0.1754, 0.0, 0.0, 0.0])   # 0.4 mm: within 1 mm
+    real_robot.RealBackend("127.0.0.1", config=cfg, rtde_factory=factory, **kw).close()
+    import dataclasses
+    for missing, what in (("tcp_offset", "tcp_offset is not stated"), ("payload_mass_kg", "payload_mass_kg is not")):
+        recv, ctrl, factory = _real_fake_robot()
+        bare = dataclasses.replace(cfg, **{missing: getattr(real_robot.RealConfig(), missing)})   # the default
+        with pytest.raises(ValueError, match=what):
+            real_robot.RealBackend("127.0.0.1", config=bare, rtde_factory=factory, **kw)
+
+
+def test_real_check_prints_a_table_and_fails_on_a_wrong_tcp_or_force_at_rest(monkeypatch, capsys):
+    import json
+
+    import real_robot
+    robots = []
+
+    def factory(kind, ip):                                            # a fresh fake robot per `check` run
+        if kind == "receive":
+            robots.append(FakeRTDEReceive(force=robots_force[0]))
+            return robots[-1]
+        ctrls.append(FakeRTDEControl(robots[-1], tcp_offset=robots_tcp[0]))
+        return ctrls[-1]
+    ctrls = []
+    robots_force, robots_tcp = [[0.3, -0.2, 1.0, 0.0, 0.0, 0.0]], [FAKE_TCP_OFFSET]
+    monkeypatch.setattr(real_robot, "probe_tcp", lambda host, port, timeout_s, what: None)
+    monkeypatch.setattr(real_robot, "default_rtde_factory", factory)
+    monkeypatch.setattr(real_robot, "make_gripper", lambda c: FakeGripper())
+    env_kw = json.dumps(dict(robot_ip="10.0.0.2", camera_serials=[], **_REAL_MOUNT))
+    assert real_robot._cli(["check", "--env-kw", env_kw]) == 0
+    out = capsys.readouterr().out.splitlines()
+    rows = {line.split("  ")[0]: line for line in out[1:-1]}
+    assert out[0].split() == ["check", "result", "detail"] and out[-1] == "check OK"
+    for name in ("robot (RTDE)", "safety mode", "TCP offset", "payload", "force at rest", "watchdog", "gripper"):
+        assert name in rows and " pass " in rows[name], (name, out)
+    assert "|F| 1.1 N" in rows["force at rest"] and "setWatchdog(10 Hz)" in rows["watchdog"]
+    robots_tcp[0] = [0.0, 0.0, 0.19, 0.0, 0.0, 0.0]                   # 15 mm off
+    robots_force[0] = [0.0, 0.0, 9.0, 0.0, 0.0, 0.0]                  # 9 N at rest: a wrong payload
+    assert real_robot._cli(["check", "--env-kw", env_kw]) == 1
+    out = capsys.readouterr().out.splitlines()
+    rows = {line.split("  ")[0]: line for line in out[1:-1]}
+    assert " FAIL " in rows["TCP offset"] and "15.00 mm" in rows["TCP offset"]
+    assert " FAIL " in rows["force at rest"] and " pass " in rows["payload"]
+    assert out[-1] == "check FAILED: TCP offset, force at rest"
+    moved = [c[0] for ctl in ctrls for c in ctl.calls if c[0] in ("forceMode", "moveL", "moveJ", "speedL", "speedJ")]
+    assert len(ctrls) == 2 and moved == []                            # check uploads the script, never moves
+
+
+def test_real_reset_moves_are_asynchronous_and_ctrl_c_or_a_stop_ends_them_with_stopl_stopj():
+    import real_robot
+    tcp = list(FAKE_TCP_OFFSET)
+    q = [0.3, -1.7, 1.9, -1.77, -1.57, 0.0]
+    pose_q = real_robot.tcp_from_q(q, tcp)
+    prev = _real_signal.getsignal(_real_signal.SIGINT)
+    for cfg_kw, move, stop in ((dict(reset_poses=[[0.1, -0.4, 0.05, 3.1, 0.1, 0.0]]), "moveL", "stopL"),
+                               (dict(reset_poses=[pose_q], reset_q=[q]), "moveJ", "stopJ")):
+        cfg = real_robot.RealConfig(**cfg_kw, **_REAL_MOUNT)
+        recv, ctrl, factory = _real_fake_robot(async_polls=100000)   # a move of ~1000 s at 100 polls/s
+        b = real_robot.RealBackend("127.0.0.1", camera_serials=(), config=cfg, rtde_factory=factory,
+                                   gripper_driver=FakeGripper(), log=lambda m: None, handle_sigint=True)
+        timer = _real_threading.Timer(0.4, _real_os.kill, (_real_os.getpid(), _real_signal.SIGINT))
+        timer.start()
+        t0 = _real_time.monotonic()
+        with pytest.raises(KeyboardInterrupt):
+            b.reset(*b.nominal_start(0))
+        assert _real_time.monotonic() - t0 < 2.5
+        timer.join()
+        names = ctrl.names()
+        i = names.index(move)
+        assert ctrl.calls[i][1][-1] is True                           # asynchronous=True
+        assert stop in names[i:] and ctrl.moving is None and recv.speed == [0.0] * 6   # the arm stopped
+        assert names.count(stop) == 1 and "speedStop" in names[i:]
+        assert not any(t.is_alive() for t in b._threads)
+        assert _real_signal.getsignal(_real_signal.SIGINT) is prev
+    # a protective stop mid-move: stopL, one clear error; a move that ends: no stop, forceMode follows
+    recv, ctrl, factory = _real_fake_robot(async_polls=100000)
+    b = real_robot.RealBackend("127.0.0.1", camera_serials=(), gripper_driver=FakeGripper(), log=lambda m: None,
+                               rtde_factory=factory, handle_sigint=False,
+                               config=real_robot.RealConfig(reset_poses=[[0.1, -0.4, 0.05, 3.1, 0.1, 0.0]],
+                                                            **_REAL_MOUNT))
+    _real_threading.Timer(0.3, lambda: setattr(recv, "safety_mode", 3)).start()
+    with pytest.raises(real_robot.HardwareUnavailable, match="reset stopped: .*protective stop"):
+        b.reset(*b.nominal_start(0))
+    assert "stopL" in ctrl.names()
+    b, recv, ctrl, _, _ = _real_backend()
+    try:
+        b.reset(*b.nominal_start(0))
+        assert "stopL" not in ctrl.names() and "forceMode" in ctrl.names()[ctrl.names().index("moveL"):]
+        assert [c for c in ctrl.calls if c[0] == "moveL"][-1][1][-1] is True   # asynchronous, polled to its end
+    finally:
+        b.close()
+
+
+def test_real_reset_q_must_agree_with_reset_poses_by_forward_kinematics():
+    from scipy.spatial.transform import Rotation as R
+
+    import real_robot
+    tcp = list(FAKE_TCP_OFFSET)
+    q = [0.3, -1.7, 1.9, -1.77, -1.57, 0.0]
+    pose = real_robot.tcp_from_q(q, tcp)
+    real_robot.RealConfig(reset_poses=[pose], reset_q=[q], tcp_offset=tcp).validate()
+    moved = list(pose)
+    moved[1] += 0.006                                                 # 6 mm > 5 mm
+    with pytest.raises(ValueError, match=r"reset_q\[0\] puts the TCP 6.0 mm / 0.0 deg from reset_poses\[0\]"):
+        real_robot.RealConfig(reset_poses=[moved], reset_q=[q], tcp_offset=tcp).validate()
+    turned = pose[:3] + list((R.from_rotvec(pose[3:]) * R.from_euler("z", 3, degrees=True)).as_rotvec())
+    with pytest.raises(ValueError, match="3.0 deg"):
+        real_robot.make_config(reset_poses=[turned], reset_q=[q], tcp_offset=tcp)
+    near = list(pose)
+    near[0] += 0.004                                                  # 4 mm: within
+    real_robot.make_config(reset_poses=[near], reset_q=[q], tcp_offset=tcp)
+    with pytest.raises(ValueError, match="reset_q is given but tcp_offset is not"):
+        real_robot.make_config(reset_poses=[pose], reset_q=[q])
+    # the FK itself: the zero pose's flange (UR's DH: x = -(a2 + a3) ... ) plus a 0.175 m tool along the flange z
+    T = __import__("hardware").ur5e_frames([0.0] * 6)[-1]
+    np.testing.assert_allclose(real_robot.tcp_from_q([0.0] * 6, tcp)[:3], T[:3, 3] + 0.175 * T[:3, 2], atol=1e-12)
+
+
+def test_real_d405_mode_it_does_not_list_is_refused_naming_what_it_has_and_auto_exposure_is_on():
+    import hardware
+    rs = FakeRealSense(profiles=[p for p in __import__("testing_fakes").D405_PROFILES if p[2] != 640])
+    with pytest.raises(ValueError) as e:
+        hardware.RealSenseCameras(["111", "222"], rs=rs, need_rgb=False, need_points=False)
+    msg = str(e.value)
+    assert msg.startswith("camera 111: depth z16 640x480 at 15 fps is not a mode it lists; it has depth z16: ")
+    assert "1280x720 at 5/15/30 fps" in msg and "848x480 at 5/15/30/60/90 fps" in msg and "\n" not in msg
+    assert rs.started == []                                           # refused before any stream started
+    cfg = hardware.HardwareConfig(width=848, height=480)              # a mode it has
+    cams = hardware.RealSenseCameras(["111", "222"], cfg, rs=rs, need_rgb=True, need_points=False)
+    cams.close()
+    rs = FakeRealSense()
+    cams = hardware.RealSenseCameras(["111", "222"], rs=rs, need_rgb=False, need_points=False)
+    cams.close()
+    assert rs.options == {"111": {"enable_auto_exposure": 1.0}, "222": {"enable_auto_exposure": 1.0}}
+
+
+def test_real_stale_frames_are_dropped_counted_and_never_observed():
+    import real_robot
+    rs = FakeRealSense()
+    recv, ctrl, factory = _real_fake_robot()
+    b = real_robot.RealBackend("127.0.0.1", camera_serials=("111", "222"), obs=("state", "depth"), realsense=rs,
+                               rtde_factory=factory, gripper_driver=FakeGripper(), handle_sigint=False,
+                               log=lambda m: None, config=real_robot.RealConfig(camera_timeout_s=0.6, **_REAL_MOUNT))
+    try:
+        assert np.median(b.frames(False, True, False)["depth_m"]) == pytest.approx(0.1)
+        assert b.info()["stale_frames"] == 0
+        rs.frame_age_s = 0.5                                          # frames now arrive 0.5 s old (> 2 x 0.1 s)
+        _real_time.sleep(0.05)
+        _real_threading.Timer(0.25, lambda: setattr(rs, "frame_age_s", 0.0)).start()
+        d = b.frames(False, True, False)["depth_m"]                   # waits for a fresh one
+        assert np.median(d) == pytest.approx(0.1)                     # the stale frames (0.2 m) never came out
+        assert b.info()["stale_frames"] >= 2
+        rs.frame_age_s = 0.5                                          # stale for good: one clear error, not old data
+        _real_time.sleep(0.3)
+        with pytest.raises(RuntimeError, match="camera 111: no fresh frame for 0.6 s"):
+            b.frames(False, True, False)
+    finally:
+        b.close()
+
+
+def test_real_rgb_resize_by_cv2_is_the_exact_area_average():
+    """cv2.resize(INTER_AREA) of the 480x480 crop to 128x128 against the exact pixel-area average (each output
+    pixel averages a 3.75x3.75 pixel area, edge pixels weighted by their overlap): within rounding, and closer than
+    the hand-made resize it replaced (whole-pixel cells of 3 or 4)."""
+    import hardware
+    rng = np.random.default_rng(0)
+    img = rng.integers(0, 256, (480, 640, 3)).astype(np.uint8)
+    W = np.zeros((128, 480))                                          # W[i, j]: pixel j's share of output pixel i
+    for i in range(128):
+        lo, hi = i * 3.75, (i + 1) * 3.75
+        for j in range(int(lo), int(np.ceil(hi))):
+            W[i, j] = min(hi, j + 1) - max(lo, j)
+    W /= 3.75
+    crop = img[:, 124:604].astype(np.float64)
+    exact = np.stack([W @ crop[..., c] @ W.T for c in range(3)], -1)[..., ::-1]   # (128, 128, 3) RGB
+    got = hardware.rgb_to_128(img).astype(np.float64)
+    idx = np.floor(np.arange(128) * 480 / 128).astype(int)           # the replaced hand-made resize
+    sums = np.add.reduceat(np.add.reduceat(crop, idx, axis=0), idx, axis=1)
+    n = np.diff(np.r_[idx, 480])
+    old = np.round(sums / (n[:, None, None] * n[None, :, None]))[..., ::-1]
+    assert np.abs(got - exact).max() <= 1.0
+    assert np.abs(got - exact).mean() < 0.5 * np.abs(old - exact).mean()
+    flat = np.full((480, 640, 3), (10, 20, 30), np.uint8)
+    assert (hardware.rgb_to_128(flat) == (30, 20, 10)).all()
+
+
+def _real_look_at(eye, target, roll):
+    """(4, 4) camera -> base for a camera at `eye` looking at `target` (z forward), turned by `roll` about z."""
+    from scipy.spatial.transform import Rotation as R
+    z = (target - eye) / np.linalg.norm(target - eye)
+    x = np.cross([0.0, 0.0, 1.0], z) if abs(z[2]) < 0.99 else np.array([1.0, 0.0, 0.0])
+    x /= np.linalg.norm(x)
+    T = np.eye(4)
+    T[:3, :3] = np.c_[x, np.cross(z, x), z] @ R.from_euler("z", roll).as_matrix()
+    T[:3, 3] = eye
+    return T
+
+
+def test_real_hand_eye_recovers_a_known_camera_to_flange_from_rendered_charuco_views(tmp_path):
+    """Synthetic eye-in-hand: a ChArUco board (cv2.aruco) rendered by a pinhole camera (warpPerspective) at random
+    flange poses, the camera -> flange transform known; the whole procedure (detect, solvePnP, calibrateHandEye,
+    the atomic file) recovers it within 1 mm / 0.5 deg, and the file loads as the fusion extrinsics."""
+    import json
+
+    import cv2
+    from scipy.spatial.transform import Rotation as R
+
+    import calibration
+    import hardware
+    rng = np.random.default_rng(1)
+    board = calibration.make_board()
+    K = np.array([[430.0, 0, 320], [0, 430.0, 240], [0, 0, 1]])
+    dist = np.zeros(5)
+    px_m = 0.0005                                                     # board image: 0.5 mm per pixel
+    size = (int(7 * 0.03 / px_m), int(5 * 0.03 / px_m))
+    art = board.generateImage(size)
+    X = []                                                            # true camera -> flange, per camera
+    for s in (1.0, -1.0):                                             # the nominal mount: +-31 deg, 10 cm aside
+        T = np.eye(4)
+        T[:3, :3] = R.from_euler("x", s * 31, degrees=True).as_matrix()
+        T[:3, 3] = [0.0, s * 0.1025, 0.09]
+        X.append(T)
+    T_bb = np.eye(4)                                                  # board -> base: face up on the table (board
+    T_bb[:3, :3] = R.from_euler("x", 180, degrees=True).as_matrix()   #   z points into the board, OpenCV's way)
+    T_bb[:3, 3] = [-0.45, -0.3, 0.0]
+    centre = (T_bb @ [0.105, 0.075, 0.0, 1.0])[:3]                    # the board's middle in the base frame
+    flanges = []
+    for i in range(15):
+        eye = centre + np.r_[rng.uniform(-0.16, 0.16, 2), 0.0] + [0, 0, rng.uniform(0.25, 0.32)]   # 20-35 deg
+        cam1 = _real_look_at(eye, centre + np.r_[rng.uniform(-0.02, 0.02, 2), 0.0], rng.uniform(-1.2, 1.2))
+        flanges.append(cam1 @ np.linalg.inv(X[0]))
+
+    def render(T_base_cam):
+        T_cb = np.linalg.inv(T_base_cam) @ T_bb                       # board -> camera
+        H = K @ np.c_[T_cb[:3, 0], T_cb[:3, 1], T_cb[:3, 3]] @ [[px_m, 0, px_m / 2], [0, px_m, px_m / 2], [0, 0, 1]]
+        return cv2.warpPerspective(art, H, (640, 480), borderValue=255, flags=cv2.INTER_LINEAR)
+    state = {"i": -1}
+
+    def capture():
+        T_f = flanges[state["i"]]
+        return [(render(T_f @ X[c]), K, dist) for c in range(2)]
+    out = str(tmp_path / "handeye.json")
+    seen = []
+    got, res = calibration.hand_eye_calibrate(capture, lambda: flanges[state["i"]], 15, out, FAKE_TCP_OFFSET, 0.085,
+                                             board=board, between=lambda i: state.update(i=i), log=seen.append)
+    for c in range(2):
+        err = np.linalg.inv(X[c]) @ got[c]
+        assert np.linalg.norm(err[:3, 3]) < 1e-3 and np.degrees(R.from_matrix(err[:3, :3]).magnitude()) < 0.5, err
+        assert res[c]["poses"] >= 8 and res[c]["board_position_mm_max"] < 2.0
+    data = json.load(open(out))
+    assert data["residuals"] == res and np.allclose(data["camera_to_flange"], got)
+    fused = hardware.load_calibration(out)                            # the backend's file: camera -> fused
+    T_tcp = np.eye(4)
+    T_tcp[2, 3] = FAKE_TCP_OFFSET[2]
+    f2t = np.eye(4)
+    f2t[2, 3] = -0.085
+    np.testing.assert_allclose(f2t @ fused[0], np.linalg.inv(T_tcp) @ got[0], atol=1e-9)
+    with pytest.raises(ValueError, match="hand-eye needs >= 3 poses"):
+        calibration.solve_hand_eye(flanges[:2], flanges[:2])
+
+
 # --- the documented example configuration, exactly as printed --------------------------------------------------------
 def _real_readme_example_json() -> str:
     """The example configuration block: the first json block of docs/REAL_ROBOT.md."""
