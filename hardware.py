@@ -5,8 +5,11 @@ fields on top), the fail-fast TCP probe (`probe_tcp`) and the ur_rtde factory (`
 register layout (`epick_pack_*` / `epick_unpack_*`), its two transports (`UrcapTransport`: ASCII over the URCap socket;
 `ModbusTransport`: Modbus RTU) and the driver `Gripper` over either (`make_gripper`), the D405 capture and image
 resizing to 128x128 (`RealSenseCameras`, `depth_to_128`, `rgb_to_128`), the camera -> fused-frame extrinsics and their
-file I/O (`nominal_extrinsics`, `save_calibration`, `load_calibration`), the ICP fine-calibration (`calibrate`) and
-the UR5e's kinematics from its DH table (`ur5e_frames`, `ur5e_jacobian`, `ur5e_lift_qd`: the reset's lift).
+file I/O (`nominal_extrinsics`, `save_calibration`, `load_calibration`) and
+the UR5e's kinematics from its DH table (`ur5e_frames`, `ur5e_jacobian`, `ur5e_lift_qd`: the reset's lift;
+`tcp_from_q`, `pose_error`), the UR safety modes and the pre-flight checks of the mount (`preflight`: TCP offset,
+payload, force at rest). The cameras open only modes the device lists, with auto-exposure on, and drop (and count)
+frames older than frame_max_age_s. The ICP and hand-eye calibration are calibration.py's.
 It does not own the control loop, the safety box or the reset motion (real_robot.py), nor observation building
 (env.py). Hardware libraries (ur_rtde, pyrealsense2, pymodbus, pyserial, open3d) are imported lazily, only when a
 driver is built; install them with `pip install -r requirements-real.txt`. Nothing here moves the arm.

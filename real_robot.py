@@ -4,10 +4,11 @@ Owns: `RealBackend` (the env.py Backend contract on hardware: a 100 Hz control t
 through ur_rtde forceMode, a gripper thread, the reset motion), `RealConfig` (hardware.HardwareConfig plus per-box
 reset poses, safety box, force-mode and reset-motion settings; JSON-loadable) and `make_config`, the safety clipping
 (`clip_to_safety_box`), the reset's lift (with hardware.ur5e_lift_qd), and a small hardware CLI
-(`python real_robot.py check | dry-run | calibrate`). The device drivers (ur_rtde factory, EPick, RealSense, ICP
-calibration) are hardware.py's; the control law is controller.py's; observation building (depth_to_uint8, voxelize)
-is env.py's. Hardware libraries (ur_rtde, pyrealsense2, open3d, pyserial) are imported lazily, only on this path;
-install them with `pip install -r requirements-real.txt`.
+(`python real_robot.py check | dry-run | calibrate`: `check` prints one pass/fail row per pre-flight check). The
+device drivers (ur_rtde factory, EPick, RealSense) are hardware.py's, the calibration calibration.py's; the control
+law is controller.py's; observation building (depth_to_uint8, voxelize) is env.py's. Hardware libraries (ur_rtde,
+pyrealsense2, open3d, pyserial) are imported lazily, only on this path; install them
+with `pip install -r requirements-real.txt`.
 
 Constructor (env.py does `RealBackend(**kw)` with the kwargs given to `BoxPickEnv(backend="real", **kw)`):
 
@@ -31,13 +32,15 @@ Explicit arguments override the config's fields. Tests inject fakes with the key
 `HardwareUnavailable` error naming the address, serial or port it could not reach; a missing library raises ImportError
 naming its pip package.
 
-Safety (all on): targets clipped to the workspace box and the orientation limits (voxel-serl.md §2), non-finite
-targets refused and non-finite wrenches never sent, force truncation (controller.py), forceMode failure or RTDE drop
--> truncate + reconnect, the safety state polled every tick (a protective or emergency stop ends the episode, is said
-in one line, and is never followed by an automatic reconnect or script upload), the RTDE watchdog (setWatchdog after
-each connect, kicked every tick: the robot stops the arm itself when the control thread stalls), the reset's lift by
-speedJ from the UR5e kinematics near the elbow singularity, and a clean stop (forceModeStop, speedStop, suction
-released, threads joined) on any exception, on Ctrl-C and at exit.
+Safety (all on): targets clipped to the workspace box and the orientation limits (voxel-serl.md §2), non-finite targets
+refused and non-finite wrenches never sent, force truncation (controller.py), forceMode failure or RTDE drop -> truncate
++ reconnect, the safety state polled every tick (a protective or emergency stop ends the episode, is said in one line,
+and is never followed by an automatic reconnect or script upload), the RTDE watchdog (setWatchdog after each connect,
+kicked every tick: the robot stops the arm itself when the control thread stalls), the reset's lift by speedJ from the
+UR5e kinematics near the elbow singularity, the pre-flight checks at every start (the pendant's TCP must match
+tcp_offset within 1 mm / 1 deg, the payload is set from the config; hardware.preflight), the reset moves in ur_rtde's
+asynchronous form, stopped with stopL / stopJ on Ctrl-C, an error or a safety stop, and a clean stop (forceModeStop,
+speedStop, suction released, threads joined) on any exception, on Ctrl-C and at exit.
 """
 from __future__ import annotations
 

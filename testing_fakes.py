@@ -5,6 +5,10 @@ RTDEReceiveInterface / RTDEControlInterface (`FakeRTDEReceive`, `FakeRTDEControl
 (`FakeGripper`), a local socket server speaking the Robotiq URCap ASCII protocol (`FakeUrcapServer`), a pymodbus
 server holding the EPick registers (`FakeEpickModbus`) and the parts of pyrealsense2 the cameras use
 (`FakeRealSense`). No hardware and no network beyond 127.0.0.1.
+
+The ur_rtde and pyrealsense2 fakes are strict (`StrictAPI`): they offer only the methods and argument signatures
+the real libraries have, from tables read out of the real wheels' bindings (UR_RTDE_CONTROL_API,
+UR_RTDE_RECEIVE_API, RS_*_API), so a misspelled method or a wrong argument order fails a test as it would on the arm.
 """
 import asyncio
 import functools
