@@ -4,7 +4,8 @@ Owns: the board (`make_board`), its detection and pose in one image (`detect_boa
 solve over N arm poses (`solve_hand_eye`: cv2.calibrateHandEye, with the residuals: how far the board's base-frame
 pose scatters over the poses), the conversion to the fusion extrinsics file that hardware.load_calibration reads
 (`fusion_from_hand_eye`) and its atomic write (`save_hand_eye`), and the procedure `hand_eye_calibrate` that
-`python real_robot.py calibrate --hand-eye` runs. The standard lab procedure: a ChArUco board fixed on the table,
+`python real_robot.py calibrate --hand-eye` runs (closed form, then refined on the reprojection error:
+`refine_hand_eye`). The standard lab procedure: a ChArUco board fixed on the table,
 the arm moved to N poses (rotations about different axes, 20-40 deg apart), both cameras seeing the board at each.
 It also holds the camera-to-camera ICP fine-calibration (`icp_calibrate`, the reference's CalibrationTread) and the
 `calibrate` command (`run_calibrate`). It does not own the cameras or the arm (hardware.py, real_robot.py);
@@ -68,15 +69,16 @@ def board_pose(obj_pts: np.ndarray, img_pts: np.ndarray, K: np.ndarray, dist: np
 
 
 def detect_board(image: np.ndarray, board, K: np.ndarray, dist: np.ndarray):
-    """(T board -> camera (4, 4), corners found, RMS px) from one grey or BGR image, or None when fewer than
-    MIN_CORNERS ChArUco corners are found (cv2.aruco.CharucoDetector, OpenCV >= 4.7)."""
+    """(T board -> camera (4, 4), corners found, RMS px, board points (N, 3), image points (N, 2)) from one grey or
+    BGR image, or None when fewer than MIN_CORNERS ChArUco corners are found (cv2.aruco.CharucoDetector, OpenCV >=
+    4.7)."""
     grey = image if image.ndim == 2 else cv2.cvtColor(image, cv2.COLOR_BGR2GRAY)
     corners, ids, _, _ = cv2.aruco.CharucoDetector(board).detectBoard(grey)
     if ids is None or len(ids) < MIN_CORNERS:
         return None
     obj, img = board.matchImagePoints(corners, ids)
     T, rms = board_pose(obj, img, K, dist)
-    return T, len(ids), rms
+    return T, len(ids), rms, obj.reshape(-1, 3), img.reshape(-1, 2)
 
 
 def solve_hand_eye(base_flange: Sequence[np.ndarray], cam_board: Sequence[np.ndarray],
@@ -102,6 +104,40 @@ def solve_hand_eye(base_flange: Sequence[np.ndarray], cam_board: Sequence[np.nda
     return X, {"poses": len(boards), "board_position_mm_max": float(dp.max()),
                "board_position_mm_rms": float(np.sqrt(np.mean(dp ** 2))), "board_angle_deg_max": float(da.max()),
                "board_angle_deg_rms": float(np.sqrt(np.mean(da ** 2)))}
+
+
+def _pose6(T: np.ndarray) -> np.ndarray:
+    return np.r_[R.from_matrix(T[:3, :3]).as_rotvec(), T[:3, 3]]
+
+
+def _matrix6(p: np.ndarray) -> np.ndarray:
+    T = np.eye(4)
+    T[:3, :3], T[:3, 3] = R.from_rotvec(p[:3]).as_matrix(), p[3:6]
+    return T
+
+
+def refine_hand_eye(X0: np.ndarray, base_flange: Sequence[np.ndarray], views: Sequence[tuple]) -> tuple:
+    """X and the board's base-frame pose B, refined together by least squares on the reprojection error of every
+    detected corner in every view (scipy least_squares from X0 and the mean board pose), which the closed-form
+    AX = XB solve does not minimise: a nearly head-on view's tilt ambiguity no longer enters X. views: per pose
+    (board points (N, 3), image points (N, 2), K, dist). -> (X (4, 4), B (4, 4), RMS px)."""
+    from scipy.optimize import least_squares
+    boards = [Tf @ X0 @ board_pose(o, i, K, d)[0] for Tf, (o, i, K, d) in zip(base_flange, views)]
+    B0 = np.eye(4)
+    B0[:3, :3] = R.from_matrix(np.stack([b[:3, :3] for b in boards])).mean().as_matrix()
+    B0[:3, 3] = np.mean([b[:3, 3] for b in boards], axis=0)
+
+    def residuals(p):
+        X, B = _matrix6(p[:6]), _matrix6(p[6:])
+        out = []
+        for Tf, (obj, img, K, dist) in zip(base_flange, views):
+            T_cb = np.linalg.inv(Tf @ X) @ B
+            rvec = R.from_matrix(T_cb[:3, :3]).as_rotvec()
+            out.append((cv2.projectPoints(obj, rvec, T_cb[:3, 3], K, dist)[0].reshape(-1, 2) - img).ravel())
+        return np.concatenate(out)
+    sol = least_squares(residuals, np.r_[_pose6(X0), _pose6(B0)], x_scale=np.tile(np.r_[[0.01] * 3, [0.001] * 3], 2),
+                        loss="soft_l1", f_scale=0.5)         # px: a few mislocated corners do not pull X
+    return _matrix6(sol.x[:6]), _matrix6(sol.x[6:]), float(np.sqrt(np.mean(sol.fun ** 2)))
 
 
 def fusion_from_hand_eye(cam_flange: np.ndarray, tcp_offset: Sequence[float], cup_lip_z_in_fused_m: float):
@@ -144,12 +180,21 @@ def hand_eye_calibrate(capture: Callable[[], list], flange_pose: Callable[[], np
             log(f"pose {i + 1}/{n_poses}, camera {c + 1}: " + (f"{det[1]} corners, {det[2]:.2f} px RMS" if det
                                                                  else "board not found (skipped)"))
             if det:
-                seen[c].append((T_bf, det[0]))
+                seen[c].append((T_bf, det[0], (det[3], det[4], K, dist)))
     Xs, res = [], []
     for c in range(2):
-        X, r = solve_hand_eye([a for a, _ in seen[c]], [b for _, b in seen[c]])
-        log(f"camera {c + 1}: {r['poses']} poses, board scatter {r['board_position_mm_max']:.2f} mm / "
-            f"{r['board_angle_deg_max']:.2f} deg (max)")
+        if len(seen[c]) < 3:
+            raise RuntimeError(f"hand-eye: camera {c + 1} saw the board at {len(seen[c])} of {n_poses} poses (needs "
+                               f">= 3; more is better): check the lighting, the board's size and that both cameras "
+                               f"see it whole")
+        X0, r = solve_hand_eye([v[0] for v in seen[c]], [v[1] for v in seen[c]])
+        X, _, r["reprojection_px_rms"] = refine_hand_eye(X0, [v[0] for v in seen[c]], [v[2] for v in seen[c]])
+        d = np.linalg.inv(X0) @ X
+        r["refinement_mm"] = float(np.linalg.norm(d[:3, 3]) * 1e3)
+        r["refinement_deg"] = float(np.degrees(R.from_matrix(d[:3, :3]).magnitude()))
+        log(f"camera {c + 1}: {r['poses']} poses, closed form: board scatter {r['board_position_mm_max']:.2f} mm / "
+            f"{r['board_angle_deg_max']:.2f} deg (max); refined on the reprojection error: "
+            f"{r['reprojection_px_rms']:.2f} px RMS, moved {r['refinement_mm']:.2f} mm / {r['refinement_deg']:.2f} deg")
         Xs.append(X)
         res.append(r)
     save_hand_eye(out, np.stack(Xs), res, tcp_offset, cup_lip_z_in_fused_m)
@@ -239,9 +284,16 @@ def run_calibrate(cfg: HardwareConfig, out: str, samples: int, hand_eye: bool) -
         recv = default_rtde_factory("receive", cfg.robot_ip)
         T_tcp_inv = np.linalg.inv(pose_to_matrix(cfg.tcp_offset))
 
-        def capture():
+        def capture():                              # frames captured after the Enter (the arm at rest), each camera
+            t0, deadline = time.monotonic(), time.monotonic() + cfg.camera_timeout_s
+            frames = cams.raw()
+            while any(f["t"] < t0 for f in frames):
+                if time.monotonic() > deadline:
+                    raise RuntimeError(f"calibrate: no new camera frame within {cfg.camera_timeout_s:g} s")
+                time.sleep(0.01)
+                frames = cams.raw()
             return [(f["color"], np.array([[fi[0], 0, fi[2]], [0, fi[1], fi[3]], [0, 0, 1.0]]), np.array(fi[4]))
-                    for f in cams.raw() for fi in [f["color_intrinsics"]]]
+                    for f in frames for fi in [f["color_intrinsics"]]]
         try:
             hand_eye_calibrate(
                 capture, lambda: pose_to_matrix(recv.getActualTCPPose()) @ T_tcp_inv, samples, out,

@@ -261,13 +261,14 @@ def clip_to_safety_box(pos, quat, reset_quat, cfg: RealConfig) -> tuple[np.ndarr
 # ---------------------------------------------------------------------------------------------------------------------
 class RealBackend:
     """env.py's Backend on the UR5e (see the module docstring for the constructor and its kwargs)."""
+    preflight_refuses = True    # a wrong TCP or payload ends the construction; only `check` (_CheckBackend) goes on
 
     def __init__(self, robot_ip: str | None = None, camera_serials: Sequence[str] | None = None,
                  gripper: str | None = None, gripper_port: str | None = None, calibration: str | None = None,
                  config: RealConfig | str | None = None, dry_run: bool = False, obs: Sequence[str] | None = None,
                  controller_config: ControllerConfig | None = None, *, rtde_factory=None, realsense=None,
                  gripper_driver=None, log: Callable[[str], None] = print, handle_sigint: bool = True,
-                 preflight_refuses: bool = True, **config_fields):
+                 **config_fields):
         explicit = {name: value for name, value in (("robot_ip", robot_ip), ("gripper", gripper),
                                                     ("gripper_port", gripper_port), ("calibration", calibration))
                     if value is not None}
@@ -316,7 +317,7 @@ class RealBackend:
                 for name, ok, detail in self.checks:
                     if not ok and name == "watchdog":
                         raise HardwareUnavailable(detail)
-                    if not ok and name in ("TCP offset", "payload") and preflight_refuses:
+                    if not ok and name in ("TCP offset", "payload") and self.preflight_refuses:
                         raise ValueError(f"robot {cfg.robot_ip}: {name}: {detail}")
                 self._rtde_c.zeroFtSensor()         # after the force-at-rest reading (it would zero it)
             self.ctrl = ImpedanceController(controller_config or ControllerConfig())
@@ -902,10 +903,16 @@ def _cli(argv=None) -> int:
         return 1
 
 
+class _CheckBackend(RealBackend):
+    """The backend as `check` builds it: a failed pre-flight row is reported in the table, not raised (not an
+    --env-kw option, so no run can skip the TCP / payload refusal)."""
+    preflight_refuses = False
+
+
 def _check(kw: dict) -> int:
     """`check`: connect (the control script is uploaded, nothing moves), run the pre-flight checks, read the
     gripper and the cameras once; print one table row per check; 0 when every row passes, else 1."""
-    with RealBackend(**kw, dry_run=False, obs=("state", "rgb", "depth", "voxel"), preflight_refuses=False) as b:
+    with _CheckBackend(**kw, dry_run=False, obs=("state", "rgb", "depth", "voxel")) as b:
         s = b.state()
         rows = [("robot (RTDE)", True, f"{b.cfg.robot_ip}: TCP pose "
                                        f"{np.round(pos_quat_to_ur_pose(s.pos, s.quat), 4).tolist()}, joints (for "

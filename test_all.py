@@ -3681,26 +3681,20 @@ def _real_look_at(eye, target, roll):
     return T
 
 
-def test_real_hand_eye_recovers_a_known_camera_to_flange_from_rendered_charuco_views(tmp_path):
-    """Synthetic eye-in-hand: a ChArUco board (cv2.aruco) rendered by a pinhole camera (warpPerspective) at random
-    flange poses, the camera -> flange transform known; the whole procedure (detect, solvePnP, calibrateHandEye,
-    the atomic file) recovers it within 1 mm / 0.5 deg, and the file loads as the fusion extrinsics."""
-    import json
-
+def _real_charuco_scene(K, n=15, seed=1):
+    """A ChArUco board face up on the table, two wrist cameras at a known camera -> flange mount (X: the nominal
+    +-31 deg, 10 cm aside), n flange poses 25-32 cm above the board, tilted 20-35 deg and turned up to 70 deg about
+    the view axis, and render(T camera -> base) -> the (480, 640) image a pinhole camera K sees (warpPerspective)."""
     import cv2
     from scipy.spatial.transform import Rotation as R
 
     import calibration
-    import hardware
-    rng = np.random.default_rng(1)
+    rng = np.random.default_rng(seed)
     board = calibration.make_board()
-    K = np.array([[430.0, 0, 320], [0, 430.0, 240], [0, 0, 1]])
-    dist = np.zeros(5)
     px_m = 0.0005                                                     # board image: 0.5 mm per pixel
-    size = (int(7 * 0.03 / px_m), int(5 * 0.03 / px_m))
-    art = board.generateImage(size)
-    X = []                                                            # true camera -> flange, per camera
-    for s in (1.0, -1.0):                                             # the nominal mount: +-31 deg, 10 cm aside
+    art = board.generateImage((int(7 * 0.03 / px_m), int(5 * 0.03 / px_m)))
+    X = []
+    for s in (1.0, -1.0):
         T = np.eye(4)
         T[:3, :3] = R.from_euler("x", s * 31, degrees=True).as_matrix()
         T[:3, 3] = [0.0, s * 0.1025, 0.09]
@@ -3710,8 +3704,8 @@ def test_real_hand_eye_recovers_a_known_camera_to_flange_from_rendered_charuco_v
     T_bb[:3, 3] = [-0.45, -0.3, 0.0]
     centre = (T_bb @ [0.105, 0.075, 0.0, 1.0])[:3]                    # the board's middle in the base frame
     flanges = []
-    for i in range(15):
-        eye = centre + np.r_[rng.uniform(-0.16, 0.16, 2), 0.0] + [0, 0, rng.uniform(0.25, 0.32)]   # 20-35 deg
+    for _ in range(n):
+        eye = centre + np.r_[rng.uniform(-0.16, 0.16, 2), 0.0] + [0, 0, rng.uniform(0.25, 0.32)]
         cam1 = _real_look_at(eye, centre + np.r_[rng.uniform(-0.02, 0.02, 2), 0.0], rng.uniform(-1.2, 1.2))
         flanges.append(cam1 @ np.linalg.inv(X[0]))
 
@@ -3719,19 +3713,34 @@ def test_real_hand_eye_recovers_a_known_camera_to_flange_from_rendered_charuco_v
         T_cb = np.linalg.inv(T_base_cam) @ T_bb                       # board -> camera
         H = K @ np.c_[T_cb[:3, 0], T_cb[:3, 1], T_cb[:3, 3]] @ [[px_m, 0, px_m / 2], [0, px_m, px_m / 2], [0, 0, 1]]
         return cv2.warpPerspective(art, H, (640, 480), borderValue=255, flags=cv2.INTER_LINEAR)
+    return board, X, flanges, render
+
+
+def test_real_hand_eye_recovers_a_known_camera_to_flange_from_rendered_charuco_views(tmp_path):
+    """Synthetic eye-in-hand: a ChArUco board (cv2.aruco) rendered by a pinhole camera at 10 flange poses, the
+    camera -> flange transform known; the whole procedure (detect, solvePnP, calibrateHandEye, the refinement on
+    the reprojection error, the atomic file) recovers it within 1 mm / 0.5 deg, and the file loads as the
+    fusion extrinsics."""
+    import json
+
+    from scipy.spatial.transform import Rotation as R
+
+    import calibration
+    import hardware
+    K = np.array([[430.0, 0, 320], [0, 430.0, 240], [0, 0, 1]])
+    board, X, flanges, render = _real_charuco_scene(K, n=10)
     state = {"i": -1}
 
     def capture():
         T_f = flanges[state["i"]]
-        return [(render(T_f @ X[c]), K, dist) for c in range(2)]
+        return [(render(T_f @ X[c]), K, np.zeros(5)) for c in range(2)]
     out = str(tmp_path / "handeye.json")
-    seen = []
-    got, res = calibration.hand_eye_calibrate(capture, lambda: flanges[state["i"]], 15, out, FAKE_TCP_OFFSET, 0.085,
-                                             board=board, between=lambda i: state.update(i=i), log=seen.append)
+    got, res = calibration.hand_eye_calibrate(capture, lambda: flanges[state["i"]], 10, out, FAKE_TCP_OFFSET, 0.085,
+                                             board=board, between=lambda i: state.update(i=i), log=lambda m: None)
     for c in range(2):
         err = np.linalg.inv(X[c]) @ got[c]
         assert np.linalg.norm(err[:3, 3]) < 1e-3 and np.degrees(R.from_matrix(err[:3, :3]).magnitude()) < 0.5, err
-        assert res[c]["poses"] >= 8 and res[c]["board_position_mm_max"] < 2.0
+        assert res[c]["poses"] >= 6 and res[c]["reprojection_px_rms"] < 0.5
     data = json.load(open(out))
     assert data["residuals"] == res and np.allclose(data["camera_to_flange"], got)
     fused = hardware.load_calibration(out)                            # the backend's file: camera -> fused
@@ -3742,6 +3751,50 @@ def test_real_hand_eye_recovers_a_known_camera_to_flange_from_rendered_charuco_v
     np.testing.assert_allclose(f2t @ fused[0], np.linalg.inv(T_tcp) @ got[0], atol=1e-9)
     with pytest.raises(ValueError, match="hand-eye needs >= 3 poses"):
         calibration.solve_hand_eye(flanges[:2], flanges[:2])
+    with pytest.raises(RuntimeError, match="camera 1 saw the board at 0 of 3 poses"):   # nothing to see
+        calibration.hand_eye_calibrate(lambda: [(np.full((480, 640), 255, np.uint8), K, np.zeros(5))] * 2,
+                                       lambda: flanges[0], 3, out, FAKE_TCP_OFFSET, 0.085, log=lambda m: None)
+
+
+def test_real_calibrate_hand_eye_cli_reads_the_arm_and_both_cameras(monkeypatch, tmp_path, capsys):
+    """`real_robot.py calibrate --hand-eye`: the flange pose from RTDE receive (TCP pose minus tcp_offset), colour
+    from both cameras with their own intrinsics (the strict pyrealsense2 fake, rendering the board), the operator's
+    Enter between poses; the file holds the true camera -> flange."""
+    import json
+
+    from scipy.spatial.transform import Rotation as R
+
+    import calibration
+    import hardware
+    import real_robot
+    from real_robot import pos_quat_to_ur_pose
+    K = np.array([[0.667 * 640, 0, 320], [0, 0.667 * 640, 240], [0, 0, 1]])   # the fake D405's colour intrinsics
+    board, X, flanges, render = _real_charuco_scene(K, n=8)
+    rs, recv = FakeRealSense(), FakeRTDEReceive()
+    T_tcp = hardware.pose_to_matrix(FAKE_TCP_OFFSET)
+    now = {"i": 0}
+    cam_of = {"111": 0, "222": 1}
+    rs.color_fn = lambda serial: np.repeat(render(flanges[now["i"]] @ X[cam_of[serial]])[..., None], 3, -1)
+
+    def enter(prompt):                                                # the operator moves the arm, then Enter
+        now["i"] = int(prompt.split("/")[0].split()[-1]) - 1
+        T = flanges[now["i"]] @ T_tcp
+        recv.pose = pos_quat_to_ur_pose(T[:3, 3], R.from_matrix(T[:3, :3]).as_quat())
+        return ""                                                     # (calibrate waits for frames after this)
+    monkeypatch.setattr("builtins.input", enter)
+    monkeypatch.setattr(calibration, "probe_tcp", lambda *a: None)
+    monkeypatch.setattr(calibration, "default_rtde_factory", lambda kind, ip: recv)
+    cams = hardware.RealSenseCameras
+    monkeypatch.setattr(calibration, "RealSenseCameras", lambda serials, c=None, r=None, **k: cams(serials, c, rs, **k))
+    out = str(tmp_path / "fusion.json")
+    kw = json.dumps(dict(robot_ip="10.0.0.2", camera_serials=["111", "222"], **_REAL_MOUNT))
+    assert real_robot._cli(["calibrate", "--env-kw", kw, "--hand-eye", "--samples", "8", "--out", out]) == 0
+    got = np.array(json.load(open(out))["camera_to_flange"])
+    for c in range(2):
+        err = np.linalg.inv(X[c]) @ got[c]
+        assert np.linalg.norm(err[:3, 3]) < 1e-3 and np.degrees(R.from_matrix(err[:3, :3]).magnitude()) < 0.5
+    assert "hand-eye calibration -> " + out in capsys.readouterr().out
+    assert not recv.connected                                         # disconnected at the end
 
 
 # --- the documented example configuration, exactly as printed --------------------------------------------------------

@@ -775,6 +775,7 @@ class FakeRealSense(StrictAPI):
         self.profiles = list(profiles)
         self.options = {}                                           # serial -> {option: value} set on its sensor
         self.frame_age_s, self.stale_depth = 0.0, 2000
+        self.color_fn = None                                        # serial -> (480, 640, 3) BGR image, else blue
 
     def context(self, json_settings=None):
         fake = self
@@ -877,13 +878,16 @@ class FakeRealSense(StrictAPI):
 
             def wait_for_frames(self, timeout_ms=5000):
                 time.sleep(0.01)
+                ts = (time.time() - fake.frame_age_s) * 1e3             # captured now (before the image is made)
                 stale = fake.frame_age_s > 0
                 d = np.full((480, 640), fake.stale_depth if stale else 1000, np.uint16)
                 d[240, 300] = 500
                 d[0:10, 200:210] = 0
-                c = np.zeros((480, 640, 3), np.uint8)
-                c[..., 0] = 255                                     # blue in BGR
-                ts = (time.time() - fake.frame_age_s) * 1e3
+                if fake.color_fn is not None:
+                    c = np.ascontiguousarray(fake.color_fn(self._serial), np.uint8)
+                else:
+                    c = np.zeros((480, 640, 3), np.uint8)
+                    c[..., 0] = 255                                 # blue in BGR
                 return _FakeFrameset(_FakeFrame(d, _FakeIntr(640, 480), "depth", ts),
                                      _FakeFrame(c, _FakeIntr(640, 480), "color", ts), ts, "global_time")
 
