@@ -3546,10 +3546,13 @@ def test_real_reset_moves_are_asynchronous_and_ctrl_c_or_a_stop_ends_them_with_s
         timer = _real_threading.Timer(0.4, _real_os.kill, (_real_os.getpid(), _real_signal.SIGINT))
         timer.start()
         t0 = _real_time.monotonic()
-        with pytest.raises(KeyboardInterrupt):
-            b.reset(*b.nominal_start(0))
+        try:
+            with pytest.raises(KeyboardInterrupt):
+                b.reset(*b.nominal_start(0))
+        finally:                                                      # a move that ended early: no stray Ctrl-C
+            timer.cancel()
+            b.close()
         assert _real_time.monotonic() - t0 < 2.5
-        timer.join()
         names = ctrl.names()
         i = names.index(move)
         assert ctrl.calls[i][1][-1] is True                           # asynchronous=True
@@ -3795,6 +3798,28 @@ def test_real_calibrate_hand_eye_cli_reads_the_arm_and_both_cameras(monkeypatch,
         assert np.linalg.norm(err[:3, 3]) < 1e-3 and np.degrees(R.from_matrix(err[:3, :3]).magnitude()) < 0.5
     assert "hand-eye calibration -> " + out in capsys.readouterr().out
     assert not recv.connected                                         # disconnected at the end
+
+
+def test_real_calibrate_icp_starts_from_the_configs_own_mount(monkeypatch, tmp_path):
+    """`calibrate` (ICP) starts from the config's fusion_angle_deg / fusion_x_distance / fusion_y_distance, not from
+    the paper's nominal 31 deg / 20.5 cm."""
+    import json
+
+    import calibration
+    import hardware
+    import real_robot
+    seen = {}
+    monkeypatch.setattr(calibration, "icp_calibrate", lambda sample, out, samples, initial, between: seen.update(
+        initial=initial, points=sample()))
+    rs = FakeRealSense()
+    cams = hardware.RealSenseCameras
+    monkeypatch.setattr(calibration, "RealSenseCameras", lambda serials, c=None, r=None, **k: cams(serials, c, rs, **k))
+    kw = json.dumps({"camera_serials": ["111", "222"], "fusion_angle_deg": 30.5, "fusion_x_distance": 0.185,
+                     "fusion_y_distance": -0.01})
+    assert real_robot._cli(["calibrate", "--env-kw", kw, "--out", str(tmp_path / "f.npy")]) == 0
+    np.testing.assert_allclose(seen["initial"], hardware.nominal_extrinsics(30.5, 0.185, -0.01))
+    assert not np.allclose(seen["initial"], hardware.nominal_extrinsics())
+    assert len(seen["points"]) == 2 and seen["points"][0].shape[1] == 3
 
 
 # --- the documented example configuration, exactly as printed --------------------------------------------------------
