@@ -16,6 +16,7 @@ driver is built; install them with `pip install -r requirements-real.txt`. Nothi
 """
 from __future__ import annotations
 
+import dataclasses
 import json
 import os
 import re
@@ -92,6 +93,37 @@ class HardwareConfig:
     tcp_tolerance_mm: float = 1.0              # getTCPOffset() vs tcp_offset: refuse beyond these
     tcp_tolerance_deg: float = 1.0
     force_at_rest_max_n: float = 5.0           # `check` fails above this |F| at rest (payload set, before zeroing)
+
+    @classmethod
+    def from_json(cls, path: str) -> "HardwareConfig":
+        if not os.path.isfile(path):
+            raise FileNotFoundError(f"{path}: real-robot config file not found")
+        try:
+            data = json.load(open(path))
+        except json.JSONDecodeError as e:
+            raise ValueError(f"{path}: not valid JSON ({e})") from None
+        if not isinstance(data, dict):
+            raise ValueError(f"{path}: expected a JSON object of {cls.__name__} fields")
+        return cls.from_dict(data, path)
+
+    @classmethod
+    def from_dict(cls, data: dict, where: str = "", base: "HardwareConfig | None" = None) -> "HardwareConfig":
+        """This class's fields (real_robot.RealConfig's too) from a dict (JSON values: lists become tuples where the
+        field is a tuple) on top of `base` (default: the defaults); unknown keys and invalid values -> one ValueError
+        naming `where` (default: the class name)."""
+        where = where or cls.__name__
+        names = {f.name for f in dataclasses.fields(cls)}
+        for k in data:
+            if k not in names:
+                raise ValueError(f"{where}: unknown key {k!r} ({cls.__name__} fields: {', '.join(sorted(names))})")
+        values = {k: (tuple(v) if isinstance(getattr(cls, k, None), tuple) and isinstance(v, list) else v)
+                  for k, v in data.items()}
+        cfg = dataclasses.replace(base or cls(), **values)
+        cfg.validate(where)
+        return cfg
+
+    def to_json(self, path: str) -> None:
+        atomic_write_text(path, json.dumps(dataclasses.asdict(self), indent=2))
 
     def validate(self, where: str = "HardwareConfig") -> None:
         """The drivers' checks; one ValueError naming `where`."""

@@ -47,8 +47,6 @@ from __future__ import annotations
 import argparse
 import atexit
 import dataclasses
-import json
-import os
 import queue
 import signal
 import sys
@@ -64,7 +62,6 @@ from scipy.spatial.transform import Rotation as R
 from backend import ENV_KWARGS, grip_status, parse_env_kw
 from calibration import run_calibrate
 from controller import ControllerConfig, ImpedanceController, RobotState, SuctionLogic
-from files import atomic_write_text
 from hardware import (
     RTDE_PORT,
     SAFETY_STOPS,
@@ -145,35 +142,6 @@ class RealConfig(HardwareConfig):
     reset_move_timeout_s: float = 30.0         # s, the asynchronous moveJ / moveL to the reset pose must end within
     stopl_acc: float = 10.0                    # m/s^2, stopL deceleration when a reset move is interrupted (ur_rtde's)
     stopj_acc: float = 2.0                     # rad/s^2, stopJ deceleration (ur_rtde's default)
-
-    @classmethod
-    def from_json(cls, path: str) -> "RealConfig":
-        if not os.path.isfile(path):
-            raise FileNotFoundError(f"{path}: real-robot config file not found")
-        try:
-            data = json.load(open(path))
-        except json.JSONDecodeError as e:
-            raise ValueError(f"{path}: not valid JSON ({e})") from None
-        if not isinstance(data, dict):
-            raise ValueError(f"{path}: expected a JSON object of RealConfig fields")
-        return cls.from_dict(data, path)
-
-    @classmethod
-    def from_dict(cls, data: dict, where: str = "RealConfig", base: "RealConfig | None" = None) -> "RealConfig":
-        """RealConfig fields from a dict (JSON values: lists become tuples where the field is a tuple) on top of
-        `base` (default: the defaults); unknown keys and invalid values -> one ValueError naming `where`."""
-        names = {f.name for f in dataclasses.fields(cls)}
-        for k in data:
-            if k not in names:
-                raise ValueError(f"{where}: unknown key {k!r} (RealConfig fields: {', '.join(sorted(names))})")
-        values = {k: (tuple(v) if isinstance(getattr(cls, k, None), tuple) and isinstance(v, list) else v)
-                  for k, v in data.items()}
-        cfg = dataclasses.replace(base or cls(), **values)
-        cfg.validate(where)
-        return cfg
-
-    def to_json(self, path: str) -> None:
-        atomic_write_text(path, json.dumps(dataclasses.asdict(self), indent=2))
 
     def validate(self, where: str = "RealConfig") -> None:
         """The backend's checks, then the drivers' (HardwareConfig.validate); one ValueError naming `where`."""
