@@ -2641,7 +2641,17 @@ import socket as _real_socket
 import threading as _real_threading
 import time as _real_time
 
-from testing_fakes import FakeEpickModbus, FakeGripper, FakeRealSense, FakeRTDEControl, FakeRTDEReceive, FakeUrcapServer  # noqa: E402
+from testing_fakes import (  # noqa: E402
+    FAKE_TCP_OFFSET,
+    FakeEpickModbus,
+    FakeGripper,
+    FakeRealSense,
+    FakeRTDEControl,
+    FakeRTDEReceive,
+    FakeUrcapServer,
+)
+
+_REAL_MOUNT = {"tcp_offset": tuple(FAKE_TCP_OFFSET), "payload_mass_kg": 1.2, "payload_cog_m": (0.0, 0.0, 0.06)}
 
 
 def _real_backend(dry_run=False, config=None, **kw):
@@ -2656,7 +2666,7 @@ def _real_backend(dry_run=False, config=None, **kw):
         return ctrl["c"]
     grip = FakeGripper()
     cfg = config or real_robot.RealConfig(reset_poses=[[0.1, -0.4, 0.05, 3.1, 0.1, 0.0],
-                                                       [0.2, -0.5, 0.06, 3.14, 0.0, 0.0]])
+                                                       [0.2, -0.5, 0.06, 3.14, 0.0, 0.0]], **_REAL_MOUNT)
     kw.setdefault("handle_sigint", False)
     logs = []
     b = real_robot.RealBackend("127.0.0.1", camera_serials=(), config=cfg, dry_run=dry_run, rtde_factory=factory,
@@ -2810,7 +2820,7 @@ def test_real_protective_stop_mid_episode_ends_it_in_one_line_and_never_reupload
     ctrl = FakeRTDEControl(recv)
     made = []
     logs = []
-    cfg = real_robot.RealConfig(reset_poses=[[0.1, -0.4, 0.05, 3.1, 0.1, 0.0]])
+    cfg = real_robot.RealConfig(reset_poses=[[0.1, -0.4, 0.05, 3.1, 0.1, 0.0]], **_REAL_MOUNT)
 
     def factory(kind, ip):
         made.append(kind)
@@ -3146,6 +3156,7 @@ def test_real_cameras_frames_from_a_fake_pipeline():
 def test_real_icp_calibration_recovers_a_small_misalignment(tmp_path):
     from scipy.spatial.transform import Rotation as R
 
+    import calibration
     import hardware
     rng = np.random.default_rng(0)
 
@@ -3161,7 +3172,7 @@ def test_real_icp_calibration_recovers_a_small_misalignment(tmp_path):
     true = np.stack([delta @ T0[0], T0[1]])                          # camera 1 is really mounted slightly off
     src = lambda: [hardware.transform_points(np.linalg.inv(true[i]), corner(4000)) for i in range(2)]
     out = str(tmp_path / "fusion.json")
-    got = hardware.calibrate(src, out, samples=3, initial=T0, log=lambda m: None)
+    got = calibration.icp_calibrate(src, out, samples=3, initial=T0, log=lambda m: None)
     rel = lambda T: np.linalg.inv(T[1]) @ T[0]                       # what matters: camera 1 relative to camera 2
     err = lambda T: (np.degrees(R.from_matrix((rel(T) @ np.linalg.inv(rel(true)))[:3, :3]).magnitude()),
                      np.linalg.norm((rel(T) @ np.linalg.inv(rel(true)))[:3, 3]))
@@ -3180,7 +3191,7 @@ def test_real_env_episode_through_the_backend_flag():
     ctrl = FakeRTDEControl(recv)
     grip = FakeGripper()
     import real_robot
-    cfg = real_robot.RealConfig(reset_poses=[[0.1, -0.4, 0.05, 3.1, 0.1, 0.0]], box_names=["shelf_box"])
+    cfg = real_robot.RealConfig(reset_poses=[[0.1, -0.4, 0.05, 3.1, 0.1, 0.0]], box_names=["shelf_box"], **_REAL_MOUNT)
     rs = FakeRealSense()
     e = _env.BoxPickEnv(backend="real", obs=("state", "rgb", "depth", "voxel"), robot_ip="127.0.0.1", config=cfg,
                         camera_serials=("111", "222"), realsense=rs, gripper_driver=grip,
@@ -3210,7 +3221,7 @@ def test_real_camera_freeze_mid_episode_stops_cleanly():
     b = real_robot.RealBackend("127.0.0.1", camera_serials=("111", "222"), obs=("state", "depth"), realsense=rs,
                                rtde_factory=lambda kind, ip: recv if kind == "receive" else ctrl,
                                gripper_driver=grip, handle_sigint=False, log=lambda m: None,
-                               config=real_robot.RealConfig(camera_timeout_s=0.3))
+                               config=real_robot.RealConfig(camera_timeout_s=0.3, **_REAL_MOUNT))
     assert "filtered" not in b.cameras.raw()[0] and "color" not in b.cameras.raw()[0]   # only what obs needs
     b._set_mode("force")
     b.frames(False, True, False)
@@ -3344,7 +3355,7 @@ def test_real_reset_lifts_with_speedj_near_the_singularity_else_speedl():
         assert "speedJ" not in names and names.index("speedL") < names.index("speedStop") < names.index("moveL")
     finally:
         b.close()
-    cfg = real_robot.RealConfig(reset_poses=[[0.1, -0.4, 0.05, 3.1, 0.1, 0.0]], motion_timeout_s=0.2)
+    cfg = real_robot.RealConfig(reset_poses=[[0.1, -0.4, 0.05, 3.1, 0.1, 0.0]], motion_timeout_s=0.2, **_REAL_MOUNT)
     b, recv, ctrl, _, _ = _real_backend(config=cfg)                  # an arm that does not move: timeout, speedStop
     recv.pose[2], recv.q[2], ctrl.frozen = 0.02, 0.2, True
     with pytest.raises(TimeoutError, match="speedJ lift"):
@@ -3360,7 +3371,8 @@ def test_real_rtde_down_at_construction_reconnects_before_the_first_read():
     recv.connected = False                                           # the receive interface reports a drop at once
     ctrl, logs = FakeRTDEControl(recv), []
     b = real_robot.RealBackend("127.0.0.1", camera_serials=(), gripper_driver=FakeGripper(), log=logs.append,
-                               rtde_factory=lambda kind, ip: recv if kind == "receive" else ctrl, handle_sigint=False)
+                               rtde_factory=lambda kind, ip: recv if kind == "receive" else ctrl, handle_sigint=False,
+                               **_REAL_MOUNT)
     try:
         assert recv.reconnects == 1 and b.reconnects == 1 and not any("failed" in m for m in logs)
         np.testing.assert_allclose(b.state().pos, recv.pose[:3])
@@ -3381,7 +3393,8 @@ def test_real_reads_that_keep_failing_after_reconnects_end_with_one_clear_error(
     ctrl = FakeRTDEControl(recv)
     with pytest.raises(real_robot.HardwareUnavailable, match="keep failing after 3 reconnects"):
         real_robot.RealBackend("127.0.0.1", camera_serials=(), gripper_driver=FakeGripper(), log=lambda m: None,
-                               rtde_factory=lambda kind, ip: recv if kind == "receive" else ctrl, handle_sigint=False)
+                               rtde_factory=lambda kind, ip: recv if kind == "receive" else ctrl, handle_sigint=False,
+                               **_REAL_MOUNT)
     assert recv.reconnects == 3
 
 
@@ -3403,6 +3416,410 @@ def test_real_non_finite_target_or_wrench_never_reaches_forcemode():
         assert not any(t.is_alive() for t in b._threads)
     finally:
         b.close()
+
+
+# --- the first day on the arm: strict fakes, TCP / payload, interruptible resets, D405 modes, hand-eye, check ---------
+def _real_fake_robot(tcp_offset=None, async_polls=3):
+    """A fake robot (receive + control) with the control interface's TCP and async-move length set."""
+    recv = FakeRTDEReceive()
+    ctrl = FakeRTDEControl(recv, tcp_offset=FAKE_TCP_OFFSET if tcp_offset is None else tcp_offset,
+                           async_polls=async_polls)
+    return recv, ctrl, (lambda kind, ip: recv if kind == "receive" else ctrl)
+
+
+def test_real_strict_fakes_refuse_names_and_arguments_the_libraries_do_not_have():
+    """The fakes take only ur_rtde 1.6.5's / pyrealsense2 2.55's real API (tables from the wheels' bindings): a
+    misspelled method, a keyword the binding does not name, a wrong order or count fails like the real library."""
+    import testing_fakes
+    recv, ctrl, _ = _real_fake_robot()
+    pose = [0.1, -0.4, 0.2, 3.1, 0.0, 0.0]
+    assert ctrl.moveL(pose, 0.1, 0.5, True) is True and ctrl.moveL(pose, speed=0.1, acceleration=0.5) is True
+    with pytest.raises(AttributeError, match="moveLinear"):
+        ctrl.moveLinear(pose)
+    with pytest.raises(AttributeError, match="getActualTcpPose"):
+        recv.getActualTcpPose()                                       # (the real one is getActualTCPPose)
+    with pytest.raises(TypeError, match="incompatible"):
+        ctrl.moveL(pose, 0.1, 0.5, True, 2.0)                         # one argument too many
+    with pytest.raises(TypeError, match="incompatible"):
+        ctrl.moveL(pose, acc=0.5)                                     # the binding's name is `acceleration`
+    with pytest.raises(TypeError, match="incompatible"):
+        ctrl.moveJ(0.5, pose)                                         # q and speed swapped
+    with pytest.raises(TypeError, match="incompatible"):              # forceMode's arguments are positional only
+        ctrl.forceMode(task_frame=[0.0] * 6, selection=[1] * 6, wrench=[0.0] * 6, type=2, limits=[0.1] * 6)
+    with pytest.raises(TypeError, match="incompatible"):              # the type (an int) and the wrench swapped
+        ctrl.forceMode([0.0] * 6, [1] * 6, 2, [0.0] * 6, [0.1] * 6)
+    with pytest.raises(TypeError, match="incompatible"):
+        ctrl.setPayload([0.0, 0.0, 0.06], 1.2)                        # setPayload(mass, cog)
+    assert set(testing_fakes.UR_RTDE_CONTROL_API) >= {"moveL", "moveJ", "stopL", "stopJ", "getTCPOffset", "setPayload",
+                                                      "getAsyncOperationProgress", "setWatchdog", "kickWatchdog"}
+    rs = FakeRealSense()
+    conf = rs.config()
+    conf.enable_stream(rs.stream.depth, 640, 480, rs.format.z16, 15)
+    with pytest.raises(TypeError, match="enable_stream"):
+        conf.enable_stream(rs.stream.depth, 640, 480, 15, rs.format.z16)     # format and frame rate swapped
+    with pytest.raises(TypeError, match="wait_for_frames"):
+        rs.pipeline().wait_for_frames(5.0)                                    # timeout_ms is an int
+    with pytest.raises(AttributeError, match="first_depth_sensors"):
+        rs.context().query_devices()[0].first_depth_sensors()
+
+
+def test_real_preflight_sets_the_payload_and_refuses_a_wrong_tcp_or_missing_mount():
+    import real_robot
+    cfg = real_robot.RealConfig(reset_poses=[[0.1, -0.4, 0.05, 3.1, 0.1, 0.0]], **_REAL_MOUNT)
+    kw = dict(camera_serials=(), gripper_driver=FakeGripper(), handle_sigint=False, log=lambda m: None)
+    recv, ctrl, factory = _real_fake_robot()
+    b = real_robot.RealBackend("127.0.0.1", config=cfg, rtde_factory=factory, **kw)
+    try:
+        names = ctrl.names()
+        assert ("setPayload", (1.2, [0.0, 0.0, 0.06])) in ctrl.calls and recv.payload == 1.2
+        assert names.index("setPayload") < names.index("zeroFtSensor")   # force at rest read with the payload set
+        assert all(ok for _, ok, _ in b.checks) and [r[0] for r in b.checks] == [
+            "safety mode", "robot mode", "TCP offset", "payload", "force at rest", "watchdog"]
+    finally:
+        b.close()
+    for off, what in (([0.0, 0.0, 0.177, 0.0, 0.0, 0.0], "2.00 mm"),              # 2 mm longer cup
+                      ([0.0, 0.0, 0.175, 0.0, np.radians(1.5), 0.0], "1.50 deg")):
+        recv, ctrl, factory = _real_fake_robot(tcp_offset=off)
+        with pytest.raises(ValueError, match="TCP offset") as e:
+            real_robot.RealBackend("127.0.0.1", config=cfg, rtde_factory=factory, **kw)
+        assert what in str(e.value) and "\n" not in str(e.value)
+        assert "forceMode" not in ctrl.names() and "zeroFtSensor" not in ctrl.names()
+    recv, ctrl, factory = _real_fake_robot(tcp_offset=[0.0, 0.0, 0.1754, 0.0, 0.0, 0.0])   # 0.4 mm: within 1 mm
+    real_robot.RealBackend("127.0.0.1", config=cfg, rtde_factory=factory, **kw).close()
+    import dataclasses
+    for missing, what in (("tcp_offset", "tcp_offset is not stated"), ("payload_mass_kg", "payload_mass_kg is not")):
+        recv, ctrl, factory = _real_fake_robot()
+        bare = dataclasses.replace(cfg, **{missing: getattr(real_robot.RealConfig(), missing)})   # the default
+        with pytest.raises(ValueError, match=what):
+            real_robot.RealBackend("127.0.0.1", config=bare, rtde_factory=factory, **kw)
+
+
+def test_real_check_prints_a_table_and_fails_on_a_wrong_tcp_or_force_at_rest(monkeypatch, capsys):
+    import json
+
+    import real_robot
+    robots = []
+
+    def factory(kind, ip):                                            # a fresh fake robot per `check` run
+        if kind == "receive":
+            robots.append(FakeRTDEReceive(force=robots_force[0]))
+            return robots[-1]
+        ctrls.append(FakeRTDEControl(robots[-1], tcp_offset=robots_tcp[0]))
+        return ctrls[-1]
+    ctrls = []
+    robots_force, robots_tcp = [[0.3, -0.2, 1.0, 0.0, 0.0, 0.0]], [FAKE_TCP_OFFSET]
+    monkeypatch.setattr(real_robot, "probe_tcp", lambda host, port, timeout_s, what: None)
+    monkeypatch.setattr(real_robot, "default_rtde_factory", factory)
+    monkeypatch.setattr(real_robot, "make_gripper", lambda c: FakeGripper())
+    env_kw = json.dumps(dict(robot_ip="10.0.0.2", camera_serials=[], **_REAL_MOUNT))
+    assert real_robot._cli(["check", "--env-kw", env_kw]) == 0
+    out = capsys.readouterr().out.splitlines()
+    rows = {line.split("  ")[0]: line for line in out[1:-1]}
+    assert out[0].split() == ["check", "result", "detail"] and out[-1] == "check OK"
+    for name in ("robot (RTDE)", "safety mode", "TCP offset", "payload", "force at rest", "watchdog", "gripper"):
+        assert name in rows and " pass " in rows[name], (name, out)
+    assert "|F| 1.1 N" in rows["force at rest"] and "setWatchdog(10 Hz)" in rows["watchdog"]
+    robots_tcp[0] = [0.0, 0.0, 0.19, 0.0, 0.0, 0.0]                   # 15 mm off
+    robots_force[0] = [0.0, 0.0, 9.0, 0.0, 0.0, 0.0]                  # 9 N at rest: a wrong payload
+    assert real_robot._cli(["check", "--env-kw", env_kw]) == 1
+    out = capsys.readouterr().out.splitlines()
+    rows = {line.split("  ")[0]: line for line in out[1:-1]}
+    assert " FAIL " in rows["TCP offset"] and "15.00 mm" in rows["TCP offset"]
+    assert " FAIL " in rows["force at rest"] and " pass " in rows["payload"]
+    assert out[-1] == "check FAILED: TCP offset, force at rest"
+    moved = [c[0] for ctl in ctrls for c in ctl.calls if c[0] in ("forceMode", "moveL", "moveJ", "speedL", "speedJ")]
+    assert len(ctrls) == 2 and moved == []                            # check uploads the script, never moves
+
+
+def test_real_reset_moves_are_asynchronous_and_ctrl_c_or_a_stop_ends_them_with_stopl_stopj():
+    import real_robot
+    tcp = list(FAKE_TCP_OFFSET)
+    q = [0.3, -1.7, 1.9, -1.77, -1.57, 0.0]
+    pose_q = real_robot.tcp_from_q(q, tcp)
+    prev = _real_signal.getsignal(_real_signal.SIGINT)
+    for cfg_kw, move, stop in ((dict(reset_poses=[[0.1, -0.4, 0.05, 3.1, 0.1, 0.0]]), "moveL", "stopL"),
+                               (dict(reset_poses=[pose_q], reset_q=[q]), "moveJ", "stopJ")):
+        cfg = real_robot.RealConfig(**cfg_kw, **_REAL_MOUNT)
+        recv, ctrl, factory = _real_fake_robot(async_polls=100000)   # a move of ~1000 s at 100 polls/s
+        b = real_robot.RealBackend("127.0.0.1", camera_serials=(), config=cfg, rtde_factory=factory,
+                                   gripper_driver=FakeGripper(), log=lambda m: None, handle_sigint=True)
+        timer = _real_threading.Timer(0.4, _real_os.kill, (_real_os.getpid(), _real_signal.SIGINT))
+        timer.start()
+        t0 = _real_time.monotonic()
+        try:
+            with pytest.raises(KeyboardInterrupt):
+                b.reset(*b.nominal_start(0))
+        finally:                                                      # a move that ended early: no stray Ctrl-C
+            timer.cancel()
+            b.close()
+        assert _real_time.monotonic() - t0 < 2.5
+        names = ctrl.names()
+        i = names.index(move)
+        assert ctrl.calls[i][1][-1] is True                           # asynchronous=True
+        assert stop in names[i:] and ctrl.moving is None and recv.speed == [0.0] * 6   # the arm stopped
+        assert names.count(stop) == 1 and "speedStop" in names[i:]
+        assert not any(t.is_alive() for t in b._threads)
+        assert _real_signal.getsignal(_real_signal.SIGINT) is prev
+    # a protective stop mid-move: stopL, one clear error; a move that ends: no stop, forceMode follows
+    recv, ctrl, factory = _real_fake_robot(async_polls=100000)
+    b = real_robot.RealBackend("127.0.0.1", camera_serials=(), gripper_driver=FakeGripper(), log=lambda m: None,
+                               rtde_factory=factory, handle_sigint=False,
+                               config=real_robot.RealConfig(reset_poses=[[0.1, -0.4, 0.05, 3.1, 0.1, 0.0]],
+                                                            **_REAL_MOUNT))
+    _real_threading.Timer(0.3, lambda: setattr(recv, "safety_mode", 3)).start()
+    with pytest.raises(real_robot.HardwareUnavailable, match="reset stopped: .*protective stop"):
+        b.reset(*b.nominal_start(0))
+    assert "stopL" in ctrl.names()
+    b, recv, ctrl, _, _ = _real_backend()
+    try:
+        b.reset(*b.nominal_start(0))
+        assert "stopL" not in ctrl.names() and "forceMode" in ctrl.names()[ctrl.names().index("moveL"):]
+        assert [c for c in ctrl.calls if c[0] == "moveL"][-1][1][-1] is True   # asynchronous, polled to its end
+    finally:
+        b.close()
+
+
+def test_real_reset_q_must_agree_with_reset_poses_by_forward_kinematics():
+    from scipy.spatial.transform import Rotation as R
+
+    import real_robot
+    tcp = list(FAKE_TCP_OFFSET)
+    q = [0.3, -1.7, 1.9, -1.77, -1.57, 0.0]
+    pose = real_robot.tcp_from_q(q, tcp)
+    real_robot.RealConfig(reset_poses=[pose], reset_q=[q], tcp_offset=tcp).validate()
+    moved = list(pose)
+    moved[1] += 0.006                                                 # 6 mm > 5 mm
+    with pytest.raises(ValueError, match=r"reset_q\[0\] puts the TCP 6.0 mm / 0.0 deg from reset_poses\[0\]"):
+        real_robot.RealConfig(reset_poses=[moved], reset_q=[q], tcp_offset=tcp).validate()
+    turned = pose[:3] + list((R.from_rotvec(pose[3:]) * R.from_euler("z", 3, degrees=True)).as_rotvec())
+    with pytest.raises(ValueError, match="3.0 deg"):
+        real_robot.make_config(reset_poses=[turned], reset_q=[q], tcp_offset=tcp)
+    near = list(pose)
+    near[0] += 0.004                                                  # 4 mm: within
+    real_robot.make_config(reset_poses=[near], reset_q=[q], tcp_offset=tcp)
+    with pytest.raises(ValueError, match="reset_q is given but tcp_offset is not"):
+        real_robot.make_config(reset_poses=[pose], reset_q=[q])
+    # the FK itself: the zero pose's flange (UR's DH: x = -(a2 + a3) ... ) plus a 0.175 m tool along the flange z
+    T = __import__("hardware").ur5e_frames([0.0] * 6)[-1]
+    np.testing.assert_allclose(real_robot.tcp_from_q([0.0] * 6, tcp)[:3], T[:3, 3] + 0.175 * T[:3, 2], atol=1e-12)
+
+
+def test_real_d405_mode_it_does_not_list_is_refused_naming_what_it_has_and_auto_exposure_is_on():
+    import hardware
+    rs = FakeRealSense(profiles=[p for p in __import__("testing_fakes").D405_PROFILES if p[2] != 640])
+    with pytest.raises(ValueError) as e:
+        hardware.RealSenseCameras(["111", "222"], rs=rs, need_rgb=False, need_points=False)
+    msg = str(e.value)
+    assert msg.startswith("camera 111: depth z16 640x480 at 15 fps is not a mode it lists; it has depth z16: ")
+    assert "1280x720 at 5/15/30 fps" in msg and "848x480 at 5/15/30/60/90 fps" in msg and "\n" not in msg
+    assert rs.started == []                                           # refused before any stream started
+    cfg = hardware.HardwareConfig(width=848, height=480)              # a mode it has
+    cams = hardware.RealSenseCameras(["111", "222"], cfg, rs=rs, need_rgb=True, need_points=False)
+    cams.close()
+    rs = FakeRealSense()
+    cams = hardware.RealSenseCameras(["111", "222"], rs=rs, need_rgb=False, need_points=False)
+    cams.close()
+    assert rs.options == {"111": {"enable_auto_exposure": 1.0}, "222": {"enable_auto_exposure": 1.0}}
+
+
+def test_real_stale_frames_are_dropped_counted_and_never_observed():
+    import real_robot
+    rs = FakeRealSense()
+    recv, ctrl, factory = _real_fake_robot()
+    b = real_robot.RealBackend("127.0.0.1", camera_serials=("111", "222"), obs=("state", "depth"), realsense=rs,
+                               rtde_factory=factory, gripper_driver=FakeGripper(), handle_sigint=False,
+                               log=lambda m: None, config=real_robot.RealConfig(camera_timeout_s=0.6, **_REAL_MOUNT))
+    try:
+        assert np.median(b.frames(False, True, False)["depth_m"]) == pytest.approx(0.1)
+        assert b.info()["stale_frames"] == 0
+        rs.frame_age_s = 0.5                                          # frames now arrive 0.5 s old (> 2 x 0.1 s)
+        _real_time.sleep(0.05)
+        _real_threading.Timer(0.25, lambda: setattr(rs, "frame_age_s", 0.0)).start()
+        d = b.frames(False, True, False)["depth_m"]                   # waits for a fresh one
+        assert np.median(d) == pytest.approx(0.1)                     # the stale frames (0.2 m) never came out
+        assert b.info()["stale_frames"] >= 2
+        rs.frame_age_s = 0.5                                          # stale for good: one clear error, not old data
+        _real_time.sleep(0.3)
+        with pytest.raises(RuntimeError, match="camera 111: no fresh frame for 0.6 s"):
+            b.frames(False, True, False)
+    finally:
+        b.close()
+
+
+def test_real_rgb_resize_by_cv2_is_the_exact_area_average():
+    """cv2.resize(INTER_AREA) of the 480x480 crop to 128x128 against the exact pixel-area average (each output
+    pixel averages a 3.75x3.75 pixel area, edge pixels weighted by their overlap): within rounding, and closer than
+    the hand-made resize it replaced (whole-pixel cells of 3 or 4)."""
+    import hardware
+    rng = np.random.default_rng(0)
+    img = rng.integers(0, 256, (480, 640, 3)).astype(np.uint8)
+    W = np.zeros((128, 480))                                          # W[i, j]: pixel j's share of output pixel i
+    for i in range(128):
+        lo, hi = i * 3.75, (i + 1) * 3.75
+        for j in range(int(lo), int(np.ceil(hi))):
+            W[i, j] = min(hi, j + 1) - max(lo, j)
+    W /= 3.75
+    crop = img[:, 124:604].astype(np.float64)
+    exact = np.stack([W @ crop[..., c] @ W.T for c in range(3)], -1)[..., ::-1]   # (128, 128, 3) RGB
+    got = hardware.rgb_to_128(img).astype(np.float64)
+    idx = np.floor(np.arange(128) * 480 / 128).astype(int)           # the replaced hand-made resize
+    sums = np.add.reduceat(np.add.reduceat(crop, idx, axis=0), idx, axis=1)
+    n = np.diff(np.r_[idx, 480])
+    old = np.round(sums / (n[:, None, None] * n[None, :, None]))[..., ::-1]
+    assert np.abs(got - exact).max() <= 1.0
+    assert np.abs(got - exact).mean() < 0.5 * np.abs(old - exact).mean()
+    flat = np.full((480, 640, 3), (10, 20, 30), np.uint8)
+    assert (hardware.rgb_to_128(flat) == (30, 20, 10)).all()
+
+
+def _real_look_at(eye, target, roll):
+    """(4, 4) camera -> base for a camera at `eye` looking at `target` (z forward), turned by `roll` about z."""
+    from scipy.spatial.transform import Rotation as R
+    z = (target - eye) / np.linalg.norm(target - eye)
+    x = np.cross([0.0, 0.0, 1.0], z) if abs(z[2]) < 0.99 else np.array([1.0, 0.0, 0.0])
+    x /= np.linalg.norm(x)
+    T = np.eye(4)
+    T[:3, :3] = np.c_[x, np.cross(z, x), z] @ R.from_euler("z", roll).as_matrix()
+    T[:3, 3] = eye
+    return T
+
+
+def _real_charuco_scene(K, n=15, seed=1):
+    """A ChArUco board face up on the table, two wrist cameras at a known camera -> flange mount (X: the nominal
+    +-31 deg, 10 cm aside), n flange poses 25-32 cm above the board, tilted 20-35 deg and turned up to 70 deg about
+    the view axis, and render(T camera -> base) -> the (480, 640) image a pinhole camera K sees (warpPerspective)."""
+    import cv2
+    from scipy.spatial.transform import Rotation as R
+
+    import calibration
+    rng = np.random.default_rng(seed)
+    board = calibration.make_board()
+    px_m = 0.0005                                                     # board image: 0.5 mm per pixel
+    art = board.generateImage((int(7 * 0.03 / px_m), int(5 * 0.03 / px_m)))
+    X = []
+    for s in (1.0, -1.0):
+        T = np.eye(4)
+        T[:3, :3] = R.from_euler("x", s * 31, degrees=True).as_matrix()
+        T[:3, 3] = [0.0, s * 0.1025, 0.09]
+        X.append(T)
+    T_bb = np.eye(4)                                                  # board -> base: face up on the table (board
+    T_bb[:3, :3] = R.from_euler("x", 180, degrees=True).as_matrix()   #   z points into the board, OpenCV's way)
+    T_bb[:3, 3] = [-0.45, -0.3, 0.0]
+    centre = (T_bb @ [0.105, 0.075, 0.0, 1.0])[:3]                    # the board's middle in the base frame
+    flanges = []
+    for _ in range(n):
+        eye = centre + np.r_[rng.uniform(-0.16, 0.16, 2), 0.0] + [0, 0, rng.uniform(0.25, 0.32)]
+        cam1 = _real_look_at(eye, centre + np.r_[rng.uniform(-0.02, 0.02, 2), 0.0], rng.uniform(-1.2, 1.2))
+        flanges.append(cam1 @ np.linalg.inv(X[0]))
+
+    def render(T_base_cam):
+        T_cb = np.linalg.inv(T_base_cam) @ T_bb                       # board -> camera
+        H = K @ np.c_[T_cb[:3, 0], T_cb[:3, 1], T_cb[:3, 3]] @ [[px_m, 0, px_m / 2], [0, px_m, px_m / 2], [0, 0, 1]]
+        return cv2.warpPerspective(art, H, (640, 480), borderValue=255, flags=cv2.INTER_LINEAR)
+    return board, X, flanges, render
+
+
+def test_real_hand_eye_recovers_a_known_camera_to_flange_from_rendered_charuco_views(tmp_path):
+    """Synthetic eye-in-hand: a ChArUco board (cv2.aruco) rendered by a pinhole camera at 10 flange poses, the
+    camera -> flange transform known; the whole procedure (detect, solvePnP, calibrateHandEye, the refinement on
+    the reprojection error, the atomic file) recovers it within 1 mm / 0.5 deg, and the file loads as the
+    fusion extrinsics."""
+    import json
+
+    from scipy.spatial.transform import Rotation as R
+
+    import calibration
+    import hardware
+    K = np.array([[430.0, 0, 320], [0, 430.0, 240], [0, 0, 1]])
+    board, X, flanges, render = _real_charuco_scene(K, n=10)
+    state = {"i": -1}
+
+    def capture():
+        T_f = flanges[state["i"]]
+        return [(render(T_f @ X[c]), K, np.zeros(5)) for c in range(2)]
+    out = str(tmp_path / "handeye.json")
+    got, res = calibration.hand_eye_calibrate(capture, lambda: flanges[state["i"]], 10, out, FAKE_TCP_OFFSET, 0.085,
+                                             board=board, between=lambda i: state.update(i=i), log=lambda m: None)
+    for c in range(2):
+        err = np.linalg.inv(X[c]) @ got[c]
+        assert np.linalg.norm(err[:3, 3]) < 1e-3 and np.degrees(R.from_matrix(err[:3, :3]).magnitude()) < 0.5, err
+        assert res[c]["poses"] >= 6 and res[c]["reprojection_px_rms"] < 0.5
+    data = json.load(open(out))
+    assert data["residuals"] == res and np.allclose(data["camera_to_flange"], got)
+    fused = hardware.load_calibration(out)                            # the backend's file: camera -> fused
+    T_tcp = np.eye(4)
+    T_tcp[2, 3] = FAKE_TCP_OFFSET[2]
+    f2t = np.eye(4)
+    f2t[2, 3] = -0.085
+    np.testing.assert_allclose(f2t @ fused[0], np.linalg.inv(T_tcp) @ got[0], atol=1e-9)
+    with pytest.raises(ValueError, match="hand-eye needs >= 3 poses"):
+        calibration.solve_hand_eye(flanges[:2], flanges[:2])
+    with pytest.raises(RuntimeError, match="camera 1 saw the board at 0 of 3 poses"):   # nothing to see
+        calibration.hand_eye_calibrate(lambda: [(np.full((480, 640), 255, np.uint8), K, np.zeros(5))] * 2,
+                                       lambda: flanges[0], 3, out, FAKE_TCP_OFFSET, 0.085, log=lambda m: None)
+
+
+def test_real_calibrate_hand_eye_cli_reads_the_arm_and_both_cameras(monkeypatch, tmp_path, capsys):
+    """`real_robot.py calibrate --hand-eye`: the flange pose from RTDE receive (TCP pose minus tcp_offset), colour
+    from both cameras with their own intrinsics (the strict pyrealsense2 fake, rendering the board), the operator's
+    Enter between poses; the file holds the true camera -> flange."""
+    import json
+
+    from scipy.spatial.transform import Rotation as R
+
+    import calibration
+    import hardware
+    import real_robot
+    from real_robot import pos_quat_to_ur_pose
+    K = np.array([[0.667 * 640, 0, 320], [0, 0.667 * 640, 240], [0, 0, 1]])   # the fake D405's colour intrinsics
+    board, X, flanges, render = _real_charuco_scene(K, n=8)
+    rs, recv = FakeRealSense(), FakeRTDEReceive()
+    T_tcp = hardware.pose_to_matrix(FAKE_TCP_OFFSET)
+    now = {"i": 0}
+    cam_of = {"111": 0, "222": 1}
+    rs.color_fn = lambda serial: np.repeat(render(flanges[now["i"]] @ X[cam_of[serial]])[..., None], 3, -1)
+
+    def enter(prompt):                                                # the operator moves the arm, then Enter
+        now["i"] = int(prompt.split("/")[0].split()[-1]) - 1
+        T = flanges[now["i"]] @ T_tcp
+        recv.pose = pos_quat_to_ur_pose(T[:3, 3], R.from_matrix(T[:3, :3]).as_quat())
+        return ""                                                     # (calibrate waits for frames after this)
+    monkeypatch.setattr("builtins.input", enter)
+    monkeypatch.setattr(calibration, "probe_tcp", lambda *a: None)
+    monkeypatch.setattr(calibration, "default_rtde_factory", lambda kind, ip: recv)
+    cams = hardware.RealSenseCameras
+    monkeypatch.setattr(calibration, "RealSenseCameras", lambda serials, c=None, r=None, **k: cams(serials, c, rs, **k))
+    out = str(tmp_path / "fusion.json")
+    kw = json.dumps(dict(robot_ip="10.0.0.2", camera_serials=["111", "222"], **_REAL_MOUNT))
+    assert real_robot._cli(["calibrate", "--env-kw", kw, "--hand-eye", "--samples", "8", "--out", out]) == 0
+    got = np.array(json.load(open(out))["camera_to_flange"])
+    for c in range(2):
+        err = np.linalg.inv(X[c]) @ got[c]
+        assert np.linalg.norm(err[:3, 3]) < 1e-3 and np.degrees(R.from_matrix(err[:3, :3]).magnitude()) < 0.5
+    assert "hand-eye calibration -> " + out in capsys.readouterr().out
+    assert not recv.connected                                         # disconnected at the end
+
+
+def test_real_calibrate_icp_starts_from_the_configs_own_mount(monkeypatch, tmp_path):
+    """`calibrate` (ICP) starts from the config's fusion_angle_deg / fusion_x_distance / fusion_y_distance, not from
+    the paper's nominal 31 deg / 20.5 cm."""
+    import json
+
+    import calibration
+    import hardware
+    import real_robot
+    seen = {}
+    monkeypatch.setattr(calibration, "icp_calibrate", lambda sample, out, samples, initial, between: seen.update(
+        initial=initial, points=sample()))
+    rs = FakeRealSense()
+    cams = hardware.RealSenseCameras
+    monkeypatch.setattr(calibration, "RealSenseCameras", lambda serials, c=None, r=None, **k: cams(serials, c, rs, **k))
+    kw = json.dumps({"camera_serials": ["111", "222"], "fusion_angle_deg": 30.5, "fusion_x_distance": 0.185,
+                     "fusion_y_distance": -0.01})
+    assert real_robot._cli(["calibrate", "--env-kw", kw, "--out", str(tmp_path / "f.npy")]) == 0
+    np.testing.assert_allclose(seen["initial"], hardware.nominal_extrinsics(30.5, 0.185, -0.01))
+    assert not np.allclose(seen["initial"], hardware.nominal_extrinsics())
+    assert len(seen["points"]) == 2 and seen["points"][0].shape[1] == 3
 
 
 # --- the documented example configuration, exactly as printed --------------------------------------------------------
@@ -3432,15 +3849,20 @@ def test_real_readme_example_config_runs_check_dry_run_and_the_env(monkeypatch, 
     # the CLI with the exact block; the hardware replaced at the library boundary (sockets, ur_rtde, pyrealsense2)
     rs, seen = FakeRealSense(kw["camera_serials"]), []
     monkeypatch.setattr(real_robot, "probe_tcp", lambda host, port, timeout_s, what: seen.append((host, port)))
-    monkeypatch.setattr(real_robot, "default_rtde_factory",   # a fresh receive interface per run (close disconnects)
-                        lambda kind, ip: FakeRTDEReceive() if kind == "receive"
-                        else pytest.fail("dry run: rtde_control"))
+    made = {}                                                  # a fresh robot per run (close disconnects)
+
+    def factory(kind, ip):
+        if kind == "receive":
+            made["r"] = FakeRTDEReceive()
+            return made["r"]
+        return FakeRTDEControl(made["r"])                      # check uploads the script (nothing moves)
+    monkeypatch.setattr(real_robot, "default_rtde_factory", factory)
     monkeypatch.setattr(real_robot, "make_gripper", lambda c: seen.append((c.gripper, c.gripper_port)) or FakeGripper())
     cams = hardware.RealSenseCameras
     monkeypatch.setattr(real_robot, "RealSenseCameras", lambda serials, c=None, r=None, **k: cams(serials, c, rs, **k))
     assert real_robot._cli(["check", "--env-kw", text]) == 0
     out = capsys.readouterr().out
-    assert "check OK" in out and f"robot {kw['robot_ip']}" in out
+    assert "check OK" in out and f"robot (RTDE)   pass    {kw['robot_ip']}" in out
     assert (kw["robot_ip"], real_robot.RTDE_PORT) in seen and ("urcap", "") in seen
     assert rs.started[:2] == kw["camera_serials"]
     assert real_robot._cli(["dry-run", "--env-kw", text, "--seconds", "0.1"]) == 0
