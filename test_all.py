@@ -3191,7 +3191,10 @@ def test_real_env_episode_through_the_backend_flag():
     ctrl = FakeRTDEControl(recv)
     grip = FakeGripper()
     import real_robot
-    cfg = real_robot.RealConfig(reset_poses=[[0.1, -0.4, 0.05, 3.1, 0.1, 0.0]], box_names=["shelf_box"], **_REAL_MOUNT)
+    # watchdog at 2 Hz: this test is about the episode, and a loaded machine can stall the fake's control thread past
+    # 10 Hz's 100 ms (the watchdog tests keep 10 Hz)
+    cfg = real_robot.RealConfig(reset_poses=[[0.1, -0.4, 0.05, 3.1, 0.1, 0.0]], box_names=["shelf_box"],
+                                watchdog_min_hz=2.0, **_REAL_MOUNT)
     rs = FakeRealSense()
     e = _env.BoxPickEnv(backend="real", obs=("state", "rgb", "depth", "voxel"), robot_ip="127.0.0.1", config=cfg,
                         camera_serials=("111", "222"), realsense=rs, gripper_driver=grip,
