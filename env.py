@@ -35,6 +35,7 @@ import numpy as np
 from gymnasium import spaces
 from scipy.spatial.transform import Rotation as R
 
+import perturb as perturb_mod
 from backend import (
     ACTION_DIM,
     ACTION_SCALE_POS,
@@ -150,12 +151,16 @@ class BoxPickEnv(gym.Env):
     ends at success or force truncation (terminated) or after MAX_STEPS steps (truncated).
     backend: "pybullet" (boxes: a set name, a BoxSpec list or a JSON path), "real" or a Backend object; rot_limit,
     start_xy_error and start_rot_error replace the box set's safety-box and start-error values; camera_noise and **kw
-    go to the backend."""
+    go to the backend. perturb: a perturb.py spec (`"ft_bias=3,gains=0.5"`, a named one such as `"default"`, a dict;
+    None / "" = none), drawn per episode from a generator re-seeded by reset(seed=...): the sensor part applied here
+    where the observation is built (F/T, pressure, stale camera frames), the rest by the backend's set_perturbation
+    (sim only). Rewards, success and info stay the truth."""
     metadata = {"render_modes": ["human", "rgb_array"], "render_fps": HZ}
 
     def __init__(self, backend="pybullet", obs=("state", "voxel"), boxes="seen", render_mode=None, seed=None,
-                 rot_limit=None, start_xy_error=None, start_rot_error=None, camera_noise=1.0, **kw):
+                 rot_limit=None, start_xy_error=None, start_rot_error=None, camera_noise=1.0, perturb=None, **kw):
         super().__init__()
+        self.perturb = perturb_mod.parse(perturb)   # one ValueError naming a bad name / value, before anything opens
         obs = (obs,) if isinstance(obs, str) else tuple(obs)
         bad = [k for k in obs if k not in OBS_KEYS]
         if bad or not obs:
@@ -174,6 +179,11 @@ class BoxPickEnv(gym.Env):
         self.start_rot_error = START_ROT_ERROR[mode] if start_rot_error is None else _finite("start_rot_error",
                                                                                              start_rot_error)
         self.boxes, self.backend = self._make_backend(backend, obs, boxes, render_mode, camera_noise, kw)
+        backend_part = [k for k in self.perturb if perturb_mod.PERTURBATIONS[k][0] != "sensor" and k != "stale"]
+        if backend_part and not hasattr(self.backend, "set_perturbation"):
+            self.backend.close()
+            raise ValueError(f"BoxPickEnv: perturbation {backend_part[0]!r} needs a backend with set_perturbation "
+                             f"(the sim); this one has only the sensor perturbations")
         self.n_boxes = self.backend.n_boxes
         sp = {}
         if "state" in obs:
@@ -188,6 +198,8 @@ class BoxPickEnv(gym.Env):
         self.action_space = spaces.Box(-1.0, 1.0, (ACTION_DIM,), np.float32)
         self._episode = 0
         self.np_random, _ = gym.utils.seeding.np_random(seed)
+        self._perturb_rng = np.random.default_rng([np.random.SeedSequence(seed).entropy, perturb_mod.SEED_TAG])
+        self.draw, self._sensors, self._prev_cam = None, None, None
         self.start_pos = np.zeros(3)
         self.start_rot = R.identity()
         self.last_action = np.zeros(ACTION_DIM, np.float32)
@@ -234,6 +246,14 @@ class BoxPickEnv(gym.Env):
         v[L["ang_vel"]] = rs.inv().apply(st.ang_vel) * STATE_SCALE["ang_vel"]
         return v
 
+    def _read(self, st: RobotState) -> RobotState:
+        """The state as the sensors read it this step (perturb.SensorModel: F/T bias, noise, lag; pressure offset,
+        noise); the state itself when no sensor perturbation is on."""
+        if self._sensors is None:
+            return st
+        force, torque = self._sensors.ft(st.force, st.torque, st.quat)
+        return dataclasses.replace(st, force=force, torque=torque, pressure_kpa=self._sensors.pressure(st.pressure_kpa))
+
     def _obs(self, st: RobotState) -> dict:
         k = self.obs_keys
         o = {}
@@ -246,8 +266,12 @@ class BoxPickEnv(gym.Env):
                 o["depth"] = depth_to_uint8(fr["depth_m"])[..., None]
             if need_vox:
                 o["voxel"] = voxelize(fr["points"])
+            if self.draw is not None and self.draw.stale:   # the camera frames one control step old
+                cam = {kk: o[kk] for kk in ("rgb", "depth", "voxel") if kk in o}
+                o.update(self._prev_cam or cam)
+                self._prev_cam = cam
         if "state" in k:
-            o["state"] = self._state_vec(st)
+            o["state"] = self._state_vec(self._read(st))
         return {kk: o[kk] for kk in self.observation_space.spaces}
 
     def _info(self, st: RobotState, success: bool, force_trunc: bool) -> dict:
@@ -339,6 +363,8 @@ class BoxPickEnv(gym.Env):
         super().reset(seed=seed)
         if seed is not None:
             self._episode = 0  # a seeded reset restarts the box cycle, so the same seed gives the same episode
+            self._perturb_rng = np.random.default_rng([seed, perturb_mod.SEED_TAG])
+        self._draw_perturbation()
         i = options["box_index"] if "box_index" in options else self._episode % self.n_boxes
         self._episode += 1
         self.box_index = i
@@ -353,6 +379,17 @@ class BoxPickEnv(gym.Env):
         self.step_count = 0
         self.terms = {k: 0.0 for k in REWARD_TERMS}
         return self._obs(st), self._info(st, False, False)
+
+    def _draw_perturbation(self):
+        """This episode's perturbation (perturb.draw): the backend's part handed over before the scene is set."""
+        if not self.perturb:
+            return
+        self.draw = perturb_mod.draw(self.perturb, self._perturb_rng)
+        sensor = any(perturb_mod.PERTURBATIONS[k][0] == "sensor" for k in self.perturb)
+        self._sensors = perturb_mod.SensorModel(self.draw, self._perturb_rng, 1.0 / HZ) if sensor else None
+        self._prev_cam = None
+        if hasattr(self.backend, "set_perturbation"):
+            self.backend.set_perturbation(**self.draw.dynamics())
 
     def step(self, action):
         self._check_open("step")

@@ -1,7 +1,9 @@
 """sim.py — the pybullet backend (`SimBackend`): UR5e from ur5e.urdf under torque-level impedance control, an
 EPick-like suction cup with a ray-cast Dex-Net-3.0-style seal model, compound boxes with zip-ties / holes / dents /
-tilt, and two D405-like wrist cameras with their noise model (`d405_noise`). The seal model's judgement is pure
-numpy on the ray hits (`ray_kinds`, `classify_seal`, `hold_ratio`): only the ray casting needs pybullet.
+tilt, and two D405-like wrist cameras with their noise model (`d405_noise`); the per-episode perturbations of
+perturb.py that act on the dynamics and the cameras (`set_perturbation`). The seal model's judgement is pure numpy
+on the ray hits and lives in seal.py (`ray_kinds`, `classify_seal`, `hold_ratio`, re-exported here): only the ray
+casting needs pybullet.
 
 Implements backend.Backend; env.BoxPickEnv chooses it with backend="pybullet". Never imports env.py.
 Specification: reference/sim.md (seal recipe, UR5e DH, D405, boxes, EPick read-back); the models are described in
@@ -23,44 +25,44 @@ import inspect
 import math
 import os
 import time
-from typing import NamedTuple
 
 import numpy as np
 from scipy.spatial.transform import Rotation as R
 
 from backend import CONTROL_HZ, DEPTH_CAP_M, IMG, Backend, BoxSpec, RobotState, grip_status
 from controller import SIM_CONTROLLER_CONFIG, ControllerConfig, ImpedanceController, SuctionLogic
+from seal import (  # noqa: F401  (re-exported: sim.classify_seal, sim.CUP_RADIUS, ... as before the split)
+    CUP_AREA,
+    CUP_BEND,
+    CUP_MU,
+    CUP_RADIUS,
+    GRIP_TIMEOUT_S,
+    LEAK_KPA,
+    PRESSURE_TAU_S,
+    SEAL_ANGLE_DEG,
+    SEAL_ANGLE_SOFT_DEG,
+    SEAL_DISC_N,
+    SEAL_DRIFT,
+    SEAL_GAP,
+    SEAL_RAY_REACH,
+    SEAL_RING_N,
+    SEAL_TOL_HOLE,
+    SEAL_TOL_OBST,
+    SEAL_TOL_PLANE,
+    SIDE_DEPTH,
+    TIE_RAY_ABOVE,
+    TIE_RAY_BAND,
+    VACUUM_MAX_KPA,
+    VACUUM_MIN_KPA,
+    RayHits,
+    classify_seal,
+    hold_ratio,
+    ray_kinds,
+    seal_ray_pattern,
+)
 
 START_HEIGHT = 0.04           # m, nominal start: cup lip this far above the box top centre
 
-# suction cup / EPick (sim.md §2, §6)
-CUP_RADIUS = 0.015            # m, lip radius of the 30 mm cup: F = dP*A = 60 kPa * 7.07e-4 m^2 = 42 N
-CUP_AREA = math.pi * CUP_RADIUS ** 2
-VACUUM_MAX_KPA = -60.0        # EPick max-vacuum setpoint (relative kPa)
-VACUUM_MIN_KPA = -10.0        # EPick min-vacuum ("object detected") threshold
-PRESSURE_TAU_S = 0.10         # first-order lag of the pressure read-back (sim.md §6: 0.1-0.3 s)
-GRIP_TIMEOUT_S = 1.0          # EPick grip timeout: no object by then -> gOBJ 3, pump off (sim choice)
-# steady pressure while pumping without a seal: open leaks (nothing / edge / hole) stay above -1 kPa, i.e. the
-# register reads 0 and the status -1 ("sucking, nothing"); partial seals (tie, tilt, crease) read weak vacuum
-LEAK_KPA = {"no_contact": -0.3, "edge": -0.6, "hole": -0.8, "tilt": -4.0, "zip_tie": -6.0, "leak": -8.0}
-
-# seal model (Dex-Net 3.0 after sim.md §2 "A pybullet ray-cast seal test"), for a rigid box; a softer box (rigidity r)
-# loosens them: the plane and obstruction tolerances x (1 + 2 (1 - r)), the gap x (1 + (1 - r)), the angle below
-SEAL_RING_N, SEAL_DISC_N = 24, 24   # rays on the ring just inside the lip / on a sunflower disc inside it
-SEAL_RAY_REACH = 0.03         # m, each seal ray runs from this far above the lip plane to this far below it
-SEAL_TOL_PLANE = 0.0010       # m, max ring residual from its best-fit plane
-SEAL_ANGLE_DEG = 12.0         # max angle between the surface normal and the cup axis ...
-SEAL_ANGLE_SOFT_DEG = 8.0     # ... plus this much on a very soft box (rigidity 0), linearly in 1 - rigidity
-SEAL_GAP = 0.004              # m, the vacuum pulls the surface in from this far below the lip
-SEAL_TOL_HOLE = 0.005         # m, a disc ray deeper than the ring plane by this -> hole
-SEAL_TOL_OBST = 0.0008        # m, a disc ray above the ring plane by this -> obstruction (zip-tie)
-SEAL_DRIFT = 0.004            # m, the box slipped this far from where it was sealed -> the seal is lost
-TIE_RAY_BAND = 0.005          # m, a hit this close to a strap's centre line and ...
-TIE_RAY_ABOVE = 0.0004        # m, ... this far above the top face landed on the strap
-SIDE_DEPTH = 0.05             # m, a hit this far below the top face landed on the box's side (off the top)
-# hold limits of a sealed cup (Dex-Net 3.0's wrench resistance, sim.md §2), with f_N = vacuum force - pull
-CUP_MU = 0.8                  # cup-on-cardboard friction for the shear part of the hold limit (sim.md §5: 0.5-1.0)
-CUP_BEND = 4.0                # peel moment capacity, in units of r * f_N (sim choice: 1.5 kg holds ~5 cm off-centre)
 
 # ---------------------------------------------------------------------------------------------------------------
 # pybullet backend
@@ -119,114 +121,6 @@ def d405_noise(z: np.ndarray, rng: np.random.Generator, scale: float = 1.0) -> n
     drop |= edge & (rng.random(z.shape, dtype=np.float32) < min(1.0, scale * DEPTH_EDGE_DROP))
     z = np.round(z * 1e4) * np.float32(1e-4)
     return np.where(valid & ~drop & (z <= CAM_FAR), z, 0.0).astype(np.float32)
-
-
-# ---------------------------------------------------------------------------------------------------------------
-# seal model: pure functions of the ray hits (no pybullet), after Dex-Net 3.0 (sim.md §2)
-class RayHits(NamedTuple):
-    """The hits of one part (ring or disc) of a seal test's rays, cast along the cup axis.
-    depth: (n,) m below the lip plane where each ray hit the box (inf: it missed the box); points: (n, 3) world
-    hit points; kind: (n,) where each landed (`ray_kinds`): "top", "off", "hole" or "tie"."""
-    depth: np.ndarray
-    points: np.ndarray
-    kind: np.ndarray
-
-
-def seal_ray_pattern() -> tuple[np.ndarray, np.ndarray]:
-    """Ray origins (tool xy, m): a ring of SEAL_RING_N just inside the lip and a sunflower disc of SEAL_DISC_N
-    inside it (sim.md §2 steps 2-3)."""
-    th = np.arange(SEAL_RING_N) * 2 * np.pi / SEAL_RING_N
-    ring_xy = (CUP_RADIUS - 0.001) * np.stack([np.cos(th), np.sin(th)], 1)
-    k = np.arange(SEAL_DISC_N) + 0.5
-    rr = 0.85 * (CUP_RADIUS - 0.001) * np.sqrt(k / SEAL_DISC_N)
-    ga = k * np.pi * (3 - np.sqrt(5))
-    return ring_xy, np.stack([rr * np.cos(ga), rr * np.sin(ga)], 1)
-
-
-def ray_kinds(spec: BoxSpec, on_box, hit, ray_from, ray_to) -> np.ndarray:
-    """Where each seal ray landed on box `spec`; hit / ray_from / ray_to: (n, 3) in the box frame (origin at its
-    centre), on_box: (n,) the ray hit this box. "hole": a hit in the top's hole, or a miss whose line crosses the
-    top plane inside it; "off": any other miss, or a hit beside the top face or SIDE_DEPTH down its side; "tie": a
-    hit on a zip-tie strap; "top": the top face."""
-    sx, sy, sz = spec.size
-    n = len(on_box)
-    dz = ray_to[:, 2] - ray_from[:, 2]
-    crosses = np.abs(dz) > 1e-9                                # not parallel to the top plane
-    s_top = np.where(crosses, (sz / 2 - ray_from[:, 2]) / np.where(crosses, dz, 1.0), 0.0)
-    at_top = ray_from + s_top[:, None] * (ray_to - ray_from)   # where each ray crosses the top plane
-    loc = np.where(on_box[:, None], hit, at_top)
-    if spec.hole is not None:
-        cx, cy, w, h = spec.hole
-        in_hole = (np.abs(loc[:, 0] - cx) < w / 2) & (np.abs(loc[:, 1] - cy) < h / 2)
-    else:
-        in_hole = np.zeros(n, bool)
-    off = on_box & ((np.abs(hit[:, 0]) > sx / 2 + 1e-4) | (np.abs(hit[:, 1]) > sy / 2 + 1e-4)
-                    | (hit[:, 2] < sz / 2 - SIDE_DEPTH))
-    tie = np.zeros(n, bool)
-    for o, yw in spec.zip_ties:
-        yr = math.radians(yw)
-        tie |= np.abs(-math.sin(yr) * hit[:, 0] + math.cos(yr) * hit[:, 1] - o) < TIE_RAY_BAND
-    tie &= on_box & (hit[:, 2] > sz / 2 + TIE_RAY_ABOVE)
-    return np.where(~on_box, np.where(in_hole, "hole", "off"),
-                    np.where(off, "off", np.where(in_hole, "hole", np.where(tie, "tie", "top"))))
-
-
-def classify_seal(ring: RayHits, disc: RayHits, axis: np.ndarray, rigidity: float) -> tuple[bool, float, str]:
-    """Dex-Net 3.0's seal criteria (sim.md §2) on one seal test's ray hits. axis: the cup's approach axis (world,
-    unit); rigidity: the box's (1 rigid .. 0 very soft: the tolerances loosen). Returns (True, quality in (0, 1],
-    "") or (False, 0.0, failure), the checks in this order:
-    no_contact (no ring ray within reach of the vacuum, none over a hole); edge (a ring ray off the top face);
-    hole / zip_tie (any ray in a hole / on a strap); tilt (the ring's plane turned beyond the seal angle);
-    leak (the ring too far from flat); hole (a disc ray that missed, or below the ring plane); zip_tie (a disc ray
-    above it); no_contact (the lip on average too far above the surface)."""
-    soft = 1.0 - rigidity
-    gap = SEAL_GAP * (1 + soft)
-    if not np.any(ring.depth <= gap) and not np.any(ring.kind == "hole"):
-        return False, 0.0, "no_contact"
-    if np.any(ring.kind == "off"):
-        return False, 0.0, "edge"
-    if np.any(ring.kind == "hole") or np.any(disc.kind == "hole"):
-        return False, 0.0, "hole"
-    if np.any(ring.kind == "tie") or np.any(disc.kind == "tie"):
-        return False, 0.0, "zip_tie"
-    centre = ring.points.mean(0)
-    _, _, vt = np.linalg.svd(ring.points - centre)
-    normal = vt[2]                                             # of the ring's best-fit plane
-    angle = math.degrees(math.acos(min(abs(float(normal @ axis)), 1.0)))
-    max_angle = SEAL_ANGLE_DEG + SEAL_ANGLE_SOFT_DEG * soft
-    if angle > max_angle:
-        return False, 0.0, "tilt"
-    residual = float(np.max(np.abs((ring.points - centre) @ normal)))
-    plane_tol = SEAL_TOL_PLANE * (1 + 2 * soft)
-    if residual > plane_tol:
-        return False, 0.0, "leak"
-    if np.any(~np.isfinite(disc.depth)):
-        return False, 0.0, "hole"
-    along = ((disc.points - centre) @ normal) / (normal @ axis)  # signed distance below the ring plane, on the axis
-    if np.any(along > SEAL_TOL_HOLE):
-        return False, 0.0, "hole"
-    if np.any(along < -SEAL_TOL_OBST * (1 + 2 * soft)):
-        return False, 0.0, "zip_tie"
-    if float(np.mean(ring.depth)) > gap:
-        return False, 0.0, "no_contact"
-    # quality: 1 on a flat, square-on, rigid top; down to 0.85^3 at the angle and plane limits on a very soft box
-    quality = (1 - 0.15 * (angle / max_angle) ** 2) * (1 - 0.15 * (residual / plane_tol) ** 2) \
-        * (0.85 + 0.15 * rigidity)
-    return True, float(quality), ""
-
-
-def hold_ratio(force: np.ndarray, torque: np.ndarray, vacuum_n: float) -> float:
-    """Load / capacity (> 1 tears the seal) of a sealed cup holding a free-hanging box, after Dex-Net 3.0's
-    suction contact (sim.md §2) with f_N = vacuum_n - pull: shear <= mu f_N, bending |tau_xy| <= CUP_BEND r f_N
-    (bellows lip + stiff backing), torsion <= mu r f_N. force / torque (3,): on the tool in the tool frame (torque
-    about the TCP); the pull itself (+z: the box pulls the tool towards it) is capped at the vacuum force by the
-    constraint and shows up as drift."""
-    fn = vacuum_n - force[2]
-    if fn <= 0:
-        return np.inf
-    return max(math.hypot(force[0], force[1]) / (CUP_MU * fn),
-               math.hypot(torque[0], torque[1]) / (CUP_BEND * CUP_RADIUS * fn),
-               abs(torque[2]) / (CUP_MU * CUP_RADIUS * fn))
 
 
 class SimBackend(Backend):
@@ -288,7 +182,11 @@ class SimBackend(Backend):
             self.box_ids.append(bid)
             self.wedge_ids.append(wid)
         self.cur = 0
-        self.ctrl = ImpedanceController(dataclasses.replace(controller_cfg or SIM_CONTROLLER_CONFIG))
+        self._cfg0 = dataclasses.replace(controller_cfg or SIM_CONTROLLER_CONFIG)
+        self.ctrl = ImpedanceController(dataclasses.replace(self._cfg0))
+        self._camera_noise0 = self.camera_noise
+        self._extrinsics, self._box_dyn, self._latency, self._pending = [], None, 0, None
+        self._box_dyn_changed = set()
         self.logic = SuctionLogic()
         self.rng = np.random.default_rng(0)
         self.t = 0.0
@@ -422,6 +320,10 @@ class SimBackend(Backend):
             rb = rz
             bpos = np.array([x, y, h + 0.0005])
         p.resetBasePositionAndOrientation(self.box_ids[i], bpos, rb.as_quat())
+        if self._box_dyn is not None or i in self._box_dyn_changed:   # perturb.py "friction", "mass"
+            f, m = self._box_dyn or (1.0, 1.0)
+            p.changeDynamics(self.box_ids[i], -1, lateralFriction=spec.friction * f, mass=spec.mass * m)
+            (self._box_dyn_changed.add if self._box_dyn is not None else self._box_dyn_changed.discard)(i)
         p.resetBasePositionAndOrientation(self.ground, [x, y, 0.0], rz.as_quat())  # plane: only the tile moves
         if self.gui:
             p.resetDebugVisualizerCamera(0.9, math.degrees(math.atan2(y, x)) - 90.0, -35.0, [x, y, 0.15])
@@ -453,6 +355,7 @@ class SimBackend(Backend):
         if not (np.all(np.isfinite(pos)) and np.all(np.isfinite(quat))):
             raise ValueError(f"SimBackend.reset: the start pose must be finite, got pos {list(pos)}, quat {list(quat)}")
         self._beat = None                   # realtime: the first step after a reset starts a new beat
+        self._pending = None
         self._detach()
         self._init_gripper()
         self.logic.reset()
@@ -467,10 +370,44 @@ class SimBackend(Backend):
         self.t = 0.0
 
     def set_target(self, pos, quat) -> None:
-        self.ctrl.set_target(pos, quat)
+        if self._latency:
+            self._pending = [self._latency, (pos, quat), self._pending[2] if self._pending else None]
+        else:
+            self.ctrl.set_target(pos, quat)
 
     def suction(self, cmd: float) -> None:
-        self.logic.set_command(cmd)
+        if self._latency:
+            self._pending = [self._latency, self._pending[1] if self._pending else None, cmd]
+        else:
+            self.logic.set_command(cmd)
+
+    def set_perturbation(self, camera_noise=None, extrinsics=(), gains=1.0, friction=1.0, mass=1.0,
+                         latency=0) -> None:
+        """One episode's camera and dynamics perturbation (perturb.Draw.dynamics; env.BoxPickEnv calls it before
+        nominal_start): the d405_noise scale (None: the constructor's), the fusion extrinsics error per camera
+        [(shift (3,) m, rotation (3, 3))] ([] exact), kp/kd x gains, the box's friction and mass x these factors (set
+        at nominal_start), `latency` control ticks before a new target / suction command takes effect."""
+        self.camera_noise = self._camera_noise0 if camera_noise is None else float(camera_noise)
+        self._extrinsics = list(extrinsics)
+        c = self._cfg0
+        self.ctrl.cfg = dataclasses.replace(c, kp=c.kp * gains, kd=c.kd * gains)
+        self._box_dyn = (friction, mass) if (friction, mass) != (1.0, 1.0) else None
+        self._latency = int(latency)
+        self._pending = None
+
+    def _apply_pending(self) -> None:
+        """Latency: the pending target / suction command reaches the controller when its tick count runs out."""
+        if self._pending is None:
+            return
+        if self._pending[0] > 0:
+            self._pending[0] -= 1
+            return
+        _, target, cmd = self._pending
+        if target is not None:
+            self.ctrl.set_target(*target)
+        if cmd is not None:
+            self.logic.set_command(cmd)
+        self._pending = None
 
     # ---- physics -----------------------------------------------------------------------------------------------
     def _ext_wrench(self, tcp_pos):
@@ -515,6 +452,8 @@ class SimBackend(Backend):
 
     def advance(self, n_ticks: int) -> bool:
         for _ in range(n_ticks):
+            if self._pending is not None:
+                self._apply_pending()
             status = grip_status(self.gobj, self.pressure)
             cmd = self.logic.tick(None, status, self.t)
             if cmd == "grip":
@@ -750,7 +689,12 @@ class SimBackend(Backend):
             for k in (0, 1):
                 z = self._noisy(self._render(k, VOXEL_RENDER_PX)[1]).reshape(-1)
                 idx = np.flatnonzero(z)
-                pts.append(z[idx, None] * dirs[k][idx] + self.cam_in_tool[k][0].astype(np.float32))
+                ray = z[idx, None] * dirs[k][idx]
+                origin = self.cam_in_tool[k][0].astype(np.float32)
+                if self._extrinsics:   # the fusion's belief of camera k's pose is off (perturb.py "extrinsics")
+                    shift, turn = self._extrinsics[k]
+                    ray, origin = ray @ turn.T.astype(np.float32), origin + shift.astype(np.float32)
+                pts.append(ray + origin)
             out["points"] = pts
         self._set_visible(self.ground, -1, True)
         return out
