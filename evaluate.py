@@ -4,6 +4,9 @@
     python evaluate.py --policy runs/voxel --boxes unseen --video videos/voxel.mp4 --plot voxel_fig3.png
     python evaluate.py --table bt expert runs/voxel runs/depth          # markdown table, seen | unseen, best bold
     python evaluate.py --curves runs/voxel                              # progress.csv -> runs/voxel/curves.png
+    python evaluate.py --policy bt --perturb ft_bias=3,ft_noise=1       # under a perturbation (perturb.py)
+    python evaluate.py --suite robustness --suite-policies bt expert    # policies x perturbations, seen and unseen
+    python evaluate.py --table runs/depth-s1 runs/depth-s2 r3.json      # across seeds: mean, bootstrap CI, IQM
 
 --policy: bt (the paper's behaviour tree), expert (the privileged scripted expert, sim only) or a training run
 directory / checkpoint file (agents.load_policy). --boxes: seen | unseen | FILE.json (env.load_boxes).
@@ -11,6 +14,12 @@ Episode i starts from env.reset(seed=seed + i, options={"box_index": i % n_boxes
 starts (episodes.evaluate). Success: last reward > 50 (or info["success"]); return = summed reward; time = steps
 / 10 Hz (sim seconds); mean over all episodes, +- std over the successful ones (as the paper's tables);
 smoothness d = mean over the 6 motion dims of the L2 norm of the action differences (Sec. V-D, Table V).
+Every success rate is printed with its 95 % Wilson interval (stats.wilson). --table items are policies or result
+JSON files (--json of --policy or --table); items whose names differ only in a `-s<seed>` suffix are seeds of one
+policy, and get the mean over seeds with a 95 % percentile-bootstrap interval, and the IQM from 4 seeds on (rliable).
+--perturb SPEC evaluates under perturb.py's perturbations (the env kw perturb); --suite robustness runs
+--suite-policies under every perturbation of perturb.SUITE (the same seeds for every policy and cell) on
+--suite-boxes and prints one markdown table; --suite clean (or a ';'-separated list of specs) runs only those.
 Learned policies run in fp32, so the numbers are the same on every CPU; --bf16 runs their encoders under bf16 autocast
 (faster where the CPU has AVX512-BF16 / AMX), and the results then name the CPU ("precision").
 --video writes the wrist RGB view beside a third-person view for the first --video-episodes episodes;
@@ -19,6 +28,7 @@ Learned policies run in fp32, so the numbers are the same on every CPU; --bf16 r
 from __future__ import annotations
 
 import os
+import re
 from dataclasses import dataclass
 from typing import Literal
 
@@ -27,6 +37,8 @@ import numpy as np
 import cli
 import env as env_mod
 import episodes
+import perturb as perturb_mod
+import stats
 from backend import HZ
 from behavior_tree import BehaviorTree, ScriptedExpert
 from cli import doc
@@ -47,6 +59,11 @@ class Args:
     boxes: str = doc("seen", "seen | unseen | FILE.json", "protocol")
     episodes: int = doc(30, "episodes (paper: 30)", "protocol")
     seed: int = doc(0, "episode i uses env seed seed + i", "protocol")
+    perturb: str = doc("", "perturbations, NAME[=VALUE],... (perturb.py), e.g. ft_bias=3,gains=0.5", "protocol")
+    suite: str = doc("", "robustness (perturb.SUITE) | clean | SPEC;SPEC;...: a policies x perturbations table",
+                     "protocol")
+    suite_policies: tuple[str, ...] = doc(("bt", "expert"), "the policies of --suite", "protocol")
+    suite_boxes: str = doc("seen,unseen", "comma-separated box sets / JSON files of --suite", "protocol")
     backend: Literal["pybullet", "real"] = doc("pybullet", "pybullet | real (then give --env-kw)", "env")
     env_kw: str = doc("", "JSON object of extra BoxPickEnv / backend kwargs, e.g. '{\"robot_ip\": \"192.168.1.10\"}'",
                       "env")
@@ -108,10 +125,17 @@ def policy_obs_keys(spec: str, bf16: bool = False):
     return tuple(keys), pol
 
 
-def make_env(boxes: str, keys, args: Args, render_mode=None):
-    """env.make_env from --backend / --env-kw (bad JSON, unreachable or missing hardware: one line)."""
+def make_env(boxes: str, keys, args: Args, render_mode=None, perturb=None):
+    """env.make_env from --backend / --env-kw and --perturb (or `perturb`: a suite cell's spec); bad JSON, a bad
+    spec, unreachable or missing hardware: one line."""
+    spec = args.perturb if perturb is None else perturb
     try:
-        return env_mod.make_env(args.backend, keys, boxes, env_kw=args.env_kw, render_mode=render_mode)
+        kw = env_mod.parse_env_kw(args.env_kw)
+        if spec:
+            if "perturb" in kw:
+                die("give the perturbation by --perturb or by --env-kw's perturb, not both")
+            kw["perturb"] = spec
+        return env_mod.make_env(args.backend, keys, boxes, env_kw=kw, render_mode=render_mode)
     except (ValueError, ConnectionError, ImportError, RuntimeError) as e:
         die(str(e))
 
@@ -126,10 +150,11 @@ def build_policy(spec: str, loaded, env, seed: int, keys):
     return KeyFilter(pol, keys)
 
 
-def run_eval(spec: str, boxes: str, args: Args, loaded=None, keys=None) -> dict:
+def run_eval(spec: str, boxes: str, args: Args, loaded=None, keys=None, perturb=None) -> dict:
     if keys is None:
         keys, loaded = policy_obs_keys(spec, args.bf16)
-    e = make_env(boxes, keys, args)
+    perturb = args.perturb if perturb is None else perturb
+    e = make_env(boxes, keys, args, perturb=perturb)
     try:
         pol = build_policy(spec, loaded, e, args.seed, keys)
         res = episodes.evaluate(pol, e, episodes=args.episodes, seed=args.seed,
@@ -137,7 +162,8 @@ def run_eval(spec: str, boxes: str, args: Args, loaded=None, keys=None) -> dict:
     finally:
         e.close()
     res.update(policy=spec, boxes=boxes, seed=args.seed, temporal_ensemble=args.temporal_ensemble,
-               precision=precision(loaded, args))
+               precision=precision(loaded, args), perturb=perturb_mod.to_text(perturb_mod.parse(perturb)),
+               successes=int(sum(r["success"] for r in res["rows"])))
     return res
 
 
@@ -157,11 +183,15 @@ def fmt_pm(m, s, nd=1):
 
 def print_result(res: dict):
     print(f"\npolicy {res['policy']} | boxes {res['boxes']} | {res['episodes']} episodes, seed {res['seed']}"
-          f"{' | temporal ensemble' if res['temporal_ensemble'] else ''}")
+          f"{' | temporal ensemble' if res['temporal_ensemble'] else ''}"
+          f"{' | perturb ' + res['perturb'] if res.get('perturb') else ''}")
     print("| Success [%] | Return | Time [s] | Smoothness d̄ |")
     print("|---:|---:|---:|---:|")
     print(f"| {100 * res['success_rate']:.1f} | {fmt_pm(res['return_mean'], res['return_std'])} | "
           f"{fmt_pm(res['time_mean'], res['time_std'], 2)} | {res['smoothness']:.2f} |")
+    k, n = _successes(res), res["episodes"]
+    lo, hi = stats.wilson(k, n)
+    print(f"success {k}/{n} = {100 * k / n:.1f} %, 95 % Wilson interval [{100 * lo:.1f}, {100 * hi:.1f}] %")
     per_box = {}
     for r in res["rows"]:
         per_box.setdefault(r["box"], []).append(r["success"])
@@ -186,17 +216,120 @@ def markdown_table(results: list[tuple[str, dict, dict]]) -> str:
     def b(txt, is_best):
         return f"**{txt}**" if is_best else txt
 
-    lines = ["| ID | Policy | seen: Success [%] | seen: Reward | seen: Time [s] | unseen: Success [%] | "
-             "unseen: Reward | unseen: Time [s] |",
+    lines = ["| ID | Policy | seen: Success [%] [95 % CI] | seen: Reward | seen: Time [s] | "
+             "unseen: Success [%] [95 % CI] | unseen: Reward | unseen: Time [s] |",
              "|---|---|---:|---:|---:|---:|---:|---:|"]
     for i, (label, *rs) in enumerate(results, 1):
         cells = []
         for j, r in enumerate(rs):
             best_s, best_r, best_t = cols[3 * j: 3 * j + 3]
-            cells += [b(f"{100 * r['success_rate']:.1f}", r["success_rate"] == best_s),
+            lo, hi = stats.wilson(_successes(r), r["episodes"])
+            cells += [b(f"{100 * r['success_rate']:.1f}", r["success_rate"] == best_s)
+                      + f" [{100 * lo:.0f}, {100 * hi:.0f}]",
                       b(fmt_pm(r["return_mean"], r["return_std"]), r["return_mean"] == best_r),
                       b(fmt_pm(r["time_mean"], r["time_std"], 2), r["time_mean"] == best_t)]
         lines.append(f"| ({i}) | {label} | " + " | ".join(cells) + " |")
+    return "\n".join(lines)
+
+
+def _successes(res: dict) -> int:
+    """Successful episodes of a result (older result files have only success_rate and episodes)."""
+    if "rows" in res:
+        return int(sum(bool(r["success"]) for r in res["rows"]))
+    return int(round(res["success_rate"] * res["episodes"]))
+
+
+SEED_SUFFIX = re.compile(r"[-_]s(?:eed)?\d+$")
+
+
+def seed_group(label: str) -> str:
+    """The policy a run / result belongs to: its name less a `-s<seed>` suffix (runs/depth-s2 -> depth)."""
+    name = os.path.basename(os.path.normpath(label))
+    name = name[:-5] if name.endswith(".json") else name
+    return SEED_SUFFIX.sub("", name)
+
+
+def load_results(path: str) -> list[tuple[str, dict, dict]]:
+    """A result JSON (--json of --policy: one box set; of --table: [{label, seen, unseen}]) -> [(label, seen, unseen)]
+    (a one-set result fills the column of its box set, the other is None); a bad file is one line."""
+    import json
+    try:
+        data = json.load(open(path))
+    except (OSError, ValueError) as e:
+        die(f"--table '{path}': cannot read the result JSON: {e}")
+    name = os.path.basename(path)[:-5]
+    if isinstance(data, dict) and "success_rate" in data:
+        col = "unseen" if data.get("boxes") == "unseen" else "seen"
+        return [(name, data if col == "seen" else None, data if col == "unseen" else None)]
+    if isinstance(data, list) and all(isinstance(d, dict) and "seen" in d and "unseen" in d for d in data):
+        return [(name if len(data) == 1 else f"{name}:{d.get('label', i)}", d["seen"], d["unseen"])
+                for i, d in enumerate(data)]
+    die(f"--table '{path}': not an evaluate.py result (--json of --policy or --table)")
+
+
+def seeds_table(results: list[tuple[str, dict, dict]]) -> str:
+    """Policies with several seeds (seed_group): per box set the mean success over seeds with its 95 % percentile-
+    bootstrap interval over seeds (stats.bootstrap_ci) and the IQM of the per-seed rates from 4 seeds on."""
+    groups = {}
+    for label, *rs in results:
+        groups.setdefault(seed_group(label), []).append(rs)
+    lines = ["| policy | seeds | seen: mean success [%] [95 % bootstrap CI] | seen: IQM | "
+             "unseen: mean success [%] [95 % bootstrap CI] | unseen: IQM |", "|---|---:|---:|---:|---:|---:|"]
+    for g, members in groups.items():
+        cells = []
+        for j in (0, 1):
+            rates = [m[j]["success_rate"] for m in members if m[j] is not None]
+            if not rates:
+                cells += ["–", "–"]
+                continue
+            lo, hi = stats.bootstrap_ci(rates)
+            cells += [f"{100 * np.mean(rates):.1f} [{100 * lo:.1f}, {100 * hi:.1f}]",
+                      f"{100 * stats.iqm(rates):.1f}" if len(rates) >= 4 else "–"]
+        lines.append(f"| {g} | {len(members)} | " + " | ".join(cells) + " |")
+    return "\n".join(lines)
+
+
+def suite_specs(name: str) -> tuple[str, ...]:
+    """--suite: "robustness" (perturb.SUITE), "clean", or ';'-separated specs (each checked: one line if bad)."""
+    specs = perturb_mod.SUITE if name == "robustness" else ("clean",) if name == "clean" else \
+        tuple(x.strip() for x in name.split(";") if x.strip())
+    for sp in specs:
+        try:
+            perturb_mod.parse(sp)
+        except ValueError as e:
+            die(f"--suite: {e}")
+    return specs
+
+
+def run_suite(args: Args) -> list[dict]:
+    """Every --suite-policies policy under every suite perturbation on every --suite-boxes set, the same seeds for
+    all; prints and returns the cells."""
+    specs, sets = suite_specs(args.suite), [b.strip() for b in args.suite_boxes.split(",") if b.strip()]
+    for b in sets:
+        _check_boxes(b)
+    cells = []
+    for pol in args.suite_policies:
+        keys, loaded = policy_obs_keys(pol, args.bf16)
+        for sp in specs:
+            for b in sets:
+                res = run_eval(pol, b, args, loaded, keys, perturb=perturb_mod.NAMED.get(sp, sp))
+                cells.append(dict(policy=pol, perturb=sp, boxes=b, result=res))
+                print(f"{pol} | {b} | {sp}: {stats.fmt_rate(_successes(res), res['episodes'])}", flush=True)
+    print(f"\n{args.episodes} episodes per cell, seed {args.seed} (episode i: env seed seed + i); success [%] "
+          f"[95 % Wilson interval]\n")
+    print(suite_table(cells, args.suite_policies, specs, sets))
+    return cells
+
+
+def suite_table(cells: list[dict], policies, specs, sets) -> str:
+    """Markdown: one row per perturbation, one column per policy x box set, 'rate [lo, hi]' (Wilson)."""
+    by = {(c["policy"], c["perturb"], c["boxes"]): c["result"] for c in cells}
+    label = {"bt": "BT", "bt-retry": "BT retry", "expert": "expert"}
+    head = [f"{label.get(p, os.path.basename(os.path.normpath(p)))}: {b}" for p in policies for b in sets]
+    lines = ["| perturbation | " + " | ".join(head) + " |", "|---|" + "---:|" * len(head)]
+    for sp in specs:
+        row = [stats.fmt_rate(_successes(by[p, sp, b]), by[p, sp, b]["episodes"]) for p in policies for b in sets]
+        lines.append(f"| `{sp}` | " + " | ".join(row) + " |")
     return "\n".join(lines)
 
 
@@ -288,8 +421,17 @@ def main(argv=None):
     args = parse_args(argv)
     if args.episodes < 1:
         die(f"--episodes {args.episodes}: must be >= 1")
-    if not (args.policy or args.table or args.curves):
-        die("nothing to do: give --policy, --table or --curves")
+    if not (args.policy or args.table or args.curves or args.suite):
+        die("nothing to do: give --policy, --table, --suite or --curves")
+    if args.perturb:
+        try:
+            perturb_mod.parse(args.perturb)
+        except ValueError as e:
+            die(f"--perturb: {e}")
+    if args.suite:
+        cells = run_suite(args)
+        if args.json and not (args.table or args.policy):
+            episodes.write_json(args.json, cells)
     if args.curves:
         out = args.curves_out or os.path.join(
             args.curves if os.path.isdir(args.curves) else os.path.dirname(args.curves), "curves.png")
@@ -302,6 +444,9 @@ def main(argv=None):
             _check_boxes(b)
         results = []
         for spec in args.table:
+            if spec.endswith(".json") and os.path.isfile(spec):
+                results += load_results(spec)
+                continue
             keys, loaded = policy_obs_keys(spec, args.bf16)
             seen = run_eval(spec, "seen", args, loaded, keys)
             unseen = run_eval(spec, "unseen", args, loaded, keys)
@@ -311,7 +456,11 @@ def main(argv=None):
             print_result(seen)
             print_result(unseen)
         print(f"\n{args.episodes} episodes per set, seed {args.seed}; ± = std over successful episodes\n")
-        print(markdown_table(results))
+        if all(s is not None and u is not None for _, s, u in results):
+            print(markdown_table(results))
+        if len({seed_group(lab) for lab, *_ in results}) < len(results):
+            print("\nacross seeds (names that differ only in -s<seed>):\n")
+            print(seeds_table(results))
         if args.json:
             episodes.write_json(args.json, [dict(label=lab, seen=s, unseen=u) for lab, s, u in results])
     if args.policy:

@@ -446,6 +446,174 @@ def test_env_controller_law_and_suction_logic():
 
 # ==== end env ====
 
+# ==== robustness: perturbations, hard tier, stats ====
+def _rb_env(**kw):
+    import env
+    return env.BoxPickEnv(**{"obs": ("state",), "boxes": "seen", **kw})
+
+
+def test_rb_spec_parse_and_errors():
+    import perturb
+    p = perturb.parse("ft_bias=3,ft_noise,gains=0.5:5,latency=1")
+    assert p == {"ft_bias": 3.0, "ft_noise": 1.0, "gains": (0.5, 5.0), "latency": 1.0}
+    assert perturb.parse("default").keys() >= {"ft_bias", "gains", "friction", "mass", "latency", "extrinsics"}
+    assert perturb.parse("") == perturb.parse("clean") == perturb.parse(None) == {}
+    assert perturb.parse(perturb.to_text(p)) == p
+    for bad, says in (("ft_bais=3", "unknown perturbation 'ft_bais'"), ("gains=0", "gains='0'"),
+                      ("ft_bias=3:4", "LO:HI only"), ("latency=1.5", "integer"), ("mass=x", "mass='x'"),
+                      ("friction=nan", "friction='nan'")):
+        with pytest.raises(ValueError, match=says):
+            perturb.parse(bad)
+    with pytest.raises(ValueError, match="unknown perturbation"):
+        _rb_env(perturb="wind=3")
+
+
+def test_rb_ft_bias_shifts_force_by_the_draw_same_seed_same_draw():
+    clean, e = _rb_env(), _rb_env(perturb="ft_bias=3")
+    try:
+        o0, _ = clean.reset(seed=4)
+        o1, _ = e.reset(seed=4)
+        d1 = e.draw
+        # at reset the tool frame is the start frame: the state's force and torque move by the tool-frame bias
+        assert np.allclose(o1["state"][9:12] - o0["state"][9:12], d1.force_bias, atol=1e-5)
+        assert np.allclose((o1["state"][18:21] - o0["state"][18:21]) / 10, d1.torque_bias, atol=1e-5)
+        assert np.all(np.abs(d1.force_bias) <= 3) and np.abs(d1.force_bias).max() > 0.1
+        assert np.array_equal(o1["state"][12:18], o0["state"][12:18])      # the pose itself is untouched
+        e.reset(seed=5)
+        assert not np.allclose(e.draw.force_bias, d1.force_bias)
+        o2, _ = e.reset(seed=4)
+        assert np.array_equal(e.draw.force_bias, d1.force_bias) and np.array_equal(o2["state"], o1["state"])
+        a = np.zeros(7, np.float32)
+        r0, r1 = clean.step(a)[1], e.step(a)[1]
+        assert r0 == r1                                                    # rewards stay the truth
+    finally:
+        clean.close()
+        e.close()
+
+
+def test_rb_sensor_noise_lag_and_pressure():
+    import perturb
+    d = perturb.draw(perturb.parse("ft_noise=1,pressure_bias=1,pressure_noise=1"), np.random.default_rng(0))
+    sm = perturb.SensorModel(d, np.random.default_rng(1), 0.1)
+    q = np.array([0, 0, 0, 1.0])
+    f = np.array([sm.ft(np.zeros(3), np.zeros(3), q)[0] for _ in range(2000)])
+    assert abs(f.std() - 1.0) < 0.05 and abs(f.mean()) < 0.08                # sigma 1 N white noise
+    p = np.array([sm.pressure(-20.0) for _ in range(2000)])
+    assert abs(p.mean() - (-20.0 + d.pressure_bias)) < 0.08 and abs(p.std() - 1.0) < 0.05 and abs(d.pressure_bias) <= 1
+    lag = perturb.SensorModel(perturb.draw(perturb.parse("ft_lag=0.1"), np.random.default_rng(0)), None, 0.1)
+    lag.ft(np.zeros(3), np.zeros(3), q)
+    step = [lag.ft(np.array([0, 0, 10.0]), np.zeros(3), q)[0][2] for _ in range(3)]
+    a = 1 - np.exp(-1.0)                                                       # dt = tau: 63 % per step
+    assert np.allclose(step, [10 * a, 10 * (1 - (1 - a) ** 2), 10 * (1 - (1 - a) ** 3)])
+
+
+def test_rb_gains_friction_mass_change_the_sim():
+    e = _rb_env(perturb="gains=5,friction=0.3,mass=0.3")
+    try:
+        e.reset(seed=2)
+        b, d = e.backend, e.draw
+        assert (b.ctrl.cfg.kp, b.ctrl.cfg.kd) == (5 * 3000.0, 5 * 300.0) and b.ctrl.cfg.kp_rot == 100.0
+        info = b.p.getDynamicsInfo(b.box_ids[b.cur], -1)
+        spec = b.boxes[b.cur]
+        assert np.isclose(info[0], spec.mass * d.mass) and np.isclose(info[1], spec.friction * d.friction)
+        assert 0.7 <= d.mass <= 1.3 and 0.7 <= d.friction <= 1.3 and d.mass != 1.0
+    finally:
+        e.close()
+    e = _rb_env(perturb="gains=0.5:5")
+    try:
+        g = set()
+        for s in range(6):
+            e.reset(seed=s)
+            g.add(round(e.backend.ctrl.cfg.kp / 3000.0, 6))
+        assert len(g) == 6 and min(g) >= 0.5 and max(g) <= 5
+    finally:
+        e.close()
+
+
+def test_rb_latency_delays_the_action_one_tick():
+    e = _rb_env(perturb="latency=1")
+    try:
+        e.reset(seed=0)
+        b = b0 = e.backend
+        assert not b.pump
+        old = b.ctrl.target_pos.copy()
+        new = old + np.array([0.0, 0.0, 0.01])
+        b.set_target(new, b.ctrl.target_quat)
+        b.suction(1.0)
+        b.advance(1)
+        assert np.array_equal(b.ctrl.target_pos, old) and not b.pump      # tick 1: the old target, no grip yet
+        b.advance(1)
+        assert np.array_equal(b0.ctrl.target_pos, new) and b.pump         # tick 2: the new target, the grip
+    finally:
+        e.close()
+
+
+def test_rb_stale_frame_is_the_previous_observation():
+    acts = [np.array([0.3, -0.2, 0.8, 0, 0, 0.5, 0], np.float32)] * 3
+    runs = []
+    for spec in ("", "stale"):
+        e = _rb_env(obs=("state", "depth"), perturb=spec)
+        try:
+            obs = [e.reset(seed=7)[0]] + [e.step(a)[0] for a in acts]
+        finally:
+            e.close()
+        runs.append(obs)
+    clean, stale = runs
+    assert np.array_equal(stale[0]["depth"], clean[0]["depth"])
+    for t in (1, 2, 3):
+        assert np.array_equal(stale[t]["depth"], clean[t - 1]["depth"])          # one control step old
+        assert np.array_equal(stale[t]["state"], clean[t]["state"])              # the state is fresh
+    assert not np.array_equal(clean[2]["depth"], clean[3]["depth"])
+
+
+def test_rb_extrinsics_move_the_fused_points_and_clean_is_bit_identical():
+    out = {}
+    for spec in (None, "clean", "extrinsics=0", "extrinsics=2"):
+        e = _rb_env(obs=("state", "voxel"), perturb=spec)
+        try:
+            o = [e.reset(seed=3)[0]]
+            o += [e.step(np.array([0, 0, 1.0, 0, 0, 0, 0], np.float32))[0] for _ in range(3)]
+        finally:
+            e.close()
+        out[spec] = o
+    for spec in ("clean", "extrinsics=0"):
+        assert all(np.array_equal(a[k], b[k]) for a, b in zip(out[None], out[spec]) for k in ("state", "voxel"))
+    moved = [int((a["voxel"] != b["voxel"]).sum()) for a, b in zip(out[None], out["extrinsics=2"])]
+    assert min(moved) > 50, moved
+    assert all(np.array_equal(a["state"], b["state"]) for a, b in zip(out[None], out["extrinsics=2"]))
+
+
+def test_rb_stats_match_scipy():
+    import scipy.stats as ss
+
+    import stats
+    for k in (0, 1, 15, 29, 30):
+        ci = ss.binomtest(k, 30).proportion_ci(method="wilson")
+        assert np.allclose(stats.wilson(k, 30), (ci.low, ci.high), atol=1e-12)
+    x = np.random.default_rng(0).random(17)
+    assert np.isclose(stats.iqm(x), ss.trim_mean(x, 0.25)) and stats.iqm([1, 2, 3, 100]) == 2.5
+    lo, hi = stats.bootstrap_ci([0.8, 0.9, 1.0], n_boot=4000)
+    assert 0.8 <= lo < 0.9 < hi <= 1.0 and stats.bootstrap_ci([0.5] * 3) == (0.5, 0.5)
+    assert stats.fmt_rate(30, 30) == "100.0 [88.6, 100.0]"
+    with pytest.raises(ValueError):
+        stats.wilson(3, 2)
+
+
+def test_rb_evaluate_seed_groups_and_suite_table():
+    import evaluate
+    assert evaluate.seed_group("runs/sac-depth-depth-pretrained-frozen-s2") == "sac-depth-depth-pretrained-frozen"
+    assert evaluate.seed_group("out/bt_seen-s3.json") == "bt_seen" and evaluate.seed_group("expert") == "expert"
+
+    def res(k, n=10):
+        return {"success_rate": k / n, "episodes": n, "rows": [{"success": i < k} for i in range(n)]}
+    t = evaluate.seeds_table([("d-s1", res(8), res(6)), ("d-s2", res(10), res(7)), ("d-s3", res(9), None)])
+    row = [ln for ln in t.splitlines() if ln.startswith("| d |")][0]
+    assert "| 3 |" in row and "90.0 [" in row and "65.0 [" in row
+    cells = [dict(policy="bt", perturb=sp, boxes="seen", result=res(k)) for sp, k in (("clean", 9), ("gains=5", 3))]
+    t = evaluate.suite_table(cells, ("bt",), ("clean", "gains=5"), ("seen",))
+    assert "| `gains=5` | 30.0 [10.8, 60.3] |" in t and "BT: seen" in t
+# ==== end robustness ====
+
 # ==== hardening: inputs, fuzz ====
 import json as _hd_json  # noqa: E402
 import subprocess as _hd_sp  # noqa: E402

@@ -42,6 +42,7 @@ import cli
 import env as envmod
 import episodes
 import fast
+import perturb
 import replay
 from cli import doc
 from files import atomic_torch_save, atomic_write_json
@@ -93,6 +94,9 @@ class TrainConfig(agents.LearnerConfig):
                                                            "evaluate.py --backend real)", "env")
     env_kw: str = doc("", "JSON object of extra BoxPickEnv / backend kwargs, e.g. "
                           "'{\"robot_ip\": \"192.168.1.10\", \"camera_serials\": [\"...\", \"...\"]}'", "env")
+    randomize: str = doc("", "domain randomization drawn per training episode: a perturb.py spec (NAME[=VALUE],"
+                             "...) or 'default' (the ranges of evaluate.py --suite robustness); evaluations stay "
+                             "clean", "env")
     steps: int = doc(20_000, "env steps (agent bc: gradient steps)", "protocol")
     seed: int = doc(1, "seed of networks, env starts and sampling", "protocol")
     demo_sampling: Literal["symmetric", "shared"] = doc(
@@ -212,6 +216,13 @@ def check_config(cfg: TrainConfig):
     if taken:
         raise BadConfig(f"--env-kw: {', '.join(taken)} {'is' if len(taken) == 1 else 'are'} set by "
                         f"{', '.join(SET_BY_FLAGS[k] for k in taken)}, not by --env-kw")
+    if cfg.randomize:   # the training env's perturb (env kw): checked here, not minutes into the run
+        try:
+            perturb.parse(cfg.randomize)
+        except ValueError as e:
+            raise BadConfig(f"--randomize: {e}") from None
+        if "perturb" in kw:
+            raise BadConfig("--randomize and --env-kw's perturb both set the training perturbation: give one")
     valid = sorted(envmod.env_kw_keys(cfg.backend))
     unknown = sorted(k for k in kw if k not in valid)
     if unknown:
@@ -260,9 +271,11 @@ def agent_config(cfg: TrainConfig) -> agents.AgentConfig:
                               squash=cfg.agent != "bc")
 
 
-def make_env(cfg: TrainConfig, boxes: str, seed: int, symmetry: bool | None = None):
-    """env.make_env for this run, in the symmetry wrapper with --symmetry (symmetry=False: never)."""
-    e = envmod.make_env(cfg.backend, obs_keys(cfg), boxes, seed, cfg.env_kw)
+def make_env(cfg: TrainConfig, boxes: str, seed: int, symmetry: bool | None = None, randomize: bool = False):
+    """env.make_env for this run, in the symmetry wrapper with --symmetry (symmetry=False: never); randomize: the
+    training env, with --randomize as its perturb."""
+    kw = dict(extra_env_kwargs(cfg), **({"perturb": cfg.randomize} if randomize and cfg.randomize else {}))
+    e = envmod.make_env(cfg.backend, obs_keys(cfg), boxes, seed, kw)
     return agents.SymmetryWrapper(e, seed=seed) if (cfg.symmetry if symmetry is None else symmetry) else e
 
 
@@ -390,7 +403,7 @@ def setup(cfg: TrainConfig, train_env: bool = True):
     state = {"step": 0, "episode": 0, "updates_owed": 0.0, "successes": [], "returns": [], "wall_s": 0.0, "warm": False}
     env = None
     if train_env or cfg.backend == "pybullet":  # unreachable hardware or a bad env value fails here, in seconds
-        env = make_env(cfg, cfg.boxes, cfg.seed)
+        env = make_env(cfg, cfg.boxes, cfg.seed, randomize=True)
         if not train_env:
             env.close()
             env = None
@@ -737,7 +750,8 @@ def train_async(cfg: TrainConfig) -> dict:
         q, stop, lock = ctx.Queue(maxsize=256), ctx.Event(), ctx.Lock()
         version = ctx.Value("i", 0)
         shared = actors.shared_policy_weights(agent)
-        env_kw = dict(backend=cfg.backend, obs=obs_keys(cfg), boxes=cfg.boxes, seed=cfg.seed, **extra_env_kwargs(cfg))
+        env_kw = dict(backend=cfg.backend, obs=obs_keys(cfg), boxes=cfg.boxes, seed=cfg.seed, **extra_env_kwargs(cfg),
+                      **({"perturb": cfg.randomize} if cfg.randomize else {}))
         actor = ctx.Process(target=actors.run_actor, daemon=True,
                             args=(env_kw, cfg.symmetry, dataclasses.asdict(agent.cfg), shared,
                                   version, lock, q, stop, cfg.seed, state["episode"], cfg.steps - state["step"],
