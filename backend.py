@@ -41,12 +41,23 @@ ACTION_DIM = 7               # [dx, dy, dz, MRP (3), suction]
 
 # ---------------------------------------------------------------------------------------------------------------
 # boxes
+SURFACES = ("matte", "textureless", "dark", "glossy")   # BoxSpec.surface: how the D405 sees the top
+
+
 @dataclass
 class BoxSpec:
     """One box. size (x, y, z) m; color rgb 0..1; rigidity 1 rigid .. 0 very soft; zip_ties [(offset_m, yaw_deg)]:
     a strap across the top at that signed perpendicular offset from the top's centre and that angle from box x;
     hole (cx, cy, w, h) m on the top face relative to its centre, or None; dent: depth m of a concave dent in the top;
-    tilt: degrees the box rests tilted (about its y axis, on a fixed wedge)."""
+    tilt: degrees the box rests tilted (about its y axis, on a fixed wedge).
+    The hard tier's fields (boxes_hard.json; docs/SIM.md): surface: how the D405 sees the top ("matte"; "textureless",
+    "dark", "glossy": depth holes, flying pixels at its edges, glossy: also wrong depths); tapes [(offset_m, yaw_deg,
+    width_m, thickness_m)]: glossy packing tape across the top (a 0.2-0.5 mm step at its edges, depth holes on it);
+    labels [(cx, cy, w, h, thickness_m)]: paper labels (a step at their edges); wrinkles: m, the height range of a
+    wrinkled soft top (5 x 3 flat tiles, the centre one at full height); neighbor_gap: m, a second box like this one
+    beside its +x face this far away (None: none); start_shift (dx, dy) m: the start estimate off the top's centre
+    (box axes), e.g. towards the gap; start_error (xy_m, deg): this box's start error, uniform +-xy and +-deg per axis
+    (None: the env's)."""
     name: str
     size: tuple
     mass: float = 0.5
@@ -57,6 +68,13 @@ class BoxSpec:
     hole: tuple | None = None
     dent: float = 0.0
     tilt: float = 0.0
+    surface: str = "matte"
+    tapes: list = field(default_factory=list)
+    labels: list = field(default_factory=list)
+    wrinkles: float = 0.0
+    neighbor_gap: float | None = None
+    start_shift: tuple | None = None
+    start_error: tuple | None = None
 
     def __post_init__(self):
         """Every field checked (finite numbers, the right count, in range): a bad one is one ValueError naming it.
@@ -85,6 +103,44 @@ class BoxSpec:
                 raise ValueError(f"BoxSpec {self.name!r}: {key} must be {what}, got {getattr(self, key)}")
         if self.hole is not None and self.dent > 0:
             raise ValueError(f"BoxSpec {self.name!r}: a box has either a hole or a dent, not both")
+        self._check_hard()
+
+    def _check_hard(self):
+        """The hard tier's fields: each checked, one ValueError naming the field and what it must be."""
+        if self.surface not in SURFACES:
+            raise ValueError(f"BoxSpec {self.name!r}: surface must be one of {', '.join(SURFACES)}, "
+                             f"got {self.surface!r}")
+        for key, n, what in (("tapes", 4, "[offset_m, yaw_deg, width_m, thickness_m]"),
+                             ("labels", 5, "[cx, cy, w, h, thickness_m]")):
+            v = getattr(self, key)
+            if isinstance(v, (str, bytes, dict)) or not hasattr(v, "__iter__"):
+                raise ValueError(f"BoxSpec {self.name!r}: {key} must be a list of {what}, got {v!r}")
+            items = [self._numbers(key, t, n, f"a list of {what}") for t in v]
+            for t in items:
+                if not (t[-2] > 0 and 0 < t[-1] <= 0.002 and (key == "tapes" or t[2] > 0)):
+                    raise ValueError(f"BoxSpec {self.name!r}: {key} entry {list(t)}: width/size > 0 and a thickness "
+                                     f"in (0, 0.002] m")
+            setattr(self, key, items)
+        self._number("wrinkles", self.wrinkles)
+        if not 0 <= self.wrinkles <= 0.005:
+            raise ValueError(f"BoxSpec {self.name!r}: wrinkles must be a height range in 0..0.005 m, "
+                             f"got {self.wrinkles}")
+        if self.wrinkles > 0 and (self.hole is not None or self.dent > 0):
+            raise ValueError(f"BoxSpec {self.name!r}: a wrinkled top has no hole or dent")
+        if self.neighbor_gap is not None:
+            self._number("neighbor_gap", self.neighbor_gap)
+            if not 0 <= self.neighbor_gap <= 0.05 or self.tilt:
+                raise ValueError(f"BoxSpec {self.name!r}: neighbor_gap must be in 0..0.05 m (or null), on an untilted "
+                                 f"box, got {self.neighbor_gap}")
+        if self.start_shift is not None:
+            self.start_shift = self._numbers("start_shift", self.start_shift, 2, "(dx, dy) m or null")
+            if max(abs(x) for x in self.start_shift) > 0.1:
+                raise ValueError(f"BoxSpec {self.name!r}: start_shift must be within 0.1 m, got {self.start_shift}")
+        if self.start_error is not None:
+            self.start_error = self._numbers("start_error", self.start_error, 2, "(xy_m, deg) or null")
+            if not (0 <= self.start_error[0] <= 0.05 and 0 <= self.start_error[1] <= 30):
+                raise ValueError(f"BoxSpec {self.name!r}: start_error must be (xy in 0..0.05 m, angle in 0..30 deg), "
+                                 f"got {self.start_error}")
 
     def _number(self, key: str, v, what: str = "a finite number", whole=None) -> float:
         """v as a float if it is a finite real number (not a bool, not a string), else a ValueError naming key."""

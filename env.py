@@ -288,6 +288,12 @@ class BoxPickEnv(gym.Env):
             off = options["start_offset"]   # checked by _reset_options
             return off[:3], R.from_rotvec(off[3:])
         rng = self.np_random
+        own = self.boxes[i].start_error if self.boxes is not None else None
+        if own is not None:   # the box's own start error (hard tier): uniform +-xy, +-deg about each axis
+            e, deg = own
+            dpos = np.array([rng.uniform(-e, e), rng.uniform(-e, e), 0.0])
+            drot = R.from_rotvec(np.radians(rng.uniform(-deg, deg, 3)))
+            return dpos, drot
         e = self.start_xy_error
         dpos = np.array([rng.uniform(-e, e), rng.uniform(-e, e), 0.0])
         r = self.start_rot_error

@@ -60,6 +60,7 @@ from seal import (  # noqa: F401  (re-exported: sim.classify_seal, sim.CUP_RADIU
     ray_kinds,
     seal_ray_pattern,
 )
+from surfaces import surface_failures, wrinkle_heights
 
 START_HEIGHT = 0.04           # m, nominal start: cup lip this far above the box top centre
 
@@ -92,6 +93,7 @@ BOX_PLACE_YAW_NOISE = math.radians(3.0)
 PARK = np.array([10.0, 10.0])  # boxes not in use wait far away
 TIE_W, TIE_H = 0.0048, 0.0013   # zip-tie strap width/height (sim.md §5)
 TIE_HEAD = (0.007, 0.006, 0.005)
+TAPE_RGBA = (0.80, 0.64, 0.40, 1.0)   # packing tape (hard tier: glossy, see surfaces.py)
 
 
 def _slots(n: int):
@@ -176,7 +178,7 @@ class SimBackend(Backend):
         self.upper = np.array([p.getJointInfo(self.robot, j)[9] for j in self.J6])
         # boxes: one body each (+ a fixed wedge for tilted ones), parked until used
         self.slots = _slots(self.n_boxes)
-        self.box_ids, self.wedge_ids = [], []
+        self.box_ids, self.wedge_ids, self.neighbor_ids = [], [], {}
         for i, spec in enumerate(self.boxes):
             bid, wid = self._build_box(spec, i)
             self.box_ids.append(bid)
@@ -222,8 +224,9 @@ class SimBackend(Backend):
         col = list(spec.color) + [1.0]
         parts = []  # (half extents, centre, quat, rgba)
         top = sz / 2
-        if spec.hole is not None or spec.dent > 0:
-            layer = min(0.04, 0.4 * sz) if spec.hole is not None else min(max(spec.dent + 0.01, 0.02), 0.6 * sz)
+        if spec.hole is not None or spec.dent > 0 or spec.wrinkles > 0:
+            layer = min(0.04, 0.4 * sz) if spec.hole is not None else min(max(spec.dent + spec.wrinkles + 0.01, 0.02),
+                                                                            0.6 * sz)
             zb = top - layer
             parts.append(((sx / 2, sy / 2, (zb + sz / 2) / 2), (0, 0, (zb - sz / 2) / 2), col))
             def slab(x0, x1, y0, y1, z1, c=col):
@@ -238,6 +241,13 @@ class SimBackend(Backend):
                 slab(hx1, sx / 2, -sy / 2, sy / 2, top)
                 slab(hx0, hx1, -sy / 2, hy0, top)
                 slab(hx0, hx1, hy1, sy / 2, top)
+            elif spec.wrinkles > 0:  # a wrinkled soft top: 5 x 3 flat tiles at slightly different heights
+                heights = wrinkle_heights(spec.name, spec.wrinkles)
+                xs, ys = np.linspace(-sx / 2, sx / 2, heights.shape[0] + 1), np.linspace(-sy / 2, sy / 2,
+                                                                                         heights.shape[1] + 1)
+                for a in range(heights.shape[0]):
+                    for b in range(heights.shape[1]):
+                        slab(xs[a], xs[a + 1], ys[b], ys[b + 1], top + heights[a, b])
             else:  # 3x3 tiles: centre lowered by dent, edge-middles by dent/2, corners at full height
                 xs, ys = np.linspace(-sx / 2, sx / 2, 4), np.linspace(-sy / 2, sy / 2, 4)
                 for a in range(3):
@@ -260,9 +270,19 @@ class SimBackend(Backend):
             hc = off * n + u * (s0 + 0.7 * (s1 - s0))
             parts.append(((TIE_HEAD[0] / 2, TIE_HEAD[1] / 2, TIE_HEAD[2] / 2), (hc[0], hc[1], top + TIE_HEAD[2] / 2),
                           tie_col, q))
+        for off, yaw_deg, w, th in spec.tapes:   # glossy packing tape across the whole top
+            y = math.radians(yaw_deg)
+            u, n = np.array([math.cos(y), math.sin(y)]), np.array([-math.sin(y), math.cos(y)])
+            s0, s1 = _chord(off * n, u, sx / 2, sy / 2)
+            if s1 - s0 > 1e-3:
+                c = off * n + u * (s0 + s1) / 2
+                parts.append((((s1 - s0) / 2, w / 2, th / 2), (c[0], c[1], top + th / 2), list(TAPE_RGBA),
+                              tuple(R.from_euler("z", y).as_quat())))
+        for cx, cy, w, h, th in spec.labels:      # paper labels
+            parts.append(((w / 2, h / 2, th / 2), (cx, cy, top + th / 2), [0.95, 0.95, 0.93, 1.0]))
         if len(parts) > 16:
-            raise ValueError(f"BoxSpec {spec.name!r}: zip_ties, hole and dent make {len(parts)} parts > 16 (pybullet "
-                             f"drops compound children): fewer zip_ties")
+            raise ValueError(f"BoxSpec {spec.name!r}: zip_ties, tapes, labels, hole, dent and wrinkles make "
+                             f"{len(parts)} parts > 16 (pybullet drops compound children): fewer of them")
         he = [pt[0] for pt in parts]
         pos = [pt[1] for pt in parts]
         rgba = [pt[2] for pt in parts]
@@ -282,6 +302,12 @@ class SimBackend(Backend):
             wid = p.createMultiBody(0, wc, wv, [PARK[0] + i, PARK[1] + 3, -0.5])
             p.changeDynamics(wid, -1, lateralFriction=1.0)
             p.setCollisionFilterGroupMask(wid, -1, GROUP_WORLD, GROUP_WORLD | GROUP_ROBOT)
+        if spec.neighbor_gap is not None:   # a static box like this one beside its +x face (hard tier)
+            nc = p.createCollisionShape(pb.GEOM_BOX, halfExtents=[sx / 2, sy / 2, sz / 2])
+            nv = p.createVisualShape(pb.GEOM_BOX, halfExtents=[sx / 2, sy / 2, sz / 2],
+                                     rgbaColor=[c * 0.92 for c in spec.color] + [1.0])
+            self.neighbor_ids[i] = p.createMultiBody(0, nc, nv, [PARK[0] + i, PARK[1] + 6, sz / 2])
+            p.setCollisionFilterGroupMask(self.neighbor_ids[i], -1, 0, 0)
         return bid, wid
 
     def _link_pose(self, link):
@@ -302,6 +328,8 @@ class SimBackend(Backend):
         for k, bid in enumerate(self.box_ids):  # only box i collides; parked ones drift far away, costing nothing
             m = GROUP_WORLD if k == i else 0
             p.setCollisionFilterGroupMask(bid, -1, m, (GROUP_WORLD | GROUP_ROBOT) if k == i else 0)
+            if k in self.neighbor_ids:
+                p.setCollisionFilterGroupMask(self.neighbor_ids[k], -1, m, (GROUP_WORLD | GROUP_ROBOT) if k == i else 0)
         spec = self.boxes[i]
         sx, sy, yaw = self.slots[i]
         x = sx + rng.uniform(-BOX_PLACE_XY_NOISE, BOX_PLACE_XY_NOISE)
@@ -328,7 +356,12 @@ class SimBackend(Backend):
         if self.gui:
             p.resetDebugVisualizerCamera(0.9, math.degrees(math.atan2(y, x)) - 90.0, -35.0, [x, y, 0.15])
         p.resetBaseVelocity(self.box_ids[i], [0, 0, 0], [0, 0, 0])
+        if i in self.neighbor_ids:
+            p.resetBasePositionAndOrientation(self.neighbor_ids[i], bpos + rb.apply([spec.size[0] + spec.neighbor_gap,
+                                                                                    0, 0]), rb.as_quat())
         top = bpos + rb.apply([0, 0, h])
+        if spec.start_shift is not None:   # the start estimate off the top's centre (hard tier)
+            top = top + rb.apply([spec.start_shift[0], spec.start_shift[1], 0.0])
         start_pos = top + np.array([0, 0, START_HEIGHT])
         start_quat = (rz * R.from_euler("x", math.pi)).as_quat()
         return start_pos, start_quat
@@ -658,6 +691,30 @@ class SimBackend(Backend):
         z[d >= 1.0 - 1e-6] = 0.0
         return rgba[..., :3], z
 
+    def _surface(self, k: int, z: np.ndarray) -> np.ndarray:
+        """The hard tier's stereo failures on camera k's render z (surfaces.surface_failures): which pixels show
+        the current box's top and its tape, from the render deprojected into the box frame; z itself on a plain box."""
+        spec = self.boxes[self.cur]
+        if spec.surface == "matte" and not spec.tapes:
+            return z
+        res = z.shape[0]
+        f, c = CAM_F * res / IMG, (res - 1) / 2.0
+        v, u = np.mgrid[0:res, 0:res]
+        cam = np.stack([(u - c) / f * z, (v - c) / f * z, z], -1).reshape(-1, 3)   # camera frame (x right, y down)
+        cp, cq = self._link_pose(self.CAMS[k])
+        bp, bq = self.p.getBasePositionAndOrientation(self.box_ids[self.cur])
+        world = cp + cam @ R.from_quat(cq).as_matrix().T
+        loc = (world - np.asarray(bp)) @ R.from_quat(bq).as_matrix()              # box frame
+        sx, sy, sz = spec.size
+        on_top = ((np.abs(loc[:, 0]) <= sx / 2) & (np.abs(loc[:, 1]) <= sy / 2) & (loc[:, 2] > sz / 2 - 0.006)
+                  & (z.reshape(-1) > 0))
+        on_tape = np.zeros_like(on_top)
+        for off, yaw_deg, w, _ in spec.tapes:
+            yr = math.radians(yaw_deg)
+            on_tape |= np.abs(-math.sin(yr) * loc[:, 0] + math.cos(yr) * loc[:, 1] - off) < w / 2
+        return surface_failures(z, on_top.reshape(z.shape), (on_tape & on_top).reshape(z.shape), spec.surface,
+                                self.rng)
+
     def _noisy(self, z):
         return d405_noise(z, self.rng, self.camera_noise)
 
@@ -678,7 +735,7 @@ class SimBackend(Backend):
                 rgb, z = self._render(k, IMG)
                 if k == 0 and need_rgb:
                     out["rgb"] = rgb
-                zs.append(self._noisy(z))
+                zs.append(self._noisy(self._surface(k, z)))
             if need_depth:
                 out["depth_m"] = np.stack(zs).astype(np.float32)
         if need_points:
@@ -687,7 +744,7 @@ class SimBackend(Backend):
             self._set_visible(self.ground, -1, self.gui or not tcp_z > 0.07 + 0.05 + 0.01)
             pts = []
             for k in (0, 1):
-                z = self._noisy(self._render(k, VOXEL_RENDER_PX)[1]).reshape(-1)
+                z = self._noisy(self._surface(k, self._render(k, VOXEL_RENDER_PX)[1])).reshape(-1)
                 idx = np.flatnonzero(z)
                 ray = z[idx, None] * dirs[k][idx]
                 origin = self.cam_in_tool[k][0].astype(np.float32)

@@ -612,6 +612,81 @@ def test_rb_evaluate_seed_groups_and_suite_table():
     cells = [dict(policy="bt", perturb=sp, boxes="seen", result=res(k)) for sp, k in (("clean", 9), ("gains=5", 3))]
     t = evaluate.suite_table(cells, ("bt",), ("clean", "gains=5"), ("seen",))
     assert "| `gains=5` | 30.0 [10.8, 60.3] |" in t and "BT: seen" in t
+
+
+def test_rb_hard_boxes_load_and_bad_fields_are_one_line(tmp_path):
+    import json
+
+    import backend
+    boxes = backend.load_boxes("boxes_hard.json")
+    assert len(boxes) == 10 and {b.surface for b in boxes} == set(backend.SURFACES) - {"matte"} | {"matte"}
+    assert any(b.neighbor_gap == 0.0 for b in boxes) and any(b.wrinkles > 0 for b in boxes)
+    assert all(0.0002 <= t[3] <= 0.0005 for b in boxes for t in b.tapes)          # 0.2-0.5 mm steps
+    assert all(0.0002 <= lb[4] <= 0.0005 for b in boxes for lb in b.labels)
+    good = {"name": "b", "size": [0.2, 0.2, 0.1]}
+    for bad, says in (({"surface": "shiny"}, "surface must be one of matte, textureless, dark, glossy"),
+                      ({"tapes": [[0, 0, 0.048]]}, "tapes must be a list of [offset_m, yaw_deg, width_m, thick"),
+                      ({"tapes": [[0, 0, 0.048, 0.01]]}, "tapes entry [0.0, 0.0, 0.048, 0.01]: width/size > 0"),
+                      ({"wrinkles": 0.02}, "wrinkles must be a height range in 0..0.005 m"),
+                      ({"neighbor_gap": -0.01}, "neighbor_gap must be in 0..0.05 m"),
+                      ({"start_error": [0.02]}, "start_error must be (xy_m, deg) or null"),
+                      ({"start_shift": [0.5, 0]}, "start_shift must be within 0.1 m")):
+        path = tmp_path / "b.json"
+        path.write_text(json.dumps([dict(good, **bad)]))
+        with pytest.raises(ValueError, match=r"box 0: BoxSpec 'b': " + __import__("re").escape(says)) as ex:
+            backend.load_boxes(str(path))
+        assert "\n" not in str(ex.value)
+
+
+def test_rb_seal_model_refuses_a_straddle_of_the_gap():
+    import env
+    e = env.BoxPickEnv(obs=("state",), boxes="boxes_hard.json")
+    try:
+        i = [b.name for b in e.boxes].index("dark_gap_1cm")
+        spec = e.boxes[i]
+        results = {}
+        for where, dx in (("gap", 0.0), ("centre", -spec.start_shift[0])):   # tool x = box x at the start
+            e.reset(seed=0, options={"box_index": i, "start_offset": [dx, 0, 0.0395, 0, 0, 0]})  # lip on the top
+            b = e.backend
+            nb = b.neighbor_ids[i]
+            gap = (np.asarray(b.p.getBasePositionAndOrientation(nb)[0]) - b.privileged()["box_pos"])[:2]
+            assert np.isclose(np.linalg.norm(gap), spec.size[0] + spec.neighbor_gap, atol=5e-4)
+            results[where] = b.seal_check()
+        assert results["gap"][:1] == (False,) and results["gap"][2] == "edge", results
+        assert results["centre"][0], results
+    finally:
+        e.close()
+
+
+def test_rb_hard_surfaces_hole_only_the_top_and_start_error():
+    import surfaces
+    rng = np.random.default_rng(0)
+    z = np.full((64, 64), 0.15, np.float32)
+    z[:, 40:] = 0.20                                                           # the top (near) beside the floor
+    top = np.zeros_like(z, bool)
+    top[:, :40] = True
+    tape = np.zeros_like(top)
+    tape[:, 10:20] = True
+    out = surfaces.surface_failures(z, top, tape, "dark", rng)
+    assert np.all(out[:, 41:] == z[:, 41:])                                     # the floor keeps its depth
+    lost = (out[:, :39] == 0).mean()
+    assert 0.3 < lost < 0.6 and (out[:, 10:20] == 0).mean() > lost              # holes, more on the tape
+    mixed = out[:, 39:41][(out[:, 39:41] > 0.151) & (out[:, 39:41] < 0.199)]
+    assert mixed.size > 5                                                       # flying pixels at the edge
+    assert np.array_equal(surfaces.surface_failures(z, top, np.zeros_like(top), "matte", rng), z)
+    h = surfaces.wrinkle_heights("w", 0.003)
+    assert h.shape == surfaces.WRINKLE_TILES and h[2, 1] == 0 and h.min() >= -0.003 and len(np.unique(h)) == 15
+    import env
+    e = env.BoxPickEnv(obs=("state",), boxes="boxes_hard.json")
+    try:
+        i = [b.name for b in e.boxes].index("big_start_error")
+        errs = [e._start_error(i, {}) for _ in range(200)]
+        xy = np.array([d[0][:2] for d in errs])
+        ang = np.degrees(np.array([d[1].as_rotvec() for d in errs]))
+        assert np.abs(xy).max() <= 0.02 and np.abs(xy).max() > 0.018 and np.abs(ang).max() <= 10.0 + 1e-9
+        assert np.abs(ang).max() > 9.5
+    finally:
+        e.close()
 # ==== end robustness ====
 
 # ==== hardening: inputs, fuzz ====
@@ -711,7 +786,7 @@ def test_harden_evaluate_env_kw_and_camera_noise_one_line(capsys):
     camera_noise, a bad env number, a non-JSON controller_cfg: each one line, exit 2, no traceback."""
     import evaluate
     cases = (('{"foo": 1}', "evaluate.py: error: --env-kw: unknown key 'foo' for backend 'pybullet' (valid: rot_limit, "
-                            "start_xy_error, start_rot_error, camera_noise, controller_cfg, realtime)"),
+                            "start_xy_error, start_rot_error, camera_noise, perturb, controller_cfg, realtime)"),
              ('{"obs": ["state"]}', "evaluate.py: error: --env-kw: 'obs' is set by the script's own flag, not by "
                                     "--env-kw"),
              ('{"render_mode": "human"}', "evaluate.py: error: --env-kw: 'render_mode' is set by the script's own"),
@@ -727,7 +802,7 @@ def test_harden_evaluate_env_kw_and_camera_noise_one_line(capsys):
         assert ex.value.code == 2 and err.startswith(want) and len(err.splitlines()) == 1, (kw, err)
     env = _env_mod()
     assert set(env.env_kw_keys("pybullet")) == {"render_mode", "rot_limit", "start_xy_error", "start_rot_error",
-                                                "camera_noise", "controller_cfg", "realtime"}
+                                                "camera_noise", "perturb", "controller_cfg", "realtime"}
 
 
 def _hd_state_policy(tmp_path, **cfg_kw):
@@ -3733,8 +3808,8 @@ def test_harden_bad_values_are_one_line_exit_2_before_anything(tmp_path, capsys)
              (["--updates-per-step", "0"], "--updates-per-step must be > 0"), (["--discount", "1.5"], "--discount"),
              (["--buffer-capacity", "1"], "--buffer-capacity must be >= 2"),
              (["--env-kw", '{"nope": 1}'], "--env-kw: unknown key(s) nope for the pybullet backend; valid keys: "
-                                           "camera_noise, controller_cfg, realtime, render_mode, rot_limit, "
-                                           "start_rot_error, start_xy_error"),
+                                           "camera_noise, controller_cfg, perturb, realtime, render_mode, "
+                                           "rot_limit, start_rot_error, start_xy_error"),
              (["--env-kw", '{"boxes": "unseen"}'], "--env-kw: boxes is set by --boxes, not by --env-kw"),
              (["--env-kw", "{"], "--env-kw is not valid JSON"),
              (["--eval-boxes", str(tmp_path / "none.json")], "--eval-boxes: "),
