@@ -455,7 +455,9 @@ def main(argv=None):
             results.append((label + (" + TE" if args.temporal_ensemble else ""), seen, unseen))
             print_result(seen)
             print_result(unseen)
-        print(f"\n{args.episodes} episodes per set, seed {args.seed}; ± = std over successful episodes\n")
+        counts = sorted({r["episodes"] for _, *rs in results for r in rs if r is not None})
+        print(f"\n{'/'.join(map(str, counts))} episodes per set; ± = std over successful episodes; [95 % Wilson "
+              f"interval]\n")
         if all(s is not None and u is not None for _, s, u in results):
             print(markdown_table(results))
         if len({seed_group(lab) for lab, *_ in results}) < len(results):

@@ -687,6 +687,18 @@ def test_rb_hard_surfaces_hole_only_the_top_and_start_error():
         assert np.abs(ang).max() > 9.5
     finally:
         e.close()
+
+def test_rb_train_randomize_reaches_only_the_training_env():
+    import train
+    cfg = train.TrainConfig(obs="state", randomize="default")
+    tr, ev = train.make_env(cfg, "seen", 0, randomize=True), train.make_env(cfg, "seen", 0)
+    try:
+        assert set(tr.unwrapped.perturb) >= {"ft_bias", "gains", "latency"} and ev.unwrapped.perturb == {}
+        tr.reset(seed=1)
+        assert tr.unwrapped.draw is not None and 0.5 <= tr.unwrapped.backend.ctrl.cfg.kp / 3000.0 <= 5
+    finally:
+        tr.close()
+        ev.close()
 # ==== end robustness ====
 
 # ==== hardening: inputs, fuzz ====
