@@ -2281,6 +2281,7 @@ def test_agents_train_cli_help_and_bad_values(capsys, tmp_path, monkeypatch):
 _OLD_DEFAULT = dict(agent="drq", obs="voxel", encoder="auto", pretrained=None, allow_random_weights=False,
                     symmetry=False, state_mask="all", demos=None, n_demos=20, boxes="seen", eval_boxes="seen",
                     backend="pybullet", env_kw="", steps=1000, seed=1, ensemble=10, subsample=2, hidden=(256, 256),
+                    randomize="",   # added after 725a150 (--randomize); its default is the old behaviour
                     layer_norm=True, dropout=0.1, discount=0.99, tau=0.005, init_temperature=0.01,
                     target_entropy=-7.0, backup_entropy=True, lr=0.0003, utd=2, batch_size=32, augment=True,
                     bf16=None, trunk_shift=0, freeze_encoder=False, demo_sampling="symmetric", buffer_capacity=100000,
