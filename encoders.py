@@ -62,6 +62,12 @@ RESNET10_FILE = "resnet10.pt"
 WEIGHTS_DIR = os.path.join(os.path.dirname(os.path.abspath(__file__)), "weights")
 VOXNET_SIM_WEIGHTS = os.path.join(WEIGHTS_DIR, "voxnet_sim.pt")  # shipped, made by `pretrain.py voxnet --source sim`
 DEPTH_SIM_WEIGHTS = os.path.join(WEIGHTS_DIR, "depth_sim.pt")    # shipped, made by `pretrain.py depth --source sim`
+# shipped, made by `pretrain.py shapes-voxnet | shapes-depth | shapes-rgb | shapes-pointnet` (procedural shapes, no
+# seal labels; docs/PRETRAINING.md); passed as pretrained=PATH (the recipes frozen-*-shapes do)
+SHAPES_WEIGHTS = {"voxnet": os.path.join(WEIGHTS_DIR, "voxnet_shapes.pt"),
+                  "depth": os.path.join(WEIGHTS_DIR, "depth_shapes.pt"),
+                  "resnet10": os.path.join(WEIGHTS_DIR, "resnet10_shapes.pt"),
+                  "pointnet": os.path.join(WEIGHTS_DIR, "pointnet_shapes.pt")}
 
 
 def set_amp(module: nn.Module, amp: bool | None) -> None:
@@ -553,18 +559,25 @@ class VoxNet(_PretrainedEncoder):
 
 
 # ---------------------------------------------------------------------------------------------- PointNet
-class PointNetEncoder(_Encoder):
+class PointNetEncoder(_PretrainedEncoder):
     """PointNet over the occupied voxels (the paper's future work): each occupied voxel is a point at its centre.
 
     voxel (B, 50, 50, 40) uint8 -> up to `max_points` occupied voxels per grid, chosen deterministically (the first
     max_points occupied ones in a fixed, seeded order of the voxel positions, i.e. a uniform sample that is the same
     for the same grid) -> coordinates centred and divided by half the largest grid side (isotropic, in [-1, 1])
     (B, P, 3) -> shared per-point MLP 3->64->128->256 (ReLU; no per-point norm, for speed) ->
-    max-pool over the valid points (B, 256; an empty grid gives zeros) -> Dense 128 -> LayerNorm -> tanh."""
+    max-pool over the valid points (B, 256; an empty grid gives zeros) -> Dense 128 -> LayerNorm -> tanh.
 
-    def __init__(self, max_points: int = 512, hidden=(64, 128, 256), grid=VOXEL_SHAPE, amp: bool | None = None):
+    frozen=True (`make_encoder("pointnet", pretrained=PATH)`, e.g. weights/pointnet_shapes.pt from `pretrain.py
+    shapes-pointnet`): the MLP comes from the file and stays frozen; MLP + max-pool is the cacheable trunk (B, 256),
+    only the Dense bottleneck trains. Without a file it trains from scratch, as before."""
+
+    WEIGHTS_FORMAT = "suction-serl-pointnet-v1"
+
+    def __init__(self, max_points: int = 512, hidden=(64, 128, 256), grid=VOXEL_SHAPE, amp: bool | None = None,
+                 frozen: bool = False):
         super().__init__("pointnet", amp)
-        self.grid, self.max_points = tuple(grid), max_points
+        self.grid, self.max_points, self.hidden, self.frozen = tuple(grid), max_points, tuple(hidden), frozen
         n = int(np.prod(grid))
         self.register_buffer("order", torch.randperm(n, generator=torch.Generator().manual_seed(0)), persistent=False)
         idx = torch.stack(torch.meshgrid(*[torch.arange(s) for s in grid], indexing="ij"), -1).reshape(n, 3).float()
@@ -577,6 +590,8 @@ class PointNetEncoder(_Encoder):
         self.mlp = nn.Sequential(*layers)
         self.head = Bottleneck(cin)
         self.out_dim = BOTTLENECK
+        if frozen:
+            self.freeze("mlp")
 
     def points(self, x: torch.Tensor):
         """(B, 50, 50, 40) uint8 -> coords (B, P, 3), valid mask (B, P), P = max_points (invalid rows are zeros)."""
@@ -595,11 +610,21 @@ class PointNetEncoder(_Encoder):
         return pts, valid
 
     def _forward(self, x):
-        pts, valid = self.points(x)                                     # (B, P, 3), (B, P)
-        f = self.mlp(pts)                                               # (B, P, 256)
-        f = f.masked_fill(~valid.unsqueeze(-1), float("-inf")).amax(1)  # (B, 256)
-        f = torch.where(valid.any(1, keepdim=True), f, torch.zeros_like(f))  # empty grid -> zeros
-        return self.head(f)                                             # (B, 128)
+        return self._head(self._trunk(x))
+
+    def _trunk(self, x):
+        """(B, 50, 50, 40) uint8 -> max-pooled point features (B, 256); under no_grad when frozen."""
+        with torch.no_grad() if self.frozen else contextlib.nullcontext():
+            pts, valid = self.points(x)                                 # (B, P, 3), (B, P)
+            f = self.mlp(pts)                                           # (B, P, 256)
+            f = f.masked_fill(~valid.unsqueeze(-1), float("-inf")).amax(1)  # (B, 256)
+            return torch.where(valid.any(1, keepdim=True), f, torch.zeros_like(f))  # empty grid -> zeros
+
+    def _head(self, f):
+        return self.head(f)                                             # (B, 256) -> (B, 128)
+
+    def _header(self) -> dict:
+        return {"max_points": self.max_points, "hidden": list(self.hidden), "grid": list(self.grid)}
 
 
 # ---------------------------------------------------------------------------------------------- augmentation
@@ -681,7 +706,7 @@ def make_encoder(kind: str, *, pretrained: str | None = None, allow_random: bool
     weights). kw go to the encoder class (pooling=, amp=, channels_last=, widths=, freeze_trunk=, ...)."""
     if kind not in ENCODER_KINDS:
         raise ValueError(f"unknown encoder kind {kind!r}; choose from {', '.join(ENCODER_KINDS)}")
-    if pretrained is not None and kind in ("depth", "voxnet", "pointnet"):
+    if pretrained is not None and kind in ("depth", "voxnet"):
         raise ValueError(f"{kind}: takes no pretrained weights (trained from scratch); got pretrained={pretrained!r}"
                          f"{' - did you mean voxnet-pretrained?' if kind == 'voxnet' else ''}")
     if kind in ("resnet18", "resnet10"):
@@ -690,14 +715,17 @@ def make_encoder(kind: str, *, pretrained: str | None = None, allow_random: bool
         return DepthEncoder(**kw)
     if kind == "depth-pretrained":
         return _load_pretrained(DepthEncoder(frozen=True, **kw), pretrained, DEPTH_SIM_WEIGHTS, allow_random,
-                                "depth", "convs")
-    if kind == "pointnet":
-        return PointNetEncoder(**kw)
+                                "depth --source sim", "convs")
+    if kind == "pointnet":                    # from scratch, or with a pretrained file its MLP frozen
+        if pretrained is None:
+            return PointNetEncoder(**kw)
+        return _load_pretrained(PointNetEncoder(frozen=True, **kw), pretrained, pretrained, False, "shapes-pointnet",
+                                "mlp")
     kw = {"widths": VOXNET_WIDTHS[kind], **kw}
     if kind == "voxnet":
         return VoxNet(frozen=False, **kw)
-    return _load_pretrained(VoxNet(frozen=True, **kw), pretrained, VOXNET_SIM_WEIGHTS, allow_random, "voxnet",
-                            "conv1/conv2")
+    return _load_pretrained(VoxNet(frozen=True, **kw), pretrained, VOXNET_SIM_WEIGHTS, allow_random,
+                            "voxnet --source sim", "conv1/conv2")
 
 
 def _load_resnet(enc: ResNetEncoder, pretrained: str | None, allow_random: bool) -> ResNetEncoder:
@@ -732,7 +760,7 @@ def _load_pretrained(enc, pretrained: str | None, default: str, allow_random: bo
             enc.load_pt(path)
     elif pretrained is not None or not allow_random:
         raise FileNotFoundError(f"{enc.kind}: weights file not found: {path} (make it with `python pretrain.py "
-                                f"{command} --source sim --out {default}`, pass pretrained=PATH, or allow_random=True)")
+                                f"{command} --out {default}`, pass pretrained=PATH, or allow_random=True)")
     else:
         _warn_once(enc.kind, f"{enc.kind}: {path} not found, using RANDOM frozen {frozen} (allow_random=True)")
     return enc

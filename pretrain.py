@@ -4,18 +4,21 @@ as a classifier, then its convolutions kept.
     python pretrain.py voxnet --source sim --out weights/voxnet_sim.pt   # sim grids, labelled by what is under the cup
     python pretrain.py voxnet --source modelnet --root ModelNet10/        # the paper's ModelNet10 (.off folders)
     python pretrain.py depth --out weights/depth_sim.pt                   # the depth CNN on sim depth images
+    python pretrain.py shapes-voxnet|shapes-depth|shapes-rgb|shapes-pointnet  # procedural shapes (shapes.py): no seals
     python pretrain.py info                                               # parameter counts of every encoder
 
 Owns: the classifier head and its training loop (`Classifier`, `train_classifier`, DrQ-shift augmentation), the data
 (ModelNet .off meshes voxelized with open3d, or sim views from env.BoxPickEnv labelled by `under_cup_label` from the
-simulator's ground truth) and the CLI. The encoders themselves live in encoders.py; the shipped weights' commands and
-numbers are in docs/RESULTS.md (the shipped files were made when this CLI was `python encoders.py pretrain-voxnet |
-pretrain-depth`, the command their meta records).
+simulator's ground truth, or shapes.py's procedural objects labelled by their class, which says nothing about seals)
+and the CLI. The encoders themselves live in encoders.py; the shipped weights' commands and numbers are in
+docs/RESULTS.md (sim labels: the shipped files were made when this CLI was `python encoders.py pretrain-voxnet |
+pretrain-depth`, the command their meta records) and docs/PRETRAINING.md (shapes).
 """
 from __future__ import annotations
 
 import glob
 import hashlib
+import json
 import math
 import os
 import sys
@@ -30,15 +33,22 @@ import torch.nn.functional as F
 from tqdm import tqdm
 
 import cli
+import shapes
 import sim
 from backend import VOXEL_SHAPE
 from cli import doc
 from encoders import (
     DEPTH_SIM_WEIGHTS,
     ENCODER_KINDS,
+    IMAGENET_MEAN,
+    IMAGENET_STD,
+    PIXEL_MAX,
+    SHAPES_WEIGHTS,
     VOXNET_SIM_WEIGHTS,
     VOXNET_WIDTHS,
     DepthEncoder,
+    PointNetEncoder,
+    ResNetTrunk,
     VoxNet,
     make_encoder,
     param_counts,
@@ -47,7 +57,7 @@ from encoders import (
 )
 from env import BoxPickEnv, load_boxes
 from fast import pick_device
-from files import atomic_write
+from files import atomic_torch_save, atomic_write
 
 # ---------------------------------------------------------------------------------------------- the classifier
 # What differs between the two pretrainable encoders: the obs key, the batch's rank (N + one observation), the DrQ
@@ -55,12 +65,44 @@ from files import atomic_write
 PRETRAIN = {"voxnet": {"key": "voxel", "ndim": 4, "what": "(N, X, Y, Z) grids", "shift": random_shift_3d, "pad": 3,
                        "out": VOXNET_SIM_WEIGHTS},
             "depth": {"key": "depth", "ndim": 5, "what": "(N, cameras, H, W, 1) depth images",
-                      "shift": random_shift_2d, "pad": 4, "out": DEPTH_SIM_WEIGHTS}}
+                      "shift": random_shift_2d, "pad": 4, "out": DEPTH_SIM_WEIGHTS},
+            "resnet10": {"key": "rgb", "ndim": 4, "what": "(N, H, W, 3) RGB images", "shift": random_shift_2d, "pad": 4,
+                         "out": SHAPES_WEIGHTS["resnet10"]},
+            "pointnet": {"key": "voxel", "ndim": 4, "what": "(N, X, Y, Z) grids", "shift": random_shift_3d, "pad": 3,
+                         "out": SHAPES_WEIGHTS["pointnet"]}}
+SHAPES_MODES = {"shapes-voxnet": "voxnet", "shapes-depth": "depth", "shapes-rgb": "resnet10",
+                "shapes-pointnet": "pointnet"}   # pretrain.py mode -> the encoder it pretrains on shapes.py's objects
+
+
+class TrainableResNet10(nn.Module):
+    """SERL's ResNet10 trunk (encoders.ResNetTrunk, stages 1/1/1/1, GroupNorm 4), every layer trainable, fed as the
+    frozen `resnet10` encoder feeds it (uint8 RGB / 255, ImageNet mean/std), then a global average pool:
+    rgb (B, 128, 128, 3) uint8 -> (B, 512, 4, 4) -> (B, 512). save_pt writes the trunk in encoders.py's
+    suction-serl-resnet10-v1 layout (torchvision keys) in float16: 9.8 MB instead of 19.6 MB; the encoder loads it
+    into float32."""
+
+    out_dim = 512
+
+    def __init__(self):
+        super().__init__()
+        self.trunk = ResNetTrunk((1, 1, 1, 1), "group")
+        self.register_buffer("mean", torch.tensor(IMAGENET_MEAN).view(1, 3, 1, 1), persistent=False)
+        self.register_buffer("std", torch.tensor(IMAGENET_STD).view(1, 3, 1, 1), persistent=False)
+
+    def forward(self, rgb):
+        x = rgb.permute(0, 3, 1, 2).float().div(PIXEL_MAX)          # (B, 128, 128, 3) -> (B, 3, 128, 128) in [0, 1]
+        return self.trunk((x - self.mean) / self.std).mean((2, 3))  # (B, 512, 4, 4) -> (B, 512)
+
+    def save_pt(self, path: str, meta: dict | None = None) -> None:
+        sd = {k: v.detach().cpu().half().contiguous() for k, v in self.trunk.state_dict().items()}
+        atomic_torch_save({"format": "suction-serl-resnet10-v1", "state_dict": sd,
+                           "meta": json.loads(json.dumps(meta or {}))}, path)
 
 
 class Classifier(nn.Module):
     """Pretraining model: an encoder (all layers trainable) + a linear class head on its output. encoder "voxnet":
-    the 64/64/32 VoxNet (or `widths`) on voxel grids; "depth": the depth CNN on the two wrist depth images."""
+    the 64/64/32 VoxNet (or `widths`) on voxel grids; "depth": the depth CNN on the two wrist depth images;
+    "resnet10": SERL's ResNet10 on RGB (TrainableResNet10); "pointnet": the PointNet on voxel grids."""
 
     def __init__(self, n_classes: int, encoder: str = "voxnet", widths=VOXNET_WIDTHS["voxnet-pretrained"],
                  shape=VOXEL_SHAPE, amp: bool | None = None):
@@ -69,8 +111,12 @@ class Classifier(nn.Module):
             self.encoder = VoxNet(widths, frozen=False, grid=shape, amp=amp, kind="voxnet-pretrained")
         elif encoder == "depth":
             self.encoder = DepthEncoder(num_cameras=shape[0], image_size=shape[1], amp=amp)
+        elif encoder == "resnet10":
+            self.encoder = TrainableResNet10()
+        elif encoder == "pointnet":
+            self.encoder = PointNetEncoder(grid=shape, amp=amp)
         else:
-            raise ValueError(f"Classifier: encoder must be voxnet or depth, got {encoder!r}")
+            raise ValueError(f"Classifier: encoder must be one of {', '.join(PRETRAIN)}, got {encoder!r}")
         self.classifier = nn.Linear(self.encoder.out_dim, n_classes)
 
     def forward(self, x):                         # (B, ...) uint8 -> (B, n_classes) logits
@@ -83,7 +129,8 @@ def train_classifier(x: np.ndarray, labels: np.ndarray, classes: list[str], *, e
                      rot90: bool = False, balanced: bool = True, device: str | None = None,
                      amp: bool | None = None, progress: bool = True) -> tuple[nn.Module, dict]:
     """Train a Classifier on uint8 observations with integer labels (N,); returns (encoder, history).
-    encoder "voxnet": grids (N, X, Y, Z); "depth": depth images (N, cameras, H, W, 1).
+    encoder "voxnet" / "pointnet": grids (N, X, Y, Z); "depth": depth images (N, cameras, H, W, 1); "resnet10": RGB
+    (N, H, W, 3).
 
     Augmentation: the DrQ shift of the policy's own training, random_shift_3d (pad shift_pad, default 3) for grids,
     random_shift_2d (default pad 4, a shift per image) for depth; and, with rot90 (voxel grids with square X/Y only),
@@ -106,7 +153,8 @@ def train_classifier(x: np.ndarray, labels: np.ndarray, classes: list[str], *, e
     if encoder not in PRETRAIN:
         raise ValueError(f"train_classifier: encoder must be one of {', '.join(PRETRAIN)}, got {encoder!r}")
     spec = PRETRAIN[encoder]
-    if x_all.dim() != spec["ndim"] or encoder == "depth" and x_all.shape[-1] != 1:
+    if x_all.dim() != spec["ndim"] or encoder == "depth" and x_all.shape[-1] != 1 \
+            or encoder == "resnet10" and x_all.shape[-1] != 3:
         raise ValueError(f"train_classifier: {encoder} takes {spec['what']}, got {tuple(x_all.shape)}")
     if rot90 and (encoder != "voxnet" or x_all.shape[1] != x_all.shape[2]):
         raise ValueError(f"train_classifier: rot90 needs voxel grids with a square X/Y, got {encoder} "
@@ -388,12 +436,107 @@ def pretrain(cfg: PretrainConfig, encoder: str = "voxnet") -> dict:
     return hist
 
 
+@dataclass
+class ShapesConfig:
+    """python pretrain.py shapes-voxnet | shapes-depth | shapes-rgb | shapes-pointnet: pretrain the 64/64/32 VoxNet,
+    the depth CNN, SERL's ResNet10 (RGB) or the PointNet as a classifier of shapes.py's procedural objects (box,
+    cylinder, sphere, wedge, torus, compound; no seal information), seen as the env sees a box; write its weights."""
+    samples: int = doc(1800, "objects to generate (classes balanced: sample i is class i % 6)")
+    out: str = doc("", "weights file to write (default: weights/<voxnet|depth|resnet10|pointnet>_shapes.pt)")
+    data: str = doc("", ".npz cache of the generated observations (read if it exists, else written)")
+    camera_noise: float = doc(1.0, "D405 depth-noise scale of the renders (sim.d405_noise; 0 = exact)")
+    epochs: int = doc(8, "training epochs")
+    batch: int = doc(32, "batch size")
+    lr: float = doc(1e-3, "Adam learning rate (cosine-decayed to 0 over the run)")
+    val_frac: float = doc(0.2, "held-out fraction for the accuracy")
+    seed: int = doc(0, "seed (data generation and training)")
+    threads: int = doc(0, "torch threads (0 = torch's default)")
+
+    def check(self, encoder: str) -> None:
+        """Every input before anything runs: a bad one is one ValueError naming it."""
+        if self.samples < 12:
+            raise ValueError(f"--samples must be >= 12 (two of each class), got {self.samples}")
+        for name in ("epochs", "batch"):
+            if getattr(self, name) < 1:
+                raise ValueError(f"--{name} must be >= 1, got {getattr(self, name)}")
+        if not (self.lr > 0 and math.isfinite(self.lr)):
+            raise ValueError(f"--lr must be a finite number > 0, got {self.lr}")
+        if not 0 < self.val_frac < 1:
+            raise ValueError(f"--val-frac must be in (0, 1), got {self.val_frac}")
+        if not (self.camera_noise >= 0 and math.isfinite(self.camera_noise)):
+            raise ValueError(f"--camera-noise must be a finite scale >= 0, got {self.camera_noise}")
+        if self.threads < 0:
+            raise ValueError(f"--threads must be >= 0, got {self.threads}")
+        out = self.out or PRETRAIN[encoder]["out"]
+        for what, path in (("--out", out), ("--data", self.data)):
+            folder = os.path.dirname(os.path.abspath(path)) if path else ""
+            if path and not os.path.isdir(folder):
+                raise ValueError(f"{what} {path}: folder {folder} does not exist")
+
+
+def load_shapes_cache(path: str, key: str, samples: int) -> tuple[np.ndarray, np.ndarray]:
+    """A `--data` cache written by pretrain_shapes -> (observations, labels); ValueError naming what is wrong."""
+    try:
+        z = np.load(path)
+        x, y, classes, k = z["x"], z["labels"], list(z["classes"]), str(z["key"])
+    except Exception as err:  # a damaged or foreign cache: one line, naming it
+        raise ValueError(f"{path} is not a readable shapes cache ({type(err).__name__}: {err}); delete it to "
+                         f"regenerate") from None
+    if k != key or classes != list(shapes.SHAPE_CLASSES) or len(x) != samples:
+        raise ValueError(f"{path} holds {len(x)} {k} observations of classes {classes}, not {samples} {key} of "
+                         f"{list(shapes.SHAPE_CLASSES)}; delete it or pass another --data")
+    return x, y
+
+
+def pretrain_shapes(cfg: ShapesConfig, encoder: str) -> dict:
+    """Shape-classification pretraining of `encoder` (voxnet | depth | resnet10 | pointnet) on shapes.make_dataset;
+    writes cfg.out (or the shipped weights/<encoder>_shapes.pt) with its training record in the meta."""
+    if encoder not in PRETRAIN:
+        raise ValueError(f"pretrain_shapes: encoder must be one of {', '.join(PRETRAIN)}, got {encoder!r}")
+    cfg.check(encoder)
+    mode = next(m for m, e in SHAPES_MODES.items() if e == encoder)
+    name, key = f"pretrain.py {mode}", PRETRAIN[encoder]["key"]
+    out = cfg.out or PRETRAIN[encoder]["out"]
+    if cfg.threads:
+        torch.set_num_threads(cfg.threads)
+    classes = list(shapes.SHAPE_CLASSES)
+    t0 = time.time()
+    if cfg.data and os.path.isfile(cfg.data):
+        x, labels = load_shapes_cache(cfg.data, key, cfg.samples)
+    else:
+        x, labels = shapes.make_dataset(cfg.samples, key, cfg.seed, camera_noise=cfg.camera_noise)
+        if cfg.data:
+            atomic_write(cfg.data, lambda f: np.savez_compressed(f, x=x, labels=labels, classes=np.array(classes),
+                                                                 key=np.array(key)))
+    t_data = time.time() - t0
+    print(f"{name}: {len(x)} {key} observations of {classes} in {t_data:.0f} s "
+          f"({len(x) / max(t_data, 1e-9):.1f} samples/s)", flush=True)
+    widths = VOXNET_WIDTHS["voxnet-pretrained"]
+    enc, hist = train_classifier(x, labels, classes, encoder=encoder, widths=widths, epochs=cfg.epochs,
+                                 batch=cfg.batch, lr=cfg.lr, val_frac=cfg.val_frac, seed=cfg.seed)
+    cm = np.array(hist["val_confusion"])
+    per_class = {c: (float(cm[i, i] / cm[i].sum()) if cm[i].sum() else None) for i, c in enumerate(classes)}
+    meta = {"config": asdict(cfg), "command": f"python {name} " + " ".join(sys.argv[2:]), "classes": classes,
+            "val_acc": hist["val_acc"][-1], "chance": 1 / len(classes), "loss": hist["loss"],
+            "val_acc_history": hist["val_acc"], "val_per_class": per_class, "val_confusion": cm.tolist(),
+            "n_train": hist["n_train"], "n_val": hist["n_val"], "data_seconds": round(t_data),
+            "train_seconds": round(time.time() - t0 - t_data), "torch": torch.__version__}
+    enc.save_pt(out, meta)
+    print(f"{name}: held-out accuracy per class {per_class}", flush=True)
+    print(f"{name}: wrote {out} ({os.path.getsize(out) / 1e6:.1f} MB), held-out accuracy {hist['val_acc'][-1]:.3f} "
+          f"on {hist['n_val']} objects (chance {1 / len(classes):.3f}), training {meta['train_seconds']} s",
+          flush=True)
+    return hist
+
+
 def main(argv=None) -> None:
     argv = sys.argv[1:] if argv is None else argv
     top = cli.OneLineParser(prog="pretrain.py", description=__doc__.splitlines()[0],
-                            usage="pretrain.py {voxnet,depth,info} [FLAGS]")
-    top.add_argument("command", choices=["voxnet", "depth", "info"], help="voxnet, depth: pretrain that encoder "
-                     "(see `pretrain.py voxnet --help`); info: print each encoder's parameter counts")
+                            usage=f"pretrain.py {{voxnet,depth,{','.join(SHAPES_MODES)},info}} [FLAGS]")
+    top.add_argument("command", choices=["voxnet", "depth", *SHAPES_MODES, "info"],
+                     help="voxnet, depth: pretrain that encoder on sim (seal) labels or ModelNet (see `pretrain.py "
+                          "voxnet --help`); shapes-*: on procedural shape classes (`pretrain.py shapes-voxnet "
+                          "--help`); info: print each encoder's parameter counts")
     args, _ = top.parse_known_args(argv[:1])
     if args.command == "info":
         for kind in ENCODER_KINDS:
@@ -403,9 +546,16 @@ def main(argv=None) -> None:
             tr, fr = param_counts(enc)
             print(f"{kind:18s} obs {enc.obs_key:6s} out {enc.out_dim:4d}  trainable {tr:>10,}  frozen {fr:>11,}")
         return
-    cfg = cli.parse(PretrainConfig, argv[1:], prog=f"pretrain.py {args.command}", description=PretrainConfig.__doc__)
+    prog = f"pretrain.py {args.command}"
+    if args.command in SHAPES_MODES:
+        cfg = cli.parse(ShapesConfig, argv[1:], prog=prog, description=ShapesConfig.__doc__)
+    else:
+        cfg = cli.parse(PretrainConfig, argv[1:], prog=prog, description=PretrainConfig.__doc__)
     try:
-        pretrain(cfg, args.command)
+        if args.command in SHAPES_MODES:
+            pretrain_shapes(cfg, SHAPES_MODES[args.command])
+        else:
+            pretrain(cfg, args.command)
     except (ValueError, FileNotFoundError) as e:  # bad input (flag value, cache file, ModelNet folder): one line
         raise SystemExit(f"pretrain.py: {e}") from None
 
