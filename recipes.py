@@ -7,7 +7,11 @@ giving the runs they always gave. Imports nothing of the project.
 """
 from __future__ import annotations
 
+import os
 from dataclasses import dataclass, field
+
+# the shape-pretrained weights (encoders.SHAPES_WEIGHTS; `pretrain.py shapes-*`, docs/PRETRAINING.md)
+WEIGHTS_DIR = os.path.join(os.path.dirname(os.path.abspath(__file__)), "weights")
 
 
 @dataclass(frozen=True)
@@ -33,6 +37,13 @@ SAC_STATE = dict(CPU_PROTOCOL, agent="sac", obs="state", steps=5000, batch_size=
 FROZEN = dict(SAC_STATE, agent="drq", freeze_encoder=True, augment=False, steps=10_000)
 # BC on the scripted demos (steps = gradient steps): std floor 0.1, state = gripper, force, pos (with the full state
 # the net keys on the demos' action history, its own past outputs); the reference's recipe is bc-paper
+# The frozen recipe on encoders pretrained WITHOUT privileged labels: shape classification of procedural objects
+# (shapes.py). ResNet10's trunk and the pretrained PointNet's MLP are always frozen (no --freeze-encoder for them).
+SHAPES = {"depth": dict(obs="depth", encoder="depth-pretrained"),
+          "voxel": dict(obs="voxel", encoder="voxnet-pretrained"),
+          "rgb": dict(obs="rgb", encoder="resnet10", freeze_encoder=False),
+          "pointnet": dict(obs="voxel", encoder="pointnet", freeze_encoder=False)}
+SHAPES_FILE = {"depth": "depth", "voxel": "voxnet", "rgb": "resnet10", "pointnet": "pointnet"}
 BC = dict(CPU_PROTOCOL, agent="bc", obs="state", steps=2000, batch_size=2048, state_mask="gripper_force_pos",
           bc_min_std=0.1, eval_every=500, eval_episodes=10, checkpoint_every=500)
 PAPER_BC = dict(steps=5000, batch_size=2048, state_mask="all", bc_min_std=1e-5,
@@ -55,6 +66,12 @@ RECIPES = {
     "frozen-depth": Recipe("frozen sim-pretrained depth CNN (RLPD, trunk cache), 10k env steps",
                            "docs/RESULTS.md, Depth against voxels, both frozen",
                            dict(FROZEN, obs="depth", encoder="depth-pretrained")),
+    **{f"frozen-{rep}-shapes": Recipe(
+        f"frozen shape-pretrained {SHAPES[rep]['encoder']} on {SHAPES[rep]['obs']} (no seal labels; RLPD, trunk "
+        f"cache), 10k env steps",
+        "docs/PRETRAINING.md, The representation comparison",
+        dict(FROZEN, **SHAPES[rep], pretrained=os.path.join(WEIGHTS_DIR, f"{SHAPES_FILE[rep]}_shapes.pt")))
+       for rep in SHAPES},
     "bc": Recipe("BC on the demos: 2000 gradient steps, batch 2048, gripper/force/pos state, std floor 0.1",
                  "docs/RESULTS.md, Baselines (2) BC and (3) SAC", BC),
     "bc-paper": Recipe("the reference's BC: full state, std floor 1e-5, 5000 gradient steps, batch 2048",
@@ -88,5 +105,6 @@ def recipe_values(name: str, agent: str | None = None) -> dict:
 
 
 def recipes_help() -> str:
+    w = max(map(len, RECIPES)) + 1
     return "recipes (--recipe NAME; flags given explicitly win):\n" + "\n".join(
-        f"  {n:13s}{r.description}\n  {'':13s}({r.source})" for n, r in RECIPES.items())
+        f"  {n:{w}s}{r.description}\n  {'':{w}s}({r.source})" for n, r in RECIPES.items())

@@ -1352,6 +1352,128 @@ def test_enc_pretrain_cli_info_and_one_line_errors(capsys):
         pretrain.main(["voxnet", "--source", "modelnet"])
 # ==== end encoders ====
 
+# ==== pretraining: procedural shapes ====
+def _pt_box_scene(pos=(0.0, 0.0, 0.03), half=(0.02, 0.015, 0.01), floor_d=2.0):
+    """One axis-aligned box in the tool frame, the floor out of view (2 m away) unless floor_d says otherwise."""
+    import shapes
+    return shapes.Scene("box", (shapes.Primitive("box", half, pos, tuple(map(tuple, np.eye(3)))),), (0.8, 0.2, 0.2),
+                        (0.0, 0.0, 1.0), floor_d)
+
+
+def test_pt_shapes_are_deterministic_from_the_seed():
+    """The same seed gives the same objects and observations; sample i does not depend on the data set's size; the
+    classes are balanced in order; another seed gives other objects."""
+    import shapes
+    x1, y1 = shapes.make_dataset(3, "voxel", seed=5, progress=False)
+    x2, y2 = shapes.make_dataset(2, "voxel", seed=5, progress=False)
+    assert np.array_equal(x1[:2], x2) and list(y1) == [0, 1, 2] and x1.shape == (3, 50, 50, 40)
+    assert all(x1[i].sum() > 50 for i in range(3))                     # each object is seen
+    x3, _ = shapes.make_dataset(2, "voxel", seed=6, progress=False)
+    assert not np.array_equal(x1[:2], x3)
+    s1, s2 = (shapes.random_scene(np.random.default_rng(1), "compound") for _ in range(2))
+    assert s1 == s2 and 2 <= len(s1.prims) <= 3 and s1.label == "compound"
+    with pytest.raises(ValueError, match="label must be one of"):
+        shapes.random_scene(np.random.default_rng(1), "cone")
+
+
+def test_pt_shapes_box_voxels_have_the_right_extent():
+    """A 3.9 x 2.9 x 2 cm box whose top is 2.05 cm in front of the lip (edges inside voxels, not on their borders),
+    exact renders: its voxels (2 mm, backend.voxelize's grid at VOXEL_LO) span exactly x 15..34, y 17..32, and start
+    at z 15; the whole top face is seen; nothing lies outside the box."""
+    import backend
+    import shapes
+    g = shapes.render(_pt_box_scene((0.0, 0.0, 0.0305), (0.0195, 0.0145, 0.01)), ("voxel",), camera_noise=0)["voxel"]
+    i, j, k = np.nonzero(g)
+    lo = backend.VOXEL_LO
+    cell = lambda v, a: int(np.floor((v - lo[a]) / backend.VOXEL_SIZE))  # noqa: E731
+    assert (i.min(), i.max()) == (cell(-0.0195, 0), cell(0.0195, 0)) == (15, 34)
+    assert (j.min(), j.max()) == (cell(-0.0145, 1), cell(0.0145, 1)) == (17, 32)
+    assert k.min() == cell(0.0205, 2) == 15 and k.max() <= cell(0.0405, 2)   # the top face, then the sides
+    assert g[15:35, 17:33, 15].mean() > 0.95                              # the whole top face is seen
+
+
+def test_pt_shapes_depth_of_a_plane_and_the_20cm_cap():
+    """A plane square to camera 1's axis at 12 cm: every pixel's z-depth is 0.12 m (the sim's camera rays), the uint8
+    image is depth_to_uint8(0.12) everywhere; at 25 cm the image is all 0 (beyond the 20 cm cap)."""
+    import backend
+    import shapes
+    pos, rot, _ = shapes.camera_model()[0]
+    axis = rot[:, 2]
+    far_sphere = (shapes.Primitive("sphere", (0.01,), (0.0, 0.0, -1.0), tuple(map(tuple, np.eye(3)))),)
+    for dist, want in ((0.12, int(backend.depth_to_uint8(np.float32(0.12)))), (0.25, 0)):
+        scene = shapes.Scene("sphere", far_sphere, (1, 1, 1), tuple(axis), float(axis @ pos + dist))
+        z, what, _ = shapes.cast(scene, pos, shapes.camera_rays(128)[0])
+        assert np.allclose(z, dist, atol=1e-5) and (what == 2).all()
+        d = shapes.render(scene, ("depth",), camera_noise=0)["depth"]
+        assert d.shape == (2, 128, 128, 1) and d.dtype == np.uint8 and (d[0] == want).all()
+    assert want == 0 and int(backend.depth_to_uint8(np.float32(0.12))) == 102
+
+
+def test_pt_tiny_classifiers_learn_a_separable_two_class_set():
+    """pretrain.train_classifier with the two new encoders on a trivially separable set: ResNet10 on red against
+    blue images (32 px, for speed: the trunk pools whatever size it gets), PointNet on a blob near the lip against one
+    far from it; the loss falls and the training accuracy ends at >= 0.9."""
+    import torch
+    torch.manual_seed(0)
+    import pretrain
+    rgb = np.zeros((12, 32, 32, 3), np.uint8)
+    y = np.arange(12) % 2
+    rgb[y == 0, ..., 0], rgb[y == 1, ..., 2] = 200, 200
+    vox = np.zeros((12, 50, 50, 40), np.uint8)
+    vox[y == 0, 20:30, 20:30, 2:8], vox[y == 1, 20:30, 20:30, 30:36] = 1, 1
+    for enc_kind, x, epochs in (("resnet10", rgb, 4), ("pointnet", vox, 20)):
+        enc, hist = pretrain.train_classifier(x, y, ["a", "b"], encoder=enc_kind, epochs=epochs, batch=6, lr=3e-3,
+                                              val_frac=0.0, progress=False)
+        assert hist["loss"][-1] < hist["loss"][0] and hist["train_acc"][-1] >= 0.9, (enc_kind, hist)
+    with pytest.raises(ValueError, match="resnet10 takes"):
+        pretrain.train_classifier(vox, y, ["a", "b"], encoder="resnet10", epochs=1, progress=False)
+
+
+def test_pt_shipped_shape_weights_load_with_the_right_shapes():
+    """The four shipped shape-pretrained files load into their encoders (the file's tensors, frozen trunk, cacheable),
+    and each recipe frozen-<rep>-shapes points at its file."""
+    import torch
+
+    import encoders
+    import recipes
+    kinds = {"voxnet": "voxnet-pretrained", "depth": "depth-pretrained", "resnet10": "resnet10", "pointnet": "pointnet"}
+    shape = {"voxnet": (1, 50, 50, 40), "depth": (1, 2, 128, 128, 1), "resnet10": (1, 128, 128, 3),
+             "pointnet": (1, 50, 50, 40)}
+    for name, path in encoders.SHAPES_WEIGHTS.items():
+        assert os.path.getsize(path) < 12e6, path
+        enc = encoders.make_encoder(kinds[name], pretrained=path).eval()
+        sd = torch.load(path, map_location="cpu", weights_only=True)["state_dict"]
+        own = enc.trunk.state_dict() if name == "resnet10" else enc.state_dict()
+        key = next(k for k in sd if k.endswith("weight") and not k.startswith("head."))
+        assert own[key].shape == sd[key].shape and torch.equal(own[key], sd[key].float()), (name, key)
+        assert enc.trunk_frozen and enc(torch.zeros(shape[name], dtype=torch.uint8)).shape == (1, enc.out_dim)
+    for rep, kind in (("depth", "depth-pretrained"), ("voxel", "voxnet-pretrained"), ("rgb", "resnet10"),
+                      ("pointnet", "pointnet")):
+        vals = recipes.recipe_values(f"frozen-{rep}-shapes")
+        assert vals["encoder"] == kind and os.path.isfile(vals["pretrained"]) and not vals["augment"]
+
+
+def test_pt_cli_bad_mode_bad_input_and_missing_file_give_one_line(tmp_path, capsys):
+    """A bad mode, a bad flag value, an unreadable --data cache and a missing weights file each end in one line."""
+    import encoders
+    import pretrain
+    with pytest.raises(SystemExit) as e:
+        pretrain.main(["shapes-cone"])
+    err = capsys.readouterr().err.strip()
+    assert e.value.code == 2 and "invalid choice: 'shapes-cone'" in err and len(err.splitlines()) == 1
+    for argv, msg in ((["--samples", "3"], "--samples must be >= 12"), (["--val-frac", "1"], "--val-frac"),
+                      (["--out", str(tmp_path / "no" / "w.pt")], "does not exist")):
+        with pytest.raises(SystemExit, match=msg):
+            pretrain.main(["shapes-depth", *argv])
+    bad = tmp_path / "bad.npz"
+    bad.write_bytes(b"not an npz")
+    with pytest.raises(SystemExit, match="not a readable shapes cache"):
+        pretrain.main(["shapes-pointnet", "--data", str(bad), "--out", str(tmp_path / "p.pt")])
+    with pytest.raises(FileNotFoundError, match="pointnet: weights file not found") as e:
+        encoders.make_encoder("pointnet", pretrained=str(tmp_path / "nope.pt"))
+    assert len(str(e.value).splitlines()) == 1
+# ==== end pretraining ====
+
 # ==== agents ====
 def _ag_setup():
     import torch
