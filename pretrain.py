@@ -452,6 +452,10 @@ class ShapesConfig:
     seed: int = doc(0, "seed (data generation and training)")
     threads: int = doc(0, "torch threads (0 = torch's default)")
 
+    def out_path(self, encoder: str) -> str:
+        """--out, or the shipped weights/<encoder>_shapes.pt (never the sim-label files of PRETRAIN[...]["out"])."""
+        return self.out or SHAPES_WEIGHTS[encoder]
+
     def check(self, encoder: str) -> None:
         """Every input before anything runs: a bad one is one ValueError naming it."""
         if self.samples < 12:
@@ -467,8 +471,7 @@ class ShapesConfig:
             raise ValueError(f"--camera-noise must be a finite scale >= 0, got {self.camera_noise}")
         if self.threads < 0:
             raise ValueError(f"--threads must be >= 0, got {self.threads}")
-        out = self.out or PRETRAIN[encoder]["out"]
-        for what, path in (("--out", out), ("--data", self.data)):
+        for what, path in (("--out", self.out_path(encoder)), ("--data", self.data)):
             folder = os.path.dirname(os.path.abspath(path)) if path else ""
             if path and not os.path.isdir(folder):
                 raise ValueError(f"{what} {path}: folder {folder} does not exist")
@@ -496,7 +499,7 @@ def pretrain_shapes(cfg: ShapesConfig, encoder: str) -> dict:
     cfg.check(encoder)
     mode = next(m for m, e in SHAPES_MODES.items() if e == encoder)
     name, key = f"pretrain.py {mode}", PRETRAIN[encoder]["key"]
-    out = cfg.out or PRETRAIN[encoder]["out"]
+    out = cfg.out_path(encoder)
     if cfg.threads:
         torch.set_num_threads(cfg.threads)
     classes = list(shapes.SHAPE_CLASSES)

@@ -1465,6 +1465,9 @@ def test_pt_cli_bad_mode_bad_input_and_missing_file_give_one_line(tmp_path, caps
                       (["--out", str(tmp_path / "no" / "w.pt")], "does not exist")):
         with pytest.raises(SystemExit, match=msg):
             pretrain.main(["shapes-depth", *argv])
+    for mode, enc in pretrain.SHAPES_MODES.items():                  # the default --out: the shapes files only
+        assert pretrain.ShapesConfig().out_path(enc) == encoders.SHAPES_WEIGHTS[enc], mode
+    assert not set(encoders.SHAPES_WEIGHTS.values()) & {encoders.VOXNET_SIM_WEIGHTS, encoders.DEPTH_SIM_WEIGHTS}
     bad = tmp_path / "bad.npz"
     bad.write_bytes(b"not an npz")
     with pytest.raises(SystemExit, match="not a readable shapes cache"):
