@@ -504,7 +504,8 @@ def pretrain_shapes(cfg: ShapesConfig, encoder: str) -> dict:
         torch.set_num_threads(cfg.threads)
     classes = list(shapes.SHAPE_CLASSES)
     t0 = time.time()
-    if cfg.data and os.path.isfile(cfg.data):
+    cached = bool(cfg.data) and os.path.isfile(cfg.data)
+    if cached:
         x, labels = load_shapes_cache(cfg.data, key, cfg.samples)
     else:
         x, labels = shapes.make_dataset(cfg.samples, key, cfg.seed, camera_noise=cfg.camera_noise)
@@ -512,8 +513,8 @@ def pretrain_shapes(cfg: ShapesConfig, encoder: str) -> dict:
             atomic_write(cfg.data, lambda f: np.savez_compressed(f, x=x, labels=labels, classes=np.array(classes),
                                                                  key=np.array(key)))
     t_data = time.time() - t0
-    print(f"{name}: {len(x)} {key} observations of {classes} in {t_data:.0f} s "
-          f"({len(x) / max(t_data, 1e-9):.1f} samples/s)", flush=True)
+    how = f"read from {cfg.data}" if cached else f"rendered at {len(x) / max(t_data, 1e-9):.1f} samples/s"
+    print(f"{name}: {len(x)} {key} observations of {classes} in {t_data:.0f} s ({how})", flush=True)
     widths = VOXNET_WIDTHS["voxnet-pretrained"]
     enc, hist = train_classifier(x, labels, classes, encoder=encoder, widths=widths, epochs=cfg.epochs,
                                  batch=cfg.batch, lr=cfg.lr, val_frac=cfg.val_frac, seed=cfg.seed)
