@@ -441,7 +441,7 @@ class ShapesConfig:
     """python pretrain.py shapes-voxnet | shapes-depth | shapes-rgb | shapes-pointnet: pretrain the 64/64/32 VoxNet,
     the depth CNN, SERL's ResNet10 (RGB) or the PointNet as a classifier of shapes.py's procedural objects (box,
     cylinder, sphere, wedge, torus, compound; no seal information), seen as the env sees a box; write its weights."""
-    samples: int = doc(1800, "objects to generate (classes balanced: sample i is class i % 6)")
+    samples: int = doc(1800, "objects to generate (classes balanced: sample i is class i mod 6)")
     out: str = doc("", "weights file to write (default: weights/<voxnet|depth|resnet10|pointnet>_shapes.pt)")
     data: str = doc("", ".npz cache of the generated observations (read if it exists, else written)")
     camera_noise: float = doc(1.0, "D405 depth-noise scale of the renders (sim.d405_noise; 0 = exact)")
