@@ -2,12 +2,14 @@
 scalars, the run's one progress bar, and the learning curve.
 
 `Logger(run_dir).log(row)` appends a row (train episode, evaluation, warm start, final evaluation: the `kind`
-column) and writes every numeric value as the TensorBoard scalar `<kind>/<name>`. `plot_curves(path)` draws any
-progress.csv: success and return first (training rows as lines, evaluations as dots, the final evaluation as a
-star), then the other numeric columns. `python train.py --plot RUN_DIR` and `python evaluate.py --curves RUN_DIR`
-both call it. `RunProgress` is one tqdm bar over a whole run, its unit an estimate of the work (`run_progress`:
-estimated ms of demos, warm start, steps and evaluations, `work_costs` x `planned_work`), so that its ETA is the
-whole run's. Imports nothing of the project but backend.py's constants and files.py.
+column; `actor`, `policy_version`: who played a train episode and with which weights, train.py --actors;
+`interventions`, `intervention_steps`: its takeovers and the steps they drove, --intervene) and writes every
+numeric value as the TensorBoard scalar `<kind>/<name>`. `plot_curves(path)` draws any progress.csv: success and
+return first (training rows as lines, evaluations as dots, the final evaluation as a star), then the other numeric
+columns. `python train.py --plot RUN_DIR` and `python evaluate.py --curves RUN_DIR` both call it. `RunProgress` is
+one tqdm bar over a whole run, its unit an estimate of the work (`run_progress`: estimated ms of demos, warm start,
+steps and evaluations, `work_costs` x `planned_work`), so that its ETA is the whole run's.
+Imports nothing of the project but backend.py's constants and files.py.
 """
 from __future__ import annotations
 
@@ -25,7 +27,7 @@ class Logger:
     """progress.csv (one row per event, fixed columns) + TensorBoard scalars."""
     FIELDS = ["step", "episode", "kind", "return", "success", "success_rate_20", "ep_steps", "sps", "updates",
               "critic_loss", "actor_loss", "q", "alpha", "entropy", "eval_success_rate", "eval_return_mean",
-              "eval_time_mean", "wall_s"]
+              "eval_time_mean", "wall_s", "actor", "policy_version", "interventions", "intervention_steps"]
 
     def __init__(self, run_dir: str, purge_step: int | None = None):
         """purge_step: a resumed run's first step after its checkpoint: TensorBoard hides the events of that step and
@@ -33,8 +35,12 @@ class Logger:
         from torch.utils.tensorboard import SummaryWriter  # tensorboard's import takes seconds: only when logging
         self.path = os.path.join(run_dir, "progress.csv")
         new = not os.path.exists(self.path)
+        fields = self.FIELDS
+        if not new:  # a resumed run keeps its file's columns (one written before a column existed lacks it)
+            with open(self.path, newline="") as f:
+                fields = next(csv.reader(f), None) or self.FIELDS
         self.f = open(self.path, "a", newline="")
-        self.w = csv.DictWriter(self.f, self.FIELDS, extrasaction="ignore")
+        self.w = csv.DictWriter(self.f, fields, extrasaction="ignore")
         if new:
             self.w.writeheader()
         self.tb = SummaryWriter(run_dir, purge_step=purge_step)

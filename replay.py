@@ -12,6 +12,9 @@ start) and the next episode starts in a fresh slot, so next-obs lookups never cr
 keep their real final obs for bootstrapping. Voxels are bit-packed (np.packbits, 12.5 KB per grid), images uint8,
 state float32. On disk (save/load): one uncompressed npz with obs.<key>, action, reward, terminated, valid for the
 filled slots, meta (JSON: capacity, shapes, head, size, the open episode's slot) and rng (the sampling RNG's state).
+Each transition also records who acted it: `source` (the Ray actor's index, fleet.py; -1: the single-process loop or
+a demo file) and `policy_version` (the weight version it was acted with; -1: none); files without them load as -1.
+`grow` enlarges a buffer that has not wrapped (the demo buffer, which interventions append to: interventions.py).
 """
 from __future__ import annotations
 
@@ -55,6 +58,8 @@ class ReplayBuffer:
         self.reward = np.zeros(self.capacity, np.float32)
         self.terminated = np.zeros(self.capacity, bool)
         self.valid = np.zeros(self.capacity, bool)
+        self.source = np.full(self.capacity, -1, np.int16)
+        self.policy_version = np.full(self.capacity, -1, np.int32)
         self.head, self.size, self._open = 0, 0, None
         self.rng = np.random.default_rng(seed)
         self._trunk_key, self._trunk_fn, self._trunk, self._trunk_ok = None, None, None, None
@@ -108,12 +113,14 @@ class ReplayBuffer:
         self.size = min(self.size + 1, self.capacity)
         return i
 
-    def add(self, obs: dict, action, reward, next_obs: dict, terminated: bool, truncated: bool):
+    def add(self, obs: dict, action, reward, next_obs: dict, terminated: bool, truncated: bool, source: int = -1,
+            policy_version: int = -1):
         """Add one transition; obs is written only at the start of an episode (later it is the previous next_obs)."""
         if self._open is None:
             self._open = self._write_obs(obs)
         i = self._open
         self.action[i], self.reward[i], self.terminated[i] = action, reward, terminated
+        self.source[i], self.policy_version[i] = source, policy_version
         self._write_obs(next_obs)  # slot (i+1) % capacity
         self.valid[i] = True
         self._open = None if (terminated or truncated) else (i + 1) % self.capacity
@@ -121,6 +128,30 @@ class ReplayBuffer:
     def end_episode(self):
         """Close an episode that stopped without a terminal flag (e.g. a run killed mid-episode)."""
         self._open = None
+
+    def grow(self, capacity: int):
+        """Enlarge to `capacity` slots, keeping every stored slot (only a buffer that has not wrapped: head == size,
+        such as the demo buffer that interventions append to); a smaller capacity does nothing."""
+        if capacity <= self.capacity:
+            return
+        if self.head != self.size % self.capacity or self._open is not None:
+            raise ValueError("ReplayBuffer.grow: only between episodes of a buffer whose slots are in order (head == "
+                             "size)")
+
+        def bigger(a: np.ndarray, fill=0) -> np.ndarray:
+            out = np.full((capacity,) + a.shape[1:], fill, a.dtype)
+            out[:len(a)] = a
+            return out
+        self.obs = {k: bigger(v) for k, v in self.obs.items()}
+        self.action, self.reward = bigger(self.action), bigger(self.reward)
+        self.terminated, self.valid = bigger(self.terminated), bigger(self.valid)
+        self.source, self.policy_version = bigger(self.source, -1), bigger(self.policy_version, -1)
+        if self._trunk_ok is not None:
+            self._trunk_ok = bigger(self._trunk_ok)
+            if self._trunk is not None:
+                self._trunk = bigger(self._trunk)
+        self.head = self.size  # a full, unwrapped buffer's head was 0 (= size % capacity): the next slot is `size`
+        self.capacity = int(capacity)
 
     def _gather_raw(self, k: str, idx) -> np.ndarray:
         a = self.obs[k][idx]
@@ -159,7 +190,8 @@ class ReplayBuffer:
         meta = {"capacity": self.capacity, "shapes": self.shapes, "head": self.head, "size": self.size,
                 "open": self._open}
         arrays.update(action=self.action[:n], reward=self.reward[:n], terminated=self.terminated[:n],
-                      valid=self.valid[:n], meta=np.array(json.dumps(meta)))
+                      valid=self.valid[:n], source=self.source[:n], policy_version=self.policy_version[:n],
+                meta=np.array(json.dumps(meta)))
         arrays["rng"] = np.array(json.dumps(self.rng.bit_generator.state))
         atomic_write(path, lambda f: np.savez(f, **arrays))
 
@@ -175,6 +207,8 @@ class ReplayBuffer:
                 buf.obs[k][:n] = z[f"obs.{k}"]
             buf.action[:n], buf.reward[:n] = z["action"], z["reward"]
             buf.terminated[:n], buf.valid[:n] = z["terminated"], z["valid"]
+            if "source" in z:  # files written before the Ray actors have neither: -1
+                buf.source[:n], buf.policy_version[:n] = z["source"], z["policy_version"]
             buf.rng.bit_generator.state = json.loads(str(z["rng"]))
         buf.head, buf.size, buf._open = meta["head"], meta["size"], meta["open"]
         return buf

@@ -2303,6 +2303,159 @@ def test_agents_async_actor_sends_each_obs_once_and_the_learner_rebuilds_the_epi
 
 # ==== end agents ====
 
+
+# ==== distributed: ray actors, interventions ====
+@pytest.fixture(scope="module")
+def _ds_ray():
+    """One embedded Ray (loopback, 2 CPUs) for this section's tests; shut down after them."""
+    ray = pytest.importorskip("ray")
+    import fleet
+    started = fleet.init_ray(None, num_cpus=2)
+    yield ray
+    if started:
+        ray.shutdown()
+
+
+def _ds_fleet(n, timeout=60.0, said=None, **kw):
+    """A Fleet of n state-SAC actors (tiny nets, random weights) on the sim."""
+    import dataclasses
+
+    import agents
+    import fleet
+    agent = agents.SACAgent(agents.AgentConfig(obs_keys=("state",), encoder="none", hidden=(16, 16), ensemble=2),
+                            "cpu")
+    env_kw = dict(backend="pybullet", obs=("state",), boxes="seen", seed=0)
+    return fleet.Fleet(n, env_kw, False, dataclasses.asdict(agent.cfg), fleet._cpu_weights(agent), 3,
+                       actor_timeout=timeout, say=(said.append if said is not None else print), **kw), agent
+
+
+def _ds_poll_until(fl, cond, deadline_s=60.0):
+    """Poll the fleet until cond(episodes so far) holds; -> the whole episodes received."""
+    import time
+    got, t0 = [], time.monotonic()
+    while not cond(got):
+        assert time.monotonic() - t0 < deadline_s, "the fleet delivered too little in time"
+        got += fl.poll(0.5)
+    return got
+
+
+def test_distributed_two_actors_feed_one_learner_and_both_reach_the_buffer(tmp_path, _ds_ray, _hd_demos):
+    """train.py --actors 2 (embedded Ray) for 200 state-SAC env steps: both actors' whole episodes are in the online
+    buffer (its source column), each with its own episode seeds, transitions carry weight versions that grow as the
+    learner pushes them, and progress.csv has actor / policy_version / interventions columns."""
+    import csv
+
+    import replay
+    import train
+    cfg = _hd_cfg(tmp_path, _hd_demos, run_name="fleet", steps=200, actors=2, weights_every=5, checkpoint_every=1000)
+    out = train.train_fleet(cfg)
+    assert out["step"] >= 200 and out["updates"] > 0
+    buf = replay.ReplayBuffer.load(str(tmp_path / "fleet" / "online.npz"))
+    src = buf.source[buf.valid]
+    assert set(src.tolist()) == {0, 1} and len(buf) == out["step"]
+    assert buf.policy_version[buf.valid].max() >= 1                      # the learner's weights reached the actors
+    rows = [r for r in csv.DictReader(open(tmp_path / "fleet" / "progress.csv")) if r["kind"] == "train"]
+    assert {r["actor"] for r in rows} == {"0", "1"} and all(r["policy_version"] != "" for r in rows)
+    assert sum(int(r["ep_steps"]) for r in rows) == out["step"]          # only whole episodes were stored
+    assert all(r["interventions"] == "0" for r in rows)
+
+
+def test_distributed_killed_actor_is_restarted_its_partial_episode_dropped_and_a_silent_one_named(_ds_ray):
+    """Two actors. kill -9 of actor 0's worker mid-episode: Ray restarts it, the learner says so in one line, the
+    cut-off episode never reaches the learner (no step of its episode index) and the restarted actor goes on with
+    its next episodes. Then actor 1 stops answering (SIGSTOP: a hung driver): ActorSilent names it, one line, after
+    --actor-timeout."""
+    import os
+    import signal
+
+    import fleet
+    said, stopped = [], None
+    fl, _ = _ds_fleet(2, timeout=3.0, said=said)
+    try:
+        _ds_poll_until(fl, lambda got: fl.pending[0])                   # actor 0 half-way through an episode
+        cut = fl.pending[0][0][0]
+        os.kill(_ds_ray.get(fl.actors[0].pid.remote()), signal.SIGKILL)
+        got = _ds_poll_until(fl, lambda got: sum(i == 0 for i, _ in got) >= 2)
+        assert fl.restarts == [1, 0]
+        assert any("actor 0 died" in s and "Ray restarts it" in s and "dropped" in s for s in said), said
+        assert cut not in {ep[0][0] for i, ep in got if i == 0}           # its partial episode is absent
+        assert all(ep[-1][9] is not None and ep[0][1] is not None for _, ep in got)  # whole episodes only
+        assert {ep[0][0] % 2 for i, ep in got} <= {0, 1} and all(ep[0][0] % 2 == i for i, ep in got)  # own seeds
+        stopped = _ds_ray.get(fl.actors[1].pid.remote())
+        os.kill(stopped, signal.SIGSTOP)
+        with pytest.raises(fleet.ActorSilent) as ex:
+            _ds_poll_until(fl, lambda got: False, deadline_s=30)
+        msg = str(ex.value)
+        assert msg.startswith("actor 1 sent no transitions for") and "--actor-timeout 3" in msg and "\n" not in msg
+    finally:
+        if stopped is not None:
+            os.kill(stopped, signal.SIGCONT)
+        fl.close()
+
+
+def test_distributed_scripted_interventions_land_in_the_demo_buffer(tmp_path, _hd_demos):
+    """--intervene scripted in the single-process loop: the expert takes over when the (barely trained) policy
+    strays; its steps go to the demo buffer (which grows, keeping every demo), the policy's to the online buffer,
+    and progress.csv counts each episode's interventions."""
+    import csv
+
+    import episodes
+    import replay
+    import train
+    cfg = _hd_cfg(tmp_path, _hd_demos, run_name="hil", steps=150, intervene="scripted")
+    out = train.train(cfg)
+    n_demo = int(episodes.load_demos(_hd_demos)["episode_lengths"].sum())
+    demo = replay.ReplayBuffer.load(str(tmp_path / "hil" / "demo.npz"))
+    online = replay.ReplayBuffer.load(str(tmp_path / "hil" / "online.npz"))
+    rows = [r for r in csv.DictReader(open(tmp_path / "hil" / "progress.csv")) if r["kind"] == "train"]
+    took = sum(int(r["intervention_steps"]) for r in rows)
+    assert sum(int(r["interventions"]) for r in rows) >= 1 and took >= 1
+    assert len(demo) >= n_demo + took and len(online) + (len(demo) - n_demo) == out["step"]
+    assert len(demo) == n_demo + (out["step"] - len(online))
+    assert np.all(demo.action[:n_demo] == replay.buffer_from_demos(episodes.load_demos(_hd_demos), ("state",))
+                  .action[:n_demo])                                     # the recorded demos are all still there
+
+
+def test_distributed_scripted_intervention_takes_over_when_the_policy_strays():
+    """The stray rule: a policy that pushes the cup sideways away from the expert's planned point is taken over
+    (and the expert then completes the pick); one that idles is taken over after PATIENCE steps."""
+    import env as envmod
+    import interventions
+    e = envmod.BoxPickEnv(backend="pybullet", obs=("state",), boxes="seen", seed=0)
+    try:
+        for policy, by in ((lambda: np.r_[1.0, 0, 0, 0, 0, 0, 0].astype(np.float32), "from the planned point"),
+                           (lambda: np.zeros(7, np.float32), "no grip after")):
+            obs, _ = e.reset(seed=5, options={"box_index": 2})
+            hil = interventions.ScriptedIntervention(e)
+            t_take, info = None, {}
+            for t in range(100):
+                a, took = hil.step(obs, policy())
+                if took and t_take is None:
+                    t_take = t
+                obs, _, term, trunc, info = e.step(a)
+                if term or trunc:
+                    break
+            assert t_take is not None and by in hil.reason, (by, hil.reason)
+            assert (t_take == interventions.PATIENCE) == (by == "no grip after")
+            assert info["success"], by
+    finally:
+        e.close()
+
+
+def test_distributed_demo_buffer_grows_without_losing_a_slot():
+    """ReplayBuffer.grow keeps every slot (and the source / version columns) and the next write follows them."""
+    import replay
+    b = replay.ReplayBuffer({"state": (27,)}, 4)
+    o = [{"state": np.full(27, i, np.float32)} for i in range(5)]
+    for i in range(3):
+        b.add(o[i], np.zeros(7), float(i), o[i + 1], False, i == 2, source=1, policy_version=i)
+    assert b.size == 4 and b.head == 0
+    b.grow(8)
+    b.add(o[4], np.ones(7), 9.0, o[0], True, False, source=0, policy_version=7)
+    assert b.capacity == 8 and len(b) == 4 and b.obs["state"][4, 0] == 4 and b.reward[4] == 9.0
+    assert b.source[:5].tolist() == [1, 1, 1, -1, 0] and b.policy_version[4] == 7
+# ==== end distributed ====
+
 # ==== baselines ====
 import os as _bl_os
 import subprocess as _bl_sp

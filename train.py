@@ -42,6 +42,7 @@ import cli
 import env as envmod
 import episodes
 import fast
+import interventions
 import replay
 from cli import doc
 from files import atomic_torch_save, atomic_write_json
@@ -123,7 +124,17 @@ class TrainConfig(agents.LearnerConfig):
                           "and other processes)", "logging")
     progress: bool = doc(True, "tqdm progress bar", "logging")
     async_: bool = doc(False, "actor and learner in two processes (torch.multiprocessing)", "logging", flag="--async")
-    weights_every: int = doc(10, "async: learner steps between weight pushes to the actor", "logging")
+    weights_every: int = doc(10, "async / --actors: learner steps between weight pushes to the actors", "logging")
+    actors: int = doc(0, "N env actors on Ray feeding one learner (fleet.py; 0 = none); without --ray-address a "
+                         "local Ray bound to loopback", "logging")
+    ray_address: str | None = doc(None, "--actors: join the Ray cluster at HOST:PORT (docs/DISTRIBUTED.md)", "logging")
+    resources: str = doc("", "--actors: Ray custom resources each actor needs, JSON, e.g. '{\"robot\": 1}' (the "
+                             "node that has the arm)", "logging")
+    actor_timeout: float = doc(60.0, "--actors: seconds without transitions from an actor before the run stops "
+                                     "and names it", "logging")
+    intervene: Literal["none", "keyboard", "spacemouse", "scripted"] = doc(
+        "none", "human interventions: the person's (scripted: the privileged expert's, when the policy strays) "
+                "steps go to the demo buffer (interventions.py)", "protocol")
     plot: str | None = doc(None, "only plot this run dir's progress.csv (learning curve PNG) and exit", "logging")
     plot_out: str | None = doc(None, "PNG path for --plot (default RUN_DIR/curve.png)", "logging")
     baseline: float | None = doc(None, "--plot: draw this success rate (e.g. the behaviour tree's) as a line",
@@ -179,8 +190,9 @@ class BadConfig(ValueError):
 POSITIVE = ("steps", "batch_size", "utd", "ensemble", "subsample", "n_demos", "checkpoint_every", "eval_episodes",
             "weights_every")                                                          # integers >= 1
 NON_NEGATIVE = ("eval_every", "final_eval_episodes", "training_starts", "random_steps", "bc_warmstart",
-                "critic_warmup", "threads", "trunk_shift")                            # integers >= 0
+                "critic_warmup", "threads", "trunk_shift", "actors")                            # integers >= 0
 RANGES = {"updates_per_step": (0.0, math.inf, "> 0"), "lr": (0.0, math.inf, "> 0"),  # floats: low < x <= high
+          "actor_timeout": (0.0, math.inf, "> 0"),
           "discount": (0.0, 1.0, "in (0, 1]"), "tau": (0.0, 1.0, "in (0, 1]")}
 SET_BY_FLAGS = {k: "--" + k for k in envmod.SCRIPT_KWARGS}  # env.make_env's own keywords: not via --env-kw
 
@@ -207,6 +219,10 @@ def check_config(cfg: TrainConfig):
         v = getattr(cfg, k)
         if not (isinstance(v, (int, float)) and 0.0 <= v < 1.0):
             raise BadConfig(f"{flag[k]} must be in [0, 1), got {v!r}")
+    if cfg.intervene != "none" and (cfg.async_ and not cfg.actors or cfg.agent == "bc"):
+        raise BadConfig("--intervene needs online RL in the single-process loop or with --actors (not --async, bc)")
+    if cfg.intervene == "scripted" and cfg.backend != "pybullet":
+        raise BadConfig("--intervene scripted needs the pybullet backend (the expert reads the sim's ground truth)")
     kw = extra_env_kwargs(cfg)
     taken = sorted(k for k in kw if k in SET_BY_FLAGS)
     if taken:
@@ -260,9 +276,9 @@ def agent_config(cfg: TrainConfig) -> agents.AgentConfig:
                               squash=cfg.agent != "bc")
 
 
-def make_env(cfg: TrainConfig, boxes: str, seed: int, symmetry: bool | None = None):
+def make_env(cfg: TrainConfig, boxes: str, seed: int, symmetry: bool | None = None, **kw):
     """env.make_env for this run, in the symmetry wrapper with --symmetry (symmetry=False: never)."""
-    e = envmod.make_env(cfg.backend, obs_keys(cfg), boxes, seed, cfg.env_kw)
+    e = envmod.make_env(cfg.backend, obs_keys(cfg), boxes, seed, cfg.env_kw, **kw)
     return agents.SymmetryWrapper(e, seed=seed) if (cfg.symmetry if symmetry is None else symmetry) else e
 
 
@@ -390,7 +406,7 @@ def setup(cfg: TrainConfig, train_env: bool = True):
     state = {"step": 0, "episode": 0, "updates_owed": 0.0, "successes": [], "returns": [], "wall_s": 0.0, "warm": False}
     env = None
     if train_env or cfg.backend == "pybullet":  # unreachable hardware or a bad env value fails here, in seconds
-        env = make_env(cfg, cfg.boxes, cfg.seed)
+        env = make_env(cfg, cfg.boxes, cfg.seed, **interventions.env_kwargs_for(cfg.intervene, cfg.backend))
         if not train_env:
             env.close()
             env = None
@@ -582,10 +598,13 @@ def train(cfg: TrainConfig) -> dict:
                     progress.write(f"after warm start: eval success {ev['success_rate']:.2f} return "
                                    f"{ev['return_mean']:.1f}")
         rng = np.random.default_rng(cfg.seed + state["step"])
-        interrupted = None
+        interrupted, store = None, interventions.EpisodeStore(online, demo)
+        person = interventions.make_intervener(cfg.intervene, env.unwrapped, cfg.seed)
         try:
             obs, _ = env.reset(seed=cfg.seed * 100_000 + state["episode"],
                                options={"box_index": state["episode"] % env.unwrapped.n_boxes})
+            if person is not None:
+                person.reset(cfg.seed * 100_000 + state["episode"])
             ep_ret, ep_len, m = 0.0, 0, {}
             progress.phase("training")
             t_sps, s_sps, sps = time.time(), state["step"], 0.0
@@ -595,8 +614,11 @@ def train(cfg: TrainConfig) -> dict:
                         a = rng.uniform(-1, 1, backend.ACTION_DIM).astype(np.float32)
                     else:
                         a = agent.act(obs, deterministic=False)
+                    a, took = person.step(obs, a) if person is not None else (a, False)
+                    if took and cfg.symmetry:  # the person acts in the env's frame
+                        a = env.sym.action_from_env(a)
                     next_obs, r, term, trunc, info = env.step(a)
-                    online.add(obs, a, float(r), next_obs, bool(term), bool(trunc))
+                    store.add(obs, a, float(r), next_obs, bool(term), bool(trunc), took)
                     obs = next_obs
                     ep_ret += float(r)
                     ep_len += 1
@@ -612,15 +634,21 @@ def train(cfg: TrainConfig) -> dict:
                     now = time.time()
                     sps = (state["step"] - s_sps) / max(now - t_sps, 1e-9)
                     t_sps, s_sps = now, state["step"]
+                    n_int, n_steps = store.end_episode()
                     log_episode(cfg, logger, progress, state, agent, ep_ret, ep_len, bool(info.get("success", False)),
-                                sps, t_start, m)
+                                sps, t_start, {**m, "interventions": n_int, "intervention_steps": n_steps})
                     ep_ret, ep_len = 0.0, 0
                     obs, _ = env.reset(seed=cfg.seed * 100_000 + state["episode"],
                                        options={"box_index": state["episode"] % env.unwrapped.n_boxes})
+                    if person is not None:
+                        person.reset(cfg.seed * 100_000 + state["episode"])
                 after_step(cfg, run_dir, agent, online, demo, state, logger, t_start, progress)
         except KeyboardInterrupt as e:
             interrupted = e
         finally:
+            store.end_episode()
+            if hasattr(person, "close"):
+                person.close()
             env.close()
         return save_and_finish(cfg, run_dir, agent, online, demo, state, logger, t_start, interrupted, progress)
 
@@ -795,6 +823,49 @@ def train_async(cfg: TrainConfig) -> dict:
         return save_and_finish(cfg, run_dir, agent, online, demo, state, logger, t_start, interrupted, progress)
 
 
+def train_fleet(cfg: TrainConfig) -> dict:
+    """--actors N: N env actors on Ray feed this learner (fleet.learn); setup, warm start, logging and checkpoints as
+    in train_async. A silent or repeatedly dying actor stops the run with one line, after a checkpoint."""
+    import fleet  # ray only when asked for
+    if cfg.agent == "bc":
+        raise BadConfig("--actors needs an RL agent (sac or drq); bc trains offline")
+    try:
+        resources = fleet.parse_resources(cfg.resources)
+    except ValueError as e:
+        raise BadConfig(str(e)) from None
+    started = fleet.init_ray(cfg.ray_address)
+    try:
+        with stop_signals():
+            run_dir, agent, online, demo, sampler, state, progress, _, purge = setup(cfg, train_env=False)
+            logger = Logger(run_dir, purge_step=purge)
+            t_start = time.time() - state["wall_s"]
+            with discard_unsaved(cfg, run_dir, logger, progress):
+                if warm_start(cfg, agent, demo, logger, state, progress):
+                    with one_step():
+                        save_checkpoint(run_dir, cfg, agent, online, demo, state)
+
+            def on_checkpoint():
+                state["wall_s"] = time.time() - t_start
+                save_checkpoint(run_dir, cfg, agent, online, demo, state)
+            env_kw = dict(backend=cfg.backend, obs=obs_keys(cfg), boxes=cfg.boxes, seed=cfg.seed,
+                          **extra_env_kwargs(cfg), **interventions.env_kwargs_for(cfg.intervene, cfg.backend))
+            progress.phase(f"training [{cfg.actors} Ray actor{'s' if cfg.actors > 1 else ''}]")
+            try:
+                interrupted = fleet.learn(cfg, agent, online, demo, sampler, state, progress, env_kw, lambda *a: (
+                    log_episode(cfg, logger, progress, state, agent, *a[:4], t_start, a[4])), on_checkpoint, resources)
+            except (fleet.ActorSilent, fleet.ActorGone) as e:
+                with one_step():
+                    on_checkpoint()
+                progress.close()
+                logger.close()
+                raise SystemExit(f"train.py: {e}; saved {run_dir}/checkpoint.pt at step {state['step']} (continue "
+                                 f"with: python train.py --resume {run_dir})") from None
+            return save_and_finish(cfg, run_dir, agent, online, demo, state, logger, t_start, interrupted, progress)
+    finally:
+        if started:
+            fleet.shutdown_ray()
+
+
 RESUME_OVERRIDES = ("steps", "threads", "device", "progress")  # --resume RUN_DIR takes these; the rest is the run's
 
 
@@ -819,6 +890,8 @@ def main(argv=None):
             for k, v in keep.items():
                 setattr(cfg, k, v)
         check_config(cfg)
+        if cfg.actors:
+            return train_fleet(cfg)
         if cfg.async_:
             return train_async(cfg)
         return train(cfg)
