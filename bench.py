@@ -18,6 +18,7 @@ import agents
 import encoders
 import env
 import fast
+import interventions
 import replay
 import sim
 
@@ -391,6 +392,74 @@ def async_rows():
              f"goal >= 9 (10 Hz within 10 %); {over} missed beats in 150 steps; {n_paper} learner steps"),
             ("(2 cores shared by everything on this machine)", float(torch.get_num_threads()), "learner threads", "")]
 # ==== end async ====
+
+
+# ==== fleet ====
+def _fl_rates(agent, env_kw, n_actors: int, steps: int, learn: bool) -> tuple[float, float, float]:
+    """(env steps/s collected by n_actors Ray actors, learner steps/s meanwhile, per-actor chunk rate) over `steps`
+    env steps, timed from the first chunk (actor start-up excluded); the learner updates on what arrives."""
+    import fleet
+    fl = fleet.Fleet(n_actors, env_kw, False, dataclasses.asdict(agent.cfg), fleet._cpu_weights(agent), 0)
+    buf = replay.ReplayBuffer({k: v for k, v in {"state": (27,), "voxel": (50, 50, 40)}.items()
+                               if k in env_kw["obs"]}, steps + 200 * n_actors)
+    store = interventions.EpisodeStore(buf)
+    sam = replay.Sampler(buf, None, agent.cfg.batch_size)
+    got, n_upd, t0 = 0, 0, None
+    try:
+        while got < steps:
+            for i, ep in fl.poll(0.0 if t0 is not None and learn and len(buf) >= 16 else 0.05):
+                if t0 is None:
+                    t0 = time.perf_counter()
+                    continue  # the first episode's steps span the start-up: not counted
+                fleet.store_episode(store, ep, i)
+                store.end_episode()
+                got += len(ep)
+            if learn and t0 is not None and len(buf) >= 16:
+                agent.update([sam.sample() for _ in range(agent.cfg.utd)])
+                n_upd += 1
+                if n_upd % 10 == 0:
+                    fl.push_weights(fleet._cpu_weights(agent))
+        dt = time.perf_counter() - t0
+        return got / dt, n_upd / dt, float(np.nanmedian(fl.rates))
+    finally:
+        fl.close()
+
+
+@section("fleet")
+def fleet_rows():
+    """train.py --actors N on this machine: env steps/s collected by 1 and 2 Ray actors (state + voxel obs, B=1
+    DrQ-voxel inference, 1 thread each) and the learner's steps/s (DrQ voxel B=32 UTD 2, 1 thread) while they run;
+    the learner alone for reference. Embedded Ray, 2 CPUs."""
+    import fleet
+    torch.set_num_threads(1)
+    started = fleet.init_ray(None, num_cpus=2)
+    try:
+        env_kw = dict(backend="pybullet", obs=("state", "voxel"), boxes="seen", seed=0)
+        agent = agents.SACAgent(agents.AgentConfig(obs_keys=("state", "voxel"), encoder="voxnet", batch_size=32,
+                                                   utd=2), "cpu")
+        rows = []
+        for n in (1, 2):
+            sps, ups, per = _fl_rates(agent, env_kw, n, 400, True)
+            rows += [(f"{n} actor{'s' if n > 1 else ''}: env steps/s collected, learner busy", sps, "steps/s",
+                      f"{per:.1f} steps/s per actor (median of the last chunks)"),
+                     (f"{n} actor{'s' if n > 1 else ''}: learner steps/s meanwhile (B=32 UTD 2)", ups, "steps/s",
+                      f"{1e3 / max(ups, 1e-9):.0f} ms per learner step")]
+        buf = replay.ReplayBuffer({"state": (27,), "voxel": (50, 50, 40)}, 600)
+        rng = np.random.default_rng(0)
+        o = {"state": np.zeros(27, np.float32), "voxel": np.zeros((50, 50, 40), np.uint8)}
+        for t in range(300):
+            o2 = {"state": rng.normal(size=27).astype(np.float32),
+                  "voxel": (rng.random((50, 50, 40)) < 0.02).astype(np.uint8)}
+            buf.add(o, rng.uniform(-1, 1, 7), 0.0, o2, False, t % 100 == 99)
+            o = o2
+        sam = replay.Sampler(buf, None, 32)
+        t_upd = best_time(lambda: agent.update([sam.sample() for _ in range(2)]), 10)
+        rows.append(("learner alone, no actors (B=32 UTD 2)", 1 / t_upd, "steps/s", f"{1e3 * t_upd:.0f} ms per step"))
+        return rows
+    finally:
+        if started:
+            fleet.shutdown_ray()
+# ==== end fleet ====
 
 
 def main():

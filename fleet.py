@@ -100,7 +100,7 @@ class EnvActor:
         cfg = AgentConfig.from_dict(agent_cfg)
         self.pol = LoadedPolicy("fleet", cfg, *self._split(weights), False, "cpu")
         self.pol.deterministic = False
-        self.version, self.k, self.obs, self.steps = version, 0, None, 0
+        self.version, self.k, self.obs, self.steps, self.seq = version, 0, None, 0, 0
         self.random_steps = random_steps
         self.rng = np.random.default_rng([seed, index])
         self.t_rate, self.rate = time.perf_counter(), float("nan")
@@ -114,7 +114,10 @@ class EnvActor:
         return os.getpid()
 
     def node(self) -> str:
-        return ray.util.get_node_ip_address() if ray.is_initialized() else "local"
+        """Where this actor runs: the Ray node's IP and the start of its id."""
+        if not ray.is_initialized():
+            return "local"
+        return f"{ray.util.get_node_ip_address()} (node {ray.get_runtime_context().get_node_id()[:8]})"
 
     def skip_to(self, k: int):
         """Go on with this actor's k-th episode (a restarted actor: after the one that was cut off)."""
@@ -165,7 +168,9 @@ class EnvActor:
             raise
         now = time.perf_counter()
         self.rate, self.t_rate = len(out) / max(now - self.t_rate, 1e-9), now
-        return {"actor": self.index, "steps": out, "rate": self.rate,
+        self.seq += 1
+        return {"actor": self.index, "seq": self.seq - 1, "steps": out, "rate": self.rate,
+                "node": self.node() if self.steps == len(out) else None,  # the first chunk says where it runs
                 "overruns": int(getattr(self.raw.backend, "step_overruns", 0) or 0)}
 
     def close(self):
@@ -192,6 +197,7 @@ class Fleet:
                                      per_actor, intervene) for i in range(n)]
         self.n, self.episode0, self.timeout, self.say = n, episode0, actor_timeout, say
         self.incarnation, self.restarts, self.restarting, self.retry = [0] * n, [0] * n, [False] * n, set()
+        self.next_seq, self.early = [0] * n, [{} for _ in range(n)]  # chunk order per actor
         self.started = [False] * n                     # a first chunk arrived (before it: STARTUP_S to start)
         self.pending = [[] for _ in range(n)]         # the open episode's steps of each actor
         self.last_k = [-1] * n                         # the last episode index seen from each actor (its own k)
@@ -217,6 +223,7 @@ class Fleet:
         self.incarnation[i] += 1
         self.restarts[i] += 1
         self.restarting[i], self.started[i] = True, False
+        self.next_seq[i], self.early[i] = 0, {}
         dropped = len(self.pending[i])
         self.pending[i] = []
         if self.restarts[i] > MAX_RESTARTS:
@@ -236,6 +243,25 @@ class Fleet:
         self.actors[i].skip_to.remote(k_next)
         for _ in range(IN_FLIGHT - sum(1 for j, _ in self.inflight.values() if j == i)):
             self._submit(i)
+
+    def _take(self, i: int, chunk: dict) -> list:
+        """One chunk of actor i, in order, into its open episode -> the episodes it completed (whole: from a first
+        observation to a last step)."""
+        done = []
+        if not self.started[i] and chunk["node"]:
+            self.say(f"train.py: actor {i} runs on {chunk['node']}")
+        self.restarting[i], self.started[i] = False, True
+        self.heard[i], self.rates[i], self.overruns[i] = time.monotonic(), chunk["rate"], chunk["overruns"]
+        for st in chunk["steps"]:
+            self.last_k[i] = max(self.last_k[i], st[0])
+            if self.pending[i] and self.pending[i][-1][0] != st[0]:  # a new episode before the old one ended
+                self.pending[i] = []
+            self.pending[i].append(st)
+            if st[9] is not None:                     # the episode's last step: whole if it has its first obs
+                if self.pending[i][0][1] is not None:
+                    done.append((i, self.pending[i]))
+                self.pending[i] = []
+        return done
 
     def poll(self, wait_s: float = 0.0) -> list[tuple[int, list]]:
         """Chunks that have arrived (the first may take up to wait_s) -> the episodes they finished, as (actor,
@@ -265,16 +291,10 @@ class Fleet:
                 continue
             if inc != self.incarnation[i]:
                 continue
-            self.restarting[i], self.started[i] = False, True
-            self.heard[i], self.rates[i], self.overruns[i] = time.monotonic(), chunk["rate"], chunk["overruns"]
-            for st in chunk["steps"]:
-                self.last_k[i] = max(self.last_k[i], st[0])
-                if self.pending[i] and self.pending[i][-1][0] != st[0]:  # a new episode before the old one ended
-                    self.pending[i] = []
-                self.pending[i].append(st)
-                if st[9] is not None:                     # the episode's last step: it is whole now
-                    done.append((i, self.pending[i]))
-                    self.pending[i] = []
+            self.early[i][chunk["seq"]] = chunk
+            while self.next_seq[i] in self.early[i]:              # chunks in the order the actor made them
+                done += self._take(i, self.early[i].pop(self.next_seq[i]))
+                self.next_seq[i] += 1
             self._submit(i)
         now = time.monotonic()
         for i in range(self.n):
