@@ -96,7 +96,7 @@ class EnvActor:
         self.index, self.n, self.seed, self.episode0 = index, n_actors, seed, episode0
         self.raw = BoxPickEnv(**env_kwargs)
         self.env = SymmetryWrapper(self.raw, seed=seed + index) if symmetry else self.raw
-        self.interv = make_intervener(intervene, self.raw, seed=seed + index)
+        self.interv = make_intervener(intervene, self.env, seed=seed + index)
         cfg = AgentConfig.from_dict(agent_cfg)
         self.pol = LoadedPolicy("fleet", cfg, *self._split(weights), False, "cpu")
         self.pol.deterministic = False
@@ -152,8 +152,6 @@ class EnvActor:
                 took = False
                 if self.interv is not None:
                     a, took = self.interv.step(obs, a)
-                    if took and isinstance(self.env, SymmetryWrapper):  # the person acts in the env's frame
-                        a = self.env.sym.action_from_env(a)
                 nxt, r, term, trunc, info = self.env.step(a)
                 done = bool(term or trunc)
                 out.append((self.episode_index(), pack_for_queue(obs) if first else None, np.asarray(a, np.float32),

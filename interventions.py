@@ -109,18 +109,40 @@ class DeviceIntervention:
             self.device.close()
 
 
+class _PolicyFrame:
+    """An intervener on an env in the symmetry wrapper: the person acts in the env's frame, the stored (and
+    stepped) action is the wrapper's, i.e. turned by the episode's k (agents.Symmetry.action_from_env)."""
+
+    def __init__(self, inner, wrapper):
+        self.inner, self.wrapper, self.reason = inner, wrapper, None
+
+    def reset(self, seed: int | None = None):
+        self.inner.reset(seed)
+
+    def step(self, obs, policy_action: np.ndarray) -> tuple[np.ndarray, bool]:
+        a, took = self.inner.step(obs, policy_action)
+        self.reason = self.inner.reason
+        return (self.wrapper.sym.action_from_env(a) if took else a), took
+
+    def close(self):
+        if hasattr(self.inner, "close"):
+            self.inner.close()
+
+
 def make_intervener(kind: str | None, env, seed: int | None = None):
-    """--intervene KIND for `env` (keyboard: the env must have render_mode="human"); None / "" / "none": None."""
+    """--intervene KIND for `env`, the env the policy acts in (the symmetry wrapper or not; keyboard: its base env
+    must have render_mode="human"); None / "" / "none": None."""
     if not kind or kind == "none":
         return None
+    raw = env.unwrapped
     if kind == "scripted":
-        return ScriptedIntervention(env, seed=seed)
-    import devices  # pyspacemouse / the pybullet GUI only when a person is asked for
-    if kind == "keyboard":
-        return DeviceIntervention(devices.KeyboardTeleop(env))
-    if kind == "spacemouse":
-        return DeviceIntervention(devices.SpaceMouseTeleop(env))
-    raise ValueError(f"--intervene: unknown kind {kind!r}; choose from {', '.join(KINDS)}")
+        inner = ScriptedIntervention(raw, seed=seed)
+    else:
+        import devices  # pyspacemouse / the pybullet GUI only when a person is asked for
+        if kind not in ("keyboard", "spacemouse"):
+            raise ValueError(f"--intervene: unknown kind {kind!r}; choose from {', '.join(KINDS)}")
+        inner = DeviceIntervention((devices.KeyboardTeleop if kind == "keyboard" else devices.SpaceMouseTeleop)(raw))
+    return _PolicyFrame(inner, env) if hasattr(env, "sym") else inner
 
 
 def env_kwargs_for(kind: str | None, backend: str) -> dict:

@@ -6,9 +6,10 @@ column; `actor`, `policy_version`: who played a train episode and with which wei
 `interventions`, `intervention_steps`: its takeovers and the steps they drove, --intervene) and writes every
 numeric value as the TensorBoard scalar `<kind>/<name>`. `plot_curves(path)` draws any progress.csv: success and
 return first (training rows as lines, evaluations as dots, the final evaluation as a star), then the other numeric
-columns. `python train.py --plot RUN_DIR` and `python evaluate.py --curves RUN_DIR` both call it. `RunProgress` is
-one tqdm bar over a whole run, its unit an estimate of the work (`run_progress`: estimated ms of demos, warm start,
-steps and evaluations, `work_costs` x `planned_work`), so that its ETA is the whole run's.
+columns. `python train.py --plot RUN_DIR` and `python evaluate.py --curves RUN_DIR` both call it; `plot_compare`
+puts several runs side by side. `RunProgress` is one tqdm bar over a whole run, its unit an estimate of the work
+(`run_progress`: estimated ms of demos, warm start, steps and evaluations, `work_costs` x `planned_work`), so that
+its ETA is the whole run's.
 Imports nothing of the project but backend.py's constants and files.py.
 """
 from __future__ import annotations
@@ -134,8 +135,9 @@ PANELS = {  # panel title -> its columns (label, matplotlib style); the columns 
     "return": [("return", "train episode return", "."), ("episode_return", "episode return", "-"),
                ("eval_return_mean", "evaluation mean return", "o-")],
 }
-OTHER_FIRST = ("critic_loss", "actor_loss", "q", "alpha", "entropy", "eval_time_mean", "ep_steps", "sps")
-NOT_PLOTTED = ("episode", "wall_s", "updates")
+OTHER_FIRST = ("critic_loss", "actor_loss", "q", "alpha", "entropy", "eval_time_mean", "ep_steps", "sps",
+               "intervention_steps", "interventions", "policy_version")
+NOT_PLOTTED = ("episode", "wall_s", "updates", "actor")
 MAX_PANELS = 12
 
 
@@ -204,6 +206,38 @@ def plot_curves(path: str, out: str, baseline: float | None = None) -> str:
     fig.suptitle(f"training progress: {os.path.normpath(path)}")
     fig.tight_layout()
     atomic_write(out, lambda f: fig.savefig(f, format="png", dpi=110))
+    plt.close(fig)
+    return out
+
+
+def plot_compare(paths: list, out: str, labels: list | None = None) -> str:
+    """Several runs' progress.csv in one PNG: the evaluations' success rate, the training episodes' last-20 success
+    and the intervened steps per training episode (train.py --intervene), against the env step. -> out."""
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    fig, axs = plt.subplots(1, 3, figsize=(13.5, 3.4))
+    for i, path in enumerate(paths):
+        rows = read_progress(path)
+        label = labels[i] if labels else os.path.basename(os.path.normpath(path))
+        ev = [r for r in rows if r.get("kind") in ("eval", "final_eval")]
+        tr = [r for r in rows if r.get("kind") == "train"]
+        line, = axs[0].plot([_num(r["step"]) for r in ev], [_num(r["eval_success_rate"]) for r in ev], "o-",
+                            label=label, ms=3)
+        axs[1].plot([_num(r["step"]) for r in tr], [_num(r["success_rate_20"]) for r in tr], "-",
+                    color=line.get_color())
+        axs[2].plot([_num(r["step"]) for r in tr], [_num(r.get("intervention_steps")) for r in tr], ".",
+                    color=line.get_color(), ms=3)
+    for ax, title in zip(axs, ("evaluation success (deterministic)", "train success (last 20 episodes)",
+                               "intervened steps per train episode")):
+        ax.set_title(title)
+        ax.set_xlabel("step")
+        ax.grid(alpha=0.3)
+    axs[0].set_ylim(-0.02, 1.02)
+    axs[1].set_ylim(-0.02, 1.02)
+    axs[0].legend(fontsize=8)
+    fig.tight_layout()
+    atomic_write(out, lambda f: fig.savefig(f, format="png", dpi=90))
     plt.close(fig)
     return out
 

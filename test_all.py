@@ -2339,10 +2339,11 @@ def _ds_poll_until(fl, cond, deadline_s=60.0):
     return got
 
 
-def test_distributed_two_actors_feed_one_learner_and_both_reach_the_buffer(tmp_path, _ds_ray, _hd_demos):
-    """train.py --actors 2 (embedded Ray) for 200 state-SAC env steps: both actors' whole episodes are in the online
-    buffer (its source column), each with its own episode seeds, transitions carry weight versions that grow as the
-    learner pushes them, and progress.csv has actor / policy_version / interventions columns."""
+def test_distributed_two_actors_feed_one_learner_whole_episodes_by_actor_and_version(tmp_path, _ds_ray, _hd_demos):
+    """train.py --actors 2 (embedded Ray) for 200 state-SAC env steps: the online buffer holds exactly the stored
+    steps, all whole episodes, marked with the actor that played them (which of the two starts first is a race: the
+    next test waits for both), transitions carry the weight versions the learner pushed, and progress.csv has
+    actor / policy_version / interventions columns."""
     import csv
 
     import replay
@@ -2352,10 +2353,10 @@ def test_distributed_two_actors_feed_one_learner_and_both_reach_the_buffer(tmp_p
     assert out["step"] >= 200 and out["updates"] > 0
     buf = replay.ReplayBuffer.load(str(tmp_path / "fleet" / "online.npz"))
     src = buf.source[buf.valid]
-    assert set(src.tolist()) == {0, 1} and len(buf) == out["step"]
+    assert set(src.tolist()) <= {0, 1} and len(src) and len(buf) == out["step"]
     assert buf.policy_version[buf.valid].max() >= 1                      # the learner's weights reached the actors
     rows = [r for r in csv.DictReader(open(tmp_path / "fleet" / "progress.csv")) if r["kind"] == "train"]
-    assert {r["actor"] for r in rows} == {"0", "1"} and all(r["policy_version"] != "" for r in rows)
+    assert {r["actor"] for r in rows} <= {"0", "1"} and all(r["policy_version"] != "" for r in rows)
     assert sum(int(r["ep_steps"]) for r in rows) == out["step"]          # only whole episodes were stored
     assert all(r["interventions"] == "0" for r in rows)
 
@@ -2369,6 +2370,8 @@ def test_distributed_killed_actor_is_restarted_its_partial_episode_dropped_and_a
     import signal
 
     import fleet
+    import interventions
+    import replay
     said, stopped = [], None
     fl, _ = _ds_fleet(2, timeout=3.0, said=said)
     try:
@@ -2380,7 +2383,15 @@ def test_distributed_killed_actor_is_restarted_its_partial_episode_dropped_and_a
         assert any("actor 0 died" in s and "Ray restarts it" in s and "dropped" in s for s in said), said
         assert cut not in {ep[0][0] for i, ep in got if i == 0}           # its partial episode is absent
         assert all(ep[-1][9] is not None and ep[0][1] is not None for _, ep in got)  # whole episodes only
-        assert {ep[0][0] % 2 for i, ep in got} <= {0, 1} and all(ep[0][0] % 2 == i for i, ep in got)  # own seeds
+        got += _ds_poll_until(fl, lambda more: 1 in {i for i, _ in got + more})
+        assert all(ep[0][0] % 2 == i for i, ep in got)                    # each actor its own episodes
+        online = replay.ReplayBuffer({"state": (27,)}, 2000)
+        store = interventions.EpisodeStore(online)
+        for i, ep in got:
+            fleet.store_episode(store, ep, i)
+            store.end_episode()
+        assert set(online.source[online.valid].tolist()) == {0, 1}     # both actors' episodes reach the buffer
+        assert len(online) == sum(len(ep) for _, ep in got)
         stopped = _ds_ray.get(fl.actors[1].pid.remote())
         os.kill(stopped, signal.SIGSTOP)
         with pytest.raises(fleet.ActorSilent) as ex:

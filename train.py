@@ -125,13 +125,13 @@ class TrainConfig(agents.LearnerConfig):
     progress: bool = doc(True, "tqdm progress bar", "logging")
     async_: bool = doc(False, "actor and learner in two processes (torch.multiprocessing)", "logging", flag="--async")
     weights_every: int = doc(10, "async / --actors: learner steps between weight pushes to the actors", "logging")
-    actors: int = doc(0, "N env actors on Ray feeding one learner (fleet.py; 0 = none); without --ray-address a "
-                         "local Ray bound to loopback", "logging")
+    actors: int = doc(0, "N env actors on Ray feed one learner (fleet.py; 0 = none; no --ray-address: local Ray)",
+                      "logging")
     ray_address: str | None = doc(None, "--actors: join the Ray cluster at HOST:PORT (docs/DISTRIBUTED.md)", "logging")
-    resources: str = doc("", "--actors: Ray custom resources each actor needs, JSON, e.g. '{\"robot\": 1}' (the "
-                             "node that has the arm)", "logging")
-    actor_timeout: float = doc(60.0, "--actors: seconds without transitions from an actor before the run stops "
-                                     "and names it", "logging")
+    resources: str = doc("", "--actors: Ray custom resources per actor, JSON: '{\"robot\": 1}' = the arm's node",
+                         "logging")
+    actor_timeout: float = doc(60.0, "--actors: seconds without transitions before the run stops naming the actor",
+                               "logging")
     intervene: Literal["none", "keyboard", "spacemouse", "scripted"] = doc(
         "none", "human interventions: the person's (scripted: the privileged expert's, when the policy strays) "
                 "steps go to the demo buffer (interventions.py)", "protocol")
@@ -219,6 +219,14 @@ def check_config(cfg: TrainConfig):
         v = getattr(cfg, k)
         if not (isinstance(v, (int, float)) and 0.0 <= v < 1.0):
             raise BadConfig(f"{flag[k]} must be in [0, 1), got {v!r}")
+    if (cfg.actors or cfg.async_) and cfg.agent == "bc":
+        raise BadConfig(f"{'--actors' if cfg.actors else '--async'} needs an RL agent (sac or drq); bc trains offline")
+    if cfg.resources:
+        import fleet  # ray only when asked for
+        try:
+            fleet.parse_resources(cfg.resources)
+        except ValueError as e:
+            raise BadConfig(str(e)) from None
     if cfg.intervene != "none" and (cfg.async_ and not cfg.actors or cfg.agent == "bc"):
         raise BadConfig("--intervene needs online RL in the single-process loop or with --actors (not --async, bc)")
     if cfg.intervene == "scripted" and cfg.backend != "pybullet":
@@ -599,7 +607,7 @@ def train(cfg: TrainConfig) -> dict:
                                    f"{ev['return_mean']:.1f}")
         rng = np.random.default_rng(cfg.seed + state["step"])
         interrupted, store = None, interventions.EpisodeStore(online, demo)
-        person = interventions.make_intervener(cfg.intervene, env.unwrapped, cfg.seed)
+        person = interventions.make_intervener(cfg.intervene, env, cfg.seed)
         try:
             obs, _ = env.reset(seed=cfg.seed * 100_000 + state["episode"],
                                options={"box_index": state["episode"] % env.unwrapped.n_boxes})
@@ -615,8 +623,6 @@ def train(cfg: TrainConfig) -> dict:
                     else:
                         a = agent.act(obs, deterministic=False)
                     a, took = person.step(obs, a) if person is not None else (a, False)
-                    if took and cfg.symmetry:  # the person acts in the env's frame
-                        a = env.sym.action_from_env(a)
                     next_obs, r, term, trunc, info = env.step(a)
                     store.add(obs, a, float(r), next_obs, bool(term), bool(trunc), took)
                     obs = next_obs
@@ -744,23 +750,28 @@ def finish(cfg, run_dir, agent, state, logger, t_start, progress: RunProgress) -
     return out
 
 
+def learner_setup(cfg: TrainConfig):
+    """train_async / train_fleet: setup without a training env, the logger, the warm start (saved) -> run_dir,
+    agent, online, demo, sampler, state, progress, logger, t_start."""
+    run_dir, agent, online, demo, sampler, state, progress, _, purge = setup(cfg, train_env=False)
+    if not cfg.threads:
+        torch.set_num_threads(max(1, (os.cpu_count() or 2) // 2))  # the actors have their own cores
+    logger = Logger(run_dir, purge_step=purge)
+    t_start = time.time() - state["wall_s"]
+    with discard_unsaved(cfg, run_dir, logger, progress):
+        if warm_start(cfg, agent, demo, logger, state, progress):
+            with one_step():
+                save_checkpoint(run_dir, cfg, agent, online, demo, state)
+    return run_dir, agent, online, demo, sampler, state, progress, logger, t_start
+
+
 def train_async(cfg: TrainConfig) -> dict:
     """Actor process (env + policy, 1 thread) and learner (this process): transitions flow through a queue, the
     encoder + actor weights go back through shared memory every `weights_every` learner steps. The learner runs as
     fast as it can (one learner step = utd critic updates + 1 actor update), as in the reference's agentlace split.
     Ctrl-C, SIGTERM and SIGHUP stop the actor and save, as in train."""
-    if cfg.agent == "bc":
-        raise BadConfig("--async needs an RL agent (sac or drq); bc trains offline")
     with stop_signals():
-        run_dir, agent, online, demo, sampler, state, progress, _, purge = setup(cfg, train_env=False)
-        if not cfg.threads:
-            torch.set_num_threads(max(1, (os.cpu_count() or 2) // 2))  # the actor process has its own core
-        logger = Logger(run_dir, purge_step=purge)
-        t_start = time.time() - state["wall_s"]
-        with discard_unsaved(cfg, run_dir, logger, progress):
-            if warm_start(cfg, agent, demo, logger, state, progress):
-                with one_step():
-                    save_checkpoint(run_dir, cfg, agent, online, demo, state)
+        run_dir, agent, online, demo, sampler, state, progress, logger, t_start = learner_setup(cfg)
         ctx = tmp.get_context("spawn")
         q, stop, lock = ctx.Queue(maxsize=256), ctx.Event(), ctx.Lock()
         version = ctx.Value("i", 0)
@@ -827,22 +838,10 @@ def train_fleet(cfg: TrainConfig) -> dict:
     """--actors N: N env actors on Ray feed this learner (fleet.learn); setup, warm start, logging and checkpoints as
     in train_async. A silent or repeatedly dying actor stops the run with one line, after a checkpoint."""
     import fleet  # ray only when asked for
-    if cfg.agent == "bc":
-        raise BadConfig("--actors needs an RL agent (sac or drq); bc trains offline")
-    try:
-        resources = fleet.parse_resources(cfg.resources)
-    except ValueError as e:
-        raise BadConfig(str(e)) from None
     started = fleet.init_ray(cfg.ray_address)
     try:
         with stop_signals():
-            run_dir, agent, online, demo, sampler, state, progress, _, purge = setup(cfg, train_env=False)
-            logger = Logger(run_dir, purge_step=purge)
-            t_start = time.time() - state["wall_s"]
-            with discard_unsaved(cfg, run_dir, logger, progress):
-                if warm_start(cfg, agent, demo, logger, state, progress):
-                    with one_step():
-                        save_checkpoint(run_dir, cfg, agent, online, demo, state)
+            run_dir, agent, online, demo, sampler, state, progress, logger, t_start = learner_setup(cfg)
 
             def on_checkpoint():
                 state["wall_s"] = time.time() - t_start
@@ -852,7 +851,8 @@ def train_fleet(cfg: TrainConfig) -> dict:
             progress.phase(f"training [{cfg.actors} Ray actor{'s' if cfg.actors > 1 else ''}]")
             try:
                 interrupted = fleet.learn(cfg, agent, online, demo, sampler, state, progress, env_kw, lambda *a: (
-                    log_episode(cfg, logger, progress, state, agent, *a[:4], t_start, a[4])), on_checkpoint, resources)
+                    log_episode(cfg, logger, progress, state, agent, *a[:4], t_start, a[4])), on_checkpoint,
+                    fleet.parse_resources(cfg.resources))
             except (fleet.ActorSilent, fleet.ActorGone) as e:
                 with one_step():
                     on_checkpoint()
