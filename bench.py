@@ -395,8 +395,9 @@ def async_rows():
 
 
 # ==== fleet ====
-def _fl_rates(agent, env_kw, n_actors: int, steps: int, learn: bool) -> tuple[float, float, float]:
-    """(env steps/s collected by n_actors Ray actors, learner steps/s meanwhile, per-actor chunk rate) over `steps`
+def _fl_rates(agent, env_kw, n_actors: int, steps: int, learn: bool) -> tuple[float, float, float, float]:
+    """(env steps/s collected by n_actors Ray actors, learner steps/s meanwhile, per-actor chunk rate, the learner's s
+    per stored transition: unpack + buffer) over `steps`
     env steps, timed from the first chunk (actor start-up excluded); the learner updates on what arrives."""
     import fleet
     fl = fleet.Fleet(n_actors, env_kw, False, dataclasses.asdict(agent.cfg), fleet._cpu_weights(agent), 0)
@@ -404,15 +405,17 @@ def _fl_rates(agent, env_kw, n_actors: int, steps: int, learn: bool) -> tuple[fl
                                if k in env_kw["obs"]}, steps + 200 * n_actors)
     store = interventions.EpisodeStore(buf)
     sam = replay.Sampler(buf, None, agent.cfg.batch_size)
-    got, n_upd, t0 = 0, 0, None
+    got, n_upd, t0, t_store = 0, 0, None, 0.0
     try:
         while got < steps:
             for i, ep in fl.poll(0.0 if t0 is not None and learn and len(buf) >= 16 else 0.05):
                 if t0 is None:
                     t0 = time.perf_counter()
                     continue  # the first episode's steps span the start-up: not counted
+                t_s = time.perf_counter()
                 fleet.store_episode(store, ep, i)
                 store.end_episode()
+                t_store += time.perf_counter() - t_s
                 got += len(ep)
             if learn and t0 is not None and len(buf) >= 16:
                 agent.update([sam.sample() for _ in range(agent.cfg.utd)])
@@ -420,7 +423,7 @@ def _fl_rates(agent, env_kw, n_actors: int, steps: int, learn: bool) -> tuple[fl
                 if n_upd % 10 == 0:
                     fl.push_weights(fleet._cpu_weights(agent))
         dt = time.perf_counter() - t0
-        return got / dt, n_upd / dt, float(np.nanmedian(fl.rates))
+        return got / dt, n_upd / dt, float(np.nanmedian(fl.rates)), t_store / max(got, 1)
     finally:
         fl.close()
 
@@ -439,9 +442,10 @@ def fleet_rows():
                                                    utd=2), "cpu")
         rows = []
         for n in (1, 2):
-            sps, ups, per = _fl_rates(agent, env_kw, n, 400, True)
+            sps, ups, per, t_st = _fl_rates(agent, env_kw, n, 300, True)
             rows += [(f"{n} actor{'s' if n > 1 else ''}: env steps/s collected, learner busy", sps, "steps/s",
-                      f"{per:.1f} steps/s per actor (median of the last chunks)"),
+                      f"{per:.1f} steps/s per actor (median of the last chunks); storing: {1e3 * t_st:.2f} ms per "
+                      f"transition"),
                      (f"{n} actor{'s' if n > 1 else ''}: learner steps/s meanwhile (B=32 UTD 2)", ups, "steps/s",
                       f"{1e3 / max(ups, 1e-9):.0f} ms per learner step")]
         buf = replay.ReplayBuffer({"state": (27,), "voxel": (50, 50, 40)}, 600)

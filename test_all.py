@@ -2034,6 +2034,7 @@ _OLD_DEFAULT = dict(agent="drq", obs="voxel", encoder="auto", pretrained=None, a
                     eval_every=250, eval_episodes=10, final_eval_episodes=30, checkpoint_every=250, run_name=None,
                     runs_dir="runs", resume=None, device="auto", threads=0, progress=True, async_=False,
                     weights_every=10, plot=None, plot_out=None, baseline=None)
+_OLD_DEFAULT.update(actors=0, ray_address=None, resources="", actor_timeout=60.0, intervene="none")  # added later
 _OLD_CONFIGS = [  # (old argv, dict of the fields that differed, [argv giving it now; None = the old argv])
     ([],
      dict(),
