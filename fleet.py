@@ -221,7 +221,7 @@ class Fleet:
         self.incarnation[i] += 1
         self.restarts[i] += 1
         self.restarting[i], self.started[i] = True, False
-        self.next_seq[i], self.early[i] = 0, {}
+        self.next_seq[i], self.early[i], self.overruns[i] = 0, {}, 0   # the new incarnation counts afresh
         dropped = len(self.pending[i])
         self.pending[i] = []
         if self.restarts[i] > MAX_RESTARTS:
@@ -249,6 +249,8 @@ class Fleet:
         if not self.started[i] and chunk["node"]:
             self.say(f"train.py: actor {i} runs on {chunk['node']}")
         self.restarting[i], self.started[i] = False, True
+        if chunk["overruns"] > self.overruns[i]:  # a paced backend (the robot) missed its 10 Hz beat
+            self.say(f"train.py: actor {i} missed its 10 Hz step period {chunk['overruns']} time(s) so far")
         self.heard[i], self.rates[i], self.overruns[i] = time.monotonic(), chunk["rate"], chunk["overruns"]
         for st in chunk["steps"]:
             self.last_k[i] = max(self.last_k[i], st[0])

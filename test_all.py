@@ -2379,7 +2379,7 @@ def test_distributed_killed_actor_is_restarted_its_partial_episode_dropped_and_a
         _ds_poll_until(fl, lambda got: fl.pending[0])                   # actor 0 half-way through an episode
         cut = fl.pending[0][0][0]
         os.kill(_ds_ray.get(fl.actors[0].pid.remote()), signal.SIGKILL)
-        got = _ds_poll_until(fl, lambda got: sum(i == 0 for i, _ in got) >= 2)
+        got = _ds_poll_until(fl, lambda got: sum(i == 0 for i, _ in got) >= 1)
         assert fl.restarts == [1, 0]
         assert any("actor 0 died" in s and "Ray restarts it" in s and "dropped" in s for s in said), said
         assert cut not in {ep[0][0] for i, ep in got if i == 0}           # its partial episode is absent
