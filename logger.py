@@ -2,12 +2,15 @@
 scalars, the run's one progress bar, and the learning curve.
 
 `Logger(run_dir).log(row)` appends a row (train episode, evaluation, warm start, final evaluation: the `kind`
-column) and writes every numeric value as the TensorBoard scalar `<kind>/<name>`. `plot_curves(path)` draws any
-progress.csv: success and return first (training rows as lines, evaluations as dots, the final evaluation as a
-star), then the other numeric columns. `python train.py --plot RUN_DIR` and `python evaluate.py --curves RUN_DIR`
-both call it. `RunProgress` is one tqdm bar over a whole run, its unit an estimate of the work (`run_progress`:
-estimated ms of demos, warm start, steps and evaluations, `work_costs` x `planned_work`), so that its ETA is the
-whole run's. Imports nothing of the project but backend.py's constants and files.py.
+column; `actor`, `policy_version`: who played a train episode and with which weights, train.py --actors;
+`interventions`, `intervention_steps`: its takeovers and the steps they drove, --intervene) and writes every
+numeric value as the TensorBoard scalar `<kind>/<name>`. `plot_curves(path)` draws any progress.csv: success and
+return first (training rows as lines, evaluations as dots, the final evaluation as a star), then the other numeric
+columns. `python train.py --plot RUN_DIR` and `python evaluate.py --curves RUN_DIR` both call it; `plot_compare`
+puts several runs side by side. `RunProgress` is one tqdm bar over a whole run, its unit an estimate of the work
+(`run_progress`: estimated ms of demos, warm start, steps and evaluations, `work_costs` x `planned_work`), so that
+its ETA is the whole run's.
+Imports nothing of the project but backend.py's constants and files.py.
 """
 from __future__ import annotations
 
@@ -25,7 +28,7 @@ class Logger:
     """progress.csv (one row per event, fixed columns) + TensorBoard scalars."""
     FIELDS = ["step", "episode", "kind", "return", "success", "success_rate_20", "ep_steps", "sps", "updates",
               "critic_loss", "actor_loss", "q", "alpha", "entropy", "eval_success_rate", "eval_return_mean",
-              "eval_time_mean", "wall_s"]
+              "eval_time_mean", "wall_s", "actor", "policy_version", "interventions", "intervention_steps"]
 
     def __init__(self, run_dir: str, purge_step: int | None = None):
         """purge_step: a resumed run's first step after its checkpoint: TensorBoard hides the events of that step and
@@ -33,8 +36,12 @@ class Logger:
         from torch.utils.tensorboard import SummaryWriter  # tensorboard's import takes seconds: only when logging
         self.path = os.path.join(run_dir, "progress.csv")
         new = not os.path.exists(self.path)
+        fields = self.FIELDS
+        if not new:  # a resumed run keeps its file's columns (one written before a column existed lacks it)
+            with open(self.path, newline="") as f:
+                fields = next(csv.reader(f), None) or self.FIELDS
         self.f = open(self.path, "a", newline="")
-        self.w = csv.DictWriter(self.f, self.FIELDS, extrasaction="ignore")
+        self.w = csv.DictWriter(self.f, fields, extrasaction="ignore")
         if new:
             self.w.writeheader()
         self.tb = SummaryWriter(run_dir, purge_step=purge_step)
@@ -128,8 +135,9 @@ PANELS = {  # panel title -> its columns (label, matplotlib style); the columns 
     "return": [("return", "train episode return", "."), ("episode_return", "episode return", "-"),
                ("eval_return_mean", "evaluation mean return", "o-")],
 }
-OTHER_FIRST = ("critic_loss", "actor_loss", "q", "alpha", "entropy", "eval_time_mean", "ep_steps", "sps")
-NOT_PLOTTED = ("episode", "wall_s", "updates")
+OTHER_FIRST = ("critic_loss", "actor_loss", "q", "alpha", "entropy", "eval_time_mean", "ep_steps", "sps",
+               "intervention_steps", "interventions", "policy_version")
+NOT_PLOTTED = ("episode", "wall_s", "updates", "actor")
 MAX_PANELS = 12
 
 
@@ -198,6 +206,38 @@ def plot_curves(path: str, out: str, baseline: float | None = None) -> str:
     fig.suptitle(f"training progress: {os.path.normpath(path)}")
     fig.tight_layout()
     atomic_write(out, lambda f: fig.savefig(f, format="png", dpi=110))
+    plt.close(fig)
+    return out
+
+
+def plot_compare(paths: list, out: str, labels: list | None = None) -> str:
+    """Several runs' progress.csv in one PNG: the evaluations' success rate, the training episodes' last-20 success
+    and the intervened steps per training episode (train.py --intervene), against the env step. -> out."""
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    fig, axs = plt.subplots(1, 3, figsize=(13.5, 3.4))
+    for i, path in enumerate(paths):
+        rows = read_progress(path)
+        label = labels[i] if labels else os.path.basename(os.path.normpath(path))
+        ev = [r for r in rows if r.get("kind") in ("eval", "final_eval")]
+        tr = [r for r in rows if r.get("kind") == "train"]
+        line, = axs[0].plot([_num(r["step"]) for r in ev], [_num(r["eval_success_rate"]) for r in ev], "o-",
+                            label=label, ms=3)
+        axs[1].plot([_num(r["step"]) for r in tr], [_num(r["success_rate_20"]) for r in tr], "-",
+                    color=line.get_color())
+        axs[2].plot([_num(r["step"]) for r in tr], [_num(r.get("intervention_steps")) for r in tr], ".",
+                    color=line.get_color(), ms=3)
+    for ax, title in zip(axs, ("evaluation success (deterministic)", "train success (last 20 episodes)",
+                               "intervened steps per train episode")):
+        ax.set_title(title)
+        ax.set_xlabel("step")
+        ax.grid(alpha=0.3)
+    axs[0].set_ylim(-0.02, 1.02)
+    axs[1].set_ylim(-0.02, 1.02)
+    axs[0].legend(fontsize=8)
+    fig.tight_layout()
+    atomic_write(out, lambda f: fig.savefig(f, format="png", dpi=90))
     plt.close(fig)
     return out
 

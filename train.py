@@ -42,6 +42,7 @@ import cli
 import env as envmod
 import episodes
 import fast
+import interventions
 import perturb
 import replay
 from cli import doc
@@ -127,7 +128,17 @@ class TrainConfig(agents.LearnerConfig):
                           "and other processes)", "logging")
     progress: bool = doc(True, "tqdm progress bar", "logging")
     async_: bool = doc(False, "actor and learner in two processes (torch.multiprocessing)", "logging", flag="--async")
-    weights_every: int = doc(10, "async: learner steps between weight pushes to the actor", "logging")
+    weights_every: int = doc(10, "async / --actors: learner steps between weight pushes to the actors", "logging")
+    actors: int = doc(0, "N env actors on Ray feed one learner (fleet.py; 0 = none; no --ray-address: local Ray)",
+                      "logging")
+    ray_address: str | None = doc(None, "--actors: join the Ray cluster at HOST:PORT (docs/DISTRIBUTED.md)", "logging")
+    resources: str = doc("", "--actors: Ray custom resources per actor, JSON: '{\"robot\": 1}' = the arm's node",
+                         "logging")
+    actor_timeout: float = doc(60.0, "--actors: seconds without transitions before the run stops naming the actor",
+                               "logging")
+    intervene: Literal["none", "keyboard", "spacemouse", "scripted"] = doc(
+        "none", "human interventions: the person's (scripted: the privileged expert's, when the policy strays) "
+                "steps go to the demo buffer (interventions.py)", "protocol")
     plot: str | None = doc(None, "only plot this run dir's progress.csv (learning curve PNG) and exit", "logging")
     plot_out: str | None = doc(None, "PNG path for --plot (default RUN_DIR/curve.png)", "logging")
     baseline: float | None = doc(None, "--plot: draw this success rate (e.g. the behaviour tree's) as a line",
@@ -183,8 +194,9 @@ class BadConfig(ValueError):
 POSITIVE = ("steps", "batch_size", "utd", "ensemble", "subsample", "n_demos", "checkpoint_every", "eval_episodes",
             "weights_every")                                                          # integers >= 1
 NON_NEGATIVE = ("eval_every", "final_eval_episodes", "training_starts", "random_steps", "bc_warmstart",
-                "critic_warmup", "threads", "trunk_shift")                            # integers >= 0
+                "critic_warmup", "threads", "trunk_shift", "actors")                            # integers >= 0
 RANGES = {"updates_per_step": (0.0, math.inf, "> 0"), "lr": (0.0, math.inf, "> 0"),  # floats: low < x <= high
+          "actor_timeout": (0.0, math.inf, "> 0"),
           "discount": (0.0, 1.0, "in (0, 1]"), "tau": (0.0, 1.0, "in (0, 1]")}
 SET_BY_FLAGS = {k: "--" + k for k in envmod.SCRIPT_KWARGS}  # env.make_env's own keywords: not via --env-kw
 
@@ -211,6 +223,18 @@ def check_config(cfg: TrainConfig):
         v = getattr(cfg, k)
         if not (isinstance(v, (int, float)) and 0.0 <= v < 1.0):
             raise BadConfig(f"{flag[k]} must be in [0, 1), got {v!r}")
+    if (cfg.actors or cfg.async_) and cfg.agent == "bc":
+        raise BadConfig(f"{'--actors' if cfg.actors else '--async'} needs an RL agent (sac or drq); bc trains offline")
+    if cfg.resources:
+        import fleet  # ray only when asked for
+        try:
+            fleet.parse_resources(cfg.resources)
+        except ValueError as e:
+            raise BadConfig(str(e)) from None
+    if cfg.intervene != "none" and (cfg.async_ and not cfg.actors or cfg.agent == "bc"):
+        raise BadConfig("--intervene needs online RL in the single-process loop or with --actors (not --async, bc)")
+    if cfg.intervene == "scripted" and cfg.backend != "pybullet":
+        raise BadConfig("--intervene scripted needs the pybullet backend (the expert reads the sim's ground truth)")
     kw = extra_env_kwargs(cfg)
     taken = sorted(k for k in kw if k in SET_BY_FLAGS)
     if taken:
@@ -271,11 +295,11 @@ def agent_config(cfg: TrainConfig) -> agents.AgentConfig:
                               squash=cfg.agent != "bc")
 
 
-def make_env(cfg: TrainConfig, boxes: str, seed: int, symmetry: bool | None = None, randomize: bool = False):
+def make_env(cfg: TrainConfig, boxes: str, seed: int, symmetry: bool | None = None, randomize: bool = False, **kw):
     """env.make_env for this run, in the symmetry wrapper with --symmetry (symmetry=False: never); randomize: the
-    training env, with --randomize as its perturb."""
-    kw = dict(extra_env_kwargs(cfg), **({"perturb": cfg.randomize} if randomize and cfg.randomize else {}))
-    e = envmod.make_env(cfg.backend, obs_keys(cfg), boxes, seed, kw)
+    training env, with --randomize as its perturb; kw: more BoxPickEnv kwargs (an intervener's GUI/realtime)."""
+    extra = dict(extra_env_kwargs(cfg), **({"perturb": cfg.randomize} if randomize and cfg.randomize else {}))
+    e = envmod.make_env(cfg.backend, obs_keys(cfg), boxes, seed, extra, **kw)
     return agents.SymmetryWrapper(e, seed=seed) if (cfg.symmetry if symmetry is None else symmetry) else e
 
 
@@ -403,7 +427,8 @@ def setup(cfg: TrainConfig, train_env: bool = True):
     state = {"step": 0, "episode": 0, "updates_owed": 0.0, "successes": [], "returns": [], "wall_s": 0.0, "warm": False}
     env = None
     if train_env or cfg.backend == "pybullet":  # unreachable hardware or a bad env value fails here, in seconds
-        env = make_env(cfg, cfg.boxes, cfg.seed, randomize=True)
+        env = make_env(cfg, cfg.boxes, cfg.seed, randomize=True,
+                       **interventions.env_kwargs_for(cfg.intervene, cfg.backend))
         if not train_env:
             env.close()
             env = None
@@ -595,10 +620,13 @@ def train(cfg: TrainConfig) -> dict:
                     progress.write(f"after warm start: eval success {ev['success_rate']:.2f} return "
                                    f"{ev['return_mean']:.1f}")
         rng = np.random.default_rng(cfg.seed + state["step"])
-        interrupted = None
+        interrupted, store = None, interventions.EpisodeStore(online, demo)
+        person = interventions.make_intervener(cfg.intervene, env, cfg.seed)
         try:
             obs, _ = env.reset(seed=cfg.seed * 100_000 + state["episode"],
                                options={"box_index": state["episode"] % env.unwrapped.n_boxes})
+            if person is not None:
+                person.reset(cfg.seed * 100_000 + state["episode"])
             ep_ret, ep_len, m = 0.0, 0, {}
             progress.phase("training")
             t_sps, s_sps, sps = time.time(), state["step"], 0.0
@@ -608,8 +636,9 @@ def train(cfg: TrainConfig) -> dict:
                         a = rng.uniform(-1, 1, backend.ACTION_DIM).astype(np.float32)
                     else:
                         a = agent.act(obs, deterministic=False)
+                    a, took = person.step(obs, a) if person is not None else (a, False)
                     next_obs, r, term, trunc, info = env.step(a)
-                    online.add(obs, a, float(r), next_obs, bool(term), bool(trunc))
+                    store.add(obs, a, float(r), next_obs, bool(term), bool(trunc), took)
                     obs = next_obs
                     ep_ret += float(r)
                     ep_len += 1
@@ -625,15 +654,21 @@ def train(cfg: TrainConfig) -> dict:
                     now = time.time()
                     sps = (state["step"] - s_sps) / max(now - t_sps, 1e-9)
                     t_sps, s_sps = now, state["step"]
+                    n_int, n_steps = store.end_episode()
                     log_episode(cfg, logger, progress, state, agent, ep_ret, ep_len, bool(info.get("success", False)),
-                                sps, t_start, m)
+                                sps, t_start, {**m, "interventions": n_int, "intervention_steps": n_steps})
                     ep_ret, ep_len = 0.0, 0
                     obs, _ = env.reset(seed=cfg.seed * 100_000 + state["episode"],
                                        options={"box_index": state["episode"] % env.unwrapped.n_boxes})
+                    if person is not None:
+                        person.reset(cfg.seed * 100_000 + state["episode"])
                 after_step(cfg, run_dir, agent, online, demo, state, logger, t_start, progress)
         except KeyboardInterrupt as e:
             interrupted = e
         finally:
+            store.end_episode()
+            if hasattr(person, "close"):
+                person.close()
             env.close()
         return save_and_finish(cfg, run_dir, agent, online, demo, state, logger, t_start, interrupted, progress)
 
@@ -729,29 +764,41 @@ def finish(cfg, run_dir, agent, state, logger, t_start, progress: RunProgress) -
     return out
 
 
+def actor_env_kwargs(cfg: TrainConfig) -> dict:
+    """BoxPickEnv kwargs of an actor's training env (--async, --actors): --env-kw, --randomize as its perturb, and
+    what an intervener needs (interventions.env_kwargs_for)."""
+    return dict(backend=cfg.backend, obs=obs_keys(cfg), boxes=cfg.boxes, seed=cfg.seed, **extra_env_kwargs(cfg),
+                **({"perturb": cfg.randomize} if cfg.randomize else {}),
+                **interventions.env_kwargs_for(cfg.intervene, cfg.backend))
+
+
+def learner_setup(cfg: TrainConfig):
+    """train_async / train_fleet: setup without a training env, the logger, the warm start (saved) -> run_dir,
+    agent, online, demo, sampler, state, progress, logger, t_start."""
+    run_dir, agent, online, demo, sampler, state, progress, _, purge = setup(cfg, train_env=False)
+    if not cfg.threads:
+        torch.set_num_threads(max(1, (os.cpu_count() or 2) // 2))  # the actors have their own cores
+    logger = Logger(run_dir, purge_step=purge)
+    t_start = time.time() - state["wall_s"]
+    with discard_unsaved(cfg, run_dir, logger, progress):
+        if warm_start(cfg, agent, demo, logger, state, progress):
+            with one_step():
+                save_checkpoint(run_dir, cfg, agent, online, demo, state)
+    return run_dir, agent, online, demo, sampler, state, progress, logger, t_start
+
+
 def train_async(cfg: TrainConfig) -> dict:
     """Actor process (env + policy, 1 thread) and learner (this process): transitions flow through a queue, the
     encoder + actor weights go back through shared memory every `weights_every` learner steps. The learner runs as
     fast as it can (one learner step = utd critic updates + 1 actor update), as in the reference's agentlace split.
     Ctrl-C, SIGTERM and SIGHUP stop the actor and save, as in train."""
-    if cfg.agent == "bc":
-        raise BadConfig("--async needs an RL agent (sac or drq); bc trains offline")
     with stop_signals():
-        run_dir, agent, online, demo, sampler, state, progress, _, purge = setup(cfg, train_env=False)
-        if not cfg.threads:
-            torch.set_num_threads(max(1, (os.cpu_count() or 2) // 2))  # the actor process has its own core
-        logger = Logger(run_dir, purge_step=purge)
-        t_start = time.time() - state["wall_s"]
-        with discard_unsaved(cfg, run_dir, logger, progress):
-            if warm_start(cfg, agent, demo, logger, state, progress):
-                with one_step():
-                    save_checkpoint(run_dir, cfg, agent, online, demo, state)
+        run_dir, agent, online, demo, sampler, state, progress, logger, t_start = learner_setup(cfg)
         ctx = tmp.get_context("spawn")
         q, stop, lock = ctx.Queue(maxsize=256), ctx.Event(), ctx.Lock()
         version = ctx.Value("i", 0)
         shared = actors.shared_policy_weights(agent)
-        env_kw = dict(backend=cfg.backend, obs=obs_keys(cfg), boxes=cfg.boxes, seed=cfg.seed, **extra_env_kwargs(cfg),
-                      **({"perturb": cfg.randomize} if cfg.randomize else {}))
+        env_kw = actor_env_kwargs(cfg)
         actor = ctx.Process(target=actors.run_actor, daemon=True,
                             args=(env_kw, cfg.symmetry, dataclasses.asdict(agent.cfg), shared,
                                   version, lock, q, stop, cfg.seed, state["episode"], cfg.steps - state["step"],
@@ -809,6 +856,37 @@ def train_async(cfg: TrainConfig) -> dict:
         return save_and_finish(cfg, run_dir, agent, online, demo, state, logger, t_start, interrupted, progress)
 
 
+def train_fleet(cfg: TrainConfig) -> dict:
+    """--actors N: N env actors on Ray feed this learner (fleet.learn); setup, warm start, logging and checkpoints as
+    in train_async. A silent or repeatedly dying actor stops the run with one line, after a checkpoint."""
+    import fleet  # ray only when asked for
+    started = fleet.init_ray(cfg.ray_address)
+    try:
+        with stop_signals():
+            run_dir, agent, online, demo, sampler, state, progress, logger, t_start = learner_setup(cfg)
+
+            def on_checkpoint():
+                state["wall_s"] = time.time() - t_start
+                save_checkpoint(run_dir, cfg, agent, online, demo, state)
+            env_kw = actor_env_kwargs(cfg)
+            progress.phase(f"training [{cfg.actors} Ray actor{'s' if cfg.actors > 1 else ''}]")
+            try:
+                interrupted = fleet.learn(cfg, agent, online, demo, sampler, state, progress, env_kw, lambda *a: (
+                    log_episode(cfg, logger, progress, state, agent, *a[:4], t_start, a[4])), on_checkpoint,
+                    fleet.parse_resources(cfg.resources))
+            except (fleet.ActorSilent, fleet.ActorGone) as e:
+                with one_step():
+                    on_checkpoint()
+                progress.close()
+                logger.close()
+                raise SystemExit(f"train.py: {e}; saved {run_dir}/checkpoint.pt at step {state['step']} (continue "
+                                 f"with: python train.py --resume {run_dir})") from None
+            return save_and_finish(cfg, run_dir, agent, online, demo, state, logger, t_start, interrupted, progress)
+    finally:
+        if started:
+            fleet.shutdown_ray()
+
+
 RESUME_OVERRIDES = ("steps", "threads", "device", "progress")  # --resume RUN_DIR takes these; the rest is the run's
 
 
@@ -833,6 +911,8 @@ def main(argv=None):
             for k, v in keep.items():
                 setattr(cfg, k, v)
         check_config(cfg)
+        if cfg.actors:
+            return train_fleet(cfg)
         if cfg.async_:
             return train_async(cfg)
         return train(cfg)
