@@ -29,6 +29,7 @@ import time
 import numpy as np
 import ray
 import torch
+from ray._private import ray_constants
 
 import fast
 from actors import _policy_weights, pack_for_queue, unpack_from_queue
@@ -63,7 +64,11 @@ def init_ray(address: str | None = None, num_cpus: int | None = None) -> bool:
     if address:
         ray.init(address=address, runtime_env=env, log_to_driver=False)
     else:
-        os.environ.setdefault("RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER", "0")
+        # Ray's local-only switch: off, the GCS, raylets and workers bind 127.0.0.1 and nothing else. Ray reads it
+        # once, at `import ray`, into ray_constants: set it there for this process and in the environment that the
+        # processes Ray starts inherit (a test checks every listening socket)
+        os.environ["RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER"] = "0"
+        ray_constants.ENABLE_RAY_CLUSTER = False
         ray.init(address="local", _node_ip_address="127.0.0.1", include_dashboard=False, num_cpus=num_cpus,
                  runtime_env=env, log_to_driver=False, configure_logging=False)
     return True

@@ -2699,6 +2699,22 @@ def _ds_ray():
         ray.shutdown()
 
 
+def test_distributed_embedded_ray_listens_on_loopback_only(_ds_ray):
+    """fleet.init_ray(None): every socket that this process and the Ray processes it started listen on is loopback
+    (Ray's local-only switch), so a test or a laptop run is never reachable from another address."""
+    import psutil  # (ray carries it)
+
+    @_ds_ray.remote
+    def one():
+        return 1
+    assert _ds_ray.get(one.remote()) == 1          # a worker is up, so its sockets are counted too
+    me = psutil.Process()
+    listening = [(p.name(), c.laddr) for p in [me, *me.children(recursive=True)]
+                 for c in p.net_connections(kind="inet") if c.status == psutil.CONN_LISTEN]
+    assert len(listening) >= 3                     # at least the GCS, the raylet and a worker
+    assert all(a.ip in ("127.0.0.1", "::ffff:127.0.0.1", "::1") for _, a in listening), listening
+
+
 def _ds_fleet(n, timeout=60.0, said=None, **kw):
     """A Fleet of n state-SAC actors (tiny nets, random weights) on the sim."""
     import dataclasses
