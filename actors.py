@@ -2,20 +2,24 @@
 
 Owns: the actor loop (`run_actor`), the policy weights shared from the learner (`shared_policy_weights`,
 `push_policy_weights`: shared memory, versioned, under a lock) and what crosses the queue (`pack_for_queue`,
-`store_actor_transition`). The learner side is train.train_async.
+`store_actor_transition`), and the learner's loop over that one actor process (`learn`, which train.train_async
+runs; fleet.learn is its N-actor twin on Ray).
 """
 from __future__ import annotations
 
+import dataclasses
 import queue
 import time
 
 import numpy as np
 import torch
+import torch.multiprocessing as tmp
 
 import fast
 from agents import AgentConfig, LoadedPolicy, SymmetryWrapper
 from backend import ACTION_DIM, VOXEL_SHAPE
 from env import BoxPickEnv
+from runs import one_step
 
 
 def _policy_weights(agent) -> dict:
@@ -119,3 +123,67 @@ def actor_messages(q, wait_s: float = 0.0):
             return
         wait_s = 0.0
         yield msg
+
+
+def learn(cfg, agent, online, demo, sampler, state, progress, env_kwargs: dict, on_episode, on_checkpoint
+          ) -> BaseException | None:
+    """The learner loop over one actor process (run_actor, spawned here) until cfg.steps transitions are stored: the
+    learner runs as fast as it can (one learner step = cfg.utd critic updates + 1 actor update) and pushes the encoder
+    + actor weights every cfg.weights_every learner steps, as in the reference's agentlace split.
+    on_episode(ep_return, ep_len, success, actor_sps, metrics) logs an episode; on_checkpoint() saves. -> the
+    KeyboardInterrupt that stopped it (Ctrl-C, SIGTERM, SIGHUP) or None; the actor has exited either way."""
+    ctx = tmp.get_context("spawn")
+    q, stop, lock = ctx.Queue(maxsize=256), ctx.Event(), ctx.Lock()
+    version = ctx.Value("i", 0)
+    shared = shared_policy_weights(agent)
+    actor = ctx.Process(target=run_actor, daemon=True,
+                        args=(env_kwargs, cfg.symmetry, dataclasses.asdict(agent.cfg), shared, version, lock, q, stop,
+                              cfg.seed, state["episode"], cfg.steps - state["step"],
+                              max(0, cfg.random_steps - state["step"])))
+    ep_ret, ep_len, m, actor_sps, learner_steps, overruns = 0.0, 0, {}, float("nan"), 0, 0
+    interrupted, actor_done = None, False
+    try:
+        actor.start()
+        while state["step"] < cfg.steps and not actor_done:
+            for msg in actor_messages(q, 0.0 if sampler.ready(cfg.training_starts) else 0.5):
+                if msg[0] == "done":
+                    actor_done = True
+                    break
+                if msg[0] == "rate":
+                    actor_sps = msg[1]
+                    if msg[2] > overruns:  # a paced backend (the robot) missed its 10 Hz beat
+                        overruns = msg[2]
+                        progress.write(f"train.py: the actor missed its 10 Hz step period {overruns} time(s) so far")
+                    continue
+                with one_step():  # a stop signal waits for the transition to be stored and counted
+                    r, summ = store_actor_transition(online, msg)
+                    state["step"] += 1
+                ep_ret, ep_len = ep_ret + r, ep_len + 1
+                progress.add("step")
+                if summ is not None:
+                    on_episode(ep_ret, ep_len, summ["success"], actor_sps, m)
+                    ep_ret, ep_len = 0.0, 0
+                if state["step"] % cfg.checkpoint_every == 0:
+                    with one_step():
+                        on_checkpoint()
+            if sampler.ready(cfg.training_starts):
+                with one_step():
+                    m = agent.update([sampler.sample() for _ in range(cfg.utd)])
+                learner_steps += 1
+                if learner_steps % cfg.weights_every == 0:
+                    push_policy_weights(agent, shared, version, lock)
+    except KeyboardInterrupt as e:
+        interrupted = e
+    finally:
+        stop.set()
+        try:  # let the actor exit cleanly: drain so its last put() does not block
+            while actor.is_alive():
+                try:
+                    q.get(timeout=0.2)
+                except queue.Empty:
+                    pass
+                actor.join(timeout=0.1)
+        except KeyboardInterrupt:
+            actor.terminate()
+    online.end_episode()
+    return interrupted

@@ -23,7 +23,6 @@ import hashlib
 import json
 import math
 import os
-import queue as queue_mod
 import shutil
 import sys
 import time
@@ -32,7 +31,6 @@ from typing import Literal
 
 import numpy as np
 import torch
-import torch.multiprocessing as tmp
 
 import actors
 import agents
@@ -788,71 +786,19 @@ def learner_setup(cfg: TrainConfig):
 
 
 def train_async(cfg: TrainConfig) -> dict:
-    """Actor process (env + policy, 1 thread) and learner (this process): transitions flow through a queue, the
-    encoder + actor weights go back through shared memory every `weights_every` learner steps. The learner runs as
-    fast as it can (one learner step = utd critic updates + 1 actor update), as in the reference's agentlace split.
-    Ctrl-C, SIGTERM and SIGHUP stop the actor and save, as in train."""
+    """Actor process (env + policy, 1 thread) and learner (this process; actors.learn): transitions flow through a
+    queue, the encoder + actor weights go back through shared memory every `weights_every` learner steps. Ctrl-C,
+    SIGTERM and SIGHUP stop the actor and save, as in train."""
     with stop_signals():
         run_dir, agent, online, demo, sampler, state, progress, logger, t_start = learner_setup(cfg)
-        ctx = tmp.get_context("spawn")
-        q, stop, lock = ctx.Queue(maxsize=256), ctx.Event(), ctx.Lock()
-        version = ctx.Value("i", 0)
-        shared = actors.shared_policy_weights(agent)
-        env_kw = actor_env_kwargs(cfg)
-        actor = ctx.Process(target=actors.run_actor, daemon=True,
-                            args=(env_kw, cfg.symmetry, dataclasses.asdict(agent.cfg), shared,
-                                  version, lock, q, stop, cfg.seed, state["episode"], cfg.steps - state["step"],
-                                  max(0, cfg.random_steps - state["step"])))
-        ep_ret, ep_len, m, actor_sps, learner_steps, overruns = 0.0, 0, {}, float("nan"), 0, 0
-        interrupted, actor_done = None, False
-        try:
-            actor.start()
-            progress.phase("training [async]")
-            while state["step"] < cfg.steps and not actor_done:
-                for msg in actors.actor_messages(q, 0.0 if sampler.ready(cfg.training_starts) else 0.5):
-                    if msg[0] == "done":
-                        actor_done = True
-                        break
-                    if msg[0] == "rate":
-                        actor_sps = msg[1]
-                        if msg[2] > overruns:  # a paced backend (the robot) missed its 10 Hz beat
-                            overruns = msg[2]
-                            progress.write(f"train.py: the actor missed its 10 Hz step period {overruns} time(s) so "
-                                           f"far")
-                        continue
-                    with one_step():  # a stop signal waits for the transition to be stored and counted
-                        r, summ = actors.store_actor_transition(online, msg)
-                        state["step"] += 1
-                    ep_ret, ep_len = ep_ret + r, ep_len + 1
-                    progress.add("step")
-                    if summ is not None:
-                        log_episode(cfg, logger, progress, state, agent, ep_ret, ep_len, summ["success"], actor_sps,
-                                    t_start, m)
-                        ep_ret, ep_len = 0.0, 0
-                    if state["step"] % cfg.checkpoint_every == 0:
-                        state["wall_s"] = time.time() - t_start
-                        with one_step():
-                            save_checkpoint(run_dir, cfg, agent, online, demo, state)
-                if sampler.ready(cfg.training_starts):
-                    with one_step():
-                        m = agent.update([sampler.sample() for _ in range(cfg.utd)])
-                    learner_steps += 1
-                    if learner_steps % cfg.weights_every == 0:
-                        actors.push_policy_weights(agent, shared, version, lock)
-        except KeyboardInterrupt as e:
-            interrupted = e
-        finally:
-            stop.set()
-            try:  # let the actor exit cleanly: drain so its last put() does not block
-                while actor.is_alive():
-                    try:
-                        q.get(timeout=0.2)
-                    except queue_mod.Empty:
-                        pass
-                    actor.join(timeout=0.1)
-            except KeyboardInterrupt:
-                actor.terminate()
-        online.end_episode()
+
+        def on_checkpoint():
+            state["wall_s"] = time.time() - t_start
+            save_checkpoint(run_dir, cfg, agent, online, demo, state)
+        progress.phase("training [async]")
+        interrupted = actors.learn(cfg, agent, online, demo, sampler, state, progress, actor_env_kwargs(cfg),
+                                   lambda *a: log_episode(cfg, logger, progress, state, agent, *a[:4], t_start, a[4]),
+                                   on_checkpoint)
         return save_and_finish(cfg, run_dir, agent, online, demo, state, logger, t_start, interrupted, progress)
 
 
