@@ -177,6 +177,18 @@ SAFETY_STOPS = {3: "protective stop", 5: "safeguard stop", 6: "system emergency 
                 13: "three-position enabling stop"}
 
 
+def print_check_table(rows: list[tuple[str, bool, str]]) -> int:
+    """`real_robot.py check`'s table: one row per check (name, pass / FAIL, detail), then a verdict naming every failed
+    check. -> the exit status: 0 when every row passes, else 1."""
+    width = max(len(r[0]) for r in rows)
+    print(f"{'check':<{width}}  result  detail")
+    for name, ok, detail in rows:
+        print(f"{name:<{width}}  {'pass' if ok else 'FAIL':<6}  {detail}")
+    failed = [name for name, ok, _ in rows if not ok]
+    print("check OK" if not failed else f"check FAILED: {', '.join(failed)}")
+    return 1 if failed else 0
+
+
 def preflight(c, r, cfg: HardwareConfig) -> list[tuple[str, bool, str]]:
     """Before anything moves: safety and robot mode, the TCP (getTCPOffset vs tcp_offset), the payload
     (setPayload from the config, read back), the force at rest with that payload (before zeroFtSensor), the
@@ -296,6 +308,31 @@ def pose_error(a: Sequence[float], b: Sequence[float]) -> tuple[float, float]:
     d = np.linalg.norm(np.asarray(a[:3], float) - np.asarray(b[:3], float)) * 1e3
     ang = (R.from_rotvec(np.asarray(a[3:6], float)).inv() * R.from_rotvec(np.asarray(b[3:6], float))).magnitude()
     return float(d), float(np.degrees(ang))
+
+
+def ur_pose_to_pos_quat(pose: Sequence[float]) -> tuple[np.ndarray, np.ndarray]:
+    """UR TCP pose [x, y, z, rx, ry, rz] (rotation vector) -> (pos (3,), quat (4,) xyzw)."""
+    pose = np.asarray(pose, dtype=float)
+    return pose[:3].copy(), R.from_rotvec(pose[3:6]).as_quat()
+
+
+def pos_quat_to_ur_pose(pos, quat) -> list[float]:
+    """(pos (3,), quat (4,) xyzw) -> UR TCP pose [x, y, z, rx, ry, rz] (rotation vector)."""
+    return [*map(float, pos), *map(float, R.from_quat(quat).as_rotvec())]
+
+
+def reset_q_mismatch(reset_q, reset_poses, tcp_offset, tol_mm: float, tol_deg: float) -> str | None:
+    """Each reset_q entry's TCP by forward kinematics (tcp_from_q) against its reset_poses entry: what is wrong, in one
+    line, or None when every pair agrees within tol_mm / tol_deg."""
+    if not tcp_offset:
+        return "reset_q is given but tcp_offset is not: it is needed to check reset_q against reset_poses (forward " \
+               "kinematics)"
+    for i, (q, pose) in enumerate(zip(reset_q, reset_poses)):
+        d_mm, d_deg = pose_error(tcp_from_q(q, tcp_offset), pose)
+        if d_mm > tol_mm or d_deg > tol_deg:
+            return (f"reset_q[{i}] puts the TCP {d_mm:.1f} mm / {d_deg:.1f} deg from reset_poses[{i}] (UR5e forward "
+                    f"kinematics; limit {tol_mm:g} mm / {tol_deg:g} deg): read both at the same pose with `check`")
+    return None
 
 
 # ---------------------------------------------------------------------------------------------------------------------

@@ -73,11 +73,13 @@ from hardware import (
     RealSenseCameras,
     default_rtde_factory,
     make_gripper,
-    pose_error,
+    pos_quat_to_ur_pose,
     preflight,
+    print_check_table,
     probe_tcp,
-    tcp_from_q,
+    reset_q_mismatch,
     ur5e_lift_qd,
+    ur_pose_to_pos_quat,
 )
 
 TASK_FRAME = [0.0] * 6       # forceMode task frame = robot base (voxel-serl.md §4)
@@ -94,8 +96,6 @@ OVERRUN_RESET_TICKS = 4      # a control tick this many periods late (40 ms at 1
 RECONNECT_PAUSE_S = 0.5      # s, between RTDE reconnect attempts
 JOIN_TIMEOUT_S = 5.0         # s, per thread at close
 DRY_RUN_LOG_HZ = 10          # Hz, the dry run's wrench prints
-
-
 
 # ---------------------------------------------------------------------------------------------------------------------
 # Configuration
@@ -162,16 +162,10 @@ class RealConfig(HardwareConfig):
             if np.any(np.asarray(p[:3]) < low) or np.any(np.asarray(p[:3]) > high):
                 raise ValueError(f"{where}: reset_poses[{i}] position {p[:3]} is outside the safety box {low}..{high}")
         if self.reset_q:
-            if not self.tcp_offset:
-                raise ValueError(f"{where}: reset_q is given but tcp_offset is not: it is needed to check reset_q "
-                                 f"against reset_poses (forward kinematics)")
-            for i, (q, pose) in enumerate(zip(self.reset_q, self.reset_poses)):
-                d_mm, d_deg = pose_error(tcp_from_q(q, self.tcp_offset), pose)
-                if d_mm > self.reset_q_tolerance_mm or d_deg > self.reset_q_tolerance_deg:
-                    raise ValueError(f"{where}: reset_q[{i}] puts the TCP {d_mm:.1f} mm / {d_deg:.1f} deg from "
-                                     f"reset_poses[{i}] (UR5e forward kinematics; limit "
-                                     f"{self.reset_q_tolerance_mm:g} mm / {self.reset_q_tolerance_deg:g} deg): "
-                                     f"read both at the same pose with `check`")
+            bad = reset_q_mismatch(self.reset_q, self.reset_poses, self.tcp_offset, self.reset_q_tolerance_mm,
+                                   self.reset_q_tolerance_deg)
+            if bad:
+                raise ValueError(f"{where}: {bad}")
         super().validate(where)
         if not 0 < self.watchdog_min_hz < self.hz:
             raise ValueError(f"{where}: watchdog_min_hz must be above 0 and below hz = {self.hz:g} (one kick per "
@@ -200,19 +194,8 @@ def make_config(config: "RealConfig | str | dict | None" = None, **fields) -> Re
 
 
 # ---------------------------------------------------------------------------------------------------------------------
-# Poses and the safety box
+# The safety box
 # ---------------------------------------------------------------------------------------------------------------------
-def ur_pose_to_pos_quat(pose: Sequence[float]) -> tuple[np.ndarray, np.ndarray]:
-    """UR TCP pose [x, y, z, rx, ry, rz] (rotation vector) -> (pos (3,), quat (4,) xyzw)."""
-    pose = np.asarray(pose, dtype=float)
-    return pose[:3].copy(), R.from_rotvec(pose[3:6]).as_quat()
-
-
-def pos_quat_to_ur_pose(pos, quat) -> list[float]:
-    """(pos (3,), quat (4,) xyzw) -> UR TCP pose [x, y, z, rx, ry, rz] (rotation vector)."""
-    return [*map(float, pos), *map(float, R.from_quat(quat).as_rotvec())]
-
-
 def clip_to_safety_box(pos, quat, reset_quat, cfg: RealConfig) -> tuple[np.ndarray, np.ndarray]:
     """Clip a target into the workspace box (absolute base frame) and the orientation limits relative to the reset
     orientation: mrp(R_target * R_reset^-1) clipped per axis (voxel-serl.md §2 `clip_safety_box`)."""
@@ -898,13 +881,7 @@ def _check(kw: dict) -> int:
                                               f"{b.cameras.stale_frames}"))
             except (RuntimeError, HardwareUnavailable) as e:
                 rows.append(("cameras", False, str(e)))
-    width = max(len(r[0]) for r in rows)
-    print(f"{'check':<{width}}  result  detail")
-    for name, ok, detail in rows:
-        print(f"{name:<{width}}  {'pass' if ok else 'FAIL':<6}  {detail}")
-    failed = [name for name, ok, _ in rows if not ok]
-    print("check OK" if not failed else f"check FAILED: {', '.join(failed)}")
-    return 1 if failed else 0
+    return print_check_table(rows)
 
 
 def _cli_backend_kwargs(a: argparse.Namespace) -> dict:

@@ -4098,10 +4098,11 @@ def test_real_check_prints_a_table_and_fails_on_a_wrong_tcp_or_force_at_rest(mon
 
 
 def test_real_reset_moves_are_asynchronous_and_ctrl_c_or_a_stop_ends_them_with_stopl_stopj():
+    import hardware
     import real_robot
     tcp = list(FAKE_TCP_OFFSET)
     q = [0.3, -1.7, 1.9, -1.77, -1.57, 0.0]
-    pose_q = real_robot.tcp_from_q(q, tcp)
+    pose_q = hardware.tcp_from_q(q, tcp)
     prev = _real_signal.getsignal(_real_signal.SIGINT)
     for cfg_kw, move, stop in ((dict(reset_poses=[[0.1, -0.4, 0.05, 3.1, 0.1, 0.0]]), "moveL", "stopL"),
                                (dict(reset_poses=[pose_q], reset_q=[q]), "moveJ", "stopJ")):
@@ -4148,10 +4149,11 @@ def test_real_reset_moves_are_asynchronous_and_ctrl_c_or_a_stop_ends_them_with_s
 def test_real_reset_q_must_agree_with_reset_poses_by_forward_kinematics():
     from scipy.spatial.transform import Rotation as R
 
+    import hardware
     import real_robot
     tcp = list(FAKE_TCP_OFFSET)
     q = [0.3, -1.7, 1.9, -1.77, -1.57, 0.0]
-    pose = real_robot.tcp_from_q(q, tcp)
+    pose = hardware.tcp_from_q(q, tcp)
     real_robot.RealConfig(reset_poses=[pose], reset_q=[q], tcp_offset=tcp).validate()
     moved = list(pose)
     moved[1] += 0.006                                                 # 6 mm > 5 mm
@@ -4167,7 +4169,7 @@ def test_real_reset_q_must_agree_with_reset_poses_by_forward_kinematics():
         real_robot.make_config(reset_poses=[pose], reset_q=[q])
     # the FK itself: the zero pose's flange (UR's DH: x = -(a2 + a3) ... ) plus a 0.175 m tool along the flange z
     T = __import__("hardware").ur5e_frames([0.0] * 6)[-1]
-    np.testing.assert_allclose(real_robot.tcp_from_q([0.0] * 6, tcp)[:3], T[:3, 3] + 0.175 * T[:3, 2], atol=1e-12)
+    np.testing.assert_allclose(hardware.tcp_from_q([0.0] * 6, tcp)[:3], T[:3, 3] + 0.175 * T[:3, 2], atol=1e-12)
 
 
 def test_real_d405_mode_it_does_not_list_is_refused_naming_what_it_has_and_auto_exposure_is_on():
@@ -4336,7 +4338,7 @@ def test_real_calibrate_hand_eye_cli_reads_the_arm_and_both_cameras(monkeypatch,
     import calibration
     import hardware
     import real_robot
-    from real_robot import pos_quat_to_ur_pose
+    from hardware import pos_quat_to_ur_pose
     K = np.array([[0.667 * 640, 0, 320], [0, 0.667 * 640, 240], [0, 0, 1]])   # the fake D405's colour intrinsics
     board, X, flanges, render = _real_charuco_scene(K, n=8)
     rs, recv = FakeRealSense(), FakeRTDEReceive()
