@@ -354,7 +354,17 @@ def generate_sim_views(samples: int, seed: int = 0, boxes: str = "seen", margin:
 
 # ---------------------------------------------------------------------------------------------- CLI
 @dataclass
-class PretrainConfig:
+class FitConfig:
+    """How either pretraining fits its classifier (PretrainConfig and ShapesConfig add what they train on)."""
+    batch: int = doc(32, "batch size")
+    lr: float = doc(1e-3, "Adam learning rate (cosine-decayed to 0 over the run)")
+    val_frac: float = doc(0.2, "held-out fraction for the accuracy")
+    seed: int = doc(0, "seed (data generation and training)")
+    threads: int = doc(0, "torch threads (0 = torch's default)")
+
+
+@dataclass
+class PretrainConfig(FitConfig):
     """python pretrain.py voxnet | depth: pretrain the 64/64/32 VoxNet (voxel grids) or the depth CNN
     (the two wrist depth images) as a classifier and write its weights."""
     source: str = doc("sim", "sim (observations from env.py, labels: what lies under the cup) | modelnet (voxnet "
@@ -367,11 +377,6 @@ class PretrainConfig:
     data: str = doc("", "sim: .npz cache of generated observations (read if it exists, else written)")
     boxes: str = doc("seen", "sim: box set (env.load_boxes argument)")
     epochs: int = doc(15, "training epochs")
-    batch: int = doc(32, "batch size")
-    lr: float = doc(1e-3, "Adam learning rate (cosine-decayed to 0 over the run)")
-    val_frac: float = doc(0.2, "held-out fraction for the accuracy")
-    seed: int = doc(0, "seed (data generation and training)")
-    threads: int = doc(0, "torch threads (0 = torch's default)")
 
 
 def pretrain(cfg: PretrainConfig, encoder: str = "voxnet") -> dict:
@@ -437,7 +442,7 @@ def pretrain(cfg: PretrainConfig, encoder: str = "voxnet") -> dict:
 
 
 @dataclass
-class ShapesConfig:
+class ShapesConfig(FitConfig):
     """python pretrain.py shapes-voxnet | shapes-depth | shapes-rgb | shapes-pointnet: pretrain the 64/64/32 VoxNet,
     the depth CNN, SERL's ResNet10 (RGB) or the PointNet as a classifier of shapes.py's procedural objects (box,
     cylinder, sphere, wedge, torus, compound; no seal information), seen as the env sees a box; write its weights."""
@@ -446,11 +451,6 @@ class ShapesConfig:
     data: str = doc("", ".npz cache of the generated observations (read if it exists, else written)")
     camera_noise: float = doc(1.0, "D405 depth-noise scale of the renders (sim.d405_noise; 0 = exact)")
     epochs: int = doc(8, "training epochs")
-    batch: int = doc(32, "batch size")
-    lr: float = doc(1e-3, "Adam learning rate (cosine-decayed to 0 over the run)")
-    val_frac: float = doc(0.2, "held-out fraction for the accuracy")
-    seed: int = doc(0, "seed (data generation and training)")
-    threads: int = doc(0, "torch threads (0 = torch's default)")
 
     def out_path(self, encoder: str) -> str:
         """--out, or the shipped weights/<encoder>_shapes.pt (never the sim-label files of PRETRAIN[...]["out"])."""
