@@ -3215,6 +3215,9 @@ from testing_fakes import (  # noqa: E402
 )
 
 _REAL_MOUNT = {"tcp_offset": tuple(FAKE_TCP_OFFSET), "payload_mass_kg": 1.2, "payload_cog_m": (0.0, 0.0, 0.06)}
+# the backends of tests not about the watchdog run it at 2 Hz: a loaded machine can stall the fake's control thread
+# past 10 Hz's 100 ms, and the fake script (like ur_rtde's) then stops the arm; the watchdog test keeps 10 Hz
+_REAL_CFG = dict(_REAL_MOUNT, watchdog_min_hz=2.0)
 
 
 def _real_backend(dry_run=False, config=None, **kw):
@@ -3229,7 +3232,7 @@ def _real_backend(dry_run=False, config=None, **kw):
         return ctrl["c"]
     grip = FakeGripper()
     cfg = config or real_robot.RealConfig(reset_poses=[[0.1, -0.4, 0.05, 3.1, 0.1, 0.0],
-                                                       [0.2, -0.5, 0.06, 3.14, 0.0, 0.0]], **_REAL_MOUNT)
+                                                       [0.2, -0.5, 0.06, 3.14, 0.0, 0.0]], **_REAL_CFG)
     kw.setdefault("handle_sigint", False)
     logs = []
     b = real_robot.RealBackend("127.0.0.1", camera_serials=(), config=cfg, dry_run=dry_run, rtde_factory=factory,
@@ -3383,7 +3386,7 @@ def test_real_protective_stop_mid_episode_ends_it_in_one_line_and_never_reupload
     ctrl = FakeRTDEControl(recv)
     made = []
     logs = []
-    cfg = real_robot.RealConfig(reset_poses=[[0.1, -0.4, 0.05, 3.1, 0.1, 0.0]], **_REAL_MOUNT)
+    cfg = real_robot.RealConfig(reset_poses=[[0.1, -0.4, 0.05, 3.1, 0.1, 0.0]], **_REAL_CFG)
 
     def factory(kind, ip):
         made.append(kind)
@@ -3417,7 +3420,9 @@ def test_real_watchdog_stops_the_arm_when_the_control_thread_freezes():
     """setWatchdog(watchdog_min_hz) once after connecting, kickWatchdog every control tick; with the control thread
     frozen mid-episode (a stalled read: GC pause, GIL hog) the fake script, like ur_rtde's, stops the arm within
     1/min_hz on its own; once the thread runs again the refused forceMode truncates, reconnects and re-arms."""
-    b, recv, ctrl, _, logs = _real_backend()
+    import real_robot
+    b, recv, ctrl, _, logs = _real_backend(config=real_robot.RealConfig(
+        reset_poses=[[0.1, -0.4, 0.05, 3.1, 0.1, 0.0]], watchdog_min_hz=10.0, **_REAL_MOUNT))
     frozen, release = _real_threading.Event(), _real_threading.Event()
     try:
         assert [c for c in ctrl.calls if c[0] == "setWatchdog"] == [("setWatchdog", (10.0,))]
@@ -3754,10 +3759,7 @@ def test_real_env_episode_through_the_backend_flag():
     ctrl = FakeRTDEControl(recv)
     grip = FakeGripper()
     import real_robot
-    # watchdog at 2 Hz: this test is about the episode, and a loaded machine can stall the fake's control thread past
-    # 10 Hz's 100 ms (the watchdog tests keep 10 Hz)
-    cfg = real_robot.RealConfig(reset_poses=[[0.1, -0.4, 0.05, 3.1, 0.1, 0.0]], box_names=["shelf_box"],
-                                watchdog_min_hz=2.0, **_REAL_MOUNT)
+    cfg = real_robot.RealConfig(reset_poses=[[0.1, -0.4, 0.05, 3.1, 0.1, 0.0]], box_names=["shelf_box"], **_REAL_CFG)
     rs = FakeRealSense()
     e = _env.BoxPickEnv(backend="real", obs=("state", "rgb", "depth", "voxel"), robot_ip="127.0.0.1", config=cfg,
                         camera_serials=("111", "222"), realsense=rs, gripper_driver=grip,
@@ -3787,7 +3789,7 @@ def test_real_camera_freeze_mid_episode_stops_cleanly():
     b = real_robot.RealBackend("127.0.0.1", camera_serials=("111", "222"), obs=("state", "depth"), realsense=rs,
                                rtde_factory=lambda kind, ip: recv if kind == "receive" else ctrl,
                                gripper_driver=grip, handle_sigint=False, log=lambda m: None,
-                               config=real_robot.RealConfig(camera_timeout_s=0.3, **_REAL_MOUNT))
+                               config=real_robot.RealConfig(camera_timeout_s=0.3, **_REAL_CFG))
     assert "filtered" not in b.cameras.raw()[0] and "color" not in b.cameras.raw()[0]   # only what obs needs
     b._set_mode("force")
     b.frames(False, True, False)
@@ -3921,7 +3923,7 @@ def test_real_reset_lifts_with_speedj_near_the_singularity_else_speedl():
         assert "speedJ" not in names and names.index("speedL") < names.index("speedStop") < names.index("moveL")
     finally:
         b.close()
-    cfg = real_robot.RealConfig(reset_poses=[[0.1, -0.4, 0.05, 3.1, 0.1, 0.0]], motion_timeout_s=0.2, **_REAL_MOUNT)
+    cfg = real_robot.RealConfig(reset_poses=[[0.1, -0.4, 0.05, 3.1, 0.1, 0.0]], motion_timeout_s=0.2, **_REAL_CFG)
     b, recv, ctrl, _, _ = _real_backend(config=cfg)                  # an arm that does not move: timeout, speedStop
     recv.pose[2], recv.q[2], ctrl.frozen = 0.02, 0.2, True
     with pytest.raises(TimeoutError, match="speedJ lift"):
@@ -3938,7 +3940,7 @@ def test_real_rtde_down_at_construction_reconnects_before_the_first_read():
     ctrl, logs = FakeRTDEControl(recv), []
     b = real_robot.RealBackend("127.0.0.1", camera_serials=(), gripper_driver=FakeGripper(), log=logs.append,
                                rtde_factory=lambda kind, ip: recv if kind == "receive" else ctrl, handle_sigint=False,
-                               **_REAL_MOUNT)
+                               **_REAL_CFG)
     try:
         assert recv.reconnects == 1 and b.reconnects == 1 and not any("failed" in m for m in logs)
         np.testing.assert_allclose(b.state().pos, recv.pose[:3])
@@ -3960,7 +3962,7 @@ def test_real_reads_that_keep_failing_after_reconnects_end_with_one_clear_error(
     with pytest.raises(real_robot.HardwareUnavailable, match="keep failing after 3 reconnects"):
         real_robot.RealBackend("127.0.0.1", camera_serials=(), gripper_driver=FakeGripper(), log=lambda m: None,
                                rtde_factory=lambda kind, ip: recv if kind == "receive" else ctrl, handle_sigint=False,
-                               **_REAL_MOUNT)
+                               **_REAL_CFG)
     assert recv.reconnects == 3
 
 
@@ -4031,7 +4033,7 @@ def test_real_strict_fakes_refuse_names_and_arguments_the_libraries_do_not_have(
 
 def test_real_preflight_sets_the_payload_and_refuses_a_wrong_tcp_or_missing_mount():
     import real_robot
-    cfg = real_robot.RealConfig(reset_poses=[[0.1, -0.4, 0.05, 3.1, 0.1, 0.0]], **_REAL_MOUNT)
+    cfg = real_robot.RealConfig(reset_poses=[[0.1, -0.4, 0.05, 3.1, 0.1, 0.0]], **_REAL_CFG)
     kw = dict(camera_serials=(), gripper_driver=FakeGripper(), handle_sigint=False, log=lambda m: None)
     recv, ctrl, factory = _real_fake_robot()
     b = real_robot.RealBackend("127.0.0.1", config=cfg, rtde_factory=factory, **kw)
@@ -4106,7 +4108,7 @@ def test_real_reset_moves_are_asynchronous_and_ctrl_c_or_a_stop_ends_them_with_s
     prev = _real_signal.getsignal(_real_signal.SIGINT)
     for cfg_kw, move, stop in ((dict(reset_poses=[[0.1, -0.4, 0.05, 3.1, 0.1, 0.0]]), "moveL", "stopL"),
                                (dict(reset_poses=[pose_q], reset_q=[q]), "moveJ", "stopJ")):
-        cfg = real_robot.RealConfig(**cfg_kw, **_REAL_MOUNT)
+        cfg = real_robot.RealConfig(**cfg_kw, **_REAL_CFG)
         recv, ctrl, factory = _real_fake_robot(async_polls=100000)   # a move of ~1000 s at 100 polls/s
         b = real_robot.RealBackend("127.0.0.1", camera_serials=(), config=cfg, rtde_factory=factory,
                                    gripper_driver=FakeGripper(), log=lambda m: None, handle_sigint=True)
@@ -4132,7 +4134,7 @@ def test_real_reset_moves_are_asynchronous_and_ctrl_c_or_a_stop_ends_them_with_s
     b = real_robot.RealBackend("127.0.0.1", camera_serials=(), gripper_driver=FakeGripper(), log=lambda m: None,
                                rtde_factory=factory, handle_sigint=False,
                                config=real_robot.RealConfig(reset_poses=[[0.1, -0.4, 0.05, 3.1, 0.1, 0.0]],
-                                                            **_REAL_MOUNT))
+                                                            **_REAL_CFG))
     _real_threading.Timer(0.3, lambda: setattr(recv, "safety_mode", 3)).start()
     with pytest.raises(real_robot.HardwareUnavailable, match="reset stopped: .*protective stop"):
         b.reset(*b.nominal_start(0))
@@ -4196,7 +4198,7 @@ def test_real_stale_frames_are_dropped_counted_and_never_observed():
     recv, ctrl, factory = _real_fake_robot()
     b = real_robot.RealBackend("127.0.0.1", camera_serials=("111", "222"), obs=("state", "depth"), realsense=rs,
                                rtde_factory=factory, gripper_driver=FakeGripper(), handle_sigint=False,
-                               log=lambda m: None, config=real_robot.RealConfig(camera_timeout_s=0.6, **_REAL_MOUNT))
+                               log=lambda m: None, config=real_robot.RealConfig(camera_timeout_s=0.6, **_REAL_CFG))
     try:
         assert np.median(b.frames(False, True, False)["depth_m"]) == pytest.approx(0.1)
         assert b.info()["stale_frames"] == 0
