@@ -9,9 +9,16 @@ a scale kind also takes `LO:HI` (drawn log-uniformly per episode, e.g. `gains=0.
 Every draw comes from the env's perturbation generator, re-seeded from the episode seed, never from the generator
 of the starts, so a perturbed episode has the same box placement and start error as the clean one.
 
+The F/T is zeroed at every episode start, as the real backend does (`zeroFtSensor` in real_robot.py's reset): the
+first reading of an episode, bias and one noise sample included, is the zero that every later reading is taken
+from, so a constant sensor offset (ft_bias) is removed and what is left is that sample's noise and the drift after
+it (ft_drift). `no_tare` models a backend that does not zero (or an offset that appears after the zero).
+
 | name | kind | value | per episode / per step |
 |---|---|---|---|
 | ft_bias | sensor | N (torque: value/10 N m) | force bias uniform +-value per tool axis, torque +-value/10 |
+| ft_drift | sensor | N at the end (10 s) | a bias growing linearly from the zero: rate +-value/10 s per axis |
+| no_tare | sensor | flag (1) | the F/T is not zeroed at the episode start (the bias is seen whole) |
 | ft_noise | sensor | N sigma (torque: value/10) | white noise on every F/T reading |
 | ft_lag | sensor | s | a first-order low-pass of the F/T reading (beyond the controller's EMA) |
 | pressure_bias | sensor | kPa | read-back offset uniform +-value |
@@ -37,6 +44,8 @@ PERTURBATIONS = {
     "ft_bias": ("sensor", 3.0, (0.0, 50.0), "N, force bias +-value per axis (torque +-value/10 N m)"),
     "ft_noise": ("sensor", 1.0, (0.0, 50.0), "N, white-noise sigma (torque value/10 N m)"),
     "ft_lag": ("sensor", 0.1, (0.0, 5.0), "s, low-pass time constant of the F/T reading"),
+    "ft_drift": ("sensor", 1.5, (0.0, 50.0), "N of drift per axis at the episode's end (torque value/10 N m)"),
+    "no_tare": ("sensor", 1.0, (0.0, 1.0), "1: the F/T is not zeroed at the episode start"),
     "pressure_bias": ("sensor", 1.0, (0.0, 50.0), "kPa, read-back offset +-value"),
     "pressure_noise": ("sensor", 1.0, (0.0, 50.0), "kPa, white-noise sigma"),
     "camera_noise": ("camera", 3.0, (0.0, 20.0), "D405 noise scale, or LO:HI"),
@@ -48,19 +57,22 @@ PERTURBATIONS = {
     "latency": ("dynamics", 1.0, (0.0, 10.0), "100 Hz control ticks of action latency (integer)"),
 }
 SCALE_KINDS = ("camera_noise", "gains")          # these take LO:HI (log-uniform per episode)
-INTEGER_KINDS = ("stale", "latency")
+INTEGER_KINDS = ("stale", "latency", "no_tare")
 # named specs: `default` is the training randomization covering every suite range (gains and camera noise drawn)
 NAMED = {
     "clean": "",
-    "default": "ft_bias=3,ft_noise=1,ft_lag=0.1,pressure_bias=1,pressure_noise=1,camera_noise=1:3,extrinsics=2,"
+    "default": "ft_bias=3,ft_noise=1,ft_lag=0.1,ft_drift=1.5,pressure_bias=1,pressure_noise=1,camera_noise=1:3,"
+               "extrinsics=2,"
                "gains=0.5:5,friction=0.3,mass=0.3,latency=1",
 }
 # the robustness suite (evaluate.py --suite robustness): one perturbation per cell, at its stated range
-SUITE = ("clean", "ft_bias=3", "ft_noise=1", "ft_bias=3,ft_noise=1", "ft_lag=0.1", "pressure_bias=1",
+SUITE = ("clean", "ft_bias=3", "ft_noise=1", "ft_bias=3,ft_noise=1", "ft_lag=0.1", "ft_drift=1.5",
+         "ft_bias=3,no_tare", "ft_bias=3,ft_noise=1,no_tare", "pressure_bias=1",
          "pressure_noise=1", "camera_noise=3", "extrinsics=2", "stale", "gains=0.5", "gains=5", "friction=0.3",
          "mass=0.3", "latency=1")
 SEED_TAG = 19                                    # perturbation generator = default_rng([episode seed, SEED_TAG])
 TORQUE_PER_N = 0.1                               # N m of torque bias / noise per N of force bias / noise
+EPISODE_S = 10.0                                 # s, the episode (100 steps at 10 Hz): ft_drift's value is reached here
 
 
 def parse(spec) -> dict:
@@ -123,6 +135,9 @@ class Draw:
     torque_bias: np.ndarray = field(default_factory=lambda: np.zeros(3))   # N m, tool frame
     ft_noise: float = 0.0          # N sigma (torque: x TORQUE_PER_N)
     ft_lag: float = 0.0            # s
+    force_drift: np.ndarray = field(default_factory=lambda: np.zeros(3))   # N/s, tool frame, from the zero
+    torque_drift: np.ndarray = field(default_factory=lambda: np.zeros(3))  # N m/s, tool frame
+    no_tare: int = 0               # 1: the F/T is not zeroed at the episode start
     pressure_bias: float = 0.0     # kPa
     pressure_noise: float = 0.0    # kPa sigma
     camera_noise: float | None = None   # None: the env's own camera_noise
@@ -150,6 +165,9 @@ def draw(parsed: dict, rng: np.random.Generator) -> Draw:
         if name == "ft_bias":
             d.force_bias = rng.uniform(-v, v, 3)
             d.torque_bias = rng.uniform(-v, v, 3) * TORQUE_PER_N
+        elif name == "ft_drift":
+            d.force_drift = rng.uniform(-v, v, 3) / EPISODE_S
+            d.torque_drift = rng.uniform(-v, v, 3) * TORQUE_PER_N / EPISODE_S
         elif name == "pressure_bias":
             d.pressure_bias = float(rng.uniform(-v, v))
         elif name in ("camera_noise", "gains"):
@@ -176,22 +194,32 @@ def _turn(rng: np.random.Generator, max_angle: float) -> np.ndarray:
 
 
 class SensorModel:
-    """Applies one episode's sensor draw to the readings, at the env's step rate: F/T bias (tool frame), white noise,
-    then the lag; pressure offset and noise. `reset()` at the episode start (the lag starts at the reading)."""
+    """Applies one episode's sensor draw to the readings, one call per env step (the first is the episode start):
+    F/T bias, drift and white noise (tool frame) less the zero taken at the start (unless no_tare), then the lag;
+    pressure offset and noise. A new model per episode (the lag starts at the first reading)."""
 
     def __init__(self, d: Draw, rng: np.random.Generator, dt: float):
-        self.d, self.rng = d, rng
+        self.d, self.rng, self.dt = d, rng, dt
         self.alpha = 1.0 - math.exp(-dt / d.ft_lag) if d.ft_lag > 0 else 1.0
         self.lp = None
+        self.zero = None          # (force, torque) offset in the tool frame, taken at the first reading
+        self.t = 0.0              # s since the zero
 
     def ft(self, force, torque, quat) -> tuple[np.ndarray, np.ndarray]:
-        """(force, torque) as read (base frame): the true wrench plus the tool-frame bias and noise, low-passed."""
+        """(force, torque) as read (base frame): the true wrench plus the tool-frame offset (bias, drift, noise) less
+        the episode start's zero, low-passed."""
         d = self.d
         rt = R.from_quat(quat)
-        fb, tb = d.force_bias.copy(), d.torque_bias.copy()
+        fb = d.force_bias + d.force_drift * self.t
+        tb = d.torque_bias + d.torque_drift * self.t
+        self.t += self.dt
         if d.ft_noise > 0:
             fb = fb + self.rng.standard_normal(3) * d.ft_noise
             tb = tb + self.rng.standard_normal(3) * d.ft_noise * TORQUE_PER_N
+        if not d.no_tare:
+            if self.zero is None:     # zeroFtSensor at the start: the true wrench is already zeroed by the backend
+                self.zero = (fb.copy(), tb.copy())
+            fb, tb = fb - self.zero[0], tb - self.zero[1]
         w = np.concatenate([np.asarray(force, float) + rt.apply(fb), np.asarray(torque, float) + rt.apply(tb)])
         self.lp = w if self.lp is None else self.lp + self.alpha * (w - self.lp)
         return self.lp[:3].copy(), self.lp[3:].copy()

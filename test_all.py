@@ -468,36 +468,60 @@ def test_rb_spec_parse_and_errors():
         _rb_env(perturb="wind=3")
 
 
-def test_rb_ft_bias_shifts_force_by_the_draw_same_seed_same_draw():
-    clean, e = _rb_env(), _rb_env(perturb="ft_bias=3")
+def test_rb_ft_bias_is_zeroed_at_the_start_unless_no_tare_and_same_seed_same_draw():
+    clean, e, raw = _rb_env(), _rb_env(perturb="ft_bias=3"), _rb_env(perturb="ft_bias=3,no_tare")
     try:
         o0, _ = clean.reset(seed=4)
         o1, _ = e.reset(seed=4)
+        o2, _ = raw.reset(seed=4)
         d1 = e.draw
-        # at reset the tool frame is the start frame: the state's force and torque move by the tool-frame bias
-        assert np.allclose(o1["state"][9:12] - o0["state"][9:12], d1.force_bias, atol=1e-5)
-        assert np.allclose((o1["state"][18:21] - o0["state"][18:21]) / 10, d1.torque_bias, atol=1e-5)
+        assert np.array_equal(d1.force_bias, raw.draw.force_bias)
+        # no_tare: at reset the tool frame is the start frame, so force and torque move by the tool-frame bias
+        assert np.allclose(o2["state"][9:12] - o0["state"][9:12], d1.force_bias, atol=1e-5)
+        assert np.allclose((o2["state"][18:21] - o0["state"][18:21]) / 10, d1.torque_bias, atol=1e-5)
         assert np.all(np.abs(d1.force_bias) <= 3) and np.abs(d1.force_bias).max() > 0.1
-        assert np.array_equal(o1["state"][12:18], o0["state"][12:18])      # the pose itself is untouched
-        e.reset(seed=5)
-        assert not np.allclose(e.draw.force_bias, d1.force_bias)
-        o2, _ = e.reset(seed=4)
-        assert np.array_equal(e.draw.force_bias, d1.force_bias) and np.array_equal(o2["state"], o1["state"])
-        a = np.zeros(7, np.float32)
-        r0, r1 = clean.step(a)[1], e.step(a)[1]
-        assert r0 == r1                                                    # rewards stay the truth
+        assert np.array_equal(o2["state"][12:18], o0["state"][12:18])      # the pose itself is untouched
+        # the zero at the start (zeroFtSensor, as the real backend's reset) removes the constant bias, step by step
+        a = np.array([0.3, -0.2, -1.0, 0, 0, 0.2, 0], np.float32)
+        for _ in range(12):
+            assert np.allclose(o1["state"], o0["state"], atol=1e-5)
+            (o0, r0, *_), (o1, r1, *_) = clean.step(a), e.step(a)
+            assert r0 == r1                                                # rewards stay the truth
+        raw.reset(seed=5)
+        assert not np.allclose(raw.draw.force_bias, d1.force_bias)
+        o3, _ = raw.reset(seed=4)
+        assert np.array_equal(raw.draw.force_bias, d1.force_bias) and np.array_equal(o3["state"], o2["state"])
     finally:
         clean.close()
         e.close()
+        raw.close()
+
+
+def test_rb_ft_drift_grows_from_the_zero_in_the_tool_frame():
+    from scipy.spatial.transform import Rotation as R
+
+    import perturb
+    d = perturb.draw(perturb.parse("ft_drift=1.5,ft_bias=3"), np.random.default_rng(3))
+    assert np.all(np.abs(d.force_drift) <= 1.5 / 10) and np.abs(d.force_drift).max() > 0.01
+    sm = perturb.SensorModel(d, None, 0.1)
+    q = R.from_rotvec([0, 0, 0.7]).as_quat()
+    f = np.array([sm.ft(np.zeros(3), np.zeros(3), q)[0] for _ in range(101)])
+    assert np.allclose(f[0], 0.0)                                         # the first reading is the zero
+    assert np.allclose(f[100], R.from_quat(q).apply(d.force_drift * 10.0))  # 1.5 N at most after the 10 s episode
+    assert np.allclose(f[50], f[100] / 2)                                 # linear
 
 
 def test_rb_sensor_noise_lag_and_pressure():
     import perturb
-    d = perturb.draw(perturb.parse("ft_noise=1,pressure_bias=1,pressure_noise=1"), np.random.default_rng(0))
+    d = perturb.draw(perturb.parse("ft_noise=1,no_tare,pressure_bias=1,pressure_noise=1"), np.random.default_rng(0))
     sm = perturb.SensorModel(d, np.random.default_rng(1), 0.1)
     q = np.array([0, 0, 0, 1.0])
     f = np.array([sm.ft(np.zeros(3), np.zeros(3), q)[0] for _ in range(2000)])
     assert abs(f.std() - 1.0) < 0.05 and abs(f.mean()) < 0.08                # sigma 1 N white noise
+    tared = perturb.SensorModel(perturb.draw(perturb.parse("ft_noise=1"), np.random.default_rng(0)),
+                                np.random.default_rng(1), 0.1)
+    ft = np.array([tared.ft(np.zeros(3), np.zeros(3), q)[0] for _ in range(2000)])
+    assert np.array_equal(ft[0], np.zeros(3)) and np.allclose(ft, f - f[0])  # zeroed on a noisy first sample
     p = np.array([sm.pressure(-20.0) for _ in range(2000)])
     assert abs(p.mean() - (-20.0 + d.pressure_bias)) < 0.08 and abs(p.std() - 1.0) < 0.05 and abs(d.pressure_bias) <= 1
     lag = perturb.SensorModel(perturb.draw(perturb.parse("ft_lag=0.1"), np.random.default_rng(0)), None, 0.1)
