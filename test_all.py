@@ -468,6 +468,21 @@ def test_rb_spec_parse_and_errors():
         _rb_env(perturb="wind=3")
 
 
+def test_rb_default_randomization_covers_every_suite_range():
+    import perturb
+    default = perturb.parse("default")
+    for spec in perturb.SUITE:
+        for name, v in perturb.parse(spec).items():
+            if name in ("no_tare", "stale"):        # switches, not ranges: the default draws neither (the arm zeroes)
+                continue
+            assert name in default, f"{spec}: {name} is not randomized by default"
+            lo, hi = default[name] if isinstance(default[name], tuple) else (None, default[name])
+            if name in perturb.SCALE_KINDS:         # a factor: the default's LO:HI must contain it
+                assert lo <= v <= hi, (spec, default[name])
+            else:                                    # a +- range: the default's must reach it
+                assert hi >= v, (spec, default[name])
+
+
 def test_rb_ft_bias_is_zeroed_at_the_start_unless_no_tare_and_same_seed_same_draw():
     clean, e, raw = _rb_env(), _rb_env(perturb="ft_bias=3"), _rb_env(perturb="ft_bias=3,no_tare")
     try:
