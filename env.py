@@ -247,8 +247,8 @@ class BoxPickEnv(gym.Env):
         return v
 
     def _read(self, st: RobotState) -> RobotState:
-        """The state as the sensors read it this step (perturb.SensorModel: F/T bias, noise, lag; pressure offset,
-        noise); the state itself when no sensor perturbation is on."""
+        """The state as the sensors read it this step (perturb.SensorModel: F/T bias, drift and noise less the zero at
+        the episode start, then the lag; pressure offset, noise); the state itself when no sensor perturbation is on."""
         if self._sensors is None:
             return st
         force, torque = self._sensors.ft(st.force, st.torque, st.quat)
