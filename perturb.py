@@ -62,8 +62,7 @@ INTEGER_KINDS = ("stale", "latency", "no_tare")
 NAMED = {
     "clean": "",
     "default": "ft_bias=3,ft_noise=1,ft_lag=0.1,ft_drift=1.5,pressure_bias=1,pressure_noise=1,camera_noise=1:3,"
-               "extrinsics=2,"
-               "gains=0.5:5,friction=0.3,mass=0.3,latency=1",
+               "extrinsics=2,gains=0.5:5,friction=0.3,mass=0.3,latency=1",
 }
 # the robustness suite (evaluate.py --suite robustness): one perturbation per cell, at its stated range
 SUITE = ("clean", "ft_bias=3", "ft_noise=1", "ft_bias=3,ft_noise=1", "ft_lag=0.1", "ft_drift=1.5",
