@@ -108,14 +108,18 @@ class ImpedanceController:
     """
 
     def __init__(self, cfg: ControllerConfig | None = None):
-        self.cfg = cfg if cfg is not None else ControllerConfig()
-        # EMA weight per sample so the filter's time constant equals 0.1/0.9 at 100 Hz whatever cfg.hz is
-        self.alpha = 1.0 - (1.0 - self.cfg.lp_alpha_100hz) ** (100.0 / self.cfg.hz)
+        # EMA weight per sample (set_config) so the filter's time constant equals 0.1/0.9 at 100 Hz whatever cfg.hz is
+        self.set_config(cfg if cfg is not None else ControllerConfig())
         self.target_pos = np.zeros(3)
         self.target_quat = np.array([0.0, 0.0, 0.0, 1.0])
         self.force_lp = np.zeros(3)
         self.torque_lp = np.zeros(3)
         self.truncated = False
+
+    def set_config(self, cfg: ControllerConfig) -> None:
+        """New gains / rate (a perturbed episode's): the low-pass weight follows cfg.hz."""
+        self.cfg = cfg
+        self.alpha = 1.0 - (1.0 - cfg.lp_alpha_100hz) ** (100.0 / cfg.hz)
 
     def reset(self, state: RobotState) -> None:
         """Target := current pose; clear the filters and the truncation latch."""

@@ -70,6 +70,10 @@ START_HEIGHT = 0.04           # m, nominal start: cup lip this far above the box
 URDF_PATH = os.path.join(os.path.dirname(os.path.abspath(__file__)), "ur5e.urdf")
 PHYSICS_HZ = 200              # physics + control-law rate, stable with SIM_CONTROLLER_CONFIG: 2 substeps per tick
 SUBSTEPS = PHYSICS_HZ // CONTROL_HZ
+# The torque loop is integrated explicitly: a translation damping kd is stable only while kd * dt stays below the tool's
+# effective mass (measured at 200 Hz: kd 900 N s/m stops after a move, 1200 runs away at ~0.1 m/s). Stiffer gains
+# (perturb `gains`) get a finer physics step, so the row measures the stiffer controller, not the integrator.
+MAX_DAMPING_MASS = 3.75       # kg, the largest kd * dt used (kd 750 at 200 Hz; x5 gains, kd 1500, runs at 400 Hz)
 SOLVER_ITERATIONS = 15        # pybullet constraint-solver iterations per physics step (sim choice)
 JOINT_EFFORT = np.array([150.0, 150.0, 150.0, 28.0, 28.0, 28.0])  # N m (UR5e joint_limits.yaml)
 JOINT_DAMPING = 0.5           # N m s/rad, viscous joint damping added to the torque command
@@ -94,6 +98,12 @@ PARK = np.array([10.0, 10.0])  # boxes not in use wait far away
 TIE_W, TIE_H = 0.0048, 0.0013   # zip-tie strap width/height (sim.md §5)
 TIE_HEAD = (0.007, 0.006, 0.005)
 TAPE_RGBA = (0.80, 0.64, 0.40, 1.0)   # packing tape (hard tier: glossy, see surfaces.py)
+
+
+def physics_substeps(kd: float) -> int:
+    """Physics steps per 100 Hz control tick for translation damping kd (N s/m): SUBSTEPS (200 Hz) or more, so that
+    kd * dt <= MAX_DAMPING_MASS (the sim's gains: 2; x5 gains: 4; the robot's kd 3300: 9)."""
+    return max(SUBSTEPS, math.ceil(kd / (MAX_DAMPING_MASS * CONTROL_HZ) - 1e-9))
 
 
 def _slots(n: int):
@@ -154,7 +164,6 @@ class SimBackend(Backend):
         self.n_boxes = len(self.boxes)
         self.gui = gui
         p.setGravity(0, 0, -9.81)
-        p.setTimeStep(1.0 / PHYSICS_HZ)
         p.setPhysicsEngineParameter(deterministicOverlappingPairs=1, numSolverIterations=SOLVER_ITERATIONS)
         # ground: an infinite collision plane whose visual is a 0.6 m floor tile that follows the current box
         # (TinyRenderer draws a body without a visual from its collision shape, and big floor triangles reaching
@@ -185,7 +194,9 @@ class SimBackend(Backend):
             self.wedge_ids.append(wid)
         self.cur = 0
         self._cfg0 = dataclasses.replace(controller_cfg or SIM_CONTROLLER_CONFIG)
-        self.ctrl = ImpedanceController(dataclasses.replace(self._cfg0))
+        self.substeps = physics_substeps(self._cfg0.kd)
+        p.setTimeStep(1.0 / (self.substeps * CONTROL_HZ))
+        self.ctrl = ImpedanceController(dataclasses.replace(self._cfg0, hz=float(self.substeps * CONTROL_HZ)))
         self._camera_noise0 = self.camera_noise
         self._extrinsics, self._box_dyn, self._latency, self._pending = [], None, 0, None
         self._box_dyn_changed = set()
@@ -395,7 +406,7 @@ class SimBackend(Backend):
         self._ik(pos, quat)
         self.ctrl.reset(self.state())
         self.ctrl.set_target(pos, quat)
-        for _ in range(int(0.15 * PHYSICS_HZ)):
+        for _ in range(int(0.15 * self.substeps * CONTROL_HZ)):
             self._substep()
         self.ctrl.force_lp[:] = 0.0
         self.ctrl.torque_lp[:] = 0.0
@@ -423,7 +434,10 @@ class SimBackend(Backend):
         self.camera_noise = self._camera_noise0 if camera_noise is None else float(camera_noise)
         self._extrinsics = list(extrinsics)
         c = self._cfg0
-        self.ctrl.cfg = dataclasses.replace(c, kp=c.kp * gains, kd=c.kd * gains)
+        self.substeps = physics_substeps(c.kd * gains)
+        self.p.setTimeStep(1.0 / (self.substeps * CONTROL_HZ))
+        self.ctrl.set_config(dataclasses.replace(c, kp=c.kp * gains, kd=c.kd * gains,
+                                                 hz=float(self.substeps * CONTROL_HZ)))
         self._box_dyn = (friction, mass) if (friction, mass) != (1.0, 1.0) else None
         self._latency = int(latency)
         self._pending = None
@@ -493,7 +507,7 @@ class SimBackend(Backend):
                 self._grip()
             elif cmd == "release":
                 self._release()
-            for _ in range(SUBSTEPS):
+            for _ in range(self.substeps):
                 self._substep()
             self.t += 1.0 / CONTROL_HZ
             self._gripper_tick()
