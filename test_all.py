@@ -569,6 +569,31 @@ def test_rb_gains_friction_mass_change_the_sim():
         e.close()
 
 
+def test_rb_stiff_gains_get_a_finer_physics_step_and_stop_after_a_move():
+    """x5 gains (kd 1500 N s/m) ran away at ~0.1 m/s after a move when integrated at 200 Hz (kd * dt 7.5 kg against
+    the tool's few kg); the backend now steps them at 400 Hz and the arm stops as it does with the sim's gains."""
+    import sim
+    assert [sim.physics_substeps(kd) for kd in (300.0, 750.0, 1500.0, 3300.0)] == [2, 2, 4, 9]
+    moved = []
+    for g, substeps in (("1", 2), ("5", 4)):
+        e = _rb_env(perturb=f"gains={g}")
+        try:
+            e.reset(seed=0)
+            b = e.backend
+            assert b.substeps == substeps and np.isclose(b.p.getPhysicsEngineParameters()["fixedTimeStep"],
+                                                         1.0 / (100 * substeps))
+            assert np.isclose(b.ctrl.alpha, 1 - 0.9 ** (1 / substeps))   # the low-pass keeps its 100 Hz constant
+            x0 = b.state().pos.copy()
+            for t in range(10):
+                e.step(np.array([1.0 if t < 4 else 0.0, 0, 0, 0, 0, 0, 0]))
+            st = b.state()
+            assert np.linalg.norm(st.lin_vel) < 2e-3 and np.linalg.norm(st.ang_vel) < 2e-2, (g, st.lin_vel)
+            moved.append(st.pos[0] - x0[0])
+        finally:
+            e.close()
+    assert moved[0] > 0.02 and abs(moved[1] - moved[0]) < 0.003, moved   # the same move along +x, then still
+
+
 def test_rb_latency_delays_the_action_one_tick():
     e = _rb_env(perturb="latency=1")
     try:
