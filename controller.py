@@ -17,7 +17,8 @@ Sim vs robot gains (`SIM_CONTROLLER_CONFIG`, used by env.SimBackend):
   damping and speed limits (FORCEMODE_LIMITS z 0.1 m/s at paper time), so on the robot kp = 15000 N/m mostly saturates
   against those limits and kd = 3300 N s/m is harmless. The pybullet arm is torque controlled (tau = J^T F + gravity/
   Coriolis compensation, see env.SimBackend) and integrated explicitly at 200 Hz: a damping gain d is stable only while
-  d * dt / m_eff < ~1 (m_eff: the tool's effective mass/inertia incl. the modelled motor armature), and a 300 N push
+  d * dt / m_eff < ~1 (m_eff: the tool's effective mass/inertia incl. the modelled motor armature; sim.physics_substeps
+  shortens dt for stiffer perturbed gains), and a 300 N push
   (15000 N/m * 2 cm) into a box makes a heavy torque-controlled arm bounce between contact and the softening's +20 N
   pull, with the low-pass force near the 20 N truncation. The sim therefore uses kp 3000 N/m, kd 300 N s/m
   (terminal speed kp*e/kd = 0.2 m/s at e = 2 cm, above the emulated 0.1 m/s force-mode limit, so free motion is the same

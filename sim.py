@@ -11,7 +11,8 @@ docs/SIM.md.
 
 Deliberate deviations from the robot (each for a reason):
 - the controller gains differ from the robot's (controller.SIM_CONTROLLER_CONFIG, reasons there) and the law runs at
-  the 200 Hz physics rate; UR force mode's speed limits are emulated as extra damping above the limit.
+  the 200 Hz physics rate (finer for stiffer damping: `physics_substeps`); UR force mode's speed limits are emulated
+  as extra damping above the limit.
 - voxel point clouds come from 96 px renders (the depth/rgb observations are 128 px): 98 % of the 128 px occupancy at
   58 % of the cost; the wrist renders leave out what they cannot see (identical observations, fewer pixels).
 - the suction constraint's force is capped at the vacuum force dP*A; the seal tears when the box slips off the lip
