@@ -68,6 +68,8 @@ SHAPES_WEIGHTS = {"voxnet": os.path.join(WEIGHTS_DIR, "voxnet_shapes.pt"),
                   "depth": os.path.join(WEIGHTS_DIR, "depth_shapes.pt"),
                   "resnet10": os.path.join(WEIGHTS_DIR, "resnet10_shapes.pt"),
                   "pointnet": os.path.join(WEIGHTS_DIR, "pointnet_shapes.pt")}
+# `pretrain.py ssl-voxnet`: the VoxNet pretrained with no label at all (masked occupancy on sim grids)
+SSL_WEIGHTS = os.path.join(WEIGHTS_DIR, "voxnet_ssl.pt")
 
 
 def set_amp(module: nn.Module, amp: bool | None) -> None:

@@ -5,12 +5,14 @@ as a classifier, then its convolutions kept.
     python pretrain.py voxnet --source modelnet --root ModelNet10/        # the paper's ModelNet10 (.off folders)
     python pretrain.py depth --out weights/depth_sim.pt                   # the depth CNN on sim depth images
     python pretrain.py shapes-voxnet|shapes-depth|shapes-rgb|shapes-pointnet  # procedural shapes (shapes.py): no seals
+    python pretrain.py ssl-voxnet --out weights/voxnet_ssl.pt             # no labels: masked occupancy on sim grids
     python pretrain.py info                                               # parameter counts of every encoder
 
 Owns: the classifier head and its training loop (`Classifier`, `train_classifier`, DrQ-shift augmentation), the data
 (ModelNet .off meshes voxelized with open3d, or sim views from env.BoxPickEnv labelled by `under_cup_label` from the
-simulator's ground truth, or shapes.py's procedural objects labelled by their class, which says nothing about seals)
-and the CLI. The encoders themselves live in encoders.py; the shipped weights' commands and numbers are in
+simulator's ground truth, or shapes.py's procedural objects labelled by their class, which says nothing about seals),
+the self-supervised objective (`MaskedOccupancy`: no labels at all, the VoxNet fills in blanked blocks of unlabeled
+sim grids) and the CLI. The encoders themselves live in encoders.py; the shipped weights' commands and numbers are in
 docs/RESULTS.md (sim labels: the shipped files were made when this CLI was `python encoders.py pretrain-voxnet |
 pretrain-depth`, the command their meta records) and docs/PRETRAINING.md (shapes).
 """
@@ -42,8 +44,10 @@ from encoders import (
     ENCODER_KINDS,
     IMAGENET_MEAN,
     IMAGENET_STD,
+    LEAKY_SLOPE,
     PIXEL_MAX,
     SHAPES_WEIGHTS,
+    SSL_WEIGHTS,
     VOXNET_SIM_WEIGHTS,
     VOXNET_WIDTHS,
     DepthEncoder,
@@ -352,6 +356,133 @@ def generate_sim_views(samples: int, seed: int = 0, boxes: str = "seen", margin:
     return grids, labels, {"box": names, "offsets": offsets, "env_sha1": env_sha1}
 
 
+# ---------------------------------------------------------------------------------------------- self-supervised
+# Masked occupancy (after masked autoencoders, on voxels): blank a random share of the grid's 1 cm blocks, predict the
+# whole grid's occupancy at 4 mm from the VoxNet's conv features. Needs no label, privileged or not.
+SSL_BLOCK = 5          # voxels per side of a blanked block (1 cm at 2 mm): (50, 50, 40) is (10, 10, 8) blocks
+SSL_POOL = 2           # the target: occupancy max-pooled 2x2x2, (25, 25, 20) cells of 4 mm
+
+
+class MaskedOccupancy(nn.Module):
+    """The VoxNet (all layers trainable) on a grid with blanked blocks; a small decoder on its conv3 feature map
+    (F3, 5, 5, 4): ConvTranspose3d x5 up to (25, 25, 20), a 3x3x3 conv to one logit per 4 mm cell."""
+
+    def __init__(self, widths=VOXNET_WIDTHS["voxnet-pretrained"], grid=VOXEL_SHAPE):
+        super().__init__()
+        if any(g % (SSL_BLOCK * SSL_POOL) for g in grid):
+            raise ValueError(f"MaskedOccupancy: every grid side must be a multiple of {SSL_BLOCK * SSL_POOL}, got "
+                             f"{tuple(grid)}")
+        self.encoder = VoxNet(widths, frozen=False, grid=grid, kind="voxnet-pretrained")
+        self.cells = tuple(g // (SSL_BLOCK * SSL_POOL) for g in grid)          # conv3's map: (5, 5, 4)
+        self.up = nn.ConvTranspose3d(widths[2], 16, SSL_BLOCK, SSL_BLOCK)        # -> (25, 25, 20)
+        self.out = nn.Conv3d(16, 1, 3, padding=1)
+
+    def forward(self, voxel: torch.Tensor) -> torch.Tensor:     # (B, X, Y, Z) uint8 -> (B, X/2, Y/2, Z/2) logits
+        e = self.encoder
+        f = e._conv3_to_flatten(e._conv1_to_pool(voxel))          # (B, 100*F3), channels-last order
+        f = f.view(len(voxel), *self.cells, -1).movedim(-1, 1)    # (B, F3, 5, 5, 4)
+        return self.out(F.leaky_relu(self.up(f), LEAKY_SLOPE)).squeeze(1)
+
+
+def block_mask(n: int, grid, ratio: float, generator: torch.Generator) -> torch.Tensor:
+    """(n, X, Y, Z) bool: each SSL_BLOCK^3 block blanked with probability `ratio`, independently per sample."""
+    blocks = torch.rand((n, *(g // SSL_BLOCK for g in grid)), generator=generator) < ratio
+    for d in (1, 2, 3):
+        blocks = blocks.repeat_interleave(SSL_BLOCK, dim=d)
+    return blocks
+
+
+def occupancy_target(voxel: torch.Tensor) -> torch.Tensor:
+    """(B, X, Y, Z) uint8 -> (B, X/2, Y/2, Z/2) float: a 4 mm cell is occupied if any of its voxels is."""
+    return F.max_pool3d(voxel.unsqueeze(1).float(), SSL_POOL).squeeze(1)
+
+
+def iou(pred: torch.Tensor, target: torch.Tensor) -> float:
+    """Intersection over union of two boolean occupancy tensors (1.0 when both are empty)."""
+    union = int((pred | target).sum())
+    return int((pred & target).sum()) / union if union else 1.0
+
+
+def train_masked_occupancy(x: np.ndarray, *, widths=VOXNET_WIDTHS["voxnet-pretrained"], epochs: int = 8,
+                           batch: int = 32, lr: float = 1e-3, mask_ratio: float = 0.3, val_frac: float = 0.2,
+                           seed: int = 0, shift_pad: int = 3, device: str | None = None,
+                           progress: bool = True) -> tuple[nn.Module, dict]:
+    """Fit MaskedOccupancy on unlabeled grids x (N, X, Y, Z) uint8; returns (encoder, history).
+
+    Each batch gets the policy's DrQ shift (random_shift_3d, pad 3) and a random k*90 deg turn about z, then its
+    blocks are blanked (block_mask); the loss is the BCE of every 4 mm cell of the unblanked grid, occupied cells
+    weighted by the training set's empty/occupied ratio (a grid is mostly empty). history["val_iou_blanked"]: the
+    held-out IoU on the blanked blocks' cells, where the input shows nothing (a copy of the input scores 0 there);
+    history["val_iou"]: on every cell."""
+    x_all = torch.as_tensor(np.asarray(x, dtype=np.uint8))
+    if x_all.dim() != 4 or len(x_all) < 2:
+        raise ValueError(f"train_masked_occupancy: takes (N >= 2, X, Y, Z) grids, got {tuple(x_all.shape)}")
+    if not 0 < mask_ratio < 1:
+        raise ValueError(f"train_masked_occupancy: mask_ratio must be in (0, 1), got {mask_ratio}")
+    dev = pick_device(device)
+    g = torch.Generator().manual_seed(seed)
+    torch.manual_seed(seed)
+    perm = torch.randperm(len(x_all), generator=g)
+    n_val = max(1, int(round(len(x_all) * val_frac)))
+    val_idx, tr_idx = perm[:n_val], perm[n_val:]
+    grid = tuple(x_all.shape[1:])
+    model = MaskedOccupancy(widths, grid).to(dev)
+    occ = float(occupancy_target(x_all[tr_idx]).mean())
+    pos_weight = torch.tensor(min(100.0, (1 - occ) / max(occ, 1e-6)), device=dev)
+    opt = torch.optim.Adam(model.parameters(), lr=lr)
+    sched = torch.optim.lr_scheduler.CosineAnnealingLR(opt, T_max=max(1, epochs * math.ceil(len(tr_idx) / batch)))
+    vg = torch.Generator().manual_seed(seed + 1)                  # the same held-out masks every epoch
+    val_x, val_mask = x_all[val_idx], block_mask(n_val, grid, mask_ratio, vg)
+    hist = {"loss": [], "val_iou": [], "val_iou_blanked": [], "occupied_share": occ, "n_train": len(tr_idx),
+            "n_val": n_val}
+    bar = tqdm(range(epochs), desc="pretrain-ssl-voxnet", disable=not progress)
+    for _ in bar:
+        model.train()
+        order = tr_idx[torch.randperm(len(tr_idx), generator=g)]
+        tot = 0.0
+        for i in range(0, len(order), batch):
+            xb = x_all[order[i:i + batch]].clone()
+            ks = torch.randint(0, 4, (len(xb),), generator=g)
+            for k in (1, 2, 3):
+                xb[ks == k] = torch.rot90(xb[ks == k], k, dims=(1, 2))
+            xb = random_shift_3d(xb, shift_pad, generator=g) if shift_pad > 0 else xb
+            masked = xb * ~block_mask(len(xb), grid, mask_ratio, g)
+            logits = model(masked.to(dev)).float()
+            loss = F.binary_cross_entropy_with_logits(logits, occupancy_target(xb).to(dev), pos_weight=pos_weight)
+            opt.zero_grad(set_to_none=True)
+            loss.backward()
+            opt.step()
+            sched.step()
+            tot += loss.item() * len(xb)
+        hist["loss"].append(tot / len(tr_idx))
+        full, blanked = evaluate_masked_occupancy(model, val_x, val_mask, batch, dev)
+        hist["val_iou"].append(full)
+        hist["val_iou_blanked"].append(blanked)
+        bar.set_postfix(loss=f"{hist['loss'][-1]:.3f}", iou_blanked=f"{blanked:.3f}")
+    model.encoder.cpu()
+    return model.encoder, hist
+
+
+@torch.no_grad()
+def evaluate_masked_occupancy(model: MaskedOccupancy, x: torch.Tensor, mask: torch.Tensor, batch: int = 32,
+                              device=None) -> tuple[float, float]:
+    """(IoU over every cell, IoU over the blanked blocks' cells) of the predicted occupancy (logit > 0)."""
+    model.eval()
+    dev = pick_device(device)
+    preds = torch.cat([model((x[i:i + batch] * ~mask[i:i + batch]).to(dev)).cpu() > 0 for i in range(0, len(x), batch)])
+    target = occupancy_target(x) > 0
+    blanked = occupancy_target(1 - mask.to(torch.uint8)) == 0     # cells wholly inside a blanked block
+    return iou(preds, target), iou(preds & blanked, target & blanked)
+
+
+def write_sim_cache(path: str, x: np.ndarray, labels: np.ndarray, extra: dict) -> None:
+    """generate_sim_views' output as a `--data` cache (atomic): `pretrain.py voxnet` and `ssl-voxnet` read each
+    other's (ssl-voxnet ignores the labels)."""
+    atomic_write(path, lambda f: np.savez_compressed(
+        f, grids=x, labels=labels, classes=np.array(UNDER_CUP_CLASSES), box=np.array(extra["box"]),
+        offsets=extra["offsets"], env_sha1=np.array(extra["env_sha1"])))
+
+
 # ---------------------------------------------------------------------------------------------- CLI
 @dataclass
 class FitConfig:
@@ -411,9 +542,7 @@ def pretrain(cfg: PretrainConfig, encoder: str = "voxnet") -> dict:
         else:
             x, labels, extra = generate_sim_views(cfg.samples, cfg.seed, cfg.boxes, key=key)
             if cfg.data:
-                atomic_write(cfg.data, lambda f: np.savez_compressed(
-                    f, grids=x, labels=labels, classes=np.array(classes), box=np.array(extra["box"]),
-                    offsets=extra["offsets"], env_sha1=np.array(extra["env_sha1"])))
+                write_sim_cache(cfg.data, x, labels, extra)
     else:
         raise ValueError(f"{name}: --source must be sim{' or modelnet' if encoder == 'voxnet' else ''}, "
                          f"got {cfg.source!r}")
@@ -533,14 +662,81 @@ def pretrain_shapes(cfg: ShapesConfig, encoder: str) -> dict:
     return hist
 
 
+@dataclass
+class SSLConfig(FitConfig):
+    """python pretrain.py ssl-voxnet: pretrain the 64/64/32 VoxNet without any label: on unlabeled sim grids (the
+    env's own voxel observations around the seen boxes), fill in blanked 1 cm blocks (MaskedOccupancy); write it."""
+    samples: int = doc(2000, "sim grids to generate (one env.reset each; generate_sim_views' labels are dropped)")
+    out: str = doc("", f"weights file to write (default: {os.path.relpath(SSL_WEIGHTS)})")
+    data: str = doc("", ".npz cache of the grids (read if it exists, else written; `pretrain.py voxnet --source sim "
+                        "--data` caches read too)")
+    boxes: str = doc("seen", "box set of the grids (env.load_boxes argument)")
+    mask_ratio: float = doc(0.3, "share of the 1 cm blocks blanked in each input grid")
+    epochs: int = doc(8, "training epochs")
+
+    def check(self) -> None:
+        """Every input before anything runs: a bad one is one ValueError naming it."""
+        if self.samples < 10:
+            raise ValueError(f"--samples must be >= 10, got {self.samples}")
+        for name in ("epochs", "batch"):
+            if getattr(self, name) < 1:
+                raise ValueError(f"--{name} must be >= 1, got {getattr(self, name)}")
+        if not (self.lr > 0 and math.isfinite(self.lr)):
+            raise ValueError(f"--lr must be a finite number > 0, got {self.lr}")
+        for name in ("val_frac", "mask_ratio"):
+            if not 0 < getattr(self, name) < 1:
+                raise ValueError(f"--{name.replace('_', '-')} must be in (0, 1), got {getattr(self, name)}")
+        for what, path in (("--out", self.out or SSL_WEIGHTS), ("--data", self.data)):
+            folder = os.path.dirname(os.path.abspath(path)) if path else ""
+            if path and not os.path.isdir(folder):
+                raise ValueError(f"{what} {path}: folder {folder} does not exist")
+
+
+def pretrain_ssl(cfg: SSLConfig) -> dict:
+    """Self-supervised VoxNet pretraining as configured: grids from cfg.data or generate_sim_views, then
+    train_masked_occupancy; writes cfg.out (default weights/voxnet_ssl.pt) with its record in the meta."""
+    cfg.check()
+    name, out = "pretrain.py ssl-voxnet", cfg.out or SSL_WEIGHTS
+    if cfg.threads:
+        torch.set_num_threads(cfg.threads)
+    t0 = time.time()
+    if cfg.data and os.path.isfile(cfg.data):
+        try:
+            x = np.load(cfg.data)["grids"]
+        except Exception as err:  # a damaged or foreign cache: one line, naming it
+            raise ValueError(f"{cfg.data} is not a readable grid cache ({type(err).__name__}: {err}); delete it to "
+                             f"regenerate") from None
+        if x.ndim != 4 or tuple(x.shape[1:]) != tuple(VOXEL_SHAPE):
+            raise ValueError(f"{cfg.data}: holds observations of shape {x.shape[1:]}, not {VOXEL_SHAPE} grids")
+    else:
+        x, labels, extra = generate_sim_views(cfg.samples, cfg.seed, cfg.boxes, key="voxel")
+        if cfg.data:
+            write_sim_cache(cfg.data, x, labels, extra)
+    t_data = time.time() - t0
+    print(f"{name}: {len(x)} unlabeled grids in {t_data:.0f} s", flush=True)
+    enc, hist = train_masked_occupancy(x, epochs=cfg.epochs, batch=cfg.batch, lr=cfg.lr, mask_ratio=cfg.mask_ratio,
+                                       val_frac=cfg.val_frac, seed=cfg.seed)
+    meta = {"config": asdict(cfg), "command": f"python {name} " + " ".join(sys.argv[2:]),
+            "objective": "masked occupancy (no labels)", "loss": hist["loss"], "val_iou": hist["val_iou"],
+            "val_iou_blanked": hist["val_iou_blanked"], "occupied_share": hist["occupied_share"],
+            "n_train": hist["n_train"], "n_val": hist["n_val"], "data_seconds": round(t_data),
+            "train_seconds": round(time.time() - t0 - t_data), "torch": torch.__version__}
+    enc.save_pt(out, meta)
+    print(f"{name}: wrote {out} ({os.path.getsize(out) / 1e6:.1f} MB), held-out IoU {hist['val_iou'][-1]:.3f}, on "
+          f"the blanked blocks {hist['val_iou_blanked'][-1]:.3f} (a copy of the input: 0), training "
+          f"{meta['train_seconds']} s", flush=True)
+    return hist
+
+
 def main(argv=None) -> None:
     argv = sys.argv[1:] if argv is None else argv
     top = cli.OneLineParser(prog="pretrain.py", description=__doc__.splitlines()[0],
-                            usage=f"pretrain.py {{voxnet,depth,{','.join(SHAPES_MODES)},info}} [FLAGS]")
-    top.add_argument("command", choices=["voxnet", "depth", *SHAPES_MODES, "info"],
+                            usage=f"pretrain.py {{voxnet,depth,{','.join(SHAPES_MODES)},ssl-voxnet,info}} [FLAGS]")
+    top.add_argument("command", choices=["voxnet", "depth", *SHAPES_MODES, "ssl-voxnet", "info"],
                      help="voxnet, depth: pretrain that encoder on sim (seal) labels or ModelNet (see `pretrain.py "
                           "voxnet --help`); shapes-*: on procedural shape classes (`pretrain.py shapes-voxnet "
-                          "--help`); info: print each encoder's parameter counts")
+                          "--help`); ssl-voxnet: without labels, masked occupancy on sim grids; info: print each "
+                          "encoder's parameter counts")
     args, _ = top.parse_known_args(argv[:1])
     if args.command == "info":
         for kind in ENCODER_KINDS:
@@ -553,11 +749,15 @@ def main(argv=None) -> None:
     prog = f"pretrain.py {args.command}"
     if args.command in SHAPES_MODES:
         cfg = cli.parse(ShapesConfig, argv[1:], prog=prog, description=ShapesConfig.__doc__)
+    elif args.command == "ssl-voxnet":
+        cfg = cli.parse(SSLConfig, argv[1:], prog=prog, description=SSLConfig.__doc__)
     else:
         cfg = cli.parse(PretrainConfig, argv[1:], prog=prog, description=PretrainConfig.__doc__)
     try:
         if args.command in SHAPES_MODES:
             pretrain_shapes(cfg, SHAPES_MODES[args.command])
+        elif args.command == "ssl-voxnet":
+            pretrain_ssl(cfg)
         else:
             pretrain(cfg, args.command)
     except (ValueError, FileNotFoundError) as e:  # bad input (flag value, cache file, ModelNet folder): one line

@@ -72,6 +72,9 @@ RECIPES = {
         "docs/PRETRAINING.md, The representation comparison",
         dict(FROZEN, **SHAPES[rep], pretrained=os.path.join(WEIGHTS_DIR, f"{SHAPES_FILE[rep]}_shapes.pt")))
        for rep in SHAPES},
+    "frozen-voxel-ssl": Recipe("frozen self-supervised VoxNet (masked occupancy, no labels; RLPD, trunk cache), 10k "
+                               "env steps", "docs/PRETRAINING.md, The representation comparison",
+                               dict(FROZEN, **SHAPES["voxel"], pretrained=os.path.join(WEIGHTS_DIR, "voxnet_ssl.pt"))),
     "bc": Recipe("BC on the demos: 2000 gradient steps, batch 2048, gripper/force/pos state, std floor 0.1",
                  "docs/RESULTS.md, Baselines (2) BC and (3) SAC", BC),
     "bc-paper": Recipe("the reference's BC: full state, std floor 1e-5, 5000 gradient steps, batch 2048",

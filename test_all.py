@@ -1794,6 +1794,54 @@ def test_pt_cli_bad_mode_bad_input_and_missing_file_give_one_line(tmp_path, caps
     with pytest.raises(FileNotFoundError, match="pointnet: weights file not found") as e:
         encoders.make_encoder("pointnet", pretrained=str(tmp_path / "nope.pt"))
     assert len(str(e.value).splitlines()) == 1
+def test_pt_ssl_masked_occupancy_learns_to_fill_blanked_blocks_and_loads(tmp_path):
+    """The label-free objective: on grids of a plane at a random height (a block on half of them) the VoxNet learns
+    to fill in blanked 1 cm blocks (held-out IoU there from ~0.13 after one epoch to > 0.2, where a copy of the input scores 0), the
+    loss falls, and the file it writes loads into the frozen VoxNet with the trained conv weights."""
+    import torch
+
+    import encoders
+    import pretrain
+    rng = np.random.default_rng(0)
+    x = np.zeros((40, 50, 50, 40), np.uint8)
+    for i in range(len(x)):
+        h = rng.integers(8, 30)
+        x[i, :, :, h] = 1
+        if i % 2:
+            x[i, 10:20, 10:40, h:h + 6] = 1
+    mask = pretrain.block_mask(4, (50, 50, 40), 0.3, torch.Generator().manual_seed(0))
+    assert mask.shape == (4, 50, 50, 40) and 0.15 < mask.float().mean() < 0.45
+    assert torch.equal(mask[:, :5, :5, :5].flatten(1).all(1), mask[:, :5, :5, :5].flatten(1).any(1))  # whole blocks
+    enc, h = pretrain.train_masked_occupancy(x, widths=(16, 16, 8), epochs=10, batch=8, lr=3e-3, seed=0,
+                                             progress=False)
+    assert h["loss"][-1] < 0.7 * h["loss"][0], h["loss"]
+    assert h["val_iou_blanked"][-1] > max(0.2, 1.5 * h["val_iou_blanked"][0]), h["val_iou_blanked"]
+    path = str(tmp_path / "ssl.pt")
+    enc.save_pt(path, {"objective": "masked occupancy"})
+    frozen = encoders.VoxNet((16, 16, 8), frozen=True, freeze_trunk=True, kind="voxnet-pretrained")
+    assert frozen.load_pt(path)["objective"] == "masked occupancy"
+    assert torch.equal(frozen.conv1.weight, enc.conv1.weight) and torch.equal(frozen.conv3.weight, enc.conv3.weight)
+
+
+def test_pt_ssl_cli_one_line_errors(tmp_path):
+    """ssl-voxnet's bad flag values and a damaged or wrong-shaped --data cache each end in one line, before any grid
+    is generated or file written."""
+    import pretrain
+    out = str(tmp_path / "w.pt")
+    for argv, msg in ((["--mask-ratio", "1.5"], "--mask-ratio must be in"), (["--samples", "3"], "--samples must"),
+                      (["--out", str(tmp_path / "no" / "w.pt")], "does not exist")):
+        with pytest.raises(SystemExit, match=msg):
+            pretrain.main(["ssl-voxnet", "--out", out, *argv])
+    bad = tmp_path / "bad.npz"
+    bad.write_bytes(b"not an npz")
+    with pytest.raises(SystemExit, match="not a readable grid cache"):
+        pretrain.main(["ssl-voxnet", "--data", str(bad), "--out", out])
+    np.savez(tmp_path / "depth.npz", grids=np.zeros((12, 2, 128, 128, 1), np.uint8))
+    with pytest.raises(SystemExit, match=r"not \(50, 50, 40\) grids"):
+        pretrain.main(["ssl-voxnet", "--data", str(tmp_path / "depth.npz"), "--out", out])
+    assert not os.path.exists(out)
+
+
 # ==== end pretraining ====
 
 # ==== agents ====
