@@ -1821,6 +1821,11 @@ def test_pt_ssl_masked_occupancy_learns_to_fill_blanked_blocks_and_loads(tmp_pat
     frozen = encoders.VoxNet((16, 16, 8), frozen=True, freeze_trunk=True, kind="voxnet-pretrained")
     assert frozen.load_pt(path)["objective"] == "masked occupancy"
     assert torch.equal(frozen.conv1.weight, enc.conv1.weight) and torch.equal(frozen.conv3.weight, enc.conv3.weight)
+    import recipes                                              # the shipped file, through its recipe
+    vals = recipes.recipe_values("frozen-voxel-ssl")
+    assert vals["pretrained"] == encoders.SSL_WEIGHTS and vals["encoder"] == "voxnet-pretrained"
+    shipped = encoders.make_encoder("voxnet-pretrained", pretrained=vals["pretrained"], freeze_trunk=True)
+    assert shipped.load_pt(vals["pretrained"])["objective"] == "masked occupancy (no labels)"
 
 
 def test_pt_ssl_cli_one_line_errors(tmp_path):
