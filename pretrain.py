@@ -493,6 +493,22 @@ class FitConfig:
     seed: int = doc(0, "seed (data generation and training)")
     threads: int = doc(0, "torch threads (0 = torch's default)")
 
+    def check_fit(self, out: str) -> None:
+        """The fit's flags and the --out / --data folders (a subclass's `check` adds its own): one ValueError."""
+        for name in ("epochs", "batch"):
+            if getattr(self, name) < 1:
+                raise ValueError(f"--{name} must be >= 1, got {getattr(self, name)}")
+        if not (self.lr > 0 and math.isfinite(self.lr)):
+            raise ValueError(f"--lr must be a finite number > 0, got {self.lr}")
+        if not 0 < self.val_frac < 1:
+            raise ValueError(f"--val-frac must be in (0, 1), got {self.val_frac}")
+        if self.threads < 0:
+            raise ValueError(f"--threads must be >= 0, got {self.threads}")
+        for what, path in (("--out", out), ("--data", getattr(self, "data", ""))):
+            folder = os.path.dirname(os.path.abspath(path)) if path else ""
+            if path and not os.path.isdir(folder):
+                raise ValueError(f"{what} {path}: folder {folder} does not exist")
+
 
 @dataclass
 class PretrainConfig(FitConfig):
@@ -589,21 +605,9 @@ class ShapesConfig(FitConfig):
         """Every input before anything runs: a bad one is one ValueError naming it."""
         if self.samples < 12:
             raise ValueError(f"--samples must be >= 12 (two of each class), got {self.samples}")
-        for name in ("epochs", "batch"):
-            if getattr(self, name) < 1:
-                raise ValueError(f"--{name} must be >= 1, got {getattr(self, name)}")
-        if not (self.lr > 0 and math.isfinite(self.lr)):
-            raise ValueError(f"--lr must be a finite number > 0, got {self.lr}")
-        if not 0 < self.val_frac < 1:
-            raise ValueError(f"--val-frac must be in (0, 1), got {self.val_frac}")
         if not (self.camera_noise >= 0 and math.isfinite(self.camera_noise)):
             raise ValueError(f"--camera-noise must be a finite scale >= 0, got {self.camera_noise}")
-        if self.threads < 0:
-            raise ValueError(f"--threads must be >= 0, got {self.threads}")
-        for what, path in (("--out", self.out_path(encoder)), ("--data", self.data)):
-            folder = os.path.dirname(os.path.abspath(path)) if path else ""
-            if path and not os.path.isdir(folder):
-                raise ValueError(f"{what} {path}: folder {folder} does not exist")
+        self.check_fit(self.out_path(encoder))
 
 
 def load_shapes_cache(path: str, key: str, samples: int) -> tuple[np.ndarray, np.ndarray]:
@@ -667,7 +671,7 @@ class SSLConfig(FitConfig):
     """python pretrain.py ssl-voxnet: pretrain the 64/64/32 VoxNet without any label: on unlabeled sim grids (the
     env's own voxel observations around the seen boxes), fill in blanked 1 cm blocks (MaskedOccupancy); write it."""
     samples: int = doc(2000, "sim grids to generate (one env.reset each; generate_sim_views' labels are dropped)")
-    out: str = doc("", f"weights file to write (default: {os.path.relpath(SSL_WEIGHTS)})")
+    out: str = doc("", "weights file to write (default: weights/voxnet_ssl.pt)")
     data: str = doc("", ".npz cache of the grids (read if it exists, else written; `pretrain.py voxnet --source sim "
                         "--data` caches read too)")
     boxes: str = doc("seen", "box set of the grids (env.load_boxes argument)")
@@ -678,18 +682,9 @@ class SSLConfig(FitConfig):
         """Every input before anything runs: a bad one is one ValueError naming it."""
         if self.samples < 10:
             raise ValueError(f"--samples must be >= 10, got {self.samples}")
-        for name in ("epochs", "batch"):
-            if getattr(self, name) < 1:
-                raise ValueError(f"--{name} must be >= 1, got {getattr(self, name)}")
-        if not (self.lr > 0 and math.isfinite(self.lr)):
-            raise ValueError(f"--lr must be a finite number > 0, got {self.lr}")
-        for name in ("val_frac", "mask_ratio"):
-            if not 0 < getattr(self, name) < 1:
-                raise ValueError(f"--{name.replace('_', '-')} must be in (0, 1), got {getattr(self, name)}")
-        for what, path in (("--out", self.out or SSL_WEIGHTS), ("--data", self.data)):
-            folder = os.path.dirname(os.path.abspath(path)) if path else ""
-            if path and not os.path.isdir(folder):
-                raise ValueError(f"{what} {path}: folder {folder} does not exist")
+        if not 0 < self.mask_ratio < 1:
+            raise ValueError(f"--mask-ratio must be in (0, 1), got {self.mask_ratio}")
+        self.check_fit(self.out or SSL_WEIGHTS)
 
 
 def pretrain_ssl(cfg: SSLConfig) -> dict:
