@@ -1796,8 +1796,9 @@ def test_pt_cli_bad_mode_bad_input_and_missing_file_give_one_line(tmp_path, caps
     assert len(str(e.value).splitlines()) == 1
 def test_pt_ssl_masked_occupancy_learns_to_fill_blanked_blocks_and_loads(tmp_path):
     """The label-free objective: on grids of a plane at a random height (a block on half of them) the VoxNet learns
-    to fill in blanked 1 cm blocks (held-out IoU there from ~0.13 after one epoch to > 0.2, where a copy of the input scores 0), the
-    loss falls, and the file it writes loads into the frozen VoxNet with the trained conv weights."""
+    to fill in blanked 1 cm blocks (held-out IoU there from ~0.13 after one epoch to > 0.2, where a copy of the input
+    scores 0), the loss falls, and the file it writes loads into the frozen VoxNet with the trained conv weights; the
+    shipped file loads through its recipe."""
     import torch
 
     import encoders
@@ -1821,7 +1822,7 @@ def test_pt_ssl_masked_occupancy_learns_to_fill_blanked_blocks_and_loads(tmp_pat
     frozen = encoders.VoxNet((16, 16, 8), frozen=True, freeze_trunk=True, kind="voxnet-pretrained")
     assert frozen.load_pt(path)["objective"] == "masked occupancy"
     assert torch.equal(frozen.conv1.weight, enc.conv1.weight) and torch.equal(frozen.conv3.weight, enc.conv3.weight)
-    import recipes                                              # the shipped file, through its recipe
+    import recipes
     vals = recipes.recipe_values("frozen-voxel-ssl")
     assert vals["pretrained"] == encoders.SSL_WEIGHTS and vals["encoder"] == "voxnet-pretrained"
     shipped = encoders.make_encoder("voxnet-pretrained", pretrained=vals["pretrained"], freeze_trunk=True)
