@@ -2629,7 +2629,7 @@ def test_train_recipes_give_the_old_presets_configs_field_by_field():
             if cfg.recipe == "paper" and cfg.agent != "bc":
                 assert (got.pop("bc_min_std"), want.pop("bc_min_std")) == (1e-5, 0.1), old_argv
             assert got == want, (old_argv, argv, {k: (want.get(k), v) for k, v in got.items() if want.get(k) != v})
-    newer = {"cpu"} | {n for n in train.RECIPES if n.endswith("-shapes")}   # made after the presets: no old command
+    newer = {"cpu"} | {n for n in train.RECIPES if n.endswith(("-shapes", "-ssl"))}  # after the presets: no old command
     assert {n for _, _, argvs in _OLD_CONFIGS for a in argvs if a for n in a[1:2]} >= set(train.RECIPES) - newer
 
 
