@@ -127,6 +127,15 @@ class Classifier(nn.Module):
         return self.classifier(self.encoder(x))
 
 
+def random_rot90_z(x: torch.Tensor, generator: torch.Generator) -> torch.Tensor:
+    """A copy of grids x (B, X, Y, Z), X == Y, each turned by a random k*90 deg about z (a loop over k, not samples)."""
+    ks = torch.randint(0, 4, (len(x),), generator=generator)
+    x = x.clone()
+    for k in (1, 2, 3):
+        x[ks == k] = torch.rot90(x[ks == k], k, dims=(1, 2))
+    return x
+
+
 def train_classifier(x: np.ndarray, labels: np.ndarray, classes: list[str], *, encoder: str = "voxnet",
                      widths=VOXNET_WIDTHS["voxnet-pretrained"], epochs: int = 10, batch: int = 32,
                      lr: float = 1e-3, val_frac: float = 0.2, seed: int = 0, shift_pad: int | None = None,
@@ -180,11 +189,8 @@ def train_classifier(x: np.ndarray, labels: np.ndarray, classes: list[str], *, e
         for i in range(0, len(order), batch):
             idx = order[i:i + batch]
             xb, yb = x_all[idx], y_all[idx]
-            if rot90:                                   # a k*90 deg turn about z per sample (loop over k, not samples)
-                ks = torch.randint(0, 4, (len(idx),), generator=g)
-                xb = xb.clone()
-                for k in (1, 2, 3):
-                    xb[ks == k] = torch.rot90(xb[ks == k], k, dims=(1, 2))
+            if rot90:
+                xb = random_rot90_z(xb, g)
             xb = shift(xb, shift_pad, generator=g) if shift_pad > 0 else xb
             xb, yb = xb.to(dev), yb.to(dev)
             logits = model(xb)
@@ -419,6 +425,8 @@ def train_masked_occupancy(x: np.ndarray, *, widths=VOXNET_WIDTHS["voxnet-pretra
         raise ValueError(f"train_masked_occupancy: takes (N >= 2, X, Y, Z) grids, got {tuple(x_all.shape)}")
     if not 0 < mask_ratio < 1:
         raise ValueError(f"train_masked_occupancy: mask_ratio must be in (0, 1), got {mask_ratio}")
+    if x_all.shape[1] != x_all.shape[2]:
+        raise ValueError(f"train_masked_occupancy: the k*90 deg turn needs a square X/Y, got {tuple(x_all.shape[1:])}")
     dev = pick_device(device)
     g = torch.Generator().manual_seed(seed)
     torch.manual_seed(seed)
@@ -441,10 +449,7 @@ def train_masked_occupancy(x: np.ndarray, *, widths=VOXNET_WIDTHS["voxnet-pretra
         order = tr_idx[torch.randperm(len(tr_idx), generator=g)]
         tot = 0.0
         for i in range(0, len(order), batch):
-            xb = x_all[order[i:i + batch]].clone()
-            ks = torch.randint(0, 4, (len(xb),), generator=g)
-            for k in (1, 2, 3):
-                xb[ks == k] = torch.rot90(xb[ks == k], k, dims=(1, 2))
+            xb = random_rot90_z(x_all[order[i:i + batch]], g)
             xb = random_shift_3d(xb, shift_pad, generator=g) if shift_pad > 0 else xb
             masked = xb * ~block_mask(len(xb), grid, mask_ratio, g)
             logits = model(masked.to(dev)).float()
