@@ -480,9 +480,24 @@ def evaluate_masked_occupancy(model: MaskedOccupancy, x: torch.Tensor, mask: tor
     return iou(preds, target), iou(preds & blanked, target & blanked)
 
 
+def read_sim_cache(path: str, name: str, labelled: bool = True) -> tuple[np.ndarray, np.ndarray | None, dict]:
+    """A `--data` cache written by write_sim_cache -> (observations, labels, extra); ValueError naming what is wrong
+    (`name`: the command that reads it). labelled=False (ssl-voxnet) needs only the `grids` array: labels -> None."""
+    try:
+        z = np.load(path)
+        x = z["grids"]
+        labels, classes = (z["labels"], list(z["classes"])) if labelled else (None, list(UNDER_CUP_CLASSES))
+    except Exception as err:  # a damaged or foreign cache: one line, naming it
+        raise ValueError(f"{name}: {path} is not a readable observation cache ({type(err).__name__}: {err}); "
+                         f"delete it to regenerate") from None
+    if classes != list(UNDER_CUP_CLASSES):
+        raise ValueError(f"{path}: classes {classes} differ from {list(UNDER_CUP_CLASSES)}")
+    return x, labels, ({"env_sha1": str(z["env_sha1"])} if "env_sha1" in z.files else {})
+
+
 def write_sim_cache(path: str, x: np.ndarray, labels: np.ndarray, extra: dict) -> None:
     """generate_sim_views' output as a `--data` cache (atomic): `pretrain.py voxnet` and `ssl-voxnet` read each
-    other's (ssl-voxnet ignores the labels)."""
+    other's through read_sim_cache (ssl-voxnet ignores the labels)."""
     atomic_write(path, lambda f: np.savez_compressed(
         f, grids=x, labels=labels, classes=np.array(UNDER_CUP_CLASSES), box=np.array(extra["box"]),
         offsets=extra["offsets"], env_sha1=np.array(extra["env_sha1"])))
@@ -546,18 +561,9 @@ def pretrain(cfg: PretrainConfig, encoder: str = "voxnet") -> dict:
         x, labels, classes = load_modelnet_folder(cfg.root, "train", max_per_class=cfg.max_per_class or None)
         extra = {}
     elif cfg.source == "sim":
-        extra = {}
         classes = list(UNDER_CUP_CLASSES)
         if cfg.data and os.path.isfile(cfg.data):
-            try:
-                z = np.load(cfg.data)
-                x, labels, cached_classes = z["grids"], z["labels"], list(z["classes"])
-            except Exception as err:  # a damaged or foreign cache: one line, naming it
-                raise ValueError(f"{name}: {cfg.data} is not a readable observation cache "
-                                 f"({type(err).__name__}: {err}); delete it to regenerate") from None
-            extra = {"env_sha1": str(z["env_sha1"])} if "env_sha1" in z.files else {}
-            if cached_classes != classes:
-                raise ValueError(f"{cfg.data}: classes {cached_classes} differ from {classes}")
+            x, labels, extra = read_sim_cache(cfg.data, name)
             if x.ndim != spec["ndim"]:
                 raise ValueError(f"{cfg.data}: holds observations of shape {x.shape[1:]}, not {key} for {name}")
         else:
@@ -701,11 +707,7 @@ def pretrain_ssl(cfg: SSLConfig) -> dict:
         torch.set_num_threads(cfg.threads)
     t0 = time.time()
     if cfg.data and os.path.isfile(cfg.data):
-        try:
-            x = np.load(cfg.data)["grids"]
-        except Exception as err:  # a damaged or foreign cache: one line, naming it
-            raise ValueError(f"{cfg.data} is not a readable grid cache ({type(err).__name__}: {err}); delete it to "
-                             f"regenerate") from None
+        x = read_sim_cache(cfg.data, name, labelled=False)[0]
         if x.ndim != 4 or tuple(x.shape[1:]) != tuple(VOXEL_SHAPE):
             raise ValueError(f"{cfg.data}: holds observations of shape {x.shape[1:]}, not {VOXEL_SHAPE} grids")
     else:

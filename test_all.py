@@ -1840,8 +1840,9 @@ def test_pt_ssl_cli_one_line_errors(tmp_path):
             pretrain.main(["ssl-voxnet", "--out", out, *argv])
     bad = tmp_path / "bad.npz"
     bad.write_bytes(b"not an npz")
-    with pytest.raises(SystemExit, match="not a readable grid cache"):
-        pretrain.main(["ssl-voxnet", "--data", str(bad), "--out", out])
+    for cmd in (["ssl-voxnet"], ["voxnet", "--source", "sim"]):     # one reader, one line, naming the command
+        with pytest.raises(SystemExit, match=f"{cmd[0]}: .*bad.npz is not a readable observation cache"):
+            pretrain.main([*cmd, "--data", str(bad), "--out", out])
     np.savez(tmp_path / "depth.npz", grids=np.zeros((12, 2, 128, 128, 1), np.uint8))
     with pytest.raises(SystemExit, match=r"not \(50, 50, 40\) grids"):
         pretrain.main(["ssl-voxnet", "--data", str(tmp_path / "depth.npz"), "--out", out])
