@@ -722,6 +722,25 @@ def test_rb_seal_model_refuses_a_straddle_of_the_gap():
         e.close()
 
 
+def test_rb_hard_tier_puts_the_crease_and_the_tilt_under_a_blind_descent():
+    import env
+    e = env.BoxPickEnv(obs=("state",), boxes="boxes_hard.json")
+    try:
+        names = [b.name for b in e.boxes]
+        for name in ("wrinkled_soft", "wrinkled_glossy_error"):                 # the estimate on a 3.4-3.6 mm crease
+            i = names.index(name)
+            spec = e.boxes[i]
+            seals = {}
+            for where, dx in (("estimate", 0.0), ("centre", -spec.start_shift[0])):
+                e.reset(seed=0, options={"box_index": i, "start_offset": [dx, 0, 0.0395, 0, 0, 0]})  # lip on top
+                seals[where] = e.backend.seal_check()
+            assert not seals["estimate"][0] and seals["centre"][0], (name, seals)
+        tilted = [b.name for b in e.boxes if b.tilt >= 8]
+        assert len(tilted) == 4 and all(e.boxes[names.index(n)].neighbor_gap is None for n in tilted)
+    finally:
+        e.close()
+
+
 def test_rb_hard_surfaces_hole_only_the_top_and_start_error():
     import surfaces
     rng = np.random.default_rng(0)
