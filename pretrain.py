@@ -486,11 +486,11 @@ def read_sim_cache(path: str, name: str, labelled: bool = True) -> tuple[np.ndar
     try:
         z = np.load(path)
         x = z["grids"]
-        labels, classes = (z["labels"], list(z["classes"])) if labelled else (None, list(UNDER_CUP_CLASSES))
+        labels, classes = (z["labels"], list(z["classes"])) if labelled else (None, None)
     except Exception as err:  # a damaged or foreign cache: one line, naming it
         raise ValueError(f"{name}: {path} is not a readable observation cache ({type(err).__name__}: {err}); "
                          f"delete it to regenerate") from None
-    if classes != list(UNDER_CUP_CLASSES):
+    if labelled and classes != list(UNDER_CUP_CLASSES):
         raise ValueError(f"{path}: classes {classes} differ from {list(UNDER_CUP_CLASSES)}")
     return x, labels, ({"env_sha1": str(z["env_sha1"])} if "env_sha1" in z.files else {})
 
