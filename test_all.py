@@ -2473,7 +2473,8 @@ def test_agents_shipped_policies_load_and_pick_a_box():
         for path, frozen, enc in (("policies/drq-voxel.pt", False, "voxnet"),
                                   ("policies/rlpd-voxel-frozen.pt", True, "voxnet-pretrained"),
                                   ("policies/rlpd-voxel-frozen-sym.pt", True, "voxnet-pretrained"),
-                                  ("policies/rlpd-depth-frozen.pt", True, "depth-pretrained")):
+                                  ("policies/rlpd-depth-frozen.pt", True, "depth-pretrained"),
+                                  ("policies/rlpd-depth-frozen-dr.pt", True, "depth-pretrained")):
             pol = agents.load_policy(path)
             assert pol.cfg.freeze_encoder is frozen and pol.cfg.encoder == enc
             # = evaluate.py's first episode
