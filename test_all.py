@@ -2867,8 +2867,9 @@ def _ds_fleet(n, timeout=60.0, said=None, **kw):
                        actor_timeout=timeout, say=(said.append if said is not None else print), **kw), agent
 
 
-def _ds_poll_until(fl, cond, deadline_s=60.0):
-    """Poll the fleet until cond(episodes so far) holds; -> the whole episodes received."""
+def _ds_poll_until(fl, cond, deadline_s=180.0):
+    """Poll the fleet until cond(episodes so far) holds; -> the whole episodes received. The deadline only guards
+    against a hang (a restarted Ray actor re-imports torch and pybullet, over 60 s on a loaded 2-core machine)."""
     import time
     got, t0 = [], time.monotonic()
     while not cond(got):
