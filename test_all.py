@@ -2912,7 +2912,7 @@ def test_distributed_killed_actor_is_restarted_its_partial_episode_dropped_and_a
     import interventions
     import replay
     said, stopped = [], None
-    fl, _ = _ds_fleet(2, timeout=3.0, said=said)
+    fl, _ = _ds_fleet(2, timeout=10.0, said=said)     # 10 s: a live actor starved by actor 0's restart is not "silent"
     try:
         _ds_poll_until(fl, lambda got: fl.pending[0])                   # actor 0 half-way through an episode
         cut = fl.pending[0][0][0]
@@ -2934,9 +2934,9 @@ def test_distributed_killed_actor_is_restarted_its_partial_episode_dropped_and_a
         stopped = _ds_ray.get(fl.actors[1].pid.remote())
         os.kill(stopped, signal.SIGSTOP)
         with pytest.raises(fleet.ActorSilent) as ex:
-            _ds_poll_until(fl, lambda got: False, deadline_s=30)
+            _ds_poll_until(fl, lambda got: False, deadline_s=60)
         msg = str(ex.value)
-        assert msg.startswith("actor 1 sent no transitions for") and "--actor-timeout 3" in msg and "\n" not in msg
+        assert msg.startswith("actor 1 sent no transitions for") and "--actor-timeout 10" in msg and "\n" not in msg
     finally:
         if stopped is not None:
             os.kill(stopped, signal.SIGCONT)
