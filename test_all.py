@@ -2848,8 +2848,13 @@ def test_distributed_embedded_ray_listens_on_loopback_only(_ds_ray):
         return 1
     assert _ds_ray.get(one.remote()) == 1          # a worker is up, so its sockets are counted too
     me = psutil.Process()
-    listening = [(p.name(), c.laddr) for p in [me, *me.children(recursive=True)]
-                 for c in p.net_connections(kind="inet") if c.status == psutil.CONN_LISTEN]
+    listening = []
+    for p in [me, *me.children(recursive=True)]:
+        try:                                       # a short-lived helper may exit between the listing and the query:
+            name, conns = p.name(), p.net_connections(kind="inet")  # a process that is gone listens on nothing
+        except psutil.NoSuchProcess:
+            continue
+        listening += [(name, c.laddr) for c in conns if c.status == psutil.CONN_LISTEN]
     assert len(listening) >= 3                     # at least the GCS, the raylet and a worker
     assert all(a.ip in ("127.0.0.1", "::ffff:127.0.0.1", "::1") for _, a in listening), listening
 
