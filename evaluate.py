@@ -7,6 +7,7 @@
     python evaluate.py --policy bt --perturb ft_bias=3,ft_noise=1       # under a perturbation (perturb.py)
     python evaluate.py --suite robustness --suite-policies bt expert    # policies x perturbations, seen and unseen
     python evaluate.py --table runs/depth-s1 runs/depth-s2 r3.json      # across seeds: mean, bootstrap CI, IQM
+    python evaluate.py --sensitivity camera --episodes 16              # what camera perturbations do to the inputs
 
 --policy: bt (the paper's behaviour tree), expert (the privileged scripted expert, sim only) or a training run
 directory / checkpoint file (agents.load_policy). --boxes: seen | unseen | FILE.json (env.load_boxes).
@@ -22,6 +23,10 @@ policy, and get the mean over seeds with a 95 % percentile-bootstrap interval, a
 --suite-boxes and prints one markdown table; --suite clean (or a ';'-separated list of specs) runs only those.
 Learned policies run in fp32, so the numbers are the same on every CPU; --bf16 runs their encoders under bf16 autocast
 (faster where the CPU has AVX512-BF16 / AMX), and the results then name the CPU ("precision").
+--sensitivity camera (or ';'-separated camera specs) replays the expert's clean episodes under each camera
+perturbation (same seeds, same actions, so the same motion) and prints how much each input changes and how far each
+frozen shape-pretrained trunk (recipes.SHAPES) moves, as a share of the spread between clean frames
+(`input_sensitivity`).
 --video writes the wrist RGB view beside a third-person view for the first --video-episodes episodes;
 --plot writes the voxel grid and both depth images at three moments of one episode (like the paper's Fig. 3).
 """
@@ -38,6 +43,7 @@ import cli
 import env as env_mod
 import episodes
 import perturb as perturb_mod
+import recipes
 import stats
 from backend import HZ
 from behavior_tree import BehaviorTree, ScriptedExpert
@@ -64,6 +70,8 @@ class Args:
                      "protocol")
     suite_policies: tuple[str, ...] = doc(("bt", "expert"), "the policies of --suite", "protocol")
     suite_boxes: str = doc("seen,unseen", "comma-separated box sets / JSON files of --suite", "protocol")
+    sensitivity: str = doc("", "camera (the suite's camera rows) | SPEC;SPEC;...: input and frozen-trunk change "
+                           "under camera perturbations, on --boxes", "protocol")
     backend: Literal["pybullet", "real"] = doc("pybullet", "pybullet | real (then give --env-kw)", "env")
     env_kw: str = doc("", "JSON object of extra BoxPickEnv / backend kwargs, e.g. '{\"robot_ip\": \"192.168.1.10\"}'",
                       "env")
@@ -289,7 +297,7 @@ def seeds_table(results: list[tuple[str, dict, dict]]) -> str:
     return "\n".join(lines)
 
 
-def suite_specs(name: str) -> tuple[str, ...]:
+def suite_specs(name: str, flag: str = "--suite") -> tuple[str, ...]:
     """--suite: "robustness" (perturb.SUITE), "clean", or ';'-separated specs (each checked: one line if bad)."""
     specs = perturb_mod.SUITE if name == "robustness" else ("clean",) if name == "clean" else \
         tuple(x.strip() for x in name.split(";") if x.strip())
@@ -297,7 +305,7 @@ def suite_specs(name: str) -> tuple[str, ...]:
         try:
             perturb_mod.parse(sp)
         except ValueError as e:
-            die(f"--suite: {e}")
+            die(f"{flag}: {e}")
     return specs
 
 
@@ -330,6 +338,94 @@ def suite_table(cells: list[dict], policies, specs, sets) -> str:
     for sp in specs:
         row = [stats.fmt_rate(_successes(by[p, sp, b]), by[p, sp, b]["episodes"]) for p in policies for b in sets]
         lines.append(f"| `{sp}` | " + " | ".join(row) + " |")
+    return "\n".join(lines)
+
+
+# ---------------------------------------------------------------------------------------- sensitivity
+CAMERA_SPECS = tuple(sp for sp in perturb_mod.SUITE if sp != "clean" and
+                     all(perturb_mod.PERTURBATIONS[k][0] == "camera" for k in perturb_mod.parse(sp)))
+
+
+class _Replay:
+    """Plays a recorded action sequence (the last action once it runs out)."""
+    obs_keys = ("state",)
+
+    def __init__(self, actions):
+        self.actions, self.t = actions, 0
+
+    def reset(self, seed=None):
+        self.t = 0
+
+    def act(self, obs):
+        self.t += 1
+        return self.actions[min(self.t - 1, len(self.actions) - 1)]
+
+
+def _expert_frames(boxes: str, args: Args, spec: str, actions=None, every: int = 2):
+    """Every `every`-th observation (all keys) of args.episodes expert episodes (or replays of `actions`) under
+    `spec`; returns ({key: (N, ...)}, [actions per episode])."""
+    e = make_env(boxes, env_mod.OBS_KEYS, args, perturb=spec or "clean")
+    frames, acts = [], []
+    try:
+        for i in range(args.episodes):
+            pol = ScriptedExpert(e) if actions is None else _Replay(actions[i])
+            ep = episodes.rollout(pol, e, seed=args.seed + i, options={"box_index": i % e.unwrapped.n_boxes},
+                                  keep_obs=True)
+            acts.append(ep["actions"])
+            frames.append({k: v[::every] for k, v in ep["obs"].items()})
+    finally:
+        e.close()
+    return {k: np.concatenate([f[k] for f in frames]) for k in frames[0]}, acts
+
+
+def input_sensitivity(boxes: str, args: Args, specs) -> list[dict]:
+    """Per camera spec: the share of occupied voxels that change (1 - IoU with the clean grid), the mean absolute
+    change of the depth and RGB pixels (of 255; a depth step is 0.78 mm), and per frozen shape-pretrained trunk the
+    median distance of its output from the clean one over the median distance between two clean frames (0: untouched;
+    1: as far as another scene). Episode i: env seed seed + i, box i mod n, the expert's clean actions replayed."""
+    import torch  # here: only this mode needs the encoders
+
+    import encoders
+    bad = [k for sp in specs for k in perturb_mod.parse(sp) if perturb_mod.PERTURBATIONS[k][0] != "camera"]
+    if bad:
+        die(f"--sensitivity: {bad[0]} is not a camera perturbation (camera: "
+            f"{', '.join(k for k, v in perturb_mod.PERTURBATIONS.items() if v[0] == 'camera')})")
+    trunks = {rep: encoders.make_encoder(r["encoder"], amp=False, pretrained=os.path.join(
+        recipes.WEIGHTS_DIR, f"{recipes.SHAPES_FILE[rep]}_shapes.pt")) for rep, r in recipes.SHAPES.items()}
+
+    @torch.no_grad()
+    def trunk_out(enc, x):
+        x = torch.as_tensor(x)
+        return torch.cat([enc.eval().encode_trunk(x[i:i + 16]).float().flatten(1) for i in range(0, len(x), 16)])
+    clean, acts = _expert_frames(boxes, args, "", None)
+    ref = {n: trunk_out(t, clean[t.obs_key]) for n, t in trunks.items()}
+    spread = {n: float(torch.pdist(f).median()) for n, f in ref.items()}
+    rows = []
+    for sp in specs:
+        p, _ = _expert_frames(boxes, args, sp, acts)
+        if not np.array_equal(p["state"], clean["state"]):
+            die(f"--sensitivity: {sp} changed the motion (the replay left the expert's path)")
+        union = (p["voxel"] | clean["voxel"]).reshape(len(p["voxel"]), -1).sum(1)
+        diff = (p["voxel"] != clean["voxel"]).reshape(len(p["voxel"]), -1).sum(1)
+        row = dict(perturb=sp, frames=len(p["state"]), voxel_change=float(np.mean(diff / np.maximum(union, 1))),
+                   depth_change=float(np.abs(p["depth"].astype(float) - clean["depth"]).mean()),
+                   rgb_change=float(np.abs(p["rgb"].astype(float) - clean["rgb"]).mean()))
+        for n, t in trunks.items():
+            row[f"trunk_{n}"] = float((trunk_out(t, p[t.obs_key]) - ref[n]).norm(dim=1).median()) / spread[n]
+        rows.append(row)
+        print(f"{sp}: voxels {row['voxel_change']:.2f}, depth {row['depth_change']:.2f}, trunks "
+              + ", ".join(f"{n} {row['trunk_' + n]:.3f}" for n in trunks), flush=True)
+    return rows
+
+
+def sensitivity_table(rows: list[dict]) -> str:
+    """Markdown of input_sensitivity's rows."""
+    names = list(recipes.SHAPES)
+    lines = ["| perturbation | voxels changed (1 - IoU) | depth change [of 255] | RGB change [of 255] | "
+             + " | ".join(f"{n} trunk shift" for n in names) + " |", "|---|" + "---:|" * (3 + len(names))]
+    for r in rows:
+        vals = [f"{r[k]:.2f}" for k in ("voxel_change", "depth_change", "rgb_change")]
+        lines.append(f"| `{r['perturb']}` | " + " | ".join(vals + [f"{r['trunk_' + n]:.3f}" for n in names]) + " |")
     return "\n".join(lines)
 
 
@@ -421,8 +517,8 @@ def main(argv=None):
     args = parse_args(argv)
     if args.episodes < 1:
         die(f"--episodes {args.episodes}: must be >= 1")
-    if not (args.policy or args.table or args.curves or args.suite):
-        die("nothing to do: give --policy, --table, --suite or --curves")
+    if not (args.policy or args.table or args.curves or args.suite or args.sensitivity):
+        die("nothing to do: give --policy, --table, --suite, --sensitivity or --curves")
     if args.perturb:
         try:
             perturb_mod.parse(args.perturb)
@@ -432,6 +528,16 @@ def main(argv=None):
         cells = run_suite(args)
         if args.json and not (args.table or args.policy):
             episodes.write_json(args.json, cells)
+    if args.sensitivity:
+        _check_boxes(args.boxes)
+        rows = input_sensitivity(args.boxes, args, CAMERA_SPECS if args.sensitivity == "camera"
+                                 else suite_specs(args.sensitivity, "--sensitivity"))
+        print(f"\n{args.episodes} expert episodes on {args.boxes}, seed {args.seed}, every 2nd frame "
+              f"({rows[0]['frames'] if rows else 0} frames); trunk shift = median distance from the clean output / "
+              f"median distance between clean frames\n")
+        print(sensitivity_table(rows))
+        if args.json and not (args.table or args.policy or args.suite):
+            episodes.write_json(args.json, rows)
     if args.curves:
         out = args.curves_out or os.path.join(
             args.curves if os.path.isdir(args.curves) else os.path.dirname(args.curves), "curves.png")

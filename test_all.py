@@ -678,6 +678,21 @@ def test_rb_evaluate_seed_groups_and_suite_table():
     assert "| `gains=5` | 30.0 [10.8, 60.3] |" in t and "BT: seen" in t
 
 
+def test_rb_sensitivity_extrinsics_move_only_the_fused_grid(capsys):
+    """--sensitivity replays the expert under camera perturbations: the extrinsics error reaches the fused voxel grid
+    (and the two 3-D trunks) but not the per-camera depth and RGB images; a stale frame changes the images too."""
+    import evaluate
+    args = evaluate.parse_args(["--episodes", "1", "--no-progress"])
+    ext, stale = evaluate.input_sensitivity("seen", args, ("extrinsics=2", "stale"))
+    assert ext["depth_change"] == ext["rgb_change"] == ext["trunk_depth"] == ext["trunk_rgb"] == 0.0
+    assert ext["voxel_change"] > 0.1 and ext["trunk_voxel"] > 0.01 and ext["trunk_pointnet"] > 0.01, ext
+    assert stale["depth_change"] > 1.0 and stale["trunk_depth"] > 0.0 and stale["voxel_change"] > 0.1, stale
+    assert "| `extrinsics=2` | " in evaluate.sensitivity_table([ext, stale])
+    with pytest.raises(SystemExit):
+        evaluate.input_sensitivity("seen", args, ("gains=2",))
+    assert "--sensitivity: gains is not a camera perturbation" in capsys.readouterr().err
+
+
 def test_rb_hard_boxes_load_and_bad_fields_are_one_line(tmp_path):
     import json
 
