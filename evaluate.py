@@ -344,6 +344,7 @@ def suite_table(cells: list[dict], policies, specs, sets) -> str:
 # ---------------------------------------------------------------------------------------- sensitivity
 CAMERA_SPECS = tuple(sp for sp in perturb_mod.SUITE if sp != "clean" and
                      all(perturb_mod.PERTURBATIONS[k][0] == "camera" for k in perturb_mod.parse(sp)))
+SENSITIVITY_EVERY = 2   # --sensitivity compares every 2nd frame (consecutive frames are much alike)
 
 
 class _Replay:
@@ -361,9 +362,9 @@ class _Replay:
         return self.actions[min(self.t - 1, len(self.actions) - 1)]
 
 
-def _expert_frames(boxes: str, args: Args, spec: str, actions=None, every: int = 2):
-    """Every `every`-th observation (all keys) of args.episodes expert episodes (or replays of `actions`) under
-    `spec`; returns ({key: (N, ...)}, [actions per episode])."""
+def _expert_frames(boxes: str, args: Args, spec: str, actions=None):
+    """Every SENSITIVITY_EVERY-th observation (all keys) of args.episodes expert episodes (or replays of `actions`)
+    under `spec`; returns ({key: (N, ...)}, [actions per episode])."""
     e = make_env(boxes, env_mod.OBS_KEYS, args, perturb=spec or "clean")
     frames, acts = [], []
     try:
@@ -372,7 +373,7 @@ def _expert_frames(boxes: str, args: Args, spec: str, actions=None, every: int =
             ep = episodes.rollout(pol, e, seed=args.seed + i, options={"box_index": i % e.unwrapped.n_boxes},
                                   keep_obs=True)
             acts.append(ep["actions"])
-            frames.append({k: v[::every] for k, v in ep["obs"].items()})
+            frames.append({k: v[::SENSITIVITY_EVERY] for k, v in ep["obs"].items()})
     finally:
         e.close()
     return {k: np.concatenate([f[k] for f in frames]) for k in frames[0]}, acts
@@ -391,12 +392,12 @@ def input_sensitivity(boxes: str, args: Args, specs) -> list[dict]:
         die(f"--sensitivity: {bad[0]} is not a camera perturbation (camera: "
             f"{', '.join(k for k, v in perturb_mod.PERTURBATIONS.items() if v[0] == 'camera')})")
     trunks = {rep: encoders.make_encoder(r["encoder"], amp=False, pretrained=os.path.join(
-        recipes.WEIGHTS_DIR, f"{recipes.SHAPES_FILE[rep]}_shapes.pt")) for rep, r in recipes.SHAPES.items()}
+        recipes.WEIGHTS_DIR, f"{recipes.SHAPES_FILE[rep]}_shapes.pt")).eval() for rep, r in recipes.SHAPES.items()}
 
     @torch.no_grad()
     def trunk_out(enc, x):
         x = torch.as_tensor(x)
-        return torch.cat([enc.eval().encode_trunk(x[i:i + 16]).float().flatten(1) for i in range(0, len(x), 16)])
+        return torch.cat([enc.encode_trunk(x[i:i + 16]).float().flatten(1) for i in range(0, len(x), 16)])
     clean, acts = _expert_frames(boxes, args, "", None)
     ref = {n: trunk_out(t, clean[t.obs_key]) for n, t in trunks.items()}
     spread = {n: float(torch.pdist(f).median()) for n, f in ref.items()}
@@ -532,7 +533,7 @@ def main(argv=None):
         _check_boxes(args.boxes)
         rows = input_sensitivity(args.boxes, args, CAMERA_SPECS if args.sensitivity == "camera"
                                  else suite_specs(args.sensitivity, "--sensitivity"))
-        print(f"\n{args.episodes} expert episodes on {args.boxes}, seed {args.seed}, every 2nd frame "
+        print(f"\n{args.episodes} expert episodes on {args.boxes}, seed {args.seed}, one frame in {SENSITIVITY_EVERY} "
               f"({rows[0]['frames'] if rows else 0} frames); trunk shift = median distance from the clean output / "
               f"median distance between clean frames\n")
         print(sensitivity_table(rows))
