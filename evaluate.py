@@ -365,7 +365,7 @@ class _Replay:
 def _expert_frames(boxes: str, args: Args, spec: str, actions=None):
     """Every SENSITIVITY_EVERY-th observation (all keys) of args.episodes expert episodes (or replays of `actions`)
     under `spec`; returns ({key: (N, ...)}, [actions per episode])."""
-    e = make_env(boxes, env_mod.OBS_KEYS, args, perturb=spec or "clean")
+    e = make_env(boxes, env_mod.OBS_KEYS, args, perturb=spec)
     frames, acts = [], []
     try:
         for i in range(args.episodes):
@@ -530,6 +530,8 @@ def main(argv=None):
         if args.json and not (args.table or args.policy):
             episodes.write_json(args.json, cells)
     if args.sensitivity:
+        if args.perturb:
+            die("--sensitivity compares its own specs with the clean sim: give them there, not by --perturb")
         _check_boxes(args.boxes)
         rows = input_sensitivity(args.boxes, args, CAMERA_SPECS if args.sensitivity == "camera"
                                  else suite_specs(args.sensitivity, "--sensitivity"))

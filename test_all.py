@@ -691,6 +691,9 @@ def test_rb_sensitivity_extrinsics_move_only_the_fused_grid(capsys):
     with pytest.raises(SystemExit):
         evaluate.input_sensitivity("seen", args, ("gains=2",))
     assert "--sensitivity: gains is not a camera perturbation" in capsys.readouterr().err
+    with pytest.raises(SystemExit):
+        evaluate.main(["--sensitivity", "stale", "--perturb", "stale", "--episodes", "1"])
+    assert "--sensitivity compares its own specs" in capsys.readouterr().err
 
 
 def test_rb_hard_boxes_load_and_bad_fields_are_one_line(tmp_path):
