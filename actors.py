@@ -16,7 +16,7 @@ import torch
 import torch.multiprocessing as tmp
 
 import fast
-from agents import AgentConfig, LoadedPolicy, SymmetryWrapper
+from agents import AgentConfig, LoadedPolicy, agent_env
 from backend import ACTION_DIM, VOXEL_SHAPE
 from env import BoxPickEnv
 from runs import one_step
@@ -73,15 +73,13 @@ def run_actor(env_kwargs: dict, symmetry: bool, agent_cfg: dict, shared: dict, v
     after max_steps."""
     torch.set_num_threads(1)  # one core for env + B=1 inference; the learner has the other
     fast.reuse_freed_memory()
-    e = BoxPickEnv(**env_kwargs)
-    if symmetry:
-        e = SymmetryWrapper(e, seed=seed)
     cfg = AgentConfig.from_dict(agent_cfg)
+    e = agent_env(BoxPickEnv(**env_kwargs), cfg.ft_filter, symmetry, seed)   # the env as the learner's agent sees it
 
     def split(prefix: str) -> dict:  # the shared tensors of one net, under their own names
         return {k[len(prefix):]: v for k, v in shared.items() if k.startswith(prefix)}
     with lock:
-        pol = LoadedPolicy("async", cfg, split("encoder."), split("actor."), False, "cpu")
+        pol = LoadedPolicy("async", cfg, split("encoder."), split("actor."), False, "cpu", ft_filter=False)
     pol.deterministic = False
     seen_version, rng, steps, episode = version.value, np.random.default_rng(seed), 0, episode0
     n_boxes = e.unwrapped.n_boxes

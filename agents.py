@@ -1,7 +1,8 @@
 """agents.py — the learning side: one SAC that becomes SAC / RLPD / DrQ by config, BC, the 4-fold z-rotation
 symmetry, and the policy files.
 
-Owns: the state masks, the symmetry (SymmetryWrapper, and Symmetry inside loaded policies), the networks (a batched
+Owns: the state masks, the symmetry (SymmetryWrapper, and Symmetry inside loaded policies), the F/T low-pass the
+agent may see the state through (FTFilter, FTFilterWrapper, agent_env), the networks (a batched
 critic ensemble, the tanh-Gaussian actor, ObsEncoder: encoder + masked state), DrQ's augmentation of a batch,
 LearnerConfig / AgentConfig, SACAgent, BCAgent, make_agent, and the policy files (policy_payload, load_policy).
 Does NOT own the encoders (encoders.py), the replay buffers (replay.py), the env (env.py), rollouts/metrics
@@ -30,7 +31,7 @@ from torch import nn
 
 import encoders
 import fast
-from backend import ACTION_DIM
+from backend import ACTION_DIM, HZ, STATE_LAYOUT
 from cli import doc
 from fast import pick_device
 
@@ -157,6 +158,62 @@ class SymmetryWrapper(gym.Wrapper):
         obs = self.sym.obs(obs)
         info["symmetry_k"] = self.sym.k
         return obs, r, term, trunc, info
+
+
+# ---------------------------------------------------------------------------------------------------------------------
+# The F/T low-pass in the state (not in the paper): the agent's own filter of a noisy force/torque reading
+# ---------------------------------------------------------------------------------------------------------------------
+FT_DIMS = np.r_[STATE_LAYOUT["force"], STATE_LAYOUT["torque"]]   # the 6 state dims it filters
+
+
+class FTFilter:
+    """A first-order low-pass of the state's force and torque dims, time constant `tau` s at the env's HZ:
+    lp <- lp + alpha (x - lp), alpha = 1 - exp(-1 / (HZ tau)), started at each episode's first observation (reset).
+    White noise of sigma on the reading leaves sigma sqrt(alpha / (2 - alpha)) in the state (tau 0.3 s: 0.41 sigma),
+    at the price of a lag. tau 0: the identity. One per episode stream: the training env's (FTFilterWrapper), the
+    demo conversion's (replay.buffer_from_demos) and a loaded policy's (LoadedPolicy) do the same."""
+
+    def __init__(self, tau: float = 0.0):
+        if not (math.isfinite(tau) and tau >= 0):
+            raise ValueError(f"ft_filter must be a time constant >= 0 s, got {tau!r}")
+        self.alpha = 1.0 - math.exp(-1.0 / (HZ * tau)) if tau > 0 else 1.0
+        self.lp = None
+
+    def reset(self):
+        self.lp = None
+
+    def obs(self, obs: dict) -> dict:
+        """obs with its state's F/T dims low-passed (a new dict and state array; other keys as they are)."""
+        if self.alpha == 1.0 or "state" not in obs:
+            return obs
+        x = np.asarray(obs["state"], np.float32)[FT_DIMS]
+        self.lp = x.copy() if self.lp is None else (self.lp + self.alpha * (x - self.lp)).astype(np.float32)
+        state = np.array(obs["state"], np.float32, copy=True)
+        state[FT_DIMS] = self.lp
+        return {**obs, "state": state}
+
+
+class FTFilterWrapper(gym.Wrapper):
+    """The training env's observations through FTFilter (reset at every env reset)."""
+
+    def __init__(self, env: gym.Env, tau: float):
+        super().__init__(env)
+        self.filt = FTFilter(tau)
+
+    def reset(self, *, seed=None, options=None):
+        obs, info = self.env.reset(seed=seed, options=options)
+        self.filt.reset()
+        return self.filt.obs(obs), info
+
+    def step(self, action):
+        obs, r, term, trunc, info = self.env.step(action)
+        return self.filt.obs(obs), r, term, trunc, info
+
+
+def agent_env(env: gym.Env, ft_filter: float = 0.0, symmetry: bool = False, seed: int | None = None) -> gym.Env:
+    """env as the agent sees it in training: the F/T low-pass first (ft_filter s, 0 = off), then the symmetry."""
+    env = FTFilterWrapper(env, ft_filter) if ft_filter else env
+    return SymmetryWrapper(env, seed=seed) if symmetry else env
 
 
 # ---------------------------------------------------------------------------------------------------------------------
@@ -389,6 +446,8 @@ class LearnerConfig:
                                 "max(mean|Q|, 10) * ||tanh(mean) - a_demo||^2 (0 = off); not in the paper", "agent")
     bc_min_std: float = doc(1e-5, "agent bc: the Gaussian's std floor inside -log pi(a_demo) (the reference: 1e-5)",
                             "agent")
+    ft_filter: float = doc(0.0, "time constant [s] of a low-pass of the state's force/torque dims that the agent sees "
+                                "in training and acting (FTFilter; 0 = off); not in the paper", "agent")
 
 
 @dataclass
@@ -708,7 +767,8 @@ class LoadedPolicy:
     """policy contract: reset(seed), act(obs) -> (7,) float32, deterministic (tanh of the mean; BC: clipped mean),
     with the run's symmetry and state mask applied internally."""
 
-    def __init__(self, kind: str, cfg: AgentConfig, encoder_sd, actor_sd, symmetry: bool, device=None):
+    def __init__(self, kind: str, cfg: AgentConfig, encoder_sd, actor_sd, symmetry: bool, device=None,
+                 ft_filter: bool = True):
         self.kind, self.cfg = kind, cfg
         self.device = pick_device(device)
         # the weights come from the file: no pretrained file is read, the random init is overwritten
@@ -718,6 +778,8 @@ class LoadedPolicy:
         self.actor.eval()
         self.load_weights(encoder_sd, actor_sd)
         self.sym = Symmetry(0) if symmetry else None
+        # cfg.ft_filter applied here, unless the env this policy acts in applies it (agent_env: ft_filter=False)
+        self.filt = FTFilter(cfg.ft_filter) if ft_filter and cfg.ft_filter else None
         self.deterministic = True  # the async actor process samples (False); evaluation uses the mode
 
     def use_bf16(self, on: bool | None) -> "LoadedPolicy":
@@ -733,8 +795,12 @@ class LoadedPolicy:
     def reset(self, seed: int | None = None):
         if self.sym is not None:
             self.sym.reset(seed)
+        if self.filt is not None:
+            self.filt.reset()
 
     def act(self, obs: dict) -> np.ndarray:
+        if self.filt is not None:
+            obs = self.filt.obs(obs)
         if self.sym is not None:
             obs = self.sym.obs(obs)
         a = act_once(self.encoder, self.actor, self.cfg.obs_keys, obs, self.device, self.deterministic)

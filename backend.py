@@ -305,4 +305,4 @@ class Backend:
 # BoxPickEnv's own keyword arguments; every other --env-kw key goes to the backend (test_all.py checks this against
 # env.BoxPickEnv's signature). real_robot.py's CLI drops these when it builds a RealBackend without the env.
 ENV_KWARGS = ("backend", "obs", "boxes", "render_mode", "seed", "rot_limit", "start_xy_error", "start_rot_error",
-              "camera_noise", "perturb")
+              "camera_noise", "perturb", "ft_tare_samples")

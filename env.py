@@ -154,13 +154,17 @@ class BoxPickEnv(gym.Env):
     go to the backend. perturb: a perturb.py spec (`"ft_bias=3,gains=0.5"`, a named one such as `"default"`, a dict;
     None / "" = none), drawn per episode from a generator re-seeded by reset(seed=...): the sensor part applied here
     where the observation is built (F/T, pressure, stale camera frames), the rest by the backend's set_perturbation
-    (sim only). Rewards, success and info stay the truth."""
+    (sim only); ft_tare_samples: how many F/T readings at rest the modelled zero averages (perturb.SensorModel; 1,
+    the default, is the first reading alone). Rewards, success and info stay the truth."""
     metadata = {"render_modes": ["human", "rgb_array"], "render_fps": HZ}
 
     def __init__(self, backend="pybullet", obs=("state", "voxel"), boxes="seen", render_mode=None, seed=None,
-                 rot_limit=None, start_xy_error=None, start_rot_error=None, camera_noise=1.0, perturb=None, **kw):
+                 rot_limit=None, start_xy_error=None, start_rot_error=None, camera_noise=1.0, perturb=None,
+                 ft_tare_samples=1, **kw):
         super().__init__()
         self.perturb = perturb_mod.parse(perturb)   # one ValueError naming a bad name / value, before anything opens
+        perturb_mod.SensorModel(perturb_mod.Draw(), None, 1.0 / HZ, ft_tare_samples)   # a bad value: one ValueError
+        self.ft_tare_samples = int(ft_tare_samples)
         obs = (obs,) if isinstance(obs, str) else tuple(obs)
         bad = [k for k in obs if k not in OBS_KEYS]
         if bad or not obs:
@@ -392,7 +396,8 @@ class BoxPickEnv(gym.Env):
             return
         self.draw = perturb_mod.draw(self.perturb, self._perturb_rng)
         sensor = any(perturb_mod.PERTURBATIONS[k][0] == "sensor" for k in self.perturb)
-        self._sensors = perturb_mod.SensorModel(self.draw, self._perturb_rng, 1.0 / HZ) if sensor else None
+        self._sensors = perturb_mod.SensorModel(self.draw, self._perturb_rng, 1.0 / HZ, self.ft_tare_samples) \
+            if sensor else None
         self._prev_cam = None
         if hasattr(self.backend, "set_perturbation"):
             self.backend.set_perturbation(**self.draw.dynamics())

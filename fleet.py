@@ -33,7 +33,7 @@ from ray._private import ray_constants
 
 import fast
 from actors import _policy_weights, pack_for_queue, unpack_from_queue
-from agents import AgentConfig, LoadedPolicy, SymmetryWrapper
+from agents import AgentConfig, LoadedPolicy, agent_env
 from backend import ACTION_DIM
 from env import BoxPickEnv
 from interventions import EpisodeStore, make_intervener
@@ -99,11 +99,11 @@ class EnvActor:
         torch.set_num_threads(1)
         fast.reuse_freed_memory()
         self.index, self.n, self.seed, self.episode0 = index, n_actors, seed, episode0
-        self.raw = BoxPickEnv(**env_kwargs)
-        self.env = SymmetryWrapper(self.raw, seed=seed + index) if symmetry else self.raw
-        self.interv = make_intervener(intervene, self.env, seed=seed + index)
         cfg = AgentConfig.from_dict(agent_cfg)
-        self.pol = LoadedPolicy("fleet", cfg, *self._split(weights), False, "cpu")
+        self.raw = BoxPickEnv(**env_kwargs)
+        self.env = agent_env(self.raw, cfg.ft_filter, symmetry, seed + index)   # as the learner's agent sees it
+        self.interv = make_intervener(intervene, self.env, seed=seed + index)
+        self.pol = LoadedPolicy("fleet", cfg, *self._split(weights), False, "cpu", ft_filter=False)
         self.pol.deterministic = False
         self.version, self.k, self.obs, self.steps, self.seq = version, 0, None, 0, 0
         self.random_steps = random_steps

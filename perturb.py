@@ -195,10 +195,14 @@ def _turn(rng: np.random.Generator, max_angle: float) -> np.ndarray:
 class SensorModel:
     """Applies one episode's sensor draw to the readings, one call per env step (the first is the episode start):
     F/T bias, drift and white noise (tool frame) less the zero taken at the start (unless no_tare), then the lag;
-    pressure offset and noise. A new model per episode (the lag starts at the first reading)."""
+    pressure offset and noise. A new model per episode (the lag starts at the first reading). tare_samples: the zero
+    is the mean of the first reading and tare_samples - 1 more at rest (1: the first reading alone, which leaves its
+    noise sample, sigma ft_noise, as an offset for the whole episode; N: sigma / sqrt(N))."""
 
-    def __init__(self, d: Draw, rng: np.random.Generator, dt: float):
-        self.d, self.rng, self.dt = d, rng, dt
+    def __init__(self, d: Draw, rng: np.random.Generator, dt: float, tare_samples: int = 1):
+        if isinstance(tare_samples, bool) or not isinstance(tare_samples, (int, np.integer)) or tare_samples < 1:
+            raise ValueError(f"ft_tare_samples must be an integer >= 1, got {tare_samples!r}")
+        self.d, self.rng, self.dt, self.tare_samples = d, rng, dt, int(tare_samples)
         self.alpha = 1.0 - math.exp(-dt / d.ft_lag) if d.ft_lag > 0 else 1.0
         self.lp = None
         self.zero = None          # (force, torque) offset in the tool frame, taken at the first reading
@@ -218,6 +222,12 @@ class SensorModel:
         if not d.no_tare:
             if self.zero is None:     # zeroFtSensor at the start: the true wrench is already zeroed by the backend
                 self.zero = (fb.copy(), tb.copy())
+                if d.ft_noise > 0 and self.tare_samples > 1:     # the mean of the first and k more readings at rest
+                    k = self.tare_samples - 1
+                    more_f = self.rng.standard_normal((k, 3)).sum(0) * d.ft_noise
+                    more_t = self.rng.standard_normal((k, 3)).sum(0) * d.ft_noise * TORQUE_PER_N
+                    self.zero = ((fb + k * d.force_bias + more_f) / self.tare_samples,
+                                 (tb + k * d.torque_bias + more_t) / self.tare_samples)
             fb, tb = fb - self.zero[0], tb - self.zero[1]
         w = np.concatenate([np.asarray(force, float) + rt.apply(fb), np.asarray(torque, float) + rt.apply(tb)])
         self.lp = w if self.lp is None else self.lp + self.alpha * (w - self.lp)

@@ -24,7 +24,7 @@ import os
 import numpy as np
 import torch
 
-from agents import TRUNK_SUFFIX, Symmetry, to_torch
+from agents import TRUNK_SUFFIX, FTFilter, Symmetry, to_torch
 from backend import ACTION_DIM
 from files import atomic_write
 
@@ -222,9 +222,10 @@ def demo_arrays(demos: dict) -> dict:
 
 
 def buffer_from_demos(demos: dict, obs_keys: tuple, capacity: int | None = None, symmetry_seed: int | None = None,
-                      seed: int = 0) -> ReplayBuffer:
+                      seed: int = 0, ft_filter: float = 0.0) -> ReplayBuffer:
     """Fill a ReplayBuffer from a demo dict (contract format: o_0..o_T per episode stored once). With symmetry_seed
-    given, every observation is canonicalised and every action turned into that frame, like SymmetryWrapper does."""
+    given, every observation is canonicalised and every action turned into that frame, like SymmetryWrapper does;
+    with ft_filter (s), each episode's states go through the agent's F/T low-pass first, like agents.agent_env."""
     obs_all = demo_arrays(demos)
     missing = [k for k in obs_keys if k not in obs_all]
     if missing:
@@ -237,6 +238,9 @@ def buffer_from_demos(demos: dict, obs_keys: tuple, capacity: int | None = None,
     for T in lengths:
         T = int(T)
         obs_seq = [{k: obs_all[k][o_off + t] for k in obs_keys} for t in range(T + 1)]
+        if ft_filter and "state" in obs_keys:
+            filt = FTFilter(ft_filter)
+            obs_seq = [filt.obs(o) for o in obs_seq]
         acts = np.asarray(demos["actions"][t_off:t_off + T], np.float32)
         if sym is not None:
             canon = []

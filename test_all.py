@@ -546,6 +546,96 @@ def test_rb_sensor_noise_lag_and_pressure():
     assert np.allclose(step, [10 * a, 10 * (1 - (1 - a) ** 2), 10 * (1 - (1 - a) ** 3)])
 
 
+def test_rb_ft_filter_lowpasses_only_the_ft_dims_the_same_in_env_demos_and_policy(tmp_path, _hd_demos):
+    """agents.FTFilter (train --ft-filter): white noise on the F/T dims shrinks to sqrt(alpha / (2 - alpha)), a step
+    rises 1 - (1 - alpha)^n, the other 21 dims pass unchanged; the training env's wrapper, the demo conversion and
+    a loaded policy see the same filtered states."""
+    torch, agents = _ag_setup()
+    import episodes
+    import replay
+    filt, rng = agents.FTFilter(0.3), np.random.default_rng(0)
+    a = 1 - np.exp(-1 / 3.0)                                                       # 10 Hz, tau 0.3 s
+    xs = rng.normal(size=(4000, 27)).astype(np.float32)
+    ys = np.array([filt.obs({"state": x})["state"] for x in xs])
+    ft = agents.FT_DIMS
+    rest = np.setdiff1d(np.arange(27), ft)
+    assert np.array_equal(ys[:, rest], xs[:, rest]) and np.array_equal(ys[0], xs[0])
+    assert np.allclose(ys[1000:, ft].std(0), np.sqrt(a / (2 - a)), rtol=0.1)      # 0.41 of the noise is left
+    filt.reset()
+    step = np.zeros(27, np.float32)
+    filt.obs({"state": step})
+    z = [filt.obs({"state": step + 10 * (np.arange(27) == 11)})["state"][11] for _ in range(3)]
+    assert np.allclose(z, [10 * (1 - (1 - a) ** n) for n in (1, 2, 3)], atol=1e-5)
+    x0 = xs[0].copy()
+    assert agents.FTFilter(0.0).obs({"state": x0})["state"] is x0                # tau 0: the identity
+    for bad in (-1.0, float("nan")):
+        with pytest.raises(ValueError, match="ft_filter must be a time constant"):
+            agents.FTFilter(bad)
+    # the training env: the wrapper's states are the raw env's through one filter per episode
+    import gymnasium
+    seen = []
+
+    class Tap(gymnasium.Wrapper):
+        def reset(self, **kw):
+            o, i = self.env.reset(**kw)
+            seen.append([o["state"]])
+            return o, i
+
+        def step(self, act):
+            o, *rest_ = self.env.step(act)
+            seen[-1].append(o["state"])
+            return (o, *rest_)
+    e = agents.agent_env(Tap(_env_mod().make_env("pybullet", ("state",), "seen", 0, {"perturb": "ft_noise=1"})),
+                         0.3)
+    try:
+        for ep in range(2):
+            got = [e.reset(seed=ep)[0]["state"]] + [e.step(np.r_[0, 0, -0.3, 0, 0, 0, 0])[0]["state"] for _ in range(4)]
+            f = agents.FTFilter(0.3)
+            assert np.allclose(got, [f.obs({"state": s})["state"] for s in seen[-1]])
+    finally:
+        e.close()
+    # the demo conversion: each episode through its own filter
+    d = episodes.load_demos(_hd_demos)
+    raw, lp = replay.buffer_from_demos(d, ("state",)), replay.buffer_from_demos(d, ("state",), ft_filter=0.3)
+    assert np.array_equal(raw.valid, lp.valid) and np.array_equal(raw.action, lp.action)
+    o = 0
+    for T in d["episode_lengths"]:
+        f = agents.FTFilter(0.3)
+        want = [f.obs({"state": s})["state"] for s in raw.obs["state"][o:o + T + 1]]
+        assert np.allclose(lp.obs["state"][o:o + T + 1], want)
+        o += T + 1
+    assert not np.allclose(lp.obs["state"][:o, ft], raw.obs["state"][:o, ft])
+    # a loaded policy filters the raw states itself (unless its env does: ft_filter=False), reset per episode
+    _, _, payload = _hd_state_policy(tmp_path, ft_filter=0.3)
+    pol = agents.load_policy(str(tmp_path))
+    plain = agents.LoadedPolicy("sac", pol.cfg, payload["encoder"], payload["actor"], False, "cpu", ft_filter=False)
+    for _ in range(2):
+        pol.reset(seed=0)
+        f = agents.FTFilter(0.3)
+        for x in xs[:5]:
+            assert np.allclose(pol.act({"state": x}), plain.act(f.obs({"state": x})), atol=1e-6)
+
+
+def test_rb_tare_over_n_readings_shrinks_the_zeros_noise_by_sqrt_n():
+    """env kw ft_tare_samples: the zero is the mean of N readings at rest, so the noise it leaves as the episode's
+    offset is sigma / sqrt(N) (N = 1: the first reading, exactly zero, sigma 1 N left); the tared bias stays removed."""
+    import perturb
+    q = np.array([0, 0, 0, 1.0])
+    for n, sigma in ((1, 1.0), (100, 0.1)):
+        offsets = []
+        for ep in range(600):
+            d = perturb.draw(perturb.parse("ft_bias=3,ft_noise=1"), np.random.default_rng([ep, 1]))
+            sm = perturb.SensorModel(d, np.random.default_rng([ep, 2]), 0.1, tare_samples=n)
+            first = sm.ft(np.zeros(3), np.zeros(3), q)[0]
+            assert n > 1 or np.array_equal(first, np.zeros(3))
+            offsets.append(d.force_bias - sm.zero[0])                  # what every later reading is off by
+        offsets = np.array(offsets)
+        assert np.allclose(offsets.std(0), sigma, rtol=0.15) and np.all(np.abs(offsets.mean(0)) < 3 * sigma / 20)
+    for bad in (0, 2.5, True):
+        with pytest.raises(ValueError, match="ft_tare_samples must be an integer >= 1"):
+            perturb.SensorModel(perturb.Draw(), None, 0.1, bad)
+
+
 def test_rb_gains_friction_mass_change_the_sim():
     e = _rb_env(perturb="gains=5,friction=0.3,mass=0.3")
     try:
@@ -899,7 +989,8 @@ def test_harden_evaluate_env_kw_and_camera_noise_one_line(capsys):
     camera_noise, a bad env number, a non-JSON controller_cfg: each one line, exit 2, no traceback."""
     import evaluate
     cases = (('{"foo": 1}', "evaluate.py: error: --env-kw: unknown key 'foo' for backend 'pybullet' (valid: rot_limit, "
-                            "start_xy_error, start_rot_error, camera_noise, perturb, controller_cfg, realtime)"),
+                            "start_xy_error, start_rot_error, camera_noise, perturb, ft_tare_samples, controller_cfg, "
+                            "realtime)"),
              ('{"obs": ["state"]}', "evaluate.py: error: --env-kw: 'obs' is set by the script's own flag, not by "
                                     "--env-kw"),
              ('{"render_mode": "human"}', "evaluate.py: error: --env-kw: 'render_mode' is set by the script's own"),
@@ -915,7 +1006,8 @@ def test_harden_evaluate_env_kw_and_camera_noise_one_line(capsys):
         assert ex.value.code == 2 and err.startswith(want) and len(err.splitlines()) == 1, (kw, err)
     env = _env_mod()
     assert set(env.env_kw_keys("pybullet")) == {"render_mode", "rot_limit", "start_xy_error", "start_rot_error",
-                                                "camera_noise", "perturb", "controller_cfg", "realtime"}
+                                                "camera_noise", "perturb", "ft_tare_samples", "controller_cfg",
+                                                "realtime"}
 
 
 def _hd_state_policy(tmp_path, **cfg_kw):
@@ -4720,12 +4812,13 @@ def test_harden_bad_values_are_one_line_exit_2_before_anything(tmp_path, capsys)
              (["--updates-per-step", "0"], "--updates-per-step must be > 0"), (["--discount", "1.5"], "--discount"),
              (["--buffer-capacity", "1"], "--buffer-capacity must be >= 2"),
              (["--env-kw", '{"nope": 1}'], "--env-kw: unknown key(s) nope for the pybullet backend; valid keys: "
-                                           "camera_noise, controller_cfg, perturb, realtime, render_mode, "
-                                           "rot_limit, start_rot_error, start_xy_error"),
+                                           "camera_noise, controller_cfg, ft_tare_samples, perturb, realtime, "
+                                           "render_mode, rot_limit, start_rot_error, start_xy_error"),
              (["--env-kw", '{"boxes": "unseen"}'], "--env-kw: boxes is set by --boxes, not by --env-kw"),
              (["--env-kw", "{"], "--env-kw is not valid JSON"),
              (["--eval-boxes", str(tmp_path / "none.json")], "--eval-boxes: "),
-             (["--agent", "bc", "--async"], "--async needs an RL agent")]
+             (["--agent", "bc", "--async"], "--async needs an RL agent"),
+             (["--ft-filter", "-0.1"], "--ft-filter must be a time constant in [0, 10] s (0 = off), got -0.1")]
     for extra, says in cases:
         with pytest.raises(SystemExit) as ex:
             train.main(["--recipe", "sac-state", "--runs-dir", str(tmp_path / "runs")] + extra)

@@ -217,6 +217,8 @@ def check_config(cfg: TrainConfig):
         v = getattr(cfg, k)
         if not (isinstance(v, (int, float)) and low < v <= high):
             raise BadConfig(f"{flag[k]} must be {says}, got {v!r}")
+    if not (isinstance(cfg.ft_filter, (int, float)) and 0.0 <= cfg.ft_filter <= 10.0):
+        raise BadConfig(f"--ft-filter must be a time constant in [0, 10] s (0 = off), got {cfg.ft_filter!r}")
     for k in ("dropout", "bc_feature_dropout"):
         v = getattr(cfg, k)
         if not (isinstance(v, (int, float)) and 0.0 <= v < 1.0):
@@ -293,12 +295,16 @@ def agent_config(cfg: TrainConfig) -> agents.AgentConfig:
                               squash=cfg.agent != "bc")
 
 
-def make_env(cfg: TrainConfig, boxes: str, seed: int, symmetry: bool | None = None, randomize: bool = False, **kw):
-    """env.make_env for this run, in the symmetry wrapper with --symmetry (symmetry=False: never); randomize: the
-    training env, with --randomize as its perturb; kw: more BoxPickEnv kwargs (an intervener's GUI/realtime)."""
+def make_env(cfg: TrainConfig, boxes: str, seed: int, symmetry: bool | None = None, randomize: bool = False,
+             agent_view: bool = True, **kw):
+    """env.make_env for this run as the agent sees it (agents.agent_env): through the --ft-filter low-pass, then in
+    the symmetry wrapper with --symmetry (symmetry=False: never); agent_view=False: the raw env (recorded demos);
+    randomize: the training env, with --randomize as its perturb; kw: more BoxPickEnv kwargs (an intervener's
+    GUI/realtime)."""
     extra = dict(extra_env_kwargs(cfg), **({"perturb": cfg.randomize} if randomize and cfg.randomize else {}))
     e = envmod.make_env(cfg.backend, obs_keys(cfg), boxes, seed, extra, **kw)
-    return agents.SymmetryWrapper(e, seed=seed) if (cfg.symmetry if symmetry is None else symmetry) else e
+    sym = cfg.symmetry if symmetry is None else symmetry
+    return agents.agent_env(e, cfg.ft_filter if agent_view else 0.0, sym, seed)
 
 
 def default_run_name(cfg: TrainConfig) -> str:
@@ -350,7 +356,7 @@ def check_demo_meta(cfg: TrainConfig, path: str, meta: dict):
 
 def record_demos(cfg: TrainConfig, path: str, progress: RunProgress | None = None) -> str:
     """n_demos successful scripted-expert episodes (privileged, sim only) with state + this run's obs key."""
-    raw = make_env(cfg, cfg.boxes, cfg.seed + 12345, symmetry=False)
+    raw = make_env(cfg, cfg.boxes, cfg.seed + 12345, symmetry=False, agent_view=False)
     expert = behavior_tree.ScriptedExpert(raw, seed=cfg.seed)
     n_boxes = raw.unwrapped.n_boxes
     eps, tries = [], 0
@@ -513,8 +519,8 @@ def demo_buffers(cfg: TrainConfig, keys: tuple, progress: RunProgress, d: dict |
     sym_seed = cfg.seed + 31337 if cfg.symmetry else None
     shapes = {k: d["obs"][k].shape[1:] for k in keys if k in d["obs"]}
     if cfg.demo_sampling == "shared" and cfg.agent != "bc":
-        return replay.buffer_from_demos(d, keys, cfg.buffer_capacity, sym_seed, cfg.seed), None
-    demo = replay.buffer_from_demos(d, keys, None, sym_seed, cfg.seed + 1)
+        return replay.buffer_from_demos(d, keys, cfg.buffer_capacity, sym_seed, cfg.seed, cfg.ft_filter), None
+    demo = replay.buffer_from_demos(d, keys, None, sym_seed, cfg.seed + 1, cfg.ft_filter)
     return replay.ReplayBuffer(shapes, cfg.buffer_capacity if cfg.agent != "bc" else 2, cfg.seed), demo
 
 
