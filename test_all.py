@@ -2584,9 +2584,11 @@ def test_agents_shipped_policies_load_and_pick_a_box():
                                   ("policies/rlpd-voxel-frozen.pt", True, "voxnet-pretrained"),
                                   ("policies/rlpd-voxel-frozen-sym.pt", True, "voxnet-pretrained"),
                                   ("policies/rlpd-depth-frozen.pt", True, "depth-pretrained"),
-                                  ("policies/rlpd-depth-frozen-dr.pt", True, "depth-pretrained")):
+                                  ("policies/rlpd-depth-frozen-dr.pt", True, "depth-pretrained"),
+                                  ("policies/rlpd-pointnet-frozen-dr-noft.pt", False, "pointnet")):
             pol = agents.load_policy(path)
             assert pol.cfg.freeze_encoder is frozen and pol.cfg.encoder == enc
+            assert pol.cfg.state_mask == ("no_force_torque" if enc == "pointnet" else "all")
             # = evaluate.py's first episode
             ep = episodes.rollout(pol, envs[pol.cfg.obs_keys[1]], seed=0, options={"box_index": 0})
             assert ep["success"], f"{path}: did not pick box 0 from seed 0 ({ep.get('reason')})"
@@ -2655,7 +2657,7 @@ def test_agents_train_cli_help_and_bad_values(capsys, tmp_path, monkeypatch):
 _OLD_DEFAULT = dict(agent="drq", obs="voxel", encoder="auto", pretrained=None, allow_random_weights=False,
                     symmetry=False, state_mask="all", demos=None, n_demos=20, boxes="seen", eval_boxes="seen",
                     backend="pybullet", env_kw="", steps=1000, seed=1, ensemble=10, subsample=2, hidden=(256, 256),
-                    randomize="",   # added after 725a150 (--randomize); its default is the old behaviour
+                    randomize="", ft_filter=0.0,   # added after 725a150 (--randomize, --ft-filter): the old behaviour
                     layer_norm=True, dropout=0.1, discount=0.99, tau=0.005, init_temperature=0.01,
                     target_entropy=-7.0, backup_entropy=True, lr=0.0003, utd=2, batch_size=32, augment=True,
                     bf16=None, trunk_shift=0, freeze_encoder=False, demo_sampling="symmetric", buffer_capacity=100000,
