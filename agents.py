@@ -187,7 +187,7 @@ class FTFilter:
         if self.alpha == 1.0 or "state" not in obs:
             return obs
         x = np.asarray(obs["state"], np.float32)[FT_DIMS]
-        self.lp = x.copy() if self.lp is None else (self.lp + self.alpha * (x - self.lp)).astype(np.float32)
+        self.lp = x if self.lp is None else (self.lp + self.alpha * (x - self.lp)).astype(np.float32)
         state = np.array(obs["state"], np.float32, copy=True)
         state[FT_DIMS] = self.lp
         return {**obs, "state": state}

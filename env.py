@@ -163,8 +163,7 @@ class BoxPickEnv(gym.Env):
                  ft_tare_samples=1, **kw):
         super().__init__()
         self.perturb = perturb_mod.parse(perturb)   # one ValueError naming a bad name / value, before anything opens
-        perturb_mod.SensorModel(perturb_mod.Draw(), None, 1.0 / HZ, ft_tare_samples)   # a bad value: one ValueError
-        self.ft_tare_samples = int(ft_tare_samples)
+        self.ft_tare_samples = perturb_mod.check_tare_samples(ft_tare_samples)
         obs = (obs,) if isinstance(obs, str) else tuple(obs)
         bad = [k for k in obs if k not in OBS_KEYS]
         if bad or not obs:

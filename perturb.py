@@ -192,6 +192,13 @@ def _turn(rng: np.random.Generator, max_angle: float) -> np.ndarray:
     return axis / (np.linalg.norm(axis) + 1e-12) * rng.uniform(0.0, max_angle)
 
 
+def check_tare_samples(n) -> int:
+    """The env kw ft_tare_samples as an int (how many F/T readings the zero averages); else one ValueError."""
+    if isinstance(n, bool) or not isinstance(n, (int, np.integer)) or n < 1:
+        raise ValueError(f"ft_tare_samples must be an integer >= 1, got {n!r}")
+    return int(n)
+
+
 class SensorModel:
     """Applies one episode's sensor draw to the readings, one call per env step (the first is the episode start):
     F/T bias, drift and white noise (tool frame) less the zero taken at the start (unless no_tare), then the lag;
@@ -200,9 +207,7 @@ class SensorModel:
     noise sample, sigma ft_noise, as an offset for the whole episode; N: sigma / sqrt(N))."""
 
     def __init__(self, d: Draw, rng: np.random.Generator, dt: float, tare_samples: int = 1):
-        if isinstance(tare_samples, bool) or not isinstance(tare_samples, (int, np.integer)) or tare_samples < 1:
-            raise ValueError(f"ft_tare_samples must be an integer >= 1, got {tare_samples!r}")
-        self.d, self.rng, self.dt, self.tare_samples = d, rng, dt, int(tare_samples)
+        self.d, self.rng, self.dt, self.tare_samples = d, rng, dt, check_tare_samples(tare_samples)
         self.alpha = 1.0 - math.exp(-dt / d.ft_lag) if d.ft_lag > 0 else 1.0
         self.lp = None
         self.zero = None          # (force, torque) offset in the tool frame, taken at the first reading
