@@ -59,7 +59,7 @@ from typing import Callable, Sequence
 import numpy as np
 from scipy.spatial.transform import Rotation as R
 
-from backend import ENV_KWARGS, grip_status, parse_env_kw
+from backend import ENV_KWARGS, grip_status, parse_env_kw, pressure_register
 from calibration import run_calibrate
 from controller import ControllerConfig, ImpedanceController, RobotState, SuctionLogic
 from hardware import (
@@ -855,8 +855,7 @@ def _cli(argv=None) -> int:
 
 
 class _CheckBackend(RealBackend):
-    """The backend as `check` builds it: a failed pre-flight row is reported in the table, not raised (not an
-    --env-kw option, so no run can skip the TCP / payload refusal)."""
+    """`check`'s backend: a failed pre-flight row is reported, not raised (not an --env-kw option: no run skips it)."""
     preflight_refuses = False
 
 
@@ -869,8 +868,10 @@ def _check(kw: dict) -> int:
                                        f"{np.round(pos_quat_to_ur_pose(s.pos, s.quat), 4).tolist()}, joints (for "
                                        f"reset_q) {np.round(b._rtde_r.getActualQ(), 4).tolist()}")]
         rows += b.checks
-        if b.gripper is not None:
-            rows.append(("gripper", True, f"{b.cfg.gripper}: {s.pressure_kpa:+.0f} kPa, OBJ {s.obj_status}"))
+        if b.gripper is not None:  # no object held, yet the state's vacuum register reads vacuum (<= -1 kPa)
+            ghost = s.obj_status in (0, 3) and pressure_register(s.pressure_kpa) > 0
+            why = "; no object, yet the register reads vacuum: pump on, cup blocked or an offset" if ghost else ""
+            rows.append(("gripper", not ghost, f"{b.cfg.gripper}: {s.pressure_kpa:+.0f} kPa, OBJ {s.obj_status}{why}"))
         if b.cameras is not None:
             try:
                 f = b.cameras.frames(True, True, True)

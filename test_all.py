@@ -4319,7 +4319,7 @@ def test_real_preflight_sets_the_payload_and_refuses_a_wrong_tcp_or_missing_moun
             real_robot.RealBackend("127.0.0.1", config=bare, rtde_factory=factory, **kw)
 
 
-def test_real_check_prints_a_table_and_fails_on_a_wrong_tcp_or_force_at_rest(monkeypatch, capsys):
+def test_real_check_prints_a_table_and_fails_on_a_wrong_tcp_force_at_rest_or_vacuum_in_free_air(monkeypatch, capsys):
     import json
 
     import real_robot
@@ -4351,9 +4351,20 @@ def test_real_check_prints_a_table_and_fails_on_a_wrong_tcp_or_force_at_rest(mon
     rows = {line.split("  ")[0]: line for line in out[1:-1]}
     assert " FAIL " in rows["TCP offset"] and "15.00 mm" in rows["TCP offset"]
     assert " FAIL " in rows["force at rest"] and " pass " in rows["payload"]
-    assert out[-1] == "check FAILED: TCP offset, force at rest"
+    assert out[-1] == "check FAILED: TCP offset, force at rest" and " pass " in rows["gripper"]
+
+    class OffsetGripper(FakeGripper):                                 # reads -1.5 kPa in free air, pump off
+        def read(self):
+            return self.pressure - 1.5, self.obj
+    monkeypatch.setattr(real_robot, "make_gripper", lambda c: OffsetGripper())
+    robots_tcp[0], robots_force[0] = FAKE_TCP_OFFSET, [0.3, -0.2, 1.0, 0.0, 0.0, 0.0]
+    assert real_robot._cli(["check", "--env-kw", env_kw]) == 1        # the policy would see a seal in free air
+    out = capsys.readouterr().out.splitlines()
+    rows = {line.split("  ")[0]: line for line in out[1:-1]}
+    assert " FAIL " in rows["gripper"] and "-2 kPa, OBJ 3" in rows["gripper"] and "reads vacuum" in rows["gripper"]
+    assert out[-1] == "check FAILED: gripper"
     moved = [c[0] for ctl in ctrls for c in ctl.calls if c[0] in ("forceMode", "moveL", "moveJ", "speedL", "speedJ")]
-    assert len(ctrls) == 2 and moved == []                            # check uploads the script, never moves
+    assert len(ctrls) == 3 and moved == []                            # check uploads the script, never moves
 
 
 def test_real_reset_moves_are_asynchronous_and_ctrl_c_or_a_stop_ends_them_with_stopl_stopj():
