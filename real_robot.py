@@ -869,7 +869,7 @@ def _check(kw: dict) -> int:
                                        f"reset_q) {np.round(b._rtde_r.getActualQ(), 4).tolist()}")]
         rows += b.checks
         if b.gripper is not None:  # no object held, yet the state's vacuum register reads vacuum (<= -1 kPa)
-            ghost = s.obj_status in (0, 3) and pressure_register(s.pressure_kpa) > 0
+            ghost = s.obj_status in (0, OBJ_NONE) and pressure_register(s.pressure_kpa) > 0
             why = "; no object, yet the register reads vacuum: pump on, cup blocked or an offset" if ghost else ""
             rows.append(("gripper", not ghost, f"{b.cfg.gripper}: {s.pressure_kpa:+.0f} kPa, OBJ {s.obj_status}{why}"))
         if b.cameras is not None:
