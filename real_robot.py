@@ -96,6 +96,7 @@ OVERRUN_RESET_TICKS = 4      # a control tick this many periods late (40 ms at 1
 RECONNECT_PAUSE_S = 0.5      # s, between RTDE reconnect attempts
 JOIN_TIMEOUT_S = 5.0         # s, per thread at close
 DRY_RUN_LOG_HZ = 10          # Hz, the dry run's wrench prints
+CHECK_READS, CHECK_READ_S = 20, 0.05   # `check` samples the gripper read-back 20 times over 1 s (a wander, too)
 
 # ---------------------------------------------------------------------------------------------------------------------
 # Configuration
@@ -149,23 +150,20 @@ class RealConfig(HardwareConfig):
             for i, p in enumerate(poses):
                 if len(p) != n or not np.all(np.isfinite(p)):
                     raise ValueError(f"{where}: {name}[{i}] must be {n} finite numbers, got {p!r}")
-        if self.reset_q and len(self.reset_q) != len(self.reset_poses):
-            raise ValueError(f"{where}: reset_q has {len(self.reset_q)} entries "
-                             f"but reset_poses has {len(self.reset_poses)}")
-        if self.box_names and len(self.box_names) != len(self.reset_poses):
-            raise ValueError(f"{where}: box_names has {len(self.box_names)} entries "
-                             f"but reset_poses has {len(self.reset_poses)}")
+        for name, entries in (("reset_q", self.reset_q), ("box_names", self.box_names)):
+            if entries and len(entries) != len(self.reset_poses):
+                raise ValueError(f"{where}: {name} has {len(entries)} entries but reset_poses has "
+                                 f"{len(self.reset_poses)}")
         low, high = np.asarray(self.pos_low, float), np.asarray(self.pos_high, float)
         if low.shape != (3,) or high.shape != (3,) or np.any(low >= high):
             raise ValueError(f"{where}: pos_low {self.pos_low} must be below pos_high {self.pos_high} (3 values each)")
         for i, p in enumerate(self.reset_poses):
             if np.any(np.asarray(p[:3]) < low) or np.any(np.asarray(p[:3]) > high):
                 raise ValueError(f"{where}: reset_poses[{i}] position {p[:3]} is outside the safety box {low}..{high}")
-        if self.reset_q:
-            bad = reset_q_mismatch(self.reset_q, self.reset_poses, self.tcp_offset, self.reset_q_tolerance_mm,
-                                   self.reset_q_tolerance_deg)
-            if bad:
-                raise ValueError(f"{where}: {bad}")
+        bad = self.reset_q and reset_q_mismatch(self.reset_q, self.reset_poses, self.tcp_offset,
+                                                self.reset_q_tolerance_mm, self.reset_q_tolerance_deg)
+        if bad:
+            raise ValueError(f"{where}: {bad}")
         super().validate(where)
         if not 0 < self.watchdog_min_hz < self.hz:
             raise ValueError(f"{where}: watchdog_min_hz must be above 0 and below hz = {self.hz:g} (one kick per "
@@ -231,7 +229,7 @@ class RealBackend:
         self.cfg, self.dry_run, self.log = cfg, bool(dry_run), log
         obs = tuple(obs) if obs is not None else None      # None: serials checked now, streams opened on first use
         self.n_boxes = max(1, len(cfg.reset_poses))
-        self._rtde_r = self._rtde_c = None
+        self._rtde_r = self._rtde_c = self._prev_sigint = None
         self.gripper: Gripper | None = None
         self.cameras: RealSenseCameras | None = None
         self._closed, self._robot_stopped = False, False
@@ -241,7 +239,6 @@ class RealBackend:
         self._tick_cv = threading.Condition()
         self._ticks = self._last_goal = 0
         self._error: BaseException | None = None
-        self._prev_sigint = None
         self.reconnects, self.step_overruns, self.tick_overruns, self._failures = 0, 0, 0, 0
         self.safety_stop = ""                    # set once by the control thread: what stopped the arm (one line)
         self.checks: list[tuple[str, bool, str]] = []   # the pre-flight rows (name, passed, detail); `check` prints
@@ -469,10 +466,7 @@ class RealBackend:
         if self._prev_sigint is not None and threading.current_thread() is threading.main_thread():
             signal.signal(signal.SIGINT, self._prev_sigint)
             self._prev_sigint = None
-        try:
-            atexit.unregister(self.close)
-        except Exception:
-            pass
+        atexit.unregister(self.close)
 
     def __enter__(self):
         return self
@@ -817,7 +811,7 @@ class RealBackend:
 def _cli(argv=None) -> int:
     ap = argparse.ArgumentParser(prog="real_robot.py", description="Real UR5e + EPick + D405 hardware tool")
     sub = ap.add_subparsers(dest="cmd", required=True)
-    for name, helptext in (("check", "reachability + one read-back of arm, gripper and cameras (no motion)"),
+    for name, helptext in (("check", "reachability + read-backs of arm, gripper (1 s) and cameras (no motion)"),
                            ("dry-run", "connect, hold the current pose virtually and print the wrenches (no motion)"),
                            ("calibrate", "camera extrinsics: ICP between the cameras, or --hand-eye")):
         p = sub.add_parser(name, help=helptext)
@@ -868,10 +862,16 @@ def _check(kw: dict) -> int:
                                        f"{np.round(pos_quat_to_ur_pose(s.pos, s.quat), 4).tolist()}, joints (for "
                                        f"reset_q) {np.round(b._rtde_r.getActualQ(), 4).tolist()}")]
         rows += b.checks
-        if b.gripper is not None:  # no object held, yet the state's vacuum register reads vacuum (<= -1 kPa)
-            ghost = s.obj_status in (0, OBJ_NONE) and pressure_register(s.pressure_kpa) > 0
-            why = "; no object, yet the register reads vacuum: pump on, cup blocked or an offset" if ghost else ""
-            rows.append(("gripper", not ghost, f"{b.cfg.gripper}: {s.pressure_kpa:+.0f} kPa, OBJ {s.obj_status}{why}"))
+        if b.gripper is not None:  # no object held, yet a read-back registers vacuum (<= -1 kPa): offset or wander
+            reads = [s]
+            while len(reads) < CHECK_READS:
+                time.sleep(CHECK_READ_S)
+                reads.append(b.state())
+            kpa = [r.pressure_kpa for r in reads]
+            n = sum(r.obj_status in (0, OBJ_NONE) and pressure_register(r.pressure_kpa) > 0 for r in reads)
+            why = f"; no object, yet {n} of {len(reads)} reads register vacuum: pump on, cup blocked, offset or wander"
+            rows.append(("gripper", n == 0, f"{b.cfg.gripper}: {min(kpa):+.1f} .. {max(kpa):+.1f} kPa over "
+                                            f"{len(reads)} reads, OBJ {reads[-1].obj_status}{why if n else ''}"))
         if b.cameras is not None:
             try:
                 f = b.cameras.frames(True, True, True)

@@ -4362,10 +4362,21 @@ def test_real_check_prints_a_table_and_fails_on_a_wrong_tcp_force_at_rest_or_vac
     assert real_robot._cli(["check", "--env-kw", env_kw]) == 1        # the policy would see a seal in free air
     out = capsys.readouterr().out.splitlines()
     rows = {line.split("  ")[0]: line for line in out[1:-1]}
-    assert " FAIL " in rows["gripper"] and "-2 kPa, OBJ 3" in rows["gripper"] and "reads vacuum" in rows["gripper"]
-    assert out[-1] == "check FAILED: gripper"
+    assert " FAIL " in rows["gripper"] and "-1.5 .. -1.5 kPa over 20 reads, OBJ 3" in rows["gripper"]
+    assert "20 of 20 reads register vacuum" in rows["gripper"] and out[-1] == "check FAILED: gripper"
+
+    class WanderGripper(FakeGripper):                                 # at atmosphere at first, then -1.2 kPa
+        n = 0
+
+        def read(self):
+            self.n += 1
+            return self.pressure - 1.2 * (self.n > 10), self.obj      # the gripper thread reads at ~50 Hz
+    monkeypatch.setattr(real_robot, "make_gripper", lambda c: WanderGripper())
+    assert real_robot._cli(["check", "--env-kw", env_kw]) == 1        # one read at the start would have passed
+    rows = {line.split("  ")[0]: line for line in capsys.readouterr().out.splitlines()[1:-1]}
+    assert " FAIL " in rows["gripper"] and "-1.2 .. +0.0 kPa" in rows["gripper"], rows["gripper"]
     moved = [c[0] for ctl in ctrls for c in ctl.calls if c[0] in ("forceMode", "moveL", "moveJ", "speedL", "speedJ")]
-    assert len(ctrls) == 3 and moved == []                            # check uploads the script, never moves
+    assert len(ctrls) == 4 and moved == []                            # check uploads the script, never moves
 
 
 def test_real_reset_moves_are_asynchronous_and_ctrl_c_or_a_stop_ends_them_with_stopl_stopj():
