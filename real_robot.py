@@ -160,8 +160,8 @@ class RealConfig(HardwareConfig):
         for i, p in enumerate(self.reset_poses):
             if np.any(np.asarray(p[:3]) < low) or np.any(np.asarray(p[:3]) > high):
                 raise ValueError(f"{where}: reset_poses[{i}] position {p[:3]} is outside the safety box {low}..{high}")
-        bad = self.reset_q and reset_q_mismatch(self.reset_q, self.reset_poses, self.tcp_offset,
-                                                self.reset_q_tolerance_mm, self.reset_q_tolerance_deg)
+        bad = reset_q_mismatch(self.reset_q, self.reset_poses, self.tcp_offset, self.reset_q_tolerance_mm,
+                               self.reset_q_tolerance_deg) if self.reset_q else None
         if bad:
             raise ValueError(f"{where}: {bad}")
         super().validate(where)
