@@ -772,7 +772,7 @@ class LoadedPolicy:
         self.kind, self.cfg = kind, cfg
         self.device = pick_device(device)
         # the weights come from the file: no pretrained file is read, the random init is overwritten
-        self.encoder, self.actor = make_policy_nets(dataclasses.replace(cfg, allow_random=True, pretrained=None),
+        self.encoder, self.actor = make_policy_nets(dataclasses.replace(cfg, pretrained=encoders.RESTORED),
                                                     self.device)
         self.encoder.eval()
         self.actor.eval()

@@ -698,6 +698,9 @@ def random_shift_cells(x: torch.Tensor, pad: int = 1, generator: torch.Generator
     return (out, d) if return_shift else out
 
 
+RESTORED = "<restored from a checkpoint>"  # pretrained= for nets whose weights a checkpoint then loads
+
+
 def make_encoder(kind: str, *, pretrained: str | None = None, allow_random: bool = False, **kw) -> nn.Module:
     """Build an encoder by name: one of ENCODER_KINDS.
 
@@ -705,19 +708,26 @@ def make_encoder(kind: str, *, pretrained: str | None = None, allow_random: bool
     our .pt; depth-pretrained: our .pt). Without it: ResNet18 looks in torch hub's cache, ResNet10 in
     weights/resnet10.pt and ~/.serl/, voxnet-pretrained uses the shipped weights/voxnet_sim.pt, depth-pretrained
     weights/depth_sim.pt. If nothing is found: FileNotFoundError, unless allow_random=True (a warning, then random
-    weights). kw go to the encoder class (pooling=, amp=, channels_last=, widths=, freeze_trunk=, ...)."""
+    weights). pretrained=RESTORED: the architecture only, its frozen layers as with weights (PointNet: as from
+    scratch), no file read and no warning, for a checkpoint to load over (agents.load_policy). kw go to the encoder
+    class (pooling=, amp=, channels_last=, widths=, freeze_trunk=, ...)."""
     if kind not in ENCODER_KINDS:
         raise ValueError(f"unknown encoder kind {kind!r}; choose from {', '.join(ENCODER_KINDS)}")
+    restored = pretrained == RESTORED
+    if restored:
+        pretrained = None
     if pretrained is not None and kind in ("depth", "voxnet"):
         raise ValueError(f"{kind}: takes no pretrained weights (trained from scratch); got pretrained={pretrained!r}"
                          f"{' - did you mean voxnet-pretrained?' if kind == 'voxnet' else ''}")
     if kind in ("resnet18", "resnet10"):
-        return _load_resnet(ResNetEncoder(kind, **kw), pretrained, allow_random)
+        enc = ResNetEncoder(kind, **kw)
+        return enc if restored else _load_resnet(enc, pretrained, allow_random)
     if kind == "depth":
         return DepthEncoder(**kw)
     if kind == "depth-pretrained":
-        return _load_pretrained(DepthEncoder(frozen=True, **kw), pretrained, DEPTH_SIM_WEIGHTS, allow_random,
-                                "depth --source sim", "convs")
+        enc = DepthEncoder(frozen=True, **kw)
+        return enc if restored else _load_pretrained(enc, pretrained, DEPTH_SIM_WEIGHTS, allow_random,
+                                                     "depth --source sim", "convs")
     if kind == "pointnet":                    # from scratch, or with a pretrained file its MLP frozen
         if pretrained is None:
             return PointNetEncoder(**kw)
@@ -726,8 +736,9 @@ def make_encoder(kind: str, *, pretrained: str | None = None, allow_random: bool
     kw = {"widths": VOXNET_WIDTHS[kind], **kw}
     if kind == "voxnet":
         return VoxNet(frozen=False, **kw)
-    return _load_pretrained(VoxNet(frozen=True, **kw), pretrained, VOXNET_SIM_WEIGHTS, allow_random,
-                            "voxnet --source sim", "conv1/conv2")
+    enc = VoxNet(frozen=True, **kw)
+    return enc if restored else _load_pretrained(enc, pretrained, VOXNET_SIM_WEIGHTS, allow_random,
+                                                 "voxnet --source sim", "conv1/conv2")
 
 
 def _load_resnet(enc: ResNetEncoder, pretrained: str | None, allow_random: bool) -> ResNetEncoder:
@@ -738,8 +749,7 @@ def _load_resnet(enc: ResNetEncoder, pretrained: str | None, allow_random: bool)
     if path is not None:
         enc.load_weights(path)
     elif allow_random:
-        _warn_once(kind, f"{kind}: no pretrained weights found, using RANDOM frozen weights (allow_random=True; "
-                         f"fine when a checkpoint restores them)")
+        _warn_once(kind, f"{kind}: no pretrained weights found, using RANDOM frozen weights (allow_random=True)")
     elif kind == "resnet18":
         raise FileNotFoundError(f"resnet18: ImageNet weights not found; download {RESNET18_URL} into "
                                 f"{os.path.join(torch.hub.get_dir(), 'checkpoints')}/ (or pass pretrained=PATH, or "

@@ -2620,6 +2620,30 @@ def test_agents_load_policy_roundtrip_and_errors(tmp_path):
         agents.load_policy(str(tmp_path / "missing.pt"))
 
 
+def test_agents_load_policy_reads_no_pretrained_file(tmp_path, monkeypatch):
+    """A policy file holds its encoder's weights: load_policy builds the architecture without looking for a
+    pretrained file (none here: no RANDOM-weights warning, no FileNotFoundError) and acts as the saved agent."""
+    import encoders
+    import files
+    torch, agents = _ag_setup()
+    monkeypatch.setattr(encoders, "VOXNET_SIM_WEIGHTS", str(tmp_path / "none.pt"))
+    monkeypatch.setattr(encoders, "WEIGHTS_DIR", str(tmp_path))
+    monkeypatch.setenv("HOME", str(tmp_path))
+    rng = np.random.default_rng(0)
+    for enc, key, shape in (("resnet10", "rgb", (128, 128, 3)), ("voxnet-pretrained", "voxel", (50, 50, 40))):
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")                                 # random "pretrained" weights
+            ag = agents.SACAgent(agents.AgentConfig(obs_keys=("state", key), encoder=enc, allow_random=True,
+                                                    augment=False, ensemble=2, hidden=(16,)), "cpu", seed=0)
+        files.atomic_torch_save(agents.policy_payload("sac", ag, False), str(tmp_path / f"policy-{enc}.pt"))
+        encoders._WARNED.clear()
+        with warnings.catch_warnings():
+            warnings.simplefilter("error")                                  # any warning fails the test
+            pol = agents.load_policy(str(tmp_path / f"policy-{enc}.pt"))
+        obs = {"state": rng.normal(size=27).astype(np.float32), key: rng.integers(0, 256, shape, dtype=np.uint8)}
+        assert np.allclose(pol.act(obs), ag.act(obs, deterministic=True), atol=1e-5), enc
+
+
 def test_agents_train_cli_help_and_bad_values(capsys, tmp_path, monkeypatch):
     _ag_setup()
     import train
