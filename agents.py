@@ -45,6 +45,8 @@ STATE_MASKS = {  # name -> kept indices (reference common/encoding.py::create_st
     "none": [],
     "gripper": [7, 8],
     "no_force_torque": [i for i in range(27) if not (9 <= i < 12 or 18 <= i < 21)],
+    # NOT in the reference: of the F/T only the normal force Fz (index 11) kept (docs/PRETRAINING.md, the mask)
+    "normal_force": [i for i in range(27) if not (9 <= i < 11 or 18 <= i < 21)],
     # NOT in the reference: gripper 7:9, force 9:12, pos 12:15 only (BC on the scripted demos, docs/RESULTS.md, BC)
     "gripper_force_pos": list(range(7, 15)),
 }

@@ -7,8 +7,7 @@ reset poses, safety box, force-mode and reset-motion settings; JSON-loadable) an
 (`python real_robot.py check | dry-run | calibrate`: `check` prints one pass/fail row per pre-flight check). The
 device drivers (ur_rtde factory, EPick, RealSense) are hardware.py's, the calibration calibration.py's; the control
 law is controller.py's; observation building (depth_to_uint8, voxelize) is env.py's. Hardware libraries (ur_rtde,
-pyrealsense2, open3d, pyserial) are imported lazily, only on this path; install them
-with `pip install -r requirements-real.txt`.
+pyrealsense2, open3d, pyserial) are imported lazily, only here (`pip install -r requirements-real.txt`).
 
 Constructor (env.py does `RealBackend(**kw)` with the kwargs given to `BoxPickEnv(backend="real", **kw)`):
 
@@ -160,9 +159,8 @@ class RealConfig(HardwareConfig):
         for i, p in enumerate(self.reset_poses):
             if np.any(np.asarray(p[:3]) < low) or np.any(np.asarray(p[:3]) > high):
                 raise ValueError(f"{where}: reset_poses[{i}] position {p[:3]} is outside the safety box {low}..{high}")
-        bad = reset_q_mismatch(self.reset_q, self.reset_poses, self.tcp_offset, self.reset_q_tolerance_mm,
-                               self.reset_q_tolerance_deg) if self.reset_q else None
-        if bad:
+        if self.reset_q and (bad := reset_q_mismatch(self.reset_q, self.reset_poses, self.tcp_offset,
+                                                     self.reset_q_tolerance_mm, self.reset_q_tolerance_deg)):
             raise ValueError(f"{where}: {bad}")
         super().validate(where)
         if not 0 < self.watchdog_min_hz < self.hz:
@@ -184,8 +182,7 @@ def make_config(config: "RealConfig | str | dict | None" = None, **fields) -> Re
     else:
         raise ValueError(f"config must be a RealConfig, a JSON path or a dict of RealConfig fields, got {config!r}")
     names = {f.name for f in dataclasses.fields(RealConfig)}
-    unknown = sorted(set(fields) - names)
-    if unknown:
+    if unknown := sorted(set(fields) - names):
         raise ValueError(f"real backend: unknown keyword(s) {unknown}; give RealBackend's own (config, dry_run, obs, "
                          f"controller_config) or RealConfig fields ({', '.join(sorted(names))})")
     return RealConfig.from_dict(fields, "real backend kwargs", base=base)
@@ -350,8 +347,11 @@ class RealBackend:
                 self.log(f"[real] reset: still moving at {np.linalg.norm(self._state.lin_vel):.3f} m/s after "
                          f"{self.cfg.settle_timeout_s:g} s; starting anyway")
             with self._lock:                   # the approach to the start pose does not count against the episode
-                self._truncated = False
-                self.ctrl.truncated = False
+                self._truncated, self.ctrl.truncated = False, False
+                p_kpa, obj = self._pressure, self._obj
+            if self.gripper is not None and obj == OBJ_NONE and pressure_register(p_kpa) > 0:  # check's row, per reset
+                self.log(f"[real] reset: no object, yet the vacuum read-back is {p_kpa:+.1f} kPa and registers vacuum "
+                         f"(the policy sees a seal in free air): pump on, cup blocked, offset or a wander")
             with self._tick_cv:
                 self._last_goal = self._ticks      # the episode's step clock starts now
         except BaseException:

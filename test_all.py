@@ -2050,6 +2050,29 @@ def test_agents_batched_ensemble_equals_members():
 
 
 # the learner's speed tricks (fast.py), each equal to the plain operation
+def test_agents_state_masks_pass_exactly_their_dims():
+    """Each named mask: the nets see the kept dims of the 27-D state, in order, and nothing of the others;
+    no_force_torque drops the 6 F/T dims, normal_force keeps only Fz of them."""
+    torch, agents = _ag_setup()
+    from backend import STATE_LAYOUT
+    L = {k: list(range(27))[v] for k, v in STATE_LAYOUT.items()}
+    ft = set(L["force"] + L["torque"])
+    expect = {"all": set(range(27)), "none": set(), "gripper": set(L["gripper"]),
+              "no_force_torque": set(range(27)) - ft, "normal_force": set(range(27)) - ft | {L["force"][2]},
+              "gripper_force_pos": set(L["gripper"] + L["force"] + L["pos"])}
+    assert set(agents.STATE_MASKS) == set(expect)
+    x = torch.randn(3, 27)
+    for name, kept in expect.items():
+        if not kept:
+            with pytest.raises(ValueError, match="gives no input"):
+                agents.ObsEncoder(("state",), "none", name)
+            continue
+        enc = agents.ObsEncoder(("state",), "none", name)
+        torch.testing.assert_close(enc({"state": x}), x[:, sorted(kept)])
+    with pytest.raises(ValueError, match="unknown"):
+        agents.state_mask_indices("no_ft")
+
+
 def test_agents_fast_dropout_mask_is_dropout_with_that_mask():
     torch, agents = _ag_setup()
     import torch.nn.functional as Fn
@@ -3613,6 +3636,26 @@ def test_real_reset_motion_and_truncation_latch():
         recv.force = [0.0] * 6
         b.reset(pos, quat)
         assert b.advance(1) is False
+    finally:
+        b.close()
+
+
+def test_real_reset_says_a_free_air_vacuum_reading():
+    """A read-back that drifts to -1.2 kPa after `check` passed: every reset with no object held says so in one line."""
+    import real_robot
+    b, recv, ctrl, grip, logs = _real_backend()
+    try:
+        pos, quat = b.nominal_start(0, np.random.default_rng(0))
+        b.reset(pos, quat)
+        assert not any("registers vacuum" in m for m in logs), logs    # atmosphere: nothing said
+        read = grip.read
+        grip.read = lambda: (read()[0] - 1.2, read()[1])                 # OBJ 3 (no object), yet -1.2 kPa
+        assert _real_until(lambda: b.state().pressure_kpa == -1.2)
+        b.reset(pos, quat)
+        said = [m for m in logs if "registers vacuum" in m]
+        assert len(said) == 1 and "\n" not in said[0] and "-1.2 kPa" in said[0], logs
+        st = b.state()                                                   # what the policy would see: a seal
+        assert st.obj_status == 3 and real_robot.grip_status(st.obj_status, st.pressure_kpa) == 1.0
     finally:
         b.close()
 
