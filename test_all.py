@@ -2609,10 +2609,12 @@ def test_agents_shipped_policies_load_and_pick_a_box():
                                   ("policies/rlpd-depth-frozen.pt", True, "depth-pretrained"),
                                   ("policies/rlpd-depth-frozen-dr.pt", True, "depth-pretrained"),
                                   ("policies/rlpd-voxel-frozen-sym-dr-noft.pt", True, "voxnet-pretrained"),
-                                  ("policies/rlpd-pointnet-frozen-dr-noft.pt", False, "pointnet")):
+                                  ("policies/rlpd-pointnet-frozen-dr-noft.pt", False, "pointnet"),
+                                  ("policies/rlpd-depth-shapes-frozen-dr-fz.pt", True, "depth-pretrained")):
             pol = agents.load_policy(path)
             assert pol.cfg.freeze_encoder is frozen and pol.cfg.encoder == enc
-            assert pol.cfg.state_mask == ("no_force_torque" if path.endswith("-noft.pt") else "all")
+            mask = {"noft": "no_force_torque", "fz": "normal_force"}.get(path[:-3].rsplit("-", 1)[1], "all")
+            assert pol.cfg.state_mask == mask, path
             # = evaluate.py's first episode
             ep = episodes.rollout(pol, envs[pol.cfg.obs_keys[1]], seed=0, options={"box_index": 0})
             assert ep["success"], f"{path}: did not pick box 0 from seed 0 ({ep.get('reason')})"
