@@ -413,7 +413,8 @@ class LearnerConfig:
     the reference's values (voxel-serl.md §9) unless the help says "not in the paper"."""
     pretrained: str | None = doc(None, "encoder weights file (ResNet ImageNet .pth, VoxNet .pt/.npz, depth CNN .pt); "
                                        "default: the shipped file where there is one", "encoder")
-    state_mask: str = doc("all", "which of the 27 state dims the nets see (gripper_force_pos: not in the paper)",
+    state_mask: str = doc("all", "which of the 27 state dims the nets see (no_force_torque: no F/T; normal_force: of "
+                                 "the F/T only Fz; gripper_force_pos and normal_force: not in the paper)",
                           "agent", choices=tuple(STATE_MASKS))
     hidden: tuple = doc((256, 256), "actor and critic MLP widths", "agent")
     ensemble: int = doc(10, "critic ensemble size E (REDQ / RLPD)", "agent")
