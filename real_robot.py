@@ -85,12 +85,12 @@ TASK_FRAME = [0.0] * 6       # forceMode task frame = robot base (voxel-serl.md 
 SELECTION = [1] * 6          # all axes compliant (voxel-serl.md §4)
 FORCE_MODE_TYPE = 2          # forceMode type 2: force frame not transformed (voxel-serl.md §4)
 OBJ_NONE = 3                 # EPick gOBJ 3: no object (0 regulating, 1 / 2 object at min / max vacuum; sim.md §6)
+free_air_vacuum = lambda obj, kpa: obj in (0, OBJ_NONE) and pressure_register(kpa) > 0  # no object, a seal in the state
 # the backend's own timings (our choices)
 RELEASE_WAIT_S = 1.0         # s, the reset waits at most this for the box to drop (read-back OBJ_NONE)
 FT_ZERO_SETTLE_S = 0.05      # s, pause after zeroFtSensor
 SETTLE_MIN_S = 0.2           # s, the move to the start pose runs at least this long before |v| is checked
-STALL_SLACK = 4.0            # a wait for n ticks fails after STALL_SLACK x their nominal time + STALL_MARGIN_S
-STALL_MARGIN_S = 2.0         # s
+STALL_SLACK, STALL_MARGIN_S = 4.0, 2.0   # a wait for n ticks fails after STALL_SLACK x their time + STALL_MARGIN_S s
 OVERRUN_RESET_TICKS = 4      # a control tick this many periods late (40 ms at 100 Hz) re-anchors the clock
 RECONNECT_PAUSE_S = 0.5      # s, between RTDE reconnect attempts
 JOIN_TIMEOUT_S = 5.0         # s, per thread at close
@@ -349,7 +349,7 @@ class RealBackend:
             with self._lock:                   # the approach to the start pose does not count against the episode
                 self._truncated, self.ctrl.truncated = False, False
                 p_kpa, obj = self._pressure, self._obj
-            if self.gripper is not None and obj == OBJ_NONE and pressure_register(p_kpa) > 0:  # check's row, per reset
+            if self.gripper is not None and free_air_vacuum(obj, p_kpa):     # `check`'s gripper row, at every reset
                 self.log(f"[real] reset: no object, yet the vacuum read-back is {p_kpa:+.1f} kPa and registers vacuum "
                          f"(the policy sees a seal in free air): pump on, cup blocked, offset or a wander")
             with self._tick_cv:
@@ -868,7 +868,7 @@ def _check(kw: dict) -> int:
                 time.sleep(CHECK_READ_S)
                 reads.append(b.state())
             kpa = [r.pressure_kpa for r in reads]
-            n = sum(r.obj_status in (0, OBJ_NONE) and pressure_register(r.pressure_kpa) > 0 for r in reads)
+            n = sum(free_air_vacuum(r.obj_status, r.pressure_kpa) for r in reads)
             why = f"; no object, yet {n} of {len(reads)} reads register vacuum: pump on, cup blocked, offset or wander"
             rows.append(("gripper", n == 0, f"{b.cfg.gripper}: {min(kpa):+.1f} .. {max(kpa):+.1f} kPa over "
                                             f"{len(reads)} reads, OBJ {reads[-1].obj_status}{why if n else ''}"))

@@ -2049,7 +2049,6 @@ def test_agents_batched_ensemble_equals_members():
     assert not torch.allclose(q[0], q[1])                                   # members really differ
 
 
-# the learner's speed tricks (fast.py), each equal to the plain operation
 def test_agents_state_masks_pass_exactly_their_dims():
     """Each named mask: the nets see the kept dims of the 27-D state, in order, and nothing of the others;
     no_force_torque drops the 6 F/T dims, normal_force keeps only Fz of them."""
@@ -2073,6 +2072,7 @@ def test_agents_state_masks_pass_exactly_their_dims():
         agents.state_mask_indices("no_ft")
 
 
+# the learner's speed tricks (fast.py), each equal to the plain operation
 def test_agents_fast_dropout_mask_is_dropout_with_that_mask():
     torch, agents = _ag_setup()
     import torch.nn.functional as Fn
