@@ -349,7 +349,7 @@ class RealBackend:
             with self._lock:                   # the approach to the start pose does not count against the episode
                 self._truncated, self.ctrl.truncated = False, False
                 p_kpa, obj = self._pressure, self._obj
-            if self.gripper is not None and free_air_vacuum(obj, p_kpa):     # `check`'s gripper row, at every reset
+            if free_air_vacuum(obj, p_kpa):    # `check`'s gripper row, at every reset (no gripper: 0 kPa, OBJ_NONE)
                 self.log(f"[real] reset: no object, yet the vacuum read-back is {p_kpa:+.1f} kPa and registers vacuum "
                          f"(the policy sees a seal in free air): pump on, cup blocked, offset or a wander")
             with self._tick_cv:
