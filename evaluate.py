@@ -8,6 +8,7 @@
     python evaluate.py --suite robustness --suite-policies bt expert    # policies x perturbations, seen and unseen
     python evaluate.py --table runs/depth-s1 runs/depth-s2 r3.json      # across seeds: mean, bootstrap CI, IQM
     python evaluate.py --sensitivity camera --episodes 16              # what camera perturbations do to the inputs
+    python evaluate.py --sensitivity sensor --episodes 16              # ... and sensor ones to the state's F/T dims
 
 --policy: bt (the paper's behaviour tree), expert (the privileged scripted expert, sim only) or a training run
 directory / checkpoint file (agents.load_policy). --boxes: seen | unseen | FILE.json (env.load_boxes).
@@ -26,7 +27,8 @@ Learned policies run in fp32, so the numbers are the same on every CPU; --bf16 r
 --sensitivity camera (or ';'-separated camera specs) replays the expert's clean episodes under each camera
 perturbation (same seeds, same actions, so the same motion) and prints how much each input changes and how far each
 frozen shape-pretrained trunk (recipes.SHAPES) moves, as a share of the spread between clean frames
-(`input_sensitivity`).
+(`input_sensitivity`); --sensitivity sensor does the same for the suite's F/T and pressure rows and the state's
+sensor dims: each dim's RMS change over its clean spread (`state_sensitivity`).
 --video writes the wrist RGB view beside a third-person view for the first --video-episodes episodes;
 --plot writes the voxel grid and both depth images at three moments of one episode (like the paper's Fig. 3).
 """
@@ -70,8 +72,9 @@ class Args:
                      "protocol")
     suite_policies: tuple[str, ...] = doc(("bt", "expert"), "the policies of --suite", "protocol")
     suite_boxes: str = doc("seen,unseen", "comma-separated box sets / JSON files of --suite", "protocol")
-    sensitivity: str = doc("", "camera (the suite's camera rows) | SPEC;SPEC;...: input and frozen-trunk change "
-                           "under camera perturbations, on --boxes", "protocol")
+    sensitivity: str = doc("", "camera | sensor (the suite's camera or sensor rows) | SPEC;SPEC;...: input and "
+                           "frozen-trunk change under camera perturbations, or the state's sensor dims' change under "
+                           "sensor ones, on --boxes", "protocol")
     backend: Literal["pybullet", "real"] = doc("pybullet", "pybullet | real (then give --env-kw)", "env")
     env_kw: str = doc("", "JSON object of extra BoxPickEnv / backend kwargs, e.g. '{\"robot_ip\": \"192.168.1.10\"}'",
                       "env")
@@ -342,8 +345,14 @@ def suite_table(cells: list[dict], policies, specs, sets) -> str:
 
 
 # ---------------------------------------------------------------------------------------- sensitivity
-CAMERA_SPECS = tuple(sp for sp in perturb_mod.SUITE if sp != "clean" and
-                     all(perturb_mod.PERTURBATIONS[k][0] == "camera" for k in perturb_mod.parse(sp)))
+def _suite_rows(kind: str) -> tuple:
+    return tuple(sp for sp in perturb_mod.SUITE if sp != "clean" and
+                 all(perturb_mod.PERTURBATIONS[k][0] == kind for k in perturb_mod.parse(sp)))
+
+
+CAMERA_SPECS, SENSOR_SPECS = _suite_rows("camera"), _suite_rows("sensor")
+# the state's sensor dims (STATE_LAYOUT: gripper 7:9, force 9:12, torque 18:21), in the state's scaled units
+SENSOR_DIMS = {"pressure": 7, "grip": 8, "Fx": 9, "Fy": 10, "Fz": 11, "Tx": 18, "Ty": 19, "Tz": 20}
 SENSITIVITY_EVERY = 2   # --sensitivity compares every 2nd frame (consecutive frames are much alike)
 
 
@@ -362,10 +371,10 @@ class _Replay:
         return self.actions[min(self.t - 1, len(self.actions) - 1)]
 
 
-def _expert_frames(boxes: str, args: Args, spec: str, actions=None):
-    """Every SENSITIVITY_EVERY-th observation (all keys) of args.episodes expert episodes (or replays of `actions`)
+def _expert_frames(boxes: str, args: Args, spec: str, actions=None, keys=env_mod.OBS_KEYS):
+    """Every SENSITIVITY_EVERY-th observation (`keys`) of args.episodes expert episodes (or replays of `actions`)
     under `spec`; returns ({key: (N, ...)}, [actions per episode])."""
-    e = make_env(boxes, env_mod.OBS_KEYS, args, perturb=spec)
+    e = make_env(boxes, keys, args, perturb=spec)
     frames, acts = [], []
     try:
         for i in range(args.episodes):
@@ -419,8 +428,36 @@ def input_sensitivity(boxes: str, args: Args, specs) -> list[dict]:
     return rows
 
 
+def state_sensitivity(boxes: str, args: Args, specs) -> list[dict]:
+    """Per sensor spec and per sensor dim of the state (SENSOR_DIMS): the RMS change of the reading over the spread
+    (standard deviation) of the clean reading across the expert's frames: below 1 the reading still says more than
+    the perturbation hides; far above 1 the dim is mostly perturbation. The first row ("clean spread") is the spread
+    itself. Episode i as in input_sensitivity; the motion is checked to be the clean one (pose dims unchanged)."""
+    bad = [k for sp in specs for k in perturb_mod.parse(sp) if perturb_mod.PERTURBATIONS[k][0] != "sensor"]
+    if bad:
+        die(f"--sensitivity: {bad[0]} is not a sensor perturbation (sensor: "
+            f"{', '.join(k for k, v in perturb_mod.PERTURBATIONS.items() if v[0] == 'sensor')})")
+    pose = np.r_[env_mod.STATE_LAYOUT["pos"], env_mod.STATE_LAYOUT["mrp"]]
+    clean, acts = _expert_frames(boxes, args, "", None, ("state",))
+    spread = {n: float(clean["state"][:, j].std()) for n, j in SENSOR_DIMS.items()}
+    rows = [dict(perturb="clean spread", frames=len(clean["state"]), **spread)]
+    for sp in specs:
+        p, _ = _expert_frames(boxes, args, sp, acts, ("state",))
+        if not np.array_equal(p["state"][:, pose], clean["state"][:, pose]):
+            die(f"--sensitivity: {sp} changed the motion (the replay left the expert's path)")
+        change = np.sqrt(np.mean((p["state"] - clean["state"]) ** 2, axis=0))
+        rows.append(dict(perturb=sp, frames=len(p["state"]),
+                         **{n: float(change[j]) / max(spread[n], 1e-9) for n, j in SENSOR_DIMS.items()}))
+        print(f"{sp}: " + ", ".join(f"{n} {rows[-1][n]:.2f}" for n in SENSOR_DIMS), flush=True)
+    return rows
+
+
 def sensitivity_table(rows: list[dict]) -> str:
-    """Markdown of input_sensitivity's rows."""
+    """Markdown of input_sensitivity's or state_sensitivity's rows."""
+    if rows and "Fz" in rows[0]:
+        lines = ["| perturbation | " + " | ".join(SENSOR_DIMS) + " |", "|---|" + "---:|" * len(SENSOR_DIMS)]
+        return "\n".join(lines + [f"| `{r['perturb']}` | " + " | ".join(f"{r[n]:.2f}" for n in SENSOR_DIMS) + " |"
+                                   for r in rows])
     names = list(recipes.SHAPES)
     lines = ["| perturbation | voxels changed (1 - IoU) | depth change [of 255] | RGB change [of 255] | "
              + " | ".join(f"{n} trunk shift" for n in names) + " |", "|---|" + "---:|" * (3 + len(names))]
@@ -533,11 +570,16 @@ def main(argv=None):
         if args.perturb:
             die("--sensitivity compares its own specs with the clean sim: give them there, not by --perturb")
         _check_boxes(args.boxes)
-        rows = input_sensitivity(args.boxes, args, CAMERA_SPECS if args.sensitivity == "camera"
-                                 else suite_specs(args.sensitivity, "--sensitivity"))
+        specs = {"camera": CAMERA_SPECS, "sensor": SENSOR_SPECS}.get(args.sensitivity) or suite_specs(
+            args.sensitivity, "--sensitivity")
+        kinds = {perturb_mod.PERTURBATIONS[k][0] for sp in specs for k in perturb_mod.parse(sp)}
+        sensor = kinds == {"sensor"}
+        rows = (state_sensitivity if sensor else input_sensitivity)(args.boxes, args, specs)
         print(f"\n{args.episodes} expert episodes on {args.boxes}, seed {args.seed}, one frame in {SENSITIVITY_EVERY} "
-              f"({rows[0]['frames'] if rows else 0} frames); trunk shift = median distance from the clean output / "
-              f"median distance between clean frames\n")
+              f"({rows[0]['frames'] if rows else 0} frames); " + (
+                  "per state dim, the RMS change of the reading / the clean reading's spread (first row: the spread, "
+                  "in the state's units)\n" if sensor else "trunk shift = median distance from the clean output / "
+                  "median distance between clean frames\n"))
         print(sensitivity_table(rows))
         if args.json and not (args.table or args.policy or args.suite):
             episodes.write_json(args.json, rows)

@@ -786,6 +786,24 @@ def test_rb_sensitivity_extrinsics_move_only_the_fused_grid(capsys):
     assert "--sensitivity compares its own specs" in capsys.readouterr().err
 
 
+def test_rb_sensitivity_sensor_noise_reaches_only_its_dims(capsys):
+    """--sensitivity sensor replays the expert under sensor perturbations: F/T noise changes the six F/T dims and not
+    the gripper's, the pressure noise the reverse; the tared bias leaves the reading as it was; and Fz, which carries
+    the contact and the load, keeps a clean spread above the noise where the other F/T dims do not."""
+    import evaluate
+    args = evaluate.parse_args(["--episodes", "2", "--no-progress"])
+    spread, bias, ft, pres = evaluate.state_sensitivity("seen", args, ("ft_bias=3", "ft_noise=1", "pressure_noise=1"))
+    f_t = ("Fx", "Fy", "Fz", "Tx", "Ty", "Tz")
+    assert spread["Fz"] > 1.0 and all(bias[n] < 1e-6 for n in evaluate.SENSOR_DIMS), (spread, bias)
+    assert all(ft[n] > 0 for n in f_t) and ft["pressure"] == ft["grip"] == 0.0, ft
+    assert ft["Fz"] < 1.0 < min(ft["Fx"], ft["Fy"], ft["Tz"]), ft
+    assert pres["pressure"] > 0 and all(pres[n] == 0.0 for n in f_t), pres
+    assert "| `ft_noise=1` | 0.00 | 0.00 |" in evaluate.sensitivity_table([spread, bias, ft, pres])
+    with pytest.raises(SystemExit):
+        evaluate.state_sensitivity("seen", args, ("stale",))
+    assert "--sensitivity: stale is not a sensor perturbation" in capsys.readouterr().err
+
+
 def test_rb_hard_boxes_load_and_bad_fields_are_one_line(tmp_path):
     import json
 
