@@ -573,6 +573,9 @@ def main(argv=None):
         specs = {"camera": CAMERA_SPECS, "sensor": SENSOR_SPECS}.get(args.sensitivity) or suite_specs(
             args.sensitivity, "--sensitivity")
         kinds = {perturb_mod.PERTURBATIONS[k][0] for sp in specs for k in perturb_mod.parse(sp)}
+        if kinds not in ({"camera"}, {"sensor"}):
+            die("--sensitivity: give camera specs or sensor specs, one kind per run "
+                f"(these are {', '.join(sorted(kinds)) or 'no perturbation'})")
         sensor = kinds == {"sensor"}
         rows = (state_sensitivity if sensor else input_sensitivity)(args.boxes, args, specs)
         print(f"\n{args.episodes} expert episodes on {args.boxes}, seed {args.seed}, one frame in {SENSITIVITY_EVERY} "

@@ -802,6 +802,9 @@ def test_rb_sensitivity_sensor_noise_reaches_only_its_dims(capsys):
     with pytest.raises(SystemExit):
         evaluate.state_sensitivity("seen", args, ("stale",))
     assert "--sensitivity: stale is not a sensor perturbation" in capsys.readouterr().err
+    with pytest.raises(SystemExit):
+        evaluate.main(["--sensitivity", "ft_noise=1;stale", "--episodes", "1"])
+    assert "one kind per run (these are camera, sensor)" in capsys.readouterr().err
 
 
 def test_rb_hard_boxes_load_and_bad_fields_are_one_line(tmp_path):
