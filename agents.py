@@ -47,6 +47,8 @@ STATE_MASKS = {  # name -> kept indices (reference common/encoding.py::create_st
     "no_force_torque": [i for i in range(27) if not (9 <= i < 12 or 18 <= i < 21)],
     # NOT in the reference: of the F/T only the normal force Fz (index 11) kept (docs/PRETRAINING.md, the mask)
     "normal_force": [i for i in range(27) if not (9 <= i < 11 or 18 <= i < 21)],
+    # NOT in the reference: its ablation, of the F/T only Fx (a lateral force: one dim, mostly noise under ft_noise)
+    "lateral_force": [i for i in range(27) if not (10 <= i < 12 or 18 <= i < 21)],
     # NOT in the reference: gripper 7:9, force 9:12, pos 12:15 only (BC on the scripted demos, docs/RESULTS.md, BC)
     "gripper_force_pos": list(range(7, 15)),
 }
@@ -414,7 +416,8 @@ class LearnerConfig:
     pretrained: str | None = doc(None, "encoder weights file (ResNet ImageNet .pth, VoxNet .pt/.npz, depth CNN .pt); "
                                        "default: the shipped file where there is one", "encoder")
     state_mask: str = doc("all", "which of the 27 state dims the nets see (no_force_torque: no F/T; normal_force: of "
-                                 "the F/T only Fz; gripper_force_pos and normal_force: not in the paper)",
+                                 "the F/T only Fz, lateral_force only Fx;"
+                                 " these and gripper_force_pos: not in the paper)",
                           "agent", choices=tuple(STATE_MASKS))
     hidden: tuple = doc((256, 256), "actor and critic MLP widths", "agent")
     ensemble: int = doc(10, "critic ensemble size E (REDQ / RLPD)", "agent")

@@ -2072,13 +2072,14 @@ def test_agents_batched_ensemble_equals_members():
 
 def test_agents_state_masks_pass_exactly_their_dims():
     """Each named mask: the nets see the kept dims of the 27-D state, in order, and nothing of the others;
-    no_force_torque drops the 6 F/T dims, normal_force keeps only Fz of them."""
+    no_force_torque drops the 6 F/T dims, normal_force keeps only Fz of them, lateral_force only Fx."""
     torch, agents = _ag_setup()
     from backend import STATE_LAYOUT
     L = {k: list(range(27))[v] for k, v in STATE_LAYOUT.items()}
     ft = set(L["force"] + L["torque"])
     expect = {"all": set(range(27)), "none": set(), "gripper": set(L["gripper"]),
               "no_force_torque": set(range(27)) - ft, "normal_force": set(range(27)) - ft | {L["force"][2]},
+              "lateral_force": set(range(27)) - ft | {L["force"][0]},
               "gripper_force_pos": set(L["gripper"] + L["force"] + L["pos"])}
     assert set(agents.STATE_MASKS) == set(expect)
     x = torch.randn(3, 27)
