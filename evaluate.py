@@ -351,8 +351,9 @@ def _suite_rows(kind: str) -> tuple:
 
 
 CAMERA_SPECS, SENSOR_SPECS = _suite_rows("camera"), _suite_rows("sensor")
-# the state's sensor dims (STATE_LAYOUT: gripper 7:9, force 9:12, torque 18:21), in the state's scaled units
-SENSOR_DIMS = {"pressure": 7, "grip": 8, "Fx": 9, "Fy": 10, "Fz": 11, "Tx": 18, "Ty": 19, "Tz": 20}
+# the state's sensor dims (STATE_LAYOUT's gripper: register, status; force; torque), in the state's scaled units
+SENSOR_DIMS = dict(zip(("pressure", "grip", "Fx", "Fy", "Fz", "Tx", "Ty", "Tz"), [
+    i for part in ("gripper", "force", "torque") for i in range(env_mod.STATE_DIM)[env_mod.STATE_LAYOUT[part]]]))
 SENSITIVITY_EVERY = 2   # --sensitivity compares every 2nd frame (consecutive frames are much alike)
 
 
