@@ -2682,7 +2682,8 @@ def test_agents_load_policy_reads_no_pretrained_file(tmp_path, monkeypatch):
         with warnings.catch_warnings():
             warnings.simplefilter("ignore")                                 # random "pretrained" weights
             ag = agents.SACAgent(agents.AgentConfig(obs_keys=("state", key), encoder=enc, allow_random=True,
-                                                    augment=False, ensemble=2, hidden=(16,)), "cpu", seed=0)
+                                                    augment=False, ensemble=2, hidden=(16,), bf16=False),
+                                 "cpu", seed=0)   # fp32, as load_policy's default: on a bf16 CPU the two would differ
         files.atomic_torch_save(agents.policy_payload("sac", ag, False), str(tmp_path / f"policy-{enc}.pt"))
         encoders._WARNED.clear()
         with warnings.catch_warnings():
