@@ -524,7 +524,9 @@ def act_once(encoder: nn.Module, actor: nn.Module, obs_keys, obs: dict, device, 
     modes = encoder.training, actor.training
     encoder.eval()
     actor.eval()
+    dt = next(actor.parameters()).dtype                 # float32, or float64 in an fp64 policy (LoadedPolicy)
     o = {k: torch.as_tensor(np.asarray(obs[k])[None], device=device) for k in obs_keys}
+    o = {k: v.to(dt) if v.is_floating_point() else v for k, v in o.items()}   # the state; images stay uint8
     a, _ = actor(encoder(o), deterministic)
     encoder.train(modes[0])
     actor.train(modes[1])
@@ -769,6 +771,9 @@ def policy_payload(kind: str, agent, symmetry: bool, extra: dict | None = None) 
             **(extra or {})}
 
 
+PRECISIONS = ("fp64", "fp32", "bf16", "run")   # how a loaded policy computes (LoadedPolicy.use_precision)
+
+
 class LoadedPolicy:
     """policy contract: reset(seed), act(obs) -> (7,) float32, deterministic (tanh of the mean; BC: clipped mean),
     with the run's symmetry and state mask applied internally."""
@@ -787,11 +792,22 @@ class LoadedPolicy:
         # cfg.ft_filter applied here, unless the env this policy acts in applies it (agent_env: ft_filter=False)
         self.filt = FTFilter(cfg.ft_filter) if ft_filter and cfg.ft_filter else None
         self.deterministic = True  # the async actor process samples (False); evaluation uses the mode
+        self.precision = "fp32"    # as built; load_policy sets fp64 (use_precision)
 
-    def use_bf16(self, on: bool | None) -> "LoadedPolicy":
-        """bf16 autocast in the policy's encoder: False = fp32 (the same numbers on every CPU), True = bf16 where
-        supported, None = the run's config (cfg.bf16; None there: wherever bf16 runs natively)."""
-        encoders.set_amp(self.encoder, self.cfg.bf16 if on is None else on)
+    def use_precision(self, precision: str) -> "LoadedPolicy":
+        """How the nets compute (PRECISIONS): fp64 = float64 weights and activations, the action rounded to float32:
+        the same numbers on every CPU (the kernels differ between CPU kinds, oneDNN's AVX2 and AVX-512 convolutions
+        sum in different orders, but in float64 that moves the 16th digit, which the float32 action drops); fp32 =
+        faster, but one rounding in an fp32 sum can change a later step, so a 30-episode rate can move by a few
+        episodes between CPU kinds (docs/RESULTS.md, "How a number is measured"); bf16 = bf16 autocast in the
+        encoder where supported; run = the run's config (cfg.bf16; None there: wherever bf16 runs natively)."""
+        if precision not in PRECISIONS:
+            raise ValueError(f"precision must be one of {', '.join(PRECISIONS)}, got {precision!r}")
+        dtype = torch.float64 if precision == "fp64" else torch.float32
+        self.encoder.to(dtype)
+        self.actor.to(dtype)
+        encoders.set_amp(self.encoder, {"fp64": False, "fp32": False, "bf16": True, "run": self.cfg.bf16}[precision])
+        self.precision = precision
         return self
 
     def load_weights(self, encoder_sd, actor_sd):
@@ -813,14 +829,22 @@ class LoadedPolicy:
         return self.sym.action_to_env(a) if self.sym is not None else a
 
 
+def snapshot_policy(kind: str, agent, precision: str = "fp64") -> LoadedPolicy:
+    """The training agent's current encoder and actor as a deterministic LoadedPolicy in `precision` (copies: the
+    agent trains on untouched), for an env that applies the symmetry and the F/T filter itself (agent_env):
+    train.py's evaluations, in fp64 like evaluate.py's."""
+    return LoadedPolicy(kind, agent.cfg, agent.encoder.state_dict(), agent.actor.state_dict(), False, agent.device,
+                        ft_filter=False).use_precision(precision)
+
+
 POLICY_KEYS = ("agent", "agent_config", "encoder", "actor", "symmetry")   # what a policy payload holds (format aside)
 
 
-def load_policy(path: str, device=None, bf16: bool = False) -> LoadedPolicy:
+def load_policy(path: str, device=None, precision: str = "fp64") -> LoadedPolicy:
     """Run dir (uses its policy.pt, else checkpoint.pt) or a checkpoint/policy file -> deterministic policy object.
-    bf16: False (default) evaluates in fp32, the same numbers on every CPU; True / None: bf16 autocast as asked /
-    as the run's config says (fast.bf16_supported). A file that is not a policy, or one whose payload does not load
-    (an odd dict, keys missing, weights of another shape), is one ValueError naming the file and what is wrong."""
+    precision (LoadedPolicy.use_precision): fp64 (default: the same numbers on every CPU), fp32, bf16 or run. A
+    file that is not a policy, or one whose payload does not load (an odd dict, keys missing, weights of another
+    shape), is one ValueError naming the file and what is wrong."""
     if os.path.isdir(path):
         for name in ("policy.pt", "checkpoint.pt"):
             if os.path.exists(os.path.join(path, name)):
@@ -854,5 +878,4 @@ def load_policy(path: str, device=None, bf16: bool = False) -> LoadedPolicy:
         what = " ".join(str(e).split())   # load_state_dict's report spans lines
         raise ValueError(f"{path}: policy does not load ({type(e).__name__}: "
                          f"{what[:300] + ' ...' if len(what) > 300 else what})") from None
-    loaded.use_bf16(bf16)
-    return loaded
+    return loaded.use_precision(precision)

@@ -8,9 +8,11 @@ reference/voxel-serl.md §6-§7. Does NOT own: pretraining (pretrain.py), who tr
 loss), the speed tricks (fast.py: each called as what it computes, e.g. VoxNet's conv1 is a `fast.Conv3dStride2`).
 
 Every encoder from `make_encoder(kind)` has `.out_dim`, `.obs_key` (the observation key it reads) and
-`forward(x_uint8) -> (B, out_dim) float32`. Frozen parts have requires_grad=False, run under no_grad and stay in eval
-mode. Where a frozen prefix exists (`trunk_frozen`), forward(x) == forward_from_trunk(encode_trunk(x)) exactly: the
-replay buffers cache encode_trunk's output per observation (replay.attach_trunk_cache).
+`forward(x_uint8) -> (B, out_dim)` in the weights' dtype: float32 (bf16 autocast inside, cast back), or float64 where
+a loaded policy evaluates in fp64 (agents.LoadedPolicy: the same numbers on every CPU). Frozen parts have
+requires_grad=False, run under no_grad and stay in eval mode. Where a frozen prefix exists (`trunk_frozen`),
+forward(x) == forward_from_trunk(encode_trunk(x)) exactly: the replay buffers cache encode_trunk's output per
+observation (replay.attach_trunk_cache).
 
 Weight files:
 - ResNet18: torchvision's ImageNet state_dict (`resnet18-f37072fd.pth`: conv1.weight, bn1.*, layer1.0.conv1.weight,
@@ -79,6 +81,11 @@ def set_amp(module: nn.Module, amp: bool | None) -> None:
             m.amp = amp
 
 
+def from_autocast(out: torch.Tensor) -> torch.Tensor:
+    """An encoder's output: bf16 (from an autocast region) back to float32; float32 / float64 as they are."""
+    return out.float() if out.dtype == torch.bfloat16 else out
+
+
 def conv_out(n: int, kernel: int, stride: int = 1) -> int:
     """Output length of a VALID (unpadded) conv or pool along one axis of length n."""
     return (n - kernel) // stride + 1
@@ -127,14 +134,13 @@ class _Encoder(nn.Module):
         return self
 
     def amp_enabled(self, device: torch.device) -> bool:
-        """bf16 autocast for a forward on `device`: as asked by `amp`, or (amp None) wherever bf16 runs natively;
-        never inside fast.fp32_only()."""
-        return (True if self.amp is None else self.amp) and bf16_supported(device) and not fast.fp32_forced()
+        """bf16 autocast for a forward on `device`: as asked by `amp`, or (amp None) wherever bf16 runs natively."""
+        return (True if self.amp is None else self.amp) and bf16_supported(device)
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         with autocast_context(x.device, self.amp_enabled(x.device)):
             out = self._forward(x)
-        return out.float()
+        return from_autocast(out)
 
     @property
     def trunk_frozen(self) -> bool:
@@ -156,7 +162,7 @@ class _Encoder(nn.Module):
         """encode_trunk's output (any float dtype holding the same values) -> (B, out_dim) float32, with grad."""
         with autocast_context(t.device, self.amp_enabled(t.device)):
             out = self._head(t)
-        return out.float()
+        return from_autocast(out)
 
 
 class _PretrainedEncoder(_Encoder):
@@ -218,7 +224,7 @@ class SpatialSoftmax(nn.Module):
         self.register_buffer("pos_y", pos_y.reshape(-1), persistent=False)
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
-        att = torch.softmax(x.flatten(2).float(), dim=-1)          # (B, C, H*W)
+        att = torch.softmax(x.flatten(2).to(self.pos_x.dtype), dim=-1)  # (B, C, H*W) in fp32 (fp64 in fp64)
         return torch.cat([att @ self.pos_x, att @ self.pos_y], -1)  # (B, 2C): [x(C), y(C)]
 
 
@@ -395,7 +401,7 @@ class ResNetEncoder(_Encoder):
             rgb = rgb.expand(*rgb.shape[:-1], 3)
         s = self.image_size
         _check_shape(self.kind, rgb, (s, s, 3), "rgb")
-        x = rgb.permute(0, 3, 1, 2).float().div(PIXEL_MAX)    # (B, 128, 128, 3) -> (B, 3, 128, 128) in [0, 1]
+        x = rgb.permute(0, 3, 1, 2).to(self.mean.dtype).div(PIXEL_MAX)  # (B, 3, 128, 128) in [0, 1]
         x = ((x - self.mean) / self.std).contiguous(memory_format=self.memory_format)  # ImageNet normalisation
         with torch.no_grad():                                 # frozen trunk: stop-gradient
             return self.trunk(x)                              # (B, 512, 4, 4)
@@ -605,7 +611,7 @@ class PointNetEncoder(_PretrainedEncoder):
         rank = torch.arange(len(rows), device=x.device) - (counts.cumsum(0) - counts)[rows]  # index within sample
         keep = rank < p
         rows, cols, rank = rows[keep], cols[keep], rank[keep]
-        pts = torch.zeros(b, p, 3, device=x.device)
+        pts = torch.zeros(b, p, 3, dtype=self.coords.dtype, device=x.device)
         valid = torch.zeros(b, p, dtype=torch.bool, device=x.device)
         pts[rows, rank] = self.coords[self.order[cols]]
         valid[rows, rank] = True

@@ -22,8 +22,9 @@ policy, and get the mean over seeds with a 95 % percentile-bootstrap interval, a
 --perturb SPEC evaluates under perturb.py's perturbations (the env kw perturb); --suite robustness runs
 --suite-policies under every perturbation of perturb.SUITE (the same seeds for every policy and cell) on
 --suite-boxes and prints one markdown table; --suite clean (or a ';'-separated list of specs) runs only those.
-Learned policies run in fp32, so the numbers are the same on every CPU; --bf16 runs their encoders under bf16 autocast
-(faster where the CPU has AVX512-BF16 / AMX), and the results then name the CPU ("precision").
+Learned policies run in float64 (--precision fp64, agents.LoadedPolicy.use_precision), so the numbers are the same on
+every CPU; --precision fp32 is faster (the voxel policies about 5x) but can move a rate by an episode or two between
+CPU kinds, bf16 autocasts the encoders (faster where the CPU has AVX512-BF16 / AMX); both name the CPU ("precision").
 --sensitivity camera (or ';'-separated camera specs) replays the expert's clean episodes under each camera
 perturbation (same seeds, same actions, so the same motion) and prints how much each input changes and how far each
 frozen shape-pretrained trunk (recipes.SHAPES) moves, as a share of the spread between clean frames
@@ -62,8 +63,9 @@ class Args:
     policy: str = doc("", "bt | bt-retry | expert | RUN_DIR_OR_CHECKPOINT", "policy")
     table: tuple[str, ...] = doc((), "policies/runs to evaluate on seen and unseen; prints a markdown table", "policy")
     temporal_ensemble: bool = doc(False, "temporal ensembling, weights 0.5/0.3/0.2/0.1 (Eq. 4)", "policy")
-    bf16: bool = doc(False, "bf16 autocast in learned policies' encoders (default fp32: the same numbers on every CPU;"
-                     " bf16 ones depend on it and are printed with the CPU's name)", "policy")
+    precision: Literal["fp64", "fp32", "bf16"] = doc(
+        "fp64", "learned policies' arithmetic: fp64 gives the same numbers on every CPU; fp32 (faster) and bf16 "
+        "(autocast) ones can differ between CPU kinds and are printed with the CPU's name", "policy")
     boxes: str = doc("seen", "seen | unseen | FILE.json", "protocol")
     episodes: int = doc(30, "episodes (paper: 30)", "protocol")
     seed: int = doc(0, "episode i uses env seed seed + i", "protocol")
@@ -118,8 +120,8 @@ def _check_boxes(spec: str):
         die(f"--boxes '{spec}': {e}")
 
 
-def policy_obs_keys(spec: str, bf16: bool = False):
-    """Observation keys a policy needs; loads agent policies (lazily imports agents), in fp32 unless bf16. Returns
+def policy_obs_keys(spec: str, precision: str = "fp64"):
+    """Observation keys a policy needs; loads agent policies (lazily imports agents) in `precision`. Returns
     (keys, policy|None)."""
     if spec in ("bt", "bt-retry", "expert"):
         return ("state",), None
@@ -127,7 +129,7 @@ def policy_obs_keys(spec: str, bf16: bool = False):
         die(f"--policy '{spec}': not bt, bt-retry, expert, or an existing run directory / checkpoint file")
     try:
         import agents  # here: torch is needed only for learned policies (bt and expert evaluate without it)
-        pol = agents.load_policy(spec, bf16=bf16)
+        pol = agents.load_policy(spec, precision=precision)
     except (ValueError, FileNotFoundError, KeyError) as e:
         die(f"--policy '{spec}': {e}")
     keys = getattr(pol, "obs_keys", None) or getattr(getattr(pol, "cfg", None), "obs_keys", None)
@@ -163,7 +165,7 @@ def build_policy(spec: str, loaded, env, seed: int, keys):
 
 def run_eval(spec: str, boxes: str, args: Args, loaded=None, keys=None, perturb=None) -> dict:
     if keys is None:
-        keys, loaded = policy_obs_keys(spec, args.bf16)
+        keys, loaded = policy_obs_keys(spec, args.precision)
     perturb = args.perturb if perturb is None else perturb
     e = make_env(boxes, keys, args, perturb=perturb)
     try:
@@ -179,12 +181,12 @@ def run_eval(spec: str, boxes: str, args: Args, loaded=None, keys=None, perturb=
 
 
 def precision(loaded, args: Args) -> str:
-    """"fp32" (also every non-learned policy), or "bf16 on <CPU>" where a learned policy ran under bf16 autocast:
-    such numbers depend on the CPU (fast.bf16_supported), so they name it."""
-    if loaded is None or not args.bf16:
-        return "fp32"
+    """"fp64" (a learned policy in float64, or a policy without a net: the same numbers on every CPU), or
+    "fp32 on <CPU>" / "bf16 on <CPU>": such numbers can depend on the CPU kind, so they name it."""
+    if loaded is None or args.precision == "fp64":
+        return "fp64"
     import fast  # here: torch only for learned policies, as agents above
-    return f"bf16 on {fast.cpu_name()}"
+    return f"{args.precision} on {fast.cpu_name()}"
 
 
 # ------------------------------------------------------------------------------------------- printing
@@ -212,8 +214,8 @@ def print_result(res: dict):
     if fails:
         print("failures: " + " ".join(fails))
     print("(± = std over successful episodes, as the paper's tables; time = sim seconds)")
-    if res.get("precision", "fp32") != "fp32":
-        print(f"precision: {res['precision']} (these numbers depend on the CPU; fp32 without --bf16)")
+    if res.get("precision", "fp64") != "fp64":
+        print(f"precision: {res['precision']} (these numbers can depend on the CPU kind; not so with fp64)")
 
 
 def markdown_table(results: list[tuple[str, dict, dict]]) -> str:
@@ -320,7 +322,7 @@ def run_suite(args: Args) -> list[dict]:
         _check_boxes(b)
     cells = []
     for pol in args.suite_policies:
-        keys, loaded = policy_obs_keys(pol, args.bf16)
+        keys, loaded = policy_obs_keys(pol, args.precision)
         for sp in specs:
             for b in sets:
                 res = run_eval(pol, b, args, loaded, keys, perturb=perturb_mod.NAMED.get(sp, sp))
@@ -480,7 +482,7 @@ def _upscale(img: np.ndarray, h: int) -> np.ndarray:
 def write_video(spec: str, boxes: str, args: Args, out: str):
     """First --video-episodes episodes of the protocol: wrist RGB (left) beside env.render() (right), 10 fps."""
     import imageio.v2 as imageio
-    keys, loaded = policy_obs_keys(spec, args.bf16)
+    keys, loaded = policy_obs_keys(spec, args.precision)
     e = make_env(boxes, tuple(keys) + ("rgb",), args, render_mode="rgb_array")
     frames = []
 
@@ -517,7 +519,7 @@ def plot_fig3(spec: str, boxes: str, args: Args, out: str):
     import matplotlib
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
-    keys, loaded = policy_obs_keys(spec, args.bf16)
+    keys, loaded = policy_obs_keys(spec, args.precision)
     e = make_env(boxes, tuple(keys) + ("voxel", "depth"), args)
     try:
         pol = build_policy(spec, loaded, e, args.seed, keys)
@@ -602,7 +604,7 @@ def main(argv=None):
             if spec.endswith(".json") and os.path.isfile(spec):
                 results += load_results(spec)
                 continue
-            keys, loaded = policy_obs_keys(spec, args.bf16)
+            keys, loaded = policy_obs_keys(spec, args.precision)
             seen = run_eval(spec, "seen", args, loaded, keys)
             unseen = run_eval(spec, "unseen", args, loaded, keys)
             label = {"bt": "BT", "bt-retry": "BT (retry lost grip)", "expert": "scripted expert"}.get(
@@ -622,7 +624,7 @@ def main(argv=None):
             episodes.write_json(args.json, [dict(label=lab, seen=s, unseen=u) for lab, s, u in results])
     if args.policy:
         _check_boxes(args.boxes)
-        keys, loaded = policy_obs_keys(args.policy, args.bf16)
+        keys, loaded = policy_obs_keys(args.policy, args.precision)
         res = run_eval(args.policy, args.boxes, args, loaded, keys)
         print_result(res)
         if args.json:

@@ -1,16 +1,15 @@
 """fast.py — where the code runs and the speed tricks, kept apart so that the paper's path reads plainly.
 
 Owns: the device choice (`pick_device`: CUDA when there, else CPU), bf16 autocast where the hardware runs it
-natively (`bf16_supported`, `autocast_context`; `fp32_only` turns it off for evaluation, `cpu_name` says which CPU a
-bf16 number came from), and the speed tricks the encoders and the learner use. Each trick is a small named function
-or module that says what it computes and is tested equal to the plain operation in test_all.py; the measurements
-behind them are in docs/SPEED.md.
+natively (`bf16_supported`, `autocast_context`; evaluation runs without it, in fp64: agents.LoadedPolicy), which CPU
+an fp32 / bf16 number came from (`cpu_name`), and the speed tricks the encoders and the learner use. Each trick is a
+small named function or module that says what it computes and is tested equal to the plain operation in test_all.py;
+the measurements behind them are in docs/SPEED.md.
 """
 from __future__ import annotations
 
 import contextlib
 import platform
-import threading
 
 import torch
 
@@ -58,29 +57,6 @@ def bf16_supported(device: str | torch.device) -> bool:
         except OSError:  # not Linux: trust oneDNN
             _CPU_BF16 = bool(torch.ops.mkldnn._is_mkldnn_bf16_supported())
     return _CPU_BF16
-
-
-_FP32 = threading.local()   # .on: inside fp32_only() in this thread
-
-
-@contextlib.contextmanager
-def fp32_only():
-    """Inside this block (this thread), every encoder forward runs in fp32 whatever its amp setting: evaluation then
-    gives the same numbers on every CPU (bf16 autocast runs only where the CPU has AVX512-BF16 / AMX, so the same
-    policy scored 86.7 % with it and 80.0 % without on the unseen boxes). Training outside the block is unchanged.
-    Used by evaluate.py's learned policies (agents.load_policy, unless --bf16); train.py's evaluations call it as
-    `with fast.fp32_only(): episodes.evaluate(...)`. Nests; restores the previous state on exit."""
-    prev = getattr(_FP32, "on", False)
-    _FP32.on = True
-    try:
-        yield
-    finally:
-        _FP32.on = prev
-
-
-def fp32_forced() -> bool:
-    """True inside fp32_only() (this thread)."""
-    return getattr(_FP32, "on", False)
 
 
 def cpu_name() -> str:
@@ -146,9 +122,10 @@ def _conv_stride2_by_space_to_depth(x: torch.Tensor, conv: torch.nn.Module, divi
 
 
 class _Stride2OneChannelConv:
-    """forward(x) = conv(x.float() / input_divisor) for x (B, 1, *S) of any dtype (raw uint8 sensor values), where
-    the conv has 1 input channel, stride 2 and no padding. Under bf16 autocast it runs as the space-to-depth conv
-    above (the same sums in bf16), else as the plain conv. Parameters and state_dict keys are the conv's own."""
+    """forward(x) = conv(x / input_divisor) in the weight's dtype for x (B, 1, *S) of any dtype (raw uint8 sensor
+    values), where the conv has 1 input channel, stride 2 and no padding. Under bf16 autocast it runs as the
+    space-to-depth conv above (the same sums in bf16), else as the plain conv. Parameters and state_dict keys are the
+    conv's own."""
 
     def _check_one_channel(self, input_divisor: float) -> None:
         if self.in_channels != 1 or self.padding not in ((0, 0), (0, 0, 0)):
@@ -158,7 +135,7 @@ class _Stride2OneChannelConv:
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         if bf16_autocast_on(x.device):
             return _conv_stride2_by_space_to_depth(x.squeeze(1), self, self.input_divisor)
-        x = x.float()
+        x = x.to(self.weight.dtype)                           # float32 (float64 in an fp64 policy)
         if self.input_divisor != 1.0:
             x = x.div(self.input_divisor)
         return super().forward(x)

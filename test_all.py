@@ -1066,10 +1066,11 @@ def test_harden_policy_file_odd_dicts_one_value_error(tmp_path, capsys):
     assert err.startswith("evaluate.py: error: --policy") and "odd0.pt" in err and len(err.splitlines()) == 1
 
 
-def test_harden_policy_evaluates_fp32_on_every_cpu(monkeypatch, tmp_path, capsys):
-    """Evaluation gives the same numbers on every CPU: agents.load_policy is fp32 unless asked (bf16=True /
-    evaluate.py --bf16), even where bf16 would run natively (here faked: fast._CPU_BF16 = True); fast.fp32_only()
-    does the same for a training agent (what train.py's evaluations call)."""
+def test_harden_policy_evaluates_fp64_by_default_and_bf16_only_when_asked(monkeypatch, tmp_path, capsys):
+    """agents.load_policy computes in float64 unless asked (precision fp32 / bf16 / run = evaluate.py --precision),
+    even where bf16 would run natively (here faked: fast._CPU_BF16 = True); the fp64 action is float32 and within
+    float32 rounding of the fp32 one (the same function); train.py evaluates a snapshot of the training agent in fp64
+    (agents.snapshot_policy) however the agent trains."""
     import fast
     torch, agents = _ag_setup()
     path = "policies/drq-voxel.pt"
@@ -1079,29 +1080,83 @@ def test_harden_policy_evaluates_fp32_on_every_cpu(monkeypatch, tmp_path, capsys
     o = {k: torch.as_tensor(obs[k][None]) for k in ("state", "voxel")}
     monkeypatch.setattr(fast, "_CPU_BF16", False)          # a CPU without native bf16
     plain = agents.load_policy(path)
-    want_a, want_f = plain.act(obs), plain.encoder(o)
+    assert plain.precision == "fp64" and all(p.dtype == torch.float64 for p in plain.encoder.parameters())
+    want_a = plain.act(obs)
+    want_f = agents.load_policy(path, precision="fp32").encoder(o)
+    assert want_a.dtype == np.float32 and want_f.dtype == torch.float32
+    assert np.abs(want_a - agents.load_policy(path, precision="fp32").act(obs)).max() < 1e-5
     monkeypatch.setattr(fast, "_CPU_BF16", True)           # a CPU with it
-    assert torch.equal(agents.load_policy(path).encoder(o), want_f)
     assert np.array_equal(agents.load_policy(path).act(obs), want_a)
-    auto = agents.load_policy(path, bf16=None)              # the run's config: bf16 wherever native
+    assert torch.equal(agents.load_policy(path, precision="fp32").encoder(o), want_f)
+    auto = agents.load_policy(path, precision="run")        # the run's config: bf16 wherever native
     assert auto.cfg.bf16 is None and not torch.equal(auto.encoder(o), want_f)
-    assert not torch.equal(agents.load_policy(path, bf16=True).encoder(o), want_f)
-    with fast.fp32_only():
-        assert torch.equal(auto.encoder(o), want_f)         # inside the block: fp32 whatever amp says
-        with fast.fp32_only():
-            pass
-        assert fast.fp32_forced()                           # nests
-    assert not fast.fp32_forced() and not torch.equal(auto.encoder(o), want_f)
-    # evaluate.py: fp32 unless --bf16, and a bf16 number names the CPU
+    assert not torch.equal(agents.load_policy(path, precision="bf16").encoder(o), want_f)
+    with pytest.raises(ValueError, match="precision must be one of fp64, fp32, bf16, run"):
+        agents.load_policy(path, precision="fp16")
+    agent = agents.make_agent("drq", auto.cfg, seed=0)
+    agent.encoder.load_state_dict(auto.encoder.state_dict())
+    agent.actor.load_state_dict(auto.actor.state_dict())
+    snap = agents.snapshot_policy("drq", agent)
+    assert snap.precision == "fp64" and snap.sym is None and np.array_equal(snap.act(obs), want_a)
+    assert agent.encoder.net.amp is None and next(agent.actor.parameters()).dtype == torch.float32   # untouched
+    # evaluate.py: fp64 unless --precision says otherwise, and an fp32 / bf16 number names the CPU
     _hd_state_policy(tmp_path)
     import evaluate
-    for flags, want in (([], "fp32"), (["--bf16"], "bf16 on ")):
+    for flags, want in (([], "fp64"), (["--precision", "fp32"], "fp32 on "), (["--precision", "bf16"], "bf16 on ")):
         evaluate.main(["--policy", str(tmp_path), "--episodes", "1", "--no-progress",
                        "--json", str(tmp_path / "r.json")] + flags)
         res = _hd_json.loads((tmp_path / "r.json").read_text())
         assert res["precision"].startswith(want), res["precision"]
     out = capsys.readouterr().out
-    assert out.count("precision: bf16 on ") == 1 and "(native bf16)" in out
+    assert out.count("precision: bf16 on ") == 1 and out.count("precision: fp32 on ") == 1
+
+
+_ACTS_CODE = """import sys, numpy as np, agents
+d = np.load(sys.argv[1])
+obs = [{k: d[k][i] for k in ("state", "voxel", "depth")} for i in range(len(d["state"]))]
+out = {}
+for name in ("drq-voxel", "rlpd-voxel-frozen-sym-dr-fz", "rlpd-depth-frozen-dr"):
+    for precision in ("fp64", "fp32"):
+        pol = agents.load_policy("policies/" + name + ".pt", precision=precision)
+        out[name + "." + precision] = np.stack([pol.act({k: o[k] for k in pol.cfg.obs_keys}) for o in obs])
+np.savez(sys.argv[2], **out)
+"""
+
+
+def test_harden_fp64_policy_acts_the_same_whatever_kernels_the_cpu_picks(tmp_path):
+    """The fp64 policies' actions are bit for bit the same when torch, oneDNN and MKL are held to their AVX2 kernels
+    (ATEN_CPU_CAPABILITY, ONEDNN_MAX_CPU_ISA, MKL_ENABLE_INSTRUCTIONS), as a CPU without AVX-512 runs them: the
+    voxel and depth policies on observations of 6 starts and their first steps. On an AVX-512 CPU the fp32 actions
+    differ there (so the kernels did change); on an AVX2-only one both runs use the same kernels."""
+    env_mod = _env_mod()
+    e = env_mod.BoxPickEnv(obs=("state", "voxel", "depth"), seed=0)
+    rows = []
+    for i in range(6):
+        o, _ = e.reset(seed=i, options={"box_index": i})
+        rows.append(o)
+        for _ in range(2):
+            o, *_ = e.step(e.action_space.sample() * 0.5)
+            rows.append(o)
+    e.close()
+    np.savez(tmp_path / "obs.npz", **{k: np.stack([r[k] for r in rows]) for k in ("state", "voxel", "depth")})
+    here = os.path.dirname(os.path.abspath(__file__))
+    acts = []
+    for extra in ({}, {"ATEN_CPU_CAPABILITY": "avx2", "ONEDNN_MAX_CPU_ISA": "AVX2", "MKL_ENABLE_INSTRUCTIONS": "AVX2"}):
+        out = tmp_path / f"acts{len(acts)}.npz"
+        env = {**os.environ, "OMP_NUM_THREADS": "1", **extra}
+        r = _hd_sp.run([_hd_sys.executable, "-c", _ACTS_CODE, str(tmp_path / "obs.npz"), str(out)], cwd=here,
+                       env=env, capture_output=True, text=True, timeout=300)
+        assert r.returncode == 0, r.stderr[-2000:]
+        acts.append(dict(np.load(out)))
+    for name, a in acts[0].items():
+        assert a.shape == (18, 7) and np.isfinite(a).all() and a.std(0).max() > 0, name
+        if name.endswith(".fp64"):
+            assert np.array_equal(a, acts[1][name]), (name, np.abs(a - acts[1][name]).max())
+            assert np.abs(a - acts[0][name[:-5] + ".fp32"]).max() < 1e-5, name   # the same function
+    with open("/proc/cpuinfo") as f:
+        avx512 = " avx512f" in f.read()
+    if avx512:
+        assert any(not np.array_equal(a, acts[1][n]) for n, a in acts[0].items() if n.endswith(".fp32"))
 
 
 def test_harden_env_creation_prints_nothing_to_stdout():

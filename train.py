@@ -378,19 +378,6 @@ def record_demos(cfg: TrainConfig, path: str, progress: RunProgress | None = Non
     return path
 
 
-class AgentPolicy:
-    """Policy-contract view of a training agent (deterministic), for episodes.evaluate on the (wrapped) eval env."""
-
-    def __init__(self, agent):
-        self.agent = agent
-
-    def reset(self, seed=None):
-        pass
-
-    def act(self, obs):
-        return self.agent.act(obs, deterministic=True)
-
-
 def extra_env_kwargs(cfg: TrainConfig) -> dict:
     """--env-kw parsed (env.parse_env_kw); bad JSON -> BadConfig."""
     try:
@@ -572,12 +559,13 @@ def warm_start(cfg, agent, demo, logger, state, progress: RunProgress) -> bool:
 
 
 def evaluate_agent(cfg, agent, n: int, progress: RunProgress | None = None) -> dict:
-    """cfg.eval_episodes-style evaluation on the eval boxes (seeds 10000+, not the test seeds), in fp32."""
+    """cfg.eval_episodes-style evaluation on the eval boxes (seeds 10000+, not the test seeds) of a snapshot of the
+    agent in fp64, as evaluate.py runs a policy: the same numbers on every CPU (bf16 stays in training only)."""
     ev = make_env(cfg, cfg.eval_boxes, cfg.seed + 999)
     ticker = progress.evaluation(n) if progress is not None else None
     try:
-        with fast.fp32_only():  # evaluation gives the same numbers on every CPU (bf16 stays in training only)
-            return episodes.evaluate(AgentPolicy(agent), ev, episodes=n, seed=10_000, progress=False, record=ticker)
+        pol = agents.snapshot_policy(cfg.agent, agent)
+        return episodes.evaluate(pol, ev, episodes=n, seed=10_000, progress=False, record=ticker)
     finally:
         ev.close()
         if ticker is not None:
