@@ -148,7 +148,8 @@ def _enc_input(kind, b):
 @section("encoders")
 def encoder_rows():
     """Per encoder: params, B=1 forward (eval, no_grad) and B=128 forward+backward (train), in fp32 contiguous,
-    fp32 channels_last, bf16 autocast + channels_last. Fastest of a few repetitions (2 shared cores)."""
+    fp32 channels_last, bf16 autocast + channels_last, and the B=1 forward in fp64 (evaluate.py's default) in the
+    policies' layout. Fastest of a few repetitions (2 shared cores)."""
     torch.manual_seed(0)
     threads = 1  # 1 thread for every row: with 2 threads on the 2 shared cores, B=128 times swung 3x between runs
     prev_threads = torch.get_num_threads()
@@ -182,6 +183,14 @@ def encoder_rows():
             rows.append((f"{kind} {name} fwd+bwd B={ENC_BATCH} ({threads} thread)", tb * 1e3, "ms",
                          "reference style.md (2 threads): 637 fp32 -> 443 cl -> 342 bf16+cl"
                          if kind == "voxnet" else ""))
+            if name == ("fp32" if kind == "pointnet" else "fp32+cl"):   # the layout the policies run in
+                enc.double().eval()                     # as agents.LoadedPolicy evaluates (precision fp64)
+                torch.set_num_threads(1)
+                with torch.no_grad():
+                    t64 = best_time(lambda: enc(x1), n=5, warmup=1)
+                torch.set_num_threads(threads)
+                rows.append((f"{kind} {name.replace('fp32', 'fp64')} fwd B=1 (1 thread)", t64 * 1e3, "ms",
+                             f"evaluation (fp64): {t64 / t1:.1f}x the fp32 row above"))
     torch.set_num_threads(1)
     xv, xd = _enc_input("voxnet", ENC_BATCH), _enc_input("depth", ENC_BATCH)
     rows.append((f"random_shift_3d B={ENC_BATCH} (50x50x40 uint8)",

@@ -74,7 +74,8 @@ def soak_episodes(n: int, recreate_every: int, seed: int, log) -> dict:
     import env as env_mod
     import episodes
     from behavior_tree import BehaviorTree, ScriptedExpert
-    loaded = {spec: agents.load_policy(os.path.join(HERE, spec)) for _, spec in COMBOS if spec.endswith(".pt")}
+    loaded = {spec: agents.load_policy(os.path.join(HERE, spec), precision="fp32")   # as docs/SOAK.md measured
+              for _, spec in COMBOS if spec.endswith(".pt")}
     envs: dict = {}
     made = {"count": 0}
 
