@@ -22,9 +22,10 @@ policy, and get the mean over seeds with a 95 % percentile-bootstrap interval, a
 --perturb SPEC evaluates under perturb.py's perturbations (the env kw perturb); --suite robustness runs
 --suite-policies under every perturbation of perturb.SUITE (the same seeds for every policy and cell) on
 --suite-boxes and prints one markdown table; --suite clean (or a ';'-separated list of specs) runs only those.
-Learned policies run in float64 (--precision fp64, agents.LoadedPolicy.use_precision), so the numbers are the same on
-every CPU; --precision fp32 is faster (the voxel policies about 5x) but can move a rate by an episode or two between
-CPU kinds, bf16 autocasts the encoders (faster where the CPU has AVX512-BF16 / AMX); both name the CPU ("precision").
+Learned policies run in float64 in the sim (--precision auto = fp64, agents.LoadedPolicy.use_precision), so the
+numbers are the same on every CPU; --precision fp32 is faster (the VoxNet policies 4-5x) but can move a rate by an
+episode or two between CPU kinds, bf16 autocasts the encoders (faster where the CPU has AVX512-BF16 / AMX); both name
+the CPU ("precision"). On the real arm auto is fp32: there the 10 Hz control period, not reproducibility, decides.
 --sensitivity camera (or ';'-separated camera specs) replays the expert's clean episodes under each camera
 perturbation (same seeds, same actions, so the same motion) and prints how much each input changes and how far each
 frozen shape-pretrained trunk (recipes.SHAPES) moves, as a share of the spread between clean frames
@@ -63,9 +64,10 @@ class Args:
     policy: str = doc("", "bt | bt-retry | expert | RUN_DIR_OR_CHECKPOINT", "policy")
     table: tuple[str, ...] = doc((), "policies/runs to evaluate on seen and unseen; prints a markdown table", "policy")
     temporal_ensemble: bool = doc(False, "temporal ensembling, weights 0.5/0.3/0.2/0.1 (Eq. 4)", "policy")
-    precision: Literal["fp64", "fp32", "bf16"] = doc(
-        "fp64", "learned policies' arithmetic: fp64 gives the same numbers on every CPU; fp32 (faster) and bf16 "
-        "(autocast) ones can differ between CPU kinds and are printed with the CPU's name", "policy")
+    precision: Literal["auto", "fp64", "fp32", "bf16"] = doc(
+        "auto", "learned policies' arithmetic: fp64 gives the same numbers on every CPU; fp32 (faster) and bf16 "
+        "(autocast) ones can differ between CPU kinds and are printed with the CPU's name; auto: fp64 in the sim, "
+        "fp32 on the real arm (a VoxNet step in fp64 can take half the 100 ms control period)", "policy")
     boxes: str = doc("seen", "seen | unseen | FILE.json", "protocol")
     episodes: int = doc(30, "episodes (paper: 30)", "protocol")
     seed: int = doc(0, "episode i uses env seed seed + i", "protocol")
@@ -91,8 +93,11 @@ class Args:
 
 
 def parse_args(argv=None) -> Args:
-    return cli.parse(Args, argv, "evaluate.py", __doc__.split("\n\n")[0], "\n".join(__doc__.splitlines()[1:]),
+    args = cli.parse(Args, argv, "evaluate.py", __doc__.split("\n\n")[0], "\n".join(__doc__.splitlines()[1:]),
                      ("policy", "protocol", "env", "outputs"))
+    if args.precision == "auto":    # fp64 in the sim (reproducible), fp32 on the arm (the control period)
+        args.precision = "fp32" if args.backend == "real" else "fp64"
+    return args
 
 
 def die(msg: str, code: int = 2):

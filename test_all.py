@@ -1109,6 +1109,10 @@ def test_harden_policy_evaluates_fp64_by_default_and_bf16_only_when_asked(monkey
         assert res["precision"].startswith(want), res["precision"]
     out = capsys.readouterr().out
     assert out.count("precision: bf16 on ") == 1 and out.count("precision: fp32 on ") == 1
+    # --precision auto (the default): fp64 in the sim, fp32 on the real arm (the 10 Hz control period)
+    assert evaluate.parse_args(["--policy", "bt"]).precision == "fp64"
+    assert evaluate.parse_args(["--policy", "bt", "--backend", "real"]).precision == "fp32"
+    assert evaluate.parse_args(["--policy", "bt", "--backend", "real", "--precision", "fp64"]).precision == "fp64"
 
 
 _ACTS_CODE = """import sys, numpy as np, agents
