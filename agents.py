@@ -792,14 +792,14 @@ class LoadedPolicy:
         # cfg.ft_filter applied here, unless the env this policy acts in applies it (agent_env: ft_filter=False)
         self.filt = FTFilter(cfg.ft_filter) if ft_filter and cfg.ft_filter else None
         self.deterministic = True  # the async actor process samples (False); evaluation uses the mode
-        self.precision = "fp32"    # as built; load_policy sets fp64 (use_precision)
+        self.precision = "run"     # as built: fp32 weights, the run's cfg.bf16; load_policy sets fp64
 
     def use_precision(self, precision: str) -> "LoadedPolicy":
         """How the nets compute (PRECISIONS): fp64 = float64 weights and activations, the action rounded to float32:
         the same numbers on every CPU (the kernels differ between CPU kinds, oneDNN's AVX2 and AVX-512 convolutions
         sum in different orders, but in float64 that moves the 16th digit, which the float32 action drops); fp32 =
-        faster, but one rounding in an fp32 sum can change a later step, so a 30-episode rate can move by a few
-        episodes between CPU kinds (docs/RESULTS.md, "How a number is measured"); bf16 = bf16 autocast in the
+        faster, but one rounding in an fp32 sum can change a later step, so a 30-episode rate can move by an
+        episode or two between CPU kinds (docs/RESULTS.md, "How a number is measured"); bf16 = bf16 autocast in the
         encoder where supported; run = the run's config (cfg.bf16; None there: wherever bf16 runs natively)."""
         if precision not in PRECISIONS:
             raise ValueError(f"precision must be one of {', '.join(PRECISIONS)}, got {precision!r}")
