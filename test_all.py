@@ -1108,7 +1108,7 @@ def test_harden_policy_evaluates_fp64_by_default_and_bf16_only_when_asked(monkey
         res = _hd_json.loads((tmp_path / "r.json").read_text())
         assert res["precision"].startswith(want), res["precision"]
     out = capsys.readouterr().out
-    assert out.count("precision: bf16 on ") == 1 and out.count("precision: fp32 on ") == 1
+    assert out.count("precision: bf16 on ") == 1 and out.count("precision: fp32 on ") == 1 and "(native bf16)" in out
     # --precision auto (the default): fp64 in the sim, fp32 on the real arm (the 10 Hz control period)
     assert evaluate.parse_args(["--policy", "bt"]).precision == "fp64"
     assert evaluate.parse_args(["--policy", "bt", "--backend", "real"]).precision == "fp32"
@@ -1157,8 +1157,10 @@ def test_harden_fp64_policy_acts_the_same_whatever_kernels_the_cpu_picks(tmp_pat
         if name.endswith(".fp64"):
             assert np.array_equal(a, acts[1][name]), (name, np.abs(a - acts[1][name]).max())
             assert np.abs(a - acts[0][name[:-5] + ".fp32"]).max() < 1e-5, name   # the same function
-    with open("/proc/cpuinfo") as f:
-        avx512 = " avx512f" in f.read()
+    avx512 = False
+    if os.path.exists("/proc/cpuinfo"):       # Linux; elsewhere the fp32 check is skipped
+        with open("/proc/cpuinfo") as f:
+            avx512 = " avx512f" in f.read()
     if avx512:
         assert any(not np.array_equal(a, acts[1][n]) for n, a in acts[0].items() if n.endswith(".fp32"))
 
