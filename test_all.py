@@ -911,7 +911,42 @@ def test_rb_train_randomize_reaches_only_the_training_env():
     finally:
         tr.close()
         ev.close()
+
+
+def test_rb_randomize_demos_records_the_expert_under_the_spec_in_its_own_file(tmp_path, monkeypatch):
+    """--randomize-demos: the demos are recorded under --randomize (each episode its own draw, here a 3 N F/T bias
+    the zero removes and 1 N noise it does not), in a file keyed like --env-kw '{"perturb": SPEC}', the meta naming
+    the spec; without it the demos stay clean. Given without --randomize, or with --demos, one BadConfig line."""
+    import json
+
+    import episodes
+    import train
+    monkeypatch.chdir(tmp_path)
+    spec = "ft_bias=3,ft_noise=1"
+    clean = train.config_for("sac-state", n_demos=2, randomize=spec)
+    noisy = train.config_for("sac-state", n_demos=2, randomize=spec, randomize_demos=True)
+    via_kw = train.config_for("sac-state", n_demos=2, env_kw=json.dumps({"perturb": spec}))
+    assert train.default_demo_path(clean) == os.path.join("demos", "state_2.npz")
+    assert train.default_demo_path(noisy) == train.default_demo_path(via_kw) != train.default_demo_path(clean)
+    os.makedirs("demos")
+    d = {}
+    for name, cfg in (("clean", clean), ("noisy", noisy)):
+        d[name] = episodes.load_demos(train.record_demos(cfg, train.default_demo_path(cfg)))
+    assert d["noisy"]["meta"]["env"] == {"obs": ["state"], "perturb": spec}
+    assert "perturb" not in d["clean"]["meta"]["env"]
+    train.check_demo_meta(noisy, train.default_demo_path(noisy), d["noisy"]["meta"])    # found again, not re-recorded
+    with pytest.raises(ValueError, match="env kwargs"):
+        train.check_demo_meta(noisy, train.default_demo_path(noisy), d["clean"]["meta"])
+    force = {k: v["obs"]["state"][:, 9:12] for k, v in d.items()}                 # the F/T force in the start frame
+    assert min(len(f) for f in force.values()) > 5
+    # the expert starts in free air: clean F/T reads ~0 before contact, the noisy one carries its 1 N noise
+    assert np.abs(force["clean"][:3]).max() < 0.2 and np.abs(force["noisy"][:3]).max() > 0.3
+    for bad, msg in ((dict(randomize_demos=True), "give --randomize SPEC too"),
+                     (dict(randomize=spec, randomize_demos=True, demos="demos/state_2.npz"), "takes no --demos")):
+        with pytest.raises(train.BadConfig, match=msg):
+            train.check_config(train.config_for("sac-state", **bad))
 # ==== end robustness ====
+
 
 # ==== hardening: inputs, fuzz ====
 import json as _hd_json  # noqa: E402

@@ -96,6 +96,9 @@ class TrainConfig(agents.LearnerConfig):
     randomize: str = doc("", "domain randomization drawn per training episode: a perturb.py spec (NAME[=VALUE],"
                              "...) or 'default' (the ranges of evaluate.py --suite robustness); evaluations stay "
                              "clean", "env")
+    randomize_demos: bool = doc(False, "record the demos under --randomize too (each demo episode draws its own "
+                                       "perturbation; the expert acts on the sim's truth): demo file keyed by the "
+                                       "spec", "env")
     steps: int = doc(20_000, "env steps (agent bc: gradient steps)", "protocol")
     seed: int = doc(1, "seed of networks, env starts and sampling", "protocol")
     demo_sampling: Literal["symmetric", "shared"] = doc(
@@ -247,6 +250,11 @@ def check_config(cfg: TrainConfig):
             raise BadConfig(f"--randomize: {e}") from None
         if "perturb" in kw:
             raise BadConfig("--randomize and --env-kw's perturb both set the training perturbation: give one")
+    if cfg.randomize_demos and not cfg.randomize:
+        raise BadConfig("--randomize-demos records the demos under --randomize: give --randomize SPEC too")
+    if cfg.randomize_demos and (cfg.demos or cfg.backend != "pybullet"):
+        raise BadConfig("--randomize-demos records demos with the sim's scripted expert: it takes no --demos file "
+                        "and needs the pybullet backend")
     valid = sorted(envmod.env_kw_keys(cfg.backend))
     unknown = sorted(k for k in kw if k not in valid)
     if unknown:
@@ -334,7 +342,7 @@ def default_demo_path(cfg: TrainConfig) -> str:
     name = f"{cfg.obs}_{cfg.n_demos}"
     if cfg.boxes != "seen":
         name += "_" + boxes_key(cfg.boxes)
-    kw = extra_env_kwargs(cfg)
+    kw = demo_env_kwargs(cfg)
     if kw:
         name += "_" + _short_hash(kw)
     return os.path.join("demos", name + ".npz")
@@ -345,7 +353,7 @@ def check_demo_meta(cfg: TrainConfig, path: str, meta: dict):
     that named them by the obs key and number only may hold other boxes' demos). Else one ValueError."""
     def extra(env: dict) -> dict:  # teleop.py's meta also names the backend and boxes there, and writes str(value)
         return {k: str(v) for k, v in env.items() if k not in SET_BY_FLAGS and k != "obs"}
-    want_boxes, want_env = boxes_key(cfg.boxes), extra(extra_env_kwargs(cfg))
+    want_boxes, want_env = boxes_key(cfg.boxes), extra(demo_env_kwargs(cfg))
     got_boxes = meta.get("boxes_key", meta.get("boxes"))
     got_env = extra(meta.get("env") or {})
     if got_boxes != want_boxes or got_env != want_env:
@@ -356,7 +364,7 @@ def check_demo_meta(cfg: TrainConfig, path: str, meta: dict):
 
 def record_demos(cfg: TrainConfig, path: str, progress: RunProgress | None = None) -> str:
     """n_demos successful scripted-expert episodes (privileged, sim only) with state + this run's obs key."""
-    raw = make_env(cfg, cfg.boxes, cfg.seed + 12345, symmetry=False, agent_view=False)
+    raw = make_env(cfg, cfg.boxes, cfg.seed + 12345, symmetry=False, randomize=cfg.randomize_demos, agent_view=False)
     expert = behavior_tree.ScriptedExpert(raw, seed=cfg.seed)
     n_boxes = raw.unwrapped.n_boxes
     eps, tries = [], 0
@@ -373,9 +381,15 @@ def record_demos(cfg: TrainConfig, path: str, progress: RunProgress | None = Non
                 progress.add("demo")
     raw.close()
     episodes.save_demos(path, eps, {"boxes": cfg.boxes, "boxes_key": boxes_key(cfg.boxes), "seed": cfg.seed,
-                                    "env": {"obs": list(obs_keys(cfg)), **extra_env_kwargs(cfg)},
+                                    "env": {"obs": list(obs_keys(cfg)), **demo_env_kwargs(cfg)},
                                     "source": "behavior_tree.ScriptedExpert", "tries": tries})
     return path
+
+
+def demo_env_kwargs(cfg: TrainConfig) -> dict:
+    """The env kwargs the demos are recorded under: --env-kw, and --randomize as the perturb with --randomize-demos
+    (the same key as --env-kw '{"perturb": SPEC}', so either way names one demo file)."""
+    return dict(extra_env_kwargs(cfg), **({"perturb": cfg.randomize} if cfg.randomize_demos else {}))
 
 
 def extra_env_kwargs(cfg: TrainConfig) -> dict:
