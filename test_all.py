@@ -2828,6 +2828,7 @@ _OLD_DEFAULT = dict(agent="drq", obs="voxel", encoder="auto", pretrained=None, a
                     symmetry=False, state_mask="all", demos=None, n_demos=20, boxes="seen", eval_boxes="seen",
                     backend="pybullet", env_kw="", steps=1000, seed=1, ensemble=10, subsample=2, hidden=(256, 256),
                     randomize="", ft_filter=0.0,   # added after 725a150 (--randomize, --ft-filter): the old behaviour
+                    randomize_demos=False,         # added at c6c79ff (--randomize-demos): the old behaviour
                     layer_norm=True, dropout=0.1, discount=0.99, tau=0.005, init_temperature=0.01,
                     target_entropy=-7.0, backup_entropy=True, lr=0.0003, utd=2, batch_size=32, augment=True,
                     bf16=None, trunk_shift=0, freeze_encoder=False, demo_sampling="symmetric", buffer_capacity=100000,
