@@ -335,9 +335,9 @@ def boxes_key(boxes: str) -> str:
 def default_demo_path(cfg: TrainConfig) -> str:
     """demos/<obs>_<n_demos>[_<boxes>][_<kwargs>].npz, keyed by what made the demos: the obs key, their number, the
     box set (none for "seen": the shipped name; "unseen"; a JSON file: boxes_key) and --env-kw (8 hex digits of the
-    parsed kwargs, say a noisier camera), so that demos recorded for other boxes or another sim setting are never
-    reused. The seed is not in the key: the expert's episodes start from fixed seeds (record_demos), and runs of
-    every seed share the file, as they always have. A file found under this name is checked against its own meta
+    parsed kwargs, say a noisier camera; with --randomize-demos the spec too: demo_env_kwargs), so that demos recorded
+    for other boxes or another sim setting are never reused. The seed is not in the key: the expert's episodes start
+    from fixed seeds (record_demos), and runs of every seed share the file, as they always have. A file found under this name is checked against its own meta
     (check_demo_meta)."""
     name = f"{cfg.obs}_{cfg.n_demos}"
     if cfg.boxes != "seen":
