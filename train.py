@@ -337,8 +337,8 @@ def default_demo_path(cfg: TrainConfig) -> str:
     box set (none for "seen": the shipped name; "unseen"; a JSON file: boxes_key) and --env-kw (8 hex digits of the
     parsed kwargs, say a noisier camera; with --randomize-demos the spec too: demo_env_kwargs), so that demos recorded
     for other boxes or another sim setting are never reused. The seed is not in the key: the expert's episodes start
-    from fixed seeds (record_demos), and runs of every seed share the file, as they always have. A file found under this name is checked against its own meta
-    (check_demo_meta)."""
+    from fixed seeds (record_demos), and runs of every seed share the file, as they always have. A file found under
+    this name is checked against its own meta (check_demo_meta)."""
     name = f"{cfg.obs}_{cfg.n_demos}"
     if cfg.boxes != "seen":
         name += "_" + boxes_key(cfg.boxes)
