@@ -2729,7 +2729,8 @@ def test_agents_shipped_policies_load_and_pick_a_box():
                                   ("policies/rlpd-voxel-frozen-sym-dr-noft.pt", True, "voxnet-pretrained"),
                                   ("policies/rlpd-pointnet-frozen-dr-noft.pt", False, "pointnet"),
                                   ("policies/rlpd-depth-shapes-frozen-dr-fz.pt", True, "depth-pretrained"),
-                                  ("policies/rlpd-voxel-frozen-sym-dr-fz.pt", True, "voxnet-pretrained")):
+                                  ("policies/rlpd-voxel-frozen-sym-dr-fz.pt", True, "voxnet-pretrained"),
+                                  ("policies/rlpd-voxel-frozen-sym-dr.pt", True, "voxnet-pretrained")):
             pol = agents.load_policy(path)
             assert pol.cfg.freeze_encoder is frozen and pol.cfg.encoder == enc
             mask = {"noft": "no_force_torque", "fz": "normal_force"}.get(path[:-3].rsplit("-", 1)[1], "all")
