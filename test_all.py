@@ -2730,10 +2730,11 @@ def test_agents_shipped_policies_load_and_pick_a_box():
                                   ("policies/rlpd-pointnet-frozen-dr-noft.pt", False, "pointnet"),
                                   ("policies/rlpd-depth-shapes-frozen-dr-fz.pt", True, "depth-pretrained"),
                                   ("policies/rlpd-voxel-frozen-sym-dr-fz.pt", True, "voxnet-pretrained"),
+                                  ("policies/rlpd-voxel-frozen-sym-dr-fz-rdemos.pt", True, "voxnet-pretrained"),
                                   ("policies/rlpd-voxel-frozen-sym-dr.pt", True, "voxnet-pretrained")):
             pol = agents.load_policy(path)
             assert pol.cfg.freeze_encoder is frozen and pol.cfg.encoder == enc
-            mask = {"noft": "no_force_torque", "fz": "normal_force"}.get(path[:-3].rsplit("-", 1)[1], "all")
+            mask = "no_force_torque" if "-noft" in path else "normal_force" if "-fz" in path else "all"
             assert pol.cfg.state_mask == mask, path
             # = evaluate.py's first episode
             ep = episodes.rollout(pol, envs[pol.cfg.obs_keys[1]], seed=0, options={"box_index": 0})
