@@ -2,6 +2,7 @@
 
 Run: .venv/bin/python -m pytest -q -p no:dash test_all.py
 """
+import glob
 import os
 
 import numpy as np
@@ -2719,19 +2720,21 @@ def test_agents_shipped_policies_load_and_pick_a_box():
     _ag_setup()
     import agents
     import episodes
+    shipped = (("policies/drq-voxel.pt", False, "voxnet"),
+               ("policies/rlpd-voxel-frozen.pt", True, "voxnet-pretrained"),
+               ("policies/rlpd-voxel-frozen-sym.pt", True, "voxnet-pretrained"),
+               ("policies/rlpd-depth-frozen.pt", True, "depth-pretrained"),
+               ("policies/rlpd-depth-frozen-dr.pt", True, "depth-pretrained"),
+               ("policies/rlpd-voxel-frozen-sym-dr-noft.pt", True, "voxnet-pretrained"),
+               ("policies/rlpd-pointnet-frozen-dr-noft.pt", False, "pointnet"),
+               ("policies/rlpd-depth-shapes-frozen-dr-fz.pt", True, "depth-pretrained"),
+               ("policies/rlpd-voxel-frozen-sym-dr-fz.pt", True, "voxnet-pretrained"),
+               ("policies/rlpd-voxel-frozen-sym-dr-fz-rdemos.pt", True, "voxnet-pretrained"),
+               ("policies/rlpd-voxel-frozen-sym-dr.pt", True, "voxnet-pretrained"))
+    assert sorted(p for p, _, _ in shipped) == sorted(glob.glob("policies/*.pt")), "a shipped policy is not listed"
     envs = {k: _env_mod().BoxPickEnv(obs=("state", k), boxes="seen", seed=0) for k in ("voxel", "depth")}
     try:
-        for path, frozen, enc in (("policies/drq-voxel.pt", False, "voxnet"),
-                                  ("policies/rlpd-voxel-frozen.pt", True, "voxnet-pretrained"),
-                                  ("policies/rlpd-voxel-frozen-sym.pt", True, "voxnet-pretrained"),
-                                  ("policies/rlpd-depth-frozen.pt", True, "depth-pretrained"),
-                                  ("policies/rlpd-depth-frozen-dr.pt", True, "depth-pretrained"),
-                                  ("policies/rlpd-voxel-frozen-sym-dr-noft.pt", True, "voxnet-pretrained"),
-                                  ("policies/rlpd-pointnet-frozen-dr-noft.pt", False, "pointnet"),
-                                  ("policies/rlpd-depth-shapes-frozen-dr-fz.pt", True, "depth-pretrained"),
-                                  ("policies/rlpd-voxel-frozen-sym-dr-fz.pt", True, "voxnet-pretrained"),
-                                  ("policies/rlpd-voxel-frozen-sym-dr-fz-rdemos.pt", True, "voxnet-pretrained"),
-                                  ("policies/rlpd-voxel-frozen-sym-dr.pt", True, "voxnet-pretrained")):
+        for path, frozen, enc in shipped:
             pol = agents.load_policy(path)
             assert pol.cfg.freeze_encoder is frozen and pol.cfg.encoder == enc
             mask = "no_force_torque" if "-noft" in path else "normal_force" if "-fz" in path else "all"
